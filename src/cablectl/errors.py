@@ -1,0 +1,72 @@
+"""The one exception tree of cablectl.
+
+Like h11, it separates the two ways a protocol exchange goes wrong: the *peer*
+sent something invalid (:class:`RemoteProtocolError`, nothing the caller can fix)
+and the *caller* misused an API (:class:`UsageError` and its subclasses).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+
+class CablectlError(Exception):
+    """Root of every exception raised on purpose by cablectl."""
+
+
+class UsageError(CablectlError, ValueError):
+    """The caller misused an API: bad argument, invalid state, bad config."""
+
+
+class LocalProtocolError(UsageError):
+    """We were asked to send something the protocol does not allow."""
+
+
+class ConfigError(UsageError):
+    """A configuration or calibration file is missing, malformed or invalid."""
+
+
+class RemoteProtocolError(CablectlError):
+    """The peer sent bytes or messages that violate the protocol."""
+
+
+class VersionMismatchError(RemoteProtocolError):
+    """The peer speaks a protocol version this build does not support."""
+
+    def __init__(self, ours: int, theirs: int, what: str = "board") -> None:
+        super().__init__(
+            f"protocol version mismatch: cablectl speaks v{ours}, the {what} speaks v{theirs}; "
+            f"update the {'firmware' if what == 'board' else 'host software'} so both match"
+        )
+        self.ours = ours
+        self.theirs = theirs
+
+
+class LinkError(CablectlError):
+    """The transport to the board failed: port gone, I/O error, no answer."""
+
+
+class LinkTimeoutError(LinkError, TimeoutError):
+    """A bounded wait on the link ran out."""
+
+
+class KinematicsError(CablectlError):
+    """A kinematic computation could not produce a valid answer."""
+
+
+class UnreachableError(KinematicsError):
+    """A task-space target lies outside the reachable, limit-respecting workspace."""
+
+    def __init__(self, message: str, nearest_position_m: Sequence[float] | None = None) -> None:
+        super().__init__(message)
+        self.nearest_position_m = None if nearest_position_m is None else tuple(nearest_position_m)
+
+
+class ApiError(CablectlError):
+    """The daemon (or emulator) answered a JSON-RPC request with an error object."""
+
+    def __init__(self, code: int, message: str, data: object = None) -> None:
+        super().__init__(f"[{code}] {message}")
+        self.code = code
+        self.message = message
+        self.data = data

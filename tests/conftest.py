@@ -15,7 +15,9 @@ def require_tool(*names: str) -> None:
     missing = [n for n in names if shutil.which(n) is None]
     if not missing:
         return
-    reason = f"needs {', '.join(missing)} on PATH (apt-get install gcc-avr avr-libc arduino-core-avr)"
+    reason = (
+        f"needs {', '.join(missing)} on PATH (apt-get install gcc-avr avr-libc arduino-core-avr)"
+    )
     if IN_CI:
         pytest.fail(f"required in CI: {reason}")
     pytest.skip(reason)

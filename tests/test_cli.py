@@ -39,4 +39,5 @@ def test_exception_tree_separates_local_and_remote() -> None:
     assert not issubclass(errors.RemoteProtocolError, errors.UsageError)
     assert issubclass(errors.LinkTimeoutError, TimeoutError)
     exc = errors.VersionMismatchError(1, 2)
-    assert "v1" in str(exc) and "v2" in str(exc)
+    assert "v1" in str(exc)
+    assert "v2" in str(exc)

@@ -1,0 +1,55 @@
+from __future__ import annotations
+
+from hypothesis import given
+from hypothesis import strategies as st
+from protocol_vectors import reference
+
+from cablectl.protocol import crc16_mcrf4xx
+from cablectl.protocol.crc import crc16_mcrf4xx_table
+
+
+def bitwise(data: bytes, crc: int = 0xFFFF) -> int:
+    # Straight from the spec: reflected polynomial 0x8408, LSB first, no final XOR.
+    for byte in data:
+        crc ^= byte
+        for _ in range(8):
+            crc = (crc >> 1) ^ 0x8408 if crc & 1 else crc >> 1
+    return crc
+
+
+def test_check_value_from_the_spec() -> None:
+    assert crc16_mcrf4xx(b"123456789") == 0x6F91
+    assert crc16_mcrf4xx_table(b"123456789") == 0x6F91
+    assert bitwise(b"123456789") == 0x6F91
+
+
+def test_empty_input_is_the_init_value() -> None:
+    assert crc16_mcrf4xx(b"") == 0xFFFF
+    assert crc16_mcrf4xx(b"", 0x1234) == 0x1234
+
+
+def test_single_bytes_against_bitwise() -> None:
+    for byte in range(256):
+        assert crc16_mcrf4xx(bytes([byte])) == bitwise(bytes([byte]))
+
+
+@given(st.binary(max_size=200), st.integers(0, 0xFFFF))
+def test_fast_path_equals_table_and_bitwise(data: bytes, init: int) -> None:
+    expected = bitwise(data, init)
+    assert crc16_mcrf4xx(data, init) == expected
+    assert crc16_mcrf4xx_table(data, init) == expected
+
+
+@given(st.binary(max_size=100), st.binary(max_size=100))
+def test_chaining(a: bytes, b: bytes) -> None:
+    assert crc16_mcrf4xx(b, crc16_mcrf4xx(a)) == crc16_mcrf4xx(a + b)
+
+
+def test_reference_model_crc_agrees() -> None:
+    data = bytes(range(256))
+    assert reference().crc16_mcrf4xx_bitwise(data) == crc16_mcrf4xx(data)
+
+
+def test_accepts_bytearray_and_memoryview() -> None:
+    assert crc16_mcrf4xx(bytearray(b"123456789")) == 0x6F91
+    assert crc16_mcrf4xx(memoryview(b"123456789")) == 0x6F91

@@ -1,0 +1,1 @@
+"""The cablectl daemon: board link, control loops, socket API and service glue."""

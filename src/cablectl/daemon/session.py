@@ -1,0 +1,345 @@
+"""Host side of the wire protocol as a sans-I/O state machine.
+
+:class:`HostSession` consumes the bytes the board sends and produces the bytes to
+send back, plus :class:`LinkEvent` objects for the layer above. It owns the
+handshake (HELLO until IDENTIFY, version check, CONFIG until ACK), the
+retransmission of ESTOP and CLEAR until acknowledged, the unwrapping of the
+board's 32-bit microsecond clock and the link statistics. Time is passed in as
+``now`` (host monotonic seconds); it is used only for retransmission deadlines
+and round-trip times, never as the control clock.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+from cablectl.errors import LocalProtocolError, VersionMismatchError
+from cablectl.protocol import (
+    PROTOCOL_VERSION,
+    Ack,
+    BoardConfig,
+    Clear,
+    Direction,
+    EStop,
+    Fault,
+    FrameDecoder,
+    FrameEncoder,
+    Hello,
+    Identify,
+    Message,
+    MotorCommand,
+    MsgType,
+    Nack,
+    NackCode,
+    Ping,
+    Pong,
+    SeqTracker,
+    Telemetry,
+)
+
+#: Re-send HELLO this often until the board identifies (it may still be in its bootloader).
+HELLO_INTERVAL_S = 0.25
+#: Re-send CONFIG, ESTOP and CLEAR this often until acknowledged (protocol.md §1.4).
+RETRANSMIT_INTERVAL_S = 0.02
+
+_WRAP_US = 1 << 32
+
+
+class SessionState(enum.Enum):
+    """Where the session is in the handshake."""
+
+    HANDSHAKING = "handshaking"
+    CONFIGURING = "configuring"
+    READY = "ready"
+    REFUSED = "refused"
+
+
+@dataclass(frozen=True, slots=True)
+class BoardIdentified:
+    """The board answered HELLO (or rebooted) with a supported protocol version."""
+
+    identify: Identify
+    rebooted: bool
+
+
+@dataclass(frozen=True, slots=True)
+class LinkReady:
+    """Handshake and configuration are complete: motor commands may flow."""
+
+    identify: Identify
+
+
+@dataclass(frozen=True, slots=True)
+class TelemetrySample:
+    """One telemetry frame, with the board clock unwrapped and losses counted."""
+
+    board_time_us: int
+    telemetry: Telemetry
+    seq: int
+    frames_lost_before: int
+
+
+@dataclass(frozen=True, slots=True)
+class CommandAcked:
+    """The board acknowledged a state-changing command."""
+
+    msg_type: MsgType | int
+    seq: int
+
+
+@dataclass(frozen=True, slots=True)
+class CommandRejected:
+    """The board refused a command with a NACK."""
+
+    msg_type: MsgType | int
+    seq: int
+    code: NackCode | int
+
+
+@dataclass(frozen=True, slots=True)
+class BoardFault:
+    """The board reported a fault."""
+
+    fault: Fault
+
+
+@dataclass(frozen=True, slots=True)
+class PongReceived:
+    """A PING came back; ``rtt_s`` is its host-side round-trip time."""
+
+    token: int
+    rtt_s: float
+    board_time_us: int
+
+
+LinkEvent = (
+    BoardIdentified
+    | LinkReady
+    | TelemetrySample
+    | CommandAcked
+    | CommandRejected
+    | BoardFault
+    | PongReceived
+)
+
+
+@dataclass(slots=True)
+class LinkStats:
+    """Counters of one session; :meth:`HostSession.stats_dict` adds the decoder's."""
+
+    frames_sent: int = 0
+    telemetry_frames: int = 0
+    seq_gaps: int = 0
+    frames_lost: int = 0
+    nacks: int = 0
+    faults: int = 0
+    reboots: int = 0
+    retransmits: int = 0
+    rtt_last_s: float | None = None
+    rtt_min_s: float | None = None
+    rtt_max_s: float | None = None
+
+
+@dataclass(slots=True)
+class _Pending:
+    """A command that is re-sent until acknowledged."""
+
+    message: Message
+    next_send: float
+    seqs: set[int] = field(default_factory=set)
+
+
+@dataclass(slots=True)
+class HostSession:
+    """The host's end of one connection to the board (one port open)."""
+
+    board_config: BoardConfig = field(default_factory=BoardConfig)
+    state: SessionState = SessionState.HANDSHAKING
+    identify: Identify | None = None
+    stats: LinkStats = field(default_factory=LinkStats)
+    _decoder: FrameDecoder = field(default_factory=lambda: FrameDecoder(Direction.BOARD_TO_HOST))
+    _encoder: FrameEncoder = field(default_factory=FrameEncoder)
+    _rx_seq: SeqTracker = field(default_factory=SeqTracker)
+    _next_hello: float = float("-inf")
+    _pending: dict[MsgType, _Pending] = field(default_factory=dict)
+    _pings: dict[int, float] = field(default_factory=dict)
+    _next_token: int = 1
+    _last_time_raw: int | None = None
+    _time_offset_us: int = 0
+
+    # -- outgoing -------------------------------------------------------------------------
+
+    def _send(self, message: Message) -> bytes:
+        self.stats.frames_sent += 1
+        return self._encoder.encode(message)
+
+    def poll(self, now: float) -> bytes:
+        """Return what must be (re)sent at ``now``: HELLO while handshaking, unacked commands."""
+        out = bytearray()
+        if self.state is SessionState.HANDSHAKING and now >= self._next_hello:
+            self._next_hello = now + HELLO_INTERVAL_S
+            out += self._send(Hello(PROTOCOL_VERSION))
+        for pending in self._pending.values():
+            if now >= pending.next_send:
+                if pending.seqs:
+                    self.stats.retransmits += 1
+                pending.seqs.add(self._encoder.next_seq)
+                pending.next_send = now + RETRANSMIT_INTERVAL_S
+                out += self._send(pending.message)
+        return bytes(out)
+
+    def motor(self, duty: tuple[int, ...] | list[int]) -> bytes:
+        """Encode one MOTOR command; only allowed once the session is READY."""
+        if self.state is not SessionState.READY:
+            raise LocalProtocolError(f"cannot send MOTOR while the link is {self.state.value}")
+        return self._send(MotorCommand(tuple(duty)))
+
+    def estop(self, now: float) -> bytes:
+        """Send ESTOP now and keep re-sending it until the board acknowledges it."""
+        self._pending.pop(MsgType.CLEAR, None)
+        self._pending[MsgType.ESTOP] = _Pending(EStop(), now)
+        return self.poll(now)
+
+    def clear(self, now: float) -> bytes:
+        """Send CLEAR (release the board's latches) until acknowledged."""
+        self._pending.pop(MsgType.ESTOP, None)
+        self._pending[MsgType.CLEAR] = _Pending(Clear(), now)
+        return self.poll(now)
+
+    def ping(self, now: float) -> bytes:
+        """Send a PING whose PONG yields a round-trip time."""
+        token = self._next_token
+        self._next_token = (self._next_token + 1) & 0xFFFF_FFFF or 1
+        if len(self._pings) > 16:  # forget pings that never came back
+            self._pings.pop(next(iter(self._pings)))
+        self._pings[token] = now
+        return self._send(Ping(token))
+
+    @property
+    def awaiting_ack(self) -> frozenset[MsgType]:
+        """The command types still being re-sent for want of an ACK."""
+        return frozenset(self._pending)
+
+    # -- incoming -------------------------------------------------------------------------
+
+    def receive(self, data: bytes, now: float) -> tuple[list[LinkEvent], bytes]:
+        """Consume bytes from the board; return the events and any bytes to send in reply.
+
+        Raises :class:`~cablectl.errors.VersionMismatchError` when the board speaks
+        another protocol version; the session is then ``REFUSED``.
+        """
+        events: list[LinkEvent] = []
+        reply = bytearray()
+        for frame in self._decoder.feed(data):
+            lost = self._rx_seq.observe(frame.seq)
+            if lost:
+                self.stats.seq_gaps += 1
+                self.stats.frames_lost += lost
+            msg = frame.message
+            if isinstance(msg, Telemetry):
+                events.append(self._telemetry(frame.seq, msg, lost))
+            elif isinstance(msg, Identify):
+                events.extend(self._identified(msg, now, reply))
+            elif isinstance(msg, Ack):
+                events.extend(self._acked(msg, now, reply))
+            elif isinstance(msg, Nack):
+                events.append(self._nacked(msg))
+            elif isinstance(msg, Fault):
+                self.stats.faults += 1
+                events.append(BoardFault(msg))
+            elif isinstance(msg, Pong):
+                sent = self._pings.pop(msg.token, None)
+                if sent is not None:
+                    events.append(PongReceived(msg.token, self._rtt(now - sent), msg.board_time_us))
+        return events, bytes(reply)
+
+    def _rtt(self, rtt: float) -> float:
+        s = self.stats
+        s.rtt_last_s = rtt
+        s.rtt_min_s = rtt if s.rtt_min_s is None else min(s.rtt_min_s, rtt)
+        s.rtt_max_s = rtt if s.rtt_max_s is None else max(s.rtt_max_s, rtt)
+        return rtt
+
+    def _telemetry(self, seq: int, msg: Telemetry, lost: int) -> TelemetrySample:
+        self.stats.telemetry_frames += 1
+        raw = msg.board_time_us
+        if self._last_time_raw is not None and raw < self._last_time_raw:
+            self._time_offset_us += _WRAP_US
+        self._last_time_raw = raw
+        return TelemetrySample(raw + self._time_offset_us, msg, seq, lost)
+
+    def _identified(self, msg: Identify, now: float, reply: bytearray) -> list[LinkEvent]:
+        if msg.protocol_version != PROTOCOL_VERSION:
+            self.state = SessionState.REFUSED
+            self._pending.clear()
+            raise VersionMismatchError(PROTOCOL_VERSION, msg.protocol_version)
+        rebooted = self.identify is not None and self.state is not SessionState.HANDSHAKING
+        if rebooted:
+            # An unsolicited IDENTIFY mid-session: the board reset. Start over.
+            self.stats.reboots += 1
+            self._rx_seq.reset()
+            self._last_time_raw = None
+            self._time_offset_us = 0
+            self.state = SessionState.HANDSHAKING
+            self._next_hello = float("-inf")
+            reply += self.poll(now)
+            self.identify = msg
+            return [BoardIdentified(msg, rebooted=True)]
+        self.identify = msg
+        if self.state is SessionState.HANDSHAKING:
+            self.state = SessionState.CONFIGURING
+            self._pending[MsgType.CONFIG] = _Pending(self.board_config, now)
+            reply += self.poll(now)
+        return [BoardIdentified(msg, rebooted=False)]
+
+    def _acked(self, msg: Ack, now: float, reply: bytearray) -> list[LinkEvent]:
+        kind = msg.acked_type
+        pending = self._take_pending(kind, msg.acked_seq)
+        events: list[LinkEvent] = [CommandAcked(kind, msg.acked_seq)]
+        if kind == MsgType.CONFIG and self.state is SessionState.CONFIGURING and pending:
+            self.state = SessionState.READY
+            assert self.identify is not None
+            events.append(LinkReady(self.identify))
+        return events
+
+    def _take_pending(self, kind: MsgType | int, seq: int) -> _Pending | None:
+        """Remove and return the pending command this ACK/NACK answers, if any."""
+        pending = self._pending.get(kind) if isinstance(kind, MsgType) else None
+        if pending is None or seq not in pending.seqs:
+            return None
+        del self._pending[kind]  # type: ignore[arg-type]
+        return pending
+
+    def _nacked(self, msg: Nack) -> CommandRejected:
+        self.stats.nacks += 1
+        pending = self._take_pending(msg.acked_type, msg.acked_seq)
+        if pending is not None and msg.acked_type == MsgType.CONFIG:
+            # The board refuses our configuration: never arm it with a config it rejected.
+            self.state = SessionState.REFUSED
+        return CommandRejected(msg.acked_type, msg.acked_seq, msg.code)
+
+    # -- statistics -----------------------------------------------------------------------
+
+    def stats_dict(self) -> dict[str, object]:
+        """All link counters as plain JSON-ready values."""
+        c = self._decoder.counters
+        s = self.stats
+        return {
+            "frames_received": c.frames,
+            "crc_errors": c.crc_errors,
+            "malformed": c.malformed,
+            "bytes_skipped": c.bytes_skipped,
+            "resyncs": c.resyncs,
+            "frames_sent": s.frames_sent,
+            "telemetry_frames": s.telemetry_frames,
+            "seq_gaps": s.seq_gaps,
+            "frames_lost": s.frames_lost,
+            "nacks": s.nacks,
+            "faults": s.faults,
+            "reboots": s.reboots,
+            "retransmits": s.retransmits,
+            "rtt_last_ms": None if s.rtt_last_s is None else s.rtt_last_s * 1e3,
+            "rtt_min_ms": None if s.rtt_min_s is None else s.rtt_min_s * 1e3,
+            "rtt_max_ms": None if s.rtt_max_s is None else s.rtt_max_s * 1e3,
+        }

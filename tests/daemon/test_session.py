@@ -1,0 +1,150 @@
+"""HostSession against a hand-driven board (the real codec on both sides)."""
+
+from __future__ import annotations
+
+import pytest
+
+from cablectl.daemon.session import (
+    BoardIdentified,
+    CommandAcked,
+    CommandRejected,
+    LinkReady,
+    PongReceived,
+    SessionState,
+    TelemetrySample,
+)
+from cablectl.daemon.session import HostSession as Session
+from cablectl.errors import LocalProtocolError, VersionMismatchError
+from cablectl.protocol import (
+    Ack,
+    BoardConfig,
+    Direction,
+    FrameDecoder,
+    FrameEncoder,
+    Identify,
+    Message,
+    MsgType,
+    Nack,
+    NackCode,
+    Pong,
+    Telemetry,
+)
+
+
+def identify(version: int = 1) -> Identify:
+    return Identify(version, 0xC0FFEE, 6, 16368, 200, 4, 100, 1)
+
+
+def telemetry(t_us: int) -> Telemetry:
+    return Telemetry(t_us, (8184,) * 6, (0,) * 6, 4, 0, 0, 0)
+
+
+class Board:
+    """Decodes what the host sent and encodes replies with the project codec."""
+
+    def __init__(self) -> None:
+        self.rx = FrameDecoder(Direction.HOST_TO_BOARD)
+        self.tx = FrameEncoder()
+
+    def got(self, data: bytes) -> list[tuple[int, Message]]:
+        return [(f.seq, f.message) for f in self.rx.feed(data)]
+
+    def send(self, *messages: Message) -> bytes:
+        return b"".join(self.tx.encode(m) for m in messages)
+
+
+def handshake(session: Session, board: Board) -> None:
+    hello = board.got(session.poll(0.0))
+    assert [m.TYPE for _, m in hello] == [MsgType.HELLO]
+    events, reply = session.receive(board.send(identify()), 0.01)
+    assert isinstance(events[0], BoardIdentified)
+    [(seq, config)] = board.got(reply)
+    assert config == BoardConfig()
+    events, _ = session.receive(board.send(Ack(seq, MsgType.CONFIG)), 0.02)
+    assert any(isinstance(e, LinkReady) for e in events)
+    assert session.state is SessionState.READY
+
+
+def test_handshake_then_motor() -> None:
+    session, board = Session(), Board()
+    with pytest.raises(LocalProtocolError):
+        session.motor([0] * 6)
+    handshake(session, board)
+    [(_, motor)] = board.got(session.motor([1, -2, 3, -4, 5, -6]))
+    assert motor.duty == (1, -2, 3, -4, 5, -6)  # type: ignore[union-attr]
+
+
+def test_hello_repeats_until_identified() -> None:
+    session, board = Session(), Board()
+    assert len(board.got(session.poll(0.0))) == 1
+    assert session.poll(0.1) == b""
+    assert len(board.got(session.poll(0.26))) == 1
+
+
+def test_version_mismatch_is_refused() -> None:
+    session, board = Session(), Board()
+    session.poll(0.0)
+    with pytest.raises(VersionMismatchError, match="v2"):
+        session.receive(board.send(identify(version=2)), 0.01)
+    assert session.state is SessionState.REFUSED
+    with pytest.raises(LocalProtocolError):
+        session.motor([0] * 6)
+
+
+def test_config_nack_refuses_the_board() -> None:
+    session, board = Session(), Board()
+    session.poll(0.0)
+    _, reply = session.receive(board.send(identify()), 0.01)
+    [(seq, _)] = board.got(reply)
+    events, _ = session.receive(board.send(Nack(seq, MsgType.CONFIG, NackCode.BAD_VALUE)), 0.02)
+    assert isinstance(events[0], CommandRejected)
+    assert session.state is SessionState.REFUSED
+    assert session.poll(1.0) == b""  # CONFIG is no longer re-sent
+
+
+def test_estop_retransmitted_until_acked() -> None:
+    session, board = Session(), Board()
+    handshake(session, board)
+    first = board.got(session.estop(1.0))
+    assert [m.TYPE for _, m in first] == [MsgType.ESTOP]
+    assert session.poll(1.01) == b""
+    second = board.got(session.poll(1.021))
+    assert [m.TYPE for _, m in second] == [MsgType.ESTOP]
+    # An ACK of the first transmission is as good as one of the second.
+    events, _ = session.receive(board.send(Ack(first[0][0], MsgType.ESTOP)), 1.03)
+    assert events == [CommandAcked(MsgType.ESTOP, first[0][0])]
+    assert session.poll(2.0) == b""
+    assert session.stats.retransmits == 1
+
+
+def test_board_clock_unwraps_and_losses_counted() -> None:
+    session, board = Session(), Board()
+    handshake(session, board)
+    t0 = 2**32 - 5000
+    events, _ = session.receive(board.send(telemetry(t0)), 1.0)
+    board.tx.encode(telemetry(0))  # one frame lost on the way
+    events += session.receive(board.send(telemetry((t0 + 10000) % 2**32)), 1.01)[0]
+    samples = [e for e in events if isinstance(e, TelemetrySample)]
+    assert [s.board_time_us for s in samples] == [t0, t0 + 10000]
+    assert samples[1].frames_lost_before == 1
+    assert session.stats_dict()["frames_lost"] == 1
+
+
+def test_unsolicited_identify_means_reboot() -> None:
+    session, board = Session(), Board()
+    handshake(session, board)
+    board.tx = FrameEncoder()  # the board restarted its numbering
+    events, reply = session.receive(board.send(identify()), 5.0)
+    assert events == [BoardIdentified(identify(), rebooted=True)]
+    assert session.state is SessionState.HANDSHAKING
+    assert [m.TYPE for _, m in board.got(reply)] == [MsgType.HELLO]
+    assert session.stats.reboots == 1
+
+
+def test_ping_round_trip() -> None:
+    session, board = Session(), Board()
+    [(_, ping)] = board.got(session.ping(3.0))
+    events, _ = session.receive(board.send(Pong(ping.token, 1234)), 3.0005)  # type: ignore[union-attr]
+    [pong] = events
+    assert isinstance(pong, PongReceived)
+    assert pong.rtt_s == pytest.approx(0.0005)

@@ -142,11 +142,7 @@ class FrameDecoder:
         }
         self._buf = b""
         self._in_drop_run = False
-        self._frames = 0
-        self._crc_errors = 0
-        self._malformed = 0
-        self._skipped = 0
-        self._resyncs = 0
+        self._frames = self._crc_errors = self._malformed = self._skipped = self._resyncs = 0
 
     @property
     def direction(self) -> Direction:
@@ -171,7 +167,9 @@ class FrameDecoder:
 
     def reset(self) -> None:
         """Drop buffered bytes and zero the counters (e.g. after reopening the port)."""
-        self.__init__(self._direction)  # type: ignore[misc]
+        self._buf = b""
+        self._in_drop_run = False
+        self._frames = self._crc_errors = self._malformed = self._skipped = self._resyncs = 0
 
     def feed(self, data: bytes) -> list[Frame]:
         """Consume ``data`` and return the frames it completes, in order."""

@@ -232,12 +232,20 @@ class _Message:
                 f"{cls.TYPE.name} payload must be {cls.PAYLOAD_SIZE} bytes, got {len(payload)}"
             )
         flat = cls._STRUCT.unpack(payload)
-        kwargs: dict[str, Any] = {}
+        # The struct codes guarantee the widths, so skip __post_init__'s checks (decoder hot path).
+        message = object.__new__(cls)
         at = 0
         for name, _, count in cls.LAYOUT:
-            kwargs[name] = flat[at] if count == 1 else flat[at : at + count]
+            if count == 1:
+                value = flat[at]
+                enum_type = cls.ENUMS.get(name)
+                if enum_type is not None:
+                    value = _enum_or_int(enum_type, value)
+            else:
+                value = flat[at : at + count]
+            object.__setattr__(message, name, value)
             at += count
-        return cls(**kwargs)
+        return message
 
     def as_fields(self) -> dict[str, FieldValue]:
         """Return the fields as JSON-ready plain ints (×6 fields as lists), in wire order."""

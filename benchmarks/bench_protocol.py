@@ -51,7 +51,7 @@ def bench_decode(label: str, data: bytes, chunk: int) -> None:
     frames = len(probe.feed(data))
     seconds = best_of(3, run)
     print(
-        f"decode {label:<34} {len(data) / seconds / 1e6:7.2f} MB/s  "
+        f"decode {label:<40} {len(data) / seconds / 1e6:7.2f} MB/s  "
         f"{frames / seconds:10.0f} frames/s  ({frames} frames, {len(data)} B, chunk {chunk})"
     )
 
@@ -89,9 +89,9 @@ def main() -> None:
             encoder.encode(MotorCommand((i % 1000, 0, 0, 0, 0, -(i % 1000))))
 
     seconds = best_of(3, run_encode)
-    print(f"encode MOTOR (prebuilt message)         {count / seconds:10.0f} frames/s")
+    print(f"encode MOTOR (prebuilt message)               {count / seconds:10.0f} frames/s")
     seconds = best_of(3, run_build_and_encode)
-    print(f"build + encode MOTOR                    {count / seconds:10.0f} frames/s")
+    print(f"build + encode MOTOR                          {count / seconds:10.0f} frames/s")
 
 
 if __name__ == "__main__":

@@ -133,3 +133,28 @@ def test_decode_subprocess_round_trip() -> None:
     lines = [json.loads(line) for line in out.stdout.decode().splitlines()]
     assert [line.get("seq") for line in lines[:-1]] == [9, 10]
     assert lines[-1]["counters"]["bytes_skipped"] == 2
+
+
+class TrickleStream(io.RawIOBase):
+    """A stream that returns at most 3 bytes per read, like a slow pipe."""
+
+    def __init__(self, data: bytes) -> None:
+        self._data = data
+
+    def readable(self) -> bool:
+        return True
+
+    def read(self, size: int = -1) -> bytes:
+        chunk, self._data = self._data[:3], self._data[3:]
+        return chunk
+
+
+def test_hex_digits_split_across_reads(capsys: pytest.CaptureFixture[str]) -> None:
+    from cablectl.cli.protocol import _decode_stream
+
+    wire = encode_frame(4, Ack(1, 2)) + encode_frame(5, Ack(2, 3))
+    text = " \n".join(wire.hex()[i : i + 5] for i in range(0, 2 * len(wire), 5)).encode()
+    assert _decode_stream(TrickleStream(text), True, "board_to_host") == 0  # type: ignore[arg-type]
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [line.get("seq") for line in lines[:-1]] == [4, 5]
+    assert lines[-1]["counters"]["frames"] == 2

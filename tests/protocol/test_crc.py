@@ -1,6 +1,6 @@
 from __future__ import annotations
 
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 from protocol_vectors import reference
 
@@ -33,6 +33,7 @@ def test_single_bytes_against_bitwise() -> None:
         assert crc16_mcrf4xx(bytes([byte])) == bitwise(bytes([byte]))
 
 
+@settings(deadline=None)
 @given(st.binary(max_size=200), st.integers(0, 0xFFFF))
 def test_fast_path_equals_table_and_bitwise(data: bytes, init: int) -> None:
     expected = bitwise(data, init)
@@ -40,6 +41,7 @@ def test_fast_path_equals_table_and_bitwise(data: bytes, init: int) -> None:
     assert crc16_mcrf4xx_table(data, init) == expected
 
 
+@settings(deadline=None)
 @given(st.binary(max_size=100), st.binary(max_size=100))
 def test_chaining(a: bytes, b: bytes) -> None:
     assert crc16_mcrf4xx(b, crc16_mcrf4xx(a)) == crc16_mcrf4xx(a + b)

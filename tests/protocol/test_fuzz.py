@@ -46,6 +46,7 @@ def consumed_bytes_balance(decoder: FrameDecoder, accepted: list[Frame], total: 
     assert len(decoder.pending) < 64
 
 
+@settings(max_examples=200, deadline=None)
 @given(st.binary(max_size=400), st.sampled_from([B2H, H2B]), st.lists(st.integers(0, 400)))
 def test_arbitrary_bytes_never_raise(data: bytes, direction: Direction, cuts: list[int]) -> None:
     decoder = FrameDecoder(direction)

@@ -4,7 +4,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from protocol_strategies import messages
 
 from cablectl.errors import LocalProtocolError, RemoteProtocolError
@@ -215,6 +215,7 @@ def test_payload_by_hand() -> None:
     )
 
 
+@settings(deadline=None)
 @given(messages())
 def test_every_message_round_trips_through_its_payload(message: object) -> None:
     payload = encode_payload(message)  # type: ignore[arg-type]

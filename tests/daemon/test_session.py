@@ -117,6 +117,15 @@ def test_estop_retransmitted_until_acked() -> None:
     assert session.stats.retransmits == 1
 
 
+def test_estop_preamble_flushes_a_stalled_receiver() -> None:
+    session, board = Session(), Board()
+    handshake(session, board)
+    # A corrupted byte that looks like LEN=64 makes the board wait for 63 more bytes.
+    assert board.got(bytes([64, 1, 2])) == []
+    frames = board.got(session.estop(1.0))
+    assert [m.TYPE for _, m in frames] == [MsgType.ESTOP]
+
+
 def test_board_clock_unwraps_and_losses_counted() -> None:
     session, board = Session(), Board()
     handshake(session, board)

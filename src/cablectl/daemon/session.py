@@ -45,6 +45,11 @@ RETRANSMIT_INTERVAL_S = 0.02
 
 _WRAP_US = 1 << 32
 
+#: ESTOP goes out behind this many 0x00 bytes. A receiver stalled on a garbage byte that
+#: looked like a LEN (protocol.md §1.2) needs at most 63 more bytes to reject it; 0x00 is
+#: never a LEN, so the preamble flushes any stall and the ESTOP frame is seen at once.
+ESTOP_PREAMBLE = bytes(63)
+
 
 class SessionState(enum.Enum):
     """Where the session is in the handshake."""
@@ -186,6 +191,8 @@ class HostSession:
                     self.stats.retransmits += 1
                 pending.seqs.add(self._encoder.next_seq)
                 pending.next_send = now + RETRANSMIT_INTERVAL_S
+                if isinstance(pending.message, EStop):
+                    out += ESTOP_PREAMBLE
                 out += self._send(pending.message)
         return bytes(out)
 

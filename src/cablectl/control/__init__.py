@@ -1,0 +1,34 @@
+"""Sans-I/O control core: PID, motion profiles, calibration, cable/actuator map, 6-axis loop.
+
+Pure code: no asyncio, no clock reads. Time is the board's, in seconds (float),
+passed in by the caller; positions are in mm, duties in ‰ of full scale.
+"""
+
+from cablectl.control.axes import AxisGeometry, AxisMap, StrokeLimitError
+from cablectl.control.calibration import AxisCalibration, Calibration
+from cablectl.control.loop import (
+    ControlConfig,
+    ControlLoop,
+    ControlStatus,
+    LoopStats,
+    TargetOutOfRangeError,
+)
+from cablectl.control.pid import PidController, PidGains
+from cablectl.control.profile import MotionProfile, ProfileLimits
+
+__all__ = [
+    "AxisCalibration",
+    "AxisGeometry",
+    "AxisMap",
+    "Calibration",
+    "ControlConfig",
+    "ControlLoop",
+    "ControlStatus",
+    "LoopStats",
+    "MotionProfile",
+    "PidController",
+    "PidGains",
+    "ProfileLimits",
+    "StrokeLimitError",
+    "TargetOutOfRangeError",
+]

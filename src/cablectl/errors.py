@@ -70,3 +70,11 @@ class ApiError(CablectlError):
         self.code = code
         self.message = message
         self.data = data
+
+
+class RpcError(ApiError):
+    """Raised by a JSON-RPC method handler to answer with a structured error object.
+
+    The server turns it into the response's ``error`` member; a client that receives
+    that response raises the plain :class:`ApiError` with the same code, message and data.
+    """

@@ -76,7 +76,7 @@ class RpcClient:
         cls,
         path: str | os.PathLike[str],
         *,
-        timeout: float = DEFAULT_CALL_TIMEOUT_S,  # noqa: ASYNC109 - the documented API
+        timeout: float = DEFAULT_CALL_TIMEOUT_S,
         max_line_bytes: int = DEFAULT_CLIENT_MAX_LINE_BYTES,
         notification_buffer: int = 1024,
         on_notification: NotificationCallback | None = None,
@@ -107,7 +107,7 @@ class RpcClient:
         host: str,
         port: int,
         *,
-        timeout: float = DEFAULT_CALL_TIMEOUT_S,  # noqa: ASYNC109 - the documented API
+        timeout: float = DEFAULT_CALL_TIMEOUT_S,
         max_line_bytes: int = DEFAULT_CLIENT_MAX_LINE_BYTES,
         notification_buffer: int = 1024,
         on_notification: NotificationCallback | None = None,
@@ -158,7 +158,7 @@ class RpcClient:
         method: str,
         params: object = None,
         *,
-        timeout: float = DEFAULT_CALL_TIMEOUT_S,  # noqa: ASYNC109 - the documented API
+        timeout: float = DEFAULT_CALL_TIMEOUT_S,
     ) -> Any:
         """Call ``method`` and return its result.
 
@@ -193,7 +193,7 @@ class RpcClient:
         method: str,
         params: object = None,
         *,
-        timeout: float = DEFAULT_CALL_TIMEOUT_S,  # noqa: ASYNC109 - the documented API
+        timeout: float = DEFAULT_CALL_TIMEOUT_S,
     ) -> None:
         """Send a notification (no answer is ever sent back, not even an error)."""
         line = encode_notification(method, params)

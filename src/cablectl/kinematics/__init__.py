@@ -1,0 +1,55 @@
+"""Constant-curvature kinematics of the two-segment, six-cable continuum robot.
+
+Pure numpy, no I/O, SI units (metres, radians, 1/metre), vectorised over leading batch
+dimensions. Conventions follow ``shared/reference/KINEMATICS.md``: one segment is
+described by its arc parameters ``(s, kappa, phi)``; the whole robot by ``arcs`` of shape
+``(..., 2, 3)``; the six actuator-side cable lengths include the coupling of the segment-2
+cables through segment 1. Plotting helpers live in :mod:`cablectl.kinematics.plot`
+(imports matplotlib; not imported here).
+"""
+
+from cablectl.kinematics.arc import arc_to_lengths, arc_transform, lengths_to_arc
+from cablectl.kinematics.geometry import GeometryArrays, RobotGeometry, SegmentGeometry
+from cablectl.kinematics.robot import (
+    CONTINUOUS_DRAW_INTERVALS,
+    actuator_lengths_to_arcs,
+    arcs_to_actuator_lengths,
+    arcs_to_curvature_vectors,
+    cable_paths,
+    curvature_vectors_to_arcs,
+    disc_frames,
+    jacobian_arcs,
+    jacobian_curvature_vectors,
+    jacobian_lengths,
+    lengths_to_positions,
+    positions_to_lengths,
+    rest_actuator_lengths,
+    segment_transforms,
+    tip_transform,
+    within_limits,
+)
+
+__all__ = [
+    "CONTINUOUS_DRAW_INTERVALS",
+    "GeometryArrays",
+    "RobotGeometry",
+    "SegmentGeometry",
+    "actuator_lengths_to_arcs",
+    "arc_to_lengths",
+    "arc_transform",
+    "arcs_to_actuator_lengths",
+    "arcs_to_curvature_vectors",
+    "cable_paths",
+    "curvature_vectors_to_arcs",
+    "disc_frames",
+    "jacobian_arcs",
+    "jacobian_curvature_vectors",
+    "jacobian_lengths",
+    "lengths_to_arc",
+    "lengths_to_positions",
+    "positions_to_lengths",
+    "rest_actuator_lengths",
+    "segment_transforms",
+    "tip_transform",
+    "within_limits",
+]

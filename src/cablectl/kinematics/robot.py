@@ -1,0 +1,343 @@
+"""Whole-robot kinematics: two chained segments, six cables with coupling, actuator positions.
+
+Configurations are ``arcs`` arrays of shape ``(..., 2, 3)`` with ``arcs[..., i, :] =
+(s_i, kappa_i, phi_i)`` for segment ``i`` (0 = base segment); segment 2's ``phi`` is measured
+in segment 1's tip frame. Cables 1-3 (indices 0-2) end on segment 1, cables 4-6 (3-5) on
+segment 2 and run through segment 1 first at radius ``d2_in_1``. All lengths are the
+*actuator-side* lengths, i.e. what the actuator sees: for a segment-2 cable the sum of its
+path through segment 1 and through segment 2.
+
+Twists and Jacobians use the base frame of the robot: rows 0-2 are the tip velocity [m per
+unit parameter], rows 3-5 the tip angular velocity [rad per unit parameter].
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from cablectl.kinematics.arc import (
+    arc_to_lengths,
+    arc_transform,
+    cable_jacobian_u,
+    cable_lengths_u,
+    lengths_to_arc,
+    segment_jacobian_u,
+    segment_pose_u,
+)
+from cablectl.kinematics.geometry import RobotGeometry
+
+FloatArray = NDArray[np.float64]
+
+__all__ = [
+    "CONTINUOUS_DRAW_INTERVALS",
+    "actuator_lengths_to_arcs",
+    "arcs_to_actuator_lengths",
+    "arcs_to_curvature_vectors",
+    "cable_paths",
+    "curvature_vectors_to_arcs",
+    "disc_frames",
+    "jacobian_arcs",
+    "jacobian_curvature_vectors",
+    "jacobian_lengths",
+    "lengths_to_positions",
+    "positions_to_lengths",
+    "rest_actuator_lengths",
+    "segment_transforms",
+    "tip_transform",
+    "within_limits",
+]
+
+CONTINUOUS_DRAW_INTERVALS = 8
+"""Disc intervals drawn for a segment modelled as a continuous backbone (it has no discs)."""
+
+
+def _arcs(arcs: ArrayLike) -> FloatArray:
+    a = np.asarray(arcs, dtype=np.float64)
+    if a.shape[-2:] != (2, 3):
+        raise ValueError(f"arcs must have shape (..., 2, 3), got {a.shape}")
+    return a
+
+
+def _lengths6(lengths_m: ArrayLike) -> FloatArray:
+    a = np.asarray(lengths_m, dtype=np.float64)
+    if a.shape[-1:] != (6,):
+        raise ValueError(f"expected shape (..., 6), got {a.shape}")
+    return a
+
+
+def arcs_to_curvature_vectors(arcs: ArrayLike) -> FloatArray:
+    """``(s, kappa, phi)`` -> ``(s, kx, ky) = (s, kappa cos phi, kappa sin phi)``, (..., 2, 3)."""
+    a = _arcs(arcs)
+    out = np.empty_like(a)
+    out[..., 0] = a[..., 0]
+    out[..., 1] = a[..., 1] * np.cos(a[..., 2])
+    out[..., 2] = a[..., 1] * np.sin(a[..., 2])
+    return out
+
+
+def curvature_vectors_to_arcs(u: ArrayLike) -> FloatArray:
+    """``(s, kx, ky)`` -> ``(s, kappa, phi)`` with ``kappa >= 0`` and ``phi = 0`` when straight."""
+    a = _arcs(u)
+    out = np.empty_like(a)
+    out[..., 0] = a[..., 0]
+    out[..., 1] = np.hypot(a[..., 1], a[..., 2])
+    out[..., 2] = np.arctan2(a[..., 2], a[..., 1])
+    return out
+
+
+def rest_actuator_lengths(geometry: RobotGeometry) -> FloatArray:
+    """Actuator-side cable lengths (6,) [m] of the straight rest shape."""
+    return geometry.arrays.rest_lengths_m.copy()
+
+
+def arcs_to_actuator_lengths(arcs: ArrayLike, geometry: RobotGeometry) -> FloatArray:
+    """Six actuator-side cable lengths (..., 6) [m] of a configuration, with the coupling.
+
+    ``L_1..3 = l(arc 1; d1, sigma1)``; ``L_4..6 = l(arc 1; d2_in_1, sigma2) +
+    l(arc 2; d2, sigma2)``, each with the segment's own section model.
+    """
+    a = _arcs(arcs)
+    g1, g2 = geometry.segments
+    s1, k1, p1 = a[..., 0, 0], a[..., 0, 1], a[..., 0, 2]
+    s2, k2, p2 = a[..., 1, 0], a[..., 1, 1], a[..., 1, 2]
+    own1 = arc_to_lengths(s1, k1, p1, g1.cable_radius_m, g1.cable_angles_rad, g1.sections)
+    through1 = arc_to_lengths(s1, k1, p1, geometry.d2_in_1_m, g2.cable_angles_rad, g1.sections)
+    own2 = arc_to_lengths(s2, k2, p2, g2.cable_radius_m, g2.cable_angles_rad, g2.sections)
+    return np.concatenate([own1, through1 + own2], axis=-1)
+
+
+def actuator_lengths_to_arcs(lengths_m: ArrayLike, geometry: RobotGeometry) -> FloatArray:
+    """Configuration (..., 2, 3) from the six actuator-side cable lengths [m].
+
+    Segment 1 is solved from cables 1-3; the segment-1 part of each segment-2 cable is then
+    subtracted and segment 2 solved from the remainder (see :func:`lengths_to_arc`).
+    """
+    lengths = _lengths6(lengths_m)
+    g1, g2 = geometry.segments
+    s1, k1, p1 = lengths_to_arc(
+        lengths[..., :3], g1.cable_radius_m, g1.cable_angles_rad, g1.sections
+    )
+    through1 = arc_to_lengths(s1, k1, p1, geometry.d2_in_1_m, g2.cable_angles_rad, g1.sections)
+    s2, k2, p2 = lengths_to_arc(
+        lengths[..., 3:] - through1, g2.cable_radius_m, g2.cable_angles_rad, g2.sections
+    )
+    out = np.empty((*lengths.shape[:-1], 2, 3))
+    out[..., 0, 0], out[..., 0, 1], out[..., 0, 2] = s1, k1, p1
+    out[..., 1, 0], out[..., 1, 1], out[..., 1, 2] = s2, k2, p2
+    return out
+
+
+def _compose(t1: FloatArray, t2: FloatArray) -> FloatArray:
+    """``t1 @ t2`` for homogeneous transforms, written out (faster than batched matmul)."""
+    out = np.zeros(np.broadcast_shapes(t1.shape, t2.shape))
+    r1 = t1[..., :3, :3]
+    out[..., :3, :3] = np.einsum("...ij,...jk->...ik", r1, t2[..., :3, :3])
+    out[..., :3, 3] = np.einsum("...ij,...j->...i", r1, t2[..., :3, 3]) + t1[..., :3, 3]
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def segment_transforms(arcs: ArrayLike, geometry: RobotGeometry | None = None) -> FloatArray:
+    """Poses (..., 2, 4, 4) of the two segment tips in the robot base frame.
+
+    ``[..., 0]`` is ``T1`` (segment-1 tip), ``[..., 1]`` is ``T1 T2`` (the robot tip).
+    ``geometry`` is not needed by the constant-curvature transform; it is accepted so all
+    whole-robot functions share one signature.
+    """
+    a = _arcs(arcs)
+    t = arc_transform(a[..., 1], a[..., 2], a[..., 0])  # (..., 2, 4, 4), local transforms
+    out = np.empty_like(t)
+    out[..., 0, :, :] = t[..., 0, :, :]
+    out[..., 1, :, :] = _compose(t[..., 0, :, :], t[..., 1, :, :])
+    return out
+
+
+def tip_transform(arcs: ArrayLike, geometry: RobotGeometry | None = None) -> FloatArray:
+    """Pose (..., 4, 4) of the robot tip in the base frame: ``T_tip = T1 T2`` (metres)."""
+    a = _arcs(arcs)
+    t1 = arc_transform(a[..., 0, 1], a[..., 0, 2], a[..., 0, 0])
+    t2 = arc_transform(a[..., 1, 1], a[..., 1, 2], a[..., 1, 0])
+    return _compose(t1, t2)
+
+
+def _intervals(sections: int | None) -> int:
+    return CONTINUOUS_DRAW_INTERVALS if sections is None else sections
+
+
+def disc_frames(arcs: ArrayLike, geometry: RobotGeometry) -> FloatArray:
+    """Poses (..., n1 + 1 + n2, 4, 4) of every disc of both segments, base disc first.
+
+    In the n-section model the ``n + 1`` discs of a segment lie on its constant-curvature
+    arc at arc lengths ``j s / n`` (``j = 0..n``), each perpendicular to the arc (no-twist
+    frame); sections are straight chords between consecutive discs. Segment 1 contributes
+    its base disc (the identity) to its tip disc; segment 2 starts on segment 1's tip disc,
+    so only its discs ``j = 1..n2`` follow. A continuous segment is drawn with
+    :data:`CONTINUOUS_DRAW_INTERVALS` intervals.
+    """
+    a = _arcs(arcs)
+    n1 = _intervals(geometry.segment1.sections)
+    n2 = _intervals(geometry.segment2.sections)
+    f1 = np.arange(n1 + 1) / n1  # (n1+1,)
+    f2 = np.arange(1, n2 + 1) / n2
+    seg1 = arc_transform(a[..., 0, 1, None], a[..., 0, 2, None], a[..., 0, 0, None] * f1)
+    seg2_local = arc_transform(a[..., 1, 1, None], a[..., 1, 2, None], a[..., 1, 0, None] * f2)
+    seg2 = _compose(seg1[..., -1:, :, :], seg2_local)
+    return np.concatenate([seg1, seg2], axis=-3)
+
+
+def cable_paths(arcs: ArrayLike, geometry: RobotGeometry) -> tuple[FloatArray, FloatArray]:
+    """Points where the six cables pass the discs, in the base frame [m] (for drawing).
+
+    Returns ``(cables_1, cables_2)``: ``cables_1`` has shape (..., 3, n1 + 1, 3), the holes
+    of cables 1-3 in segment 1's discs; ``cables_2`` has shape (..., 3, n1 + n2 + 2, 3),
+    cables 4-6 through segment 1's discs at radius ``d2_in_1`` and then through segment 2's
+    discs (its base disc, shared with segment 1's tip, included again) at radius ``d2``.
+    In the n-section model the straight pieces between consecutive points of one segment
+    sum to that segment's part of the cable length; the step inside the shared disc is a
+    radial move that the model does not count.
+    """
+    frames = disc_frames(arcs, geometry)
+    g1, g2 = geometry.segments
+    n1 = _intervals(g1.sections)
+    seg1 = frames[..., : n1 + 1, :, :]
+    seg2 = frames[..., n1:, :, :]  # shared disc + segment-2 discs
+
+    def holes(discs: FloatArray, radius: float, angles: tuple[float, float, float]) -> FloatArray:
+        local = np.stack(
+            [radius * np.cos(angles), radius * np.sin(angles), np.zeros(3)], axis=-1
+        )  # (3 cables, 3)
+        # (..., discs, 3, 3) @ (cables, 3) -> (..., cables, discs, 3)
+        pts: FloatArray = np.einsum("...dij,cj->...cdi", discs[..., :3, :3], local)
+        return pts + discs[..., None, :, :3, 3]
+
+    cables_1 = holes(seg1, g1.cable_radius_m, g1.cable_angles_rad)
+    in_seg1 = holes(seg1, geometry.d2_in_1_m, g2.cable_angles_rad)
+    in_seg2 = holes(seg2, g2.cable_radius_m, g2.cable_angles_rad)
+    return cables_1, np.concatenate([in_seg1, in_seg2], axis=-2)
+
+
+def jacobian_curvature_vectors(u: ArrayLike, geometry: RobotGeometry | None = None) -> FloatArray:
+    """Tip twist Jacobian (..., 6, 6) w.r.t. ``(s1, kx1, ky1, s2, kx2, ky2)``.
+
+    ``u`` has shape (..., 2, 3) with rows ``(s, kx, ky)`` (see
+    :func:`arcs_to_curvature_vectors`). Smooth and non-singular in the parameters also at
+    the straight shape. Rows: tip velocity (3) and angular velocity (3) in the base frame.
+    """
+    a = _arcs(u)
+    s, kx, ky = a[..., 0], a[..., 1], a[..., 2]  # (..., 2)
+    rot, pos = segment_pose_u(s, kx, ky)
+    dp, dw = segment_jacobian_u(s, kx, ky)
+    r1 = rot[..., 0, :, :]
+    arm = np.einsum("...ij,...j->...i", r1, pos[..., 1, :])  # R1 p2: tip relative to T1
+    jac = np.empty((*a.shape[:-2], 6, 6))
+    # segment 1 moves the whole segment 2 rigidly: v = dp1 + w1 x arm
+    jac[..., :3, :3] = dp[..., 0, :, :] + np.cross(dw[..., 0, :, :], arm[..., :, None], axis=-2)
+    jac[..., 3:, :3] = dw[..., 0, :, :]
+    jac[..., :3, 3:] = r1 @ dp[..., 1, :, :]
+    jac[..., 3:, 3:] = r1 @ dw[..., 1, :, :]
+    return jac
+
+
+def jacobian_arcs(arcs: ArrayLike, geometry: RobotGeometry | None = None) -> FloatArray:
+    """Tip twist Jacobian (..., 6, 6) w.r.t. the arc parameters ``(s1, k1, phi1, s2, k2, phi2)``.
+
+    Columns follow ``arcs.reshape(..., 6)``. At ``kappa = 0`` the ``phi`` columns vanish (the
+    bending direction of a straight segment has no effect); use
+    :func:`jacobian_curvature_vectors` where a full-rank map is needed there.
+    """
+    a = _arcs(arcs)
+    ju = jacobian_curvature_vectors(arcs_to_curvature_vectors(a), geometry)
+    cp = np.cos(a[..., 2])
+    sp = np.sin(a[..., 2])
+    kappa = a[..., 1]
+    out = np.empty_like(ju)
+    for i in range(2):
+        dkx = ju[..., :, 3 * i + 1]
+        dky = ju[..., :, 3 * i + 2]
+        c = cp[..., i, None]
+        s_ = sp[..., i, None]
+        out[..., :, 3 * i] = ju[..., :, 3 * i]
+        out[..., :, 3 * i + 1] = c * dkx + s_ * dky
+        out[..., :, 3 * i + 2] = kappa[..., i, None] * (c * dky - s_ * dkx)
+    return out
+
+
+def _lengths_u_and_jacobian(
+    u: FloatArray, geometry: RobotGeometry
+) -> tuple[FloatArray, FloatArray]:
+    """Actuator lengths (..., 6) and their Jacobian (..., 6, 6) w.r.t. u = (s, kx, ky) x 2."""
+    ga = geometry.arrays
+    hin1, hin2 = ga.half_inv_sections
+    s1, kx1, ky1 = u[..., 0, 0], u[..., 0, 1], u[..., 0, 2]
+    s2, kx2, ky2 = u[..., 1, 0], u[..., 1, 1], u[..., 1, 2]
+    d1, d2 = float(ga.cable_radius_m[0]), float(ga.cable_radius_m[1])
+    args1 = (ga.cos_sigma[0], ga.sin_sigma[0], hin1)
+    args21 = (ga.cos_sigma[1], ga.sin_sigma[1], hin1)
+    args2 = (ga.cos_sigma[1], ga.sin_sigma[1], hin2)
+    lengths = np.concatenate(
+        [
+            cable_lengths_u(s1, kx1, ky1, d1, *args1),
+            cable_lengths_u(s1, kx1, ky1, ga.d2_in_1_m, *args21)
+            + cable_lengths_u(s2, kx2, ky2, d2, *args2),
+        ],
+        axis=-1,
+    )
+    jac = np.zeros((*u.shape[:-2], 6, 6))
+    jac[..., :3, :3] = cable_jacobian_u(s1, kx1, ky1, d1, *args1)
+    jac[..., 3:, :3] = cable_jacobian_u(s1, kx1, ky1, ga.d2_in_1_m, *args21)
+    jac[..., 3:, 3:] = cable_jacobian_u(s2, kx2, ky2, d2, *args2)
+    return lengths, jac
+
+
+def jacobian_lengths(arcs: ArrayLike, geometry: RobotGeometry) -> FloatArray:
+    """Tip twist Jacobian (..., 6, 6) w.r.t. the six actuator-side cable lengths [per m].
+
+    Evaluated at the configuration ``arcs`` (obtain it from measured lengths with
+    :func:`actuator_lengths_to_arcs`). Computed as ``J_u (dL/du)^-1`` in the smooth
+    ``(s, kx, ky)`` parameters, so it is finite at the straight shape too. Column ``j`` is
+    the tip twist per metre of extra length of cable ``j + 1`` (extensible segments: the
+    six lengths are independent coordinates).
+    """
+    u = arcs_to_curvature_vectors(arcs)
+    ju = jacobian_curvature_vectors(u, geometry)
+    _, dl_du = _lengths_u_and_jacobian(u, geometry)
+    # J_L = J_u M^-1  <=>  M^T J_L^T = J_u^T
+    return np.swapaxes(np.linalg.solve(np.swapaxes(dl_du, -1, -2), np.swapaxes(ju, -1, -2)), -1, -2)
+
+
+def lengths_to_positions(lengths_m: ArrayLike, geometry: RobotGeometry) -> FloatArray:
+    """Actuator positions (..., 6) [m] for actuator-side lengths: ``p = zero + L_rest - L``."""
+    lengths = _lengths6(lengths_m)
+    ga = geometry.arrays
+    result: FloatArray = geometry.zero_position_m + ga.rest_lengths_m - lengths
+    return result
+
+
+def positions_to_lengths(positions_m: ArrayLike, geometry: RobotGeometry) -> FloatArray:
+    """Actuator-side lengths (..., 6) [m] for actuator positions: ``L = L_rest - (p - zero)``."""
+    positions = _lengths6(positions_m)
+    ga = geometry.arrays
+    result: FloatArray = ga.rest_lengths_m - (positions - geometry.zero_position_m)
+    return result
+
+
+def within_limits(
+    arcs: ArrayLike, geometry: RobotGeometry, *, tol: float = 1e-12
+) -> NDArray[np.bool_]:
+    """Whether configurations (...,) respect the bend limits, the stroke and the no-slack rule.
+
+    ``kappa_i s_i <= max_bend_i`` and every actuator position in
+    ``[slack_margin_m, stroke_m]``, each with absolute tolerance ``tol`` (rad or m).
+    """
+    a = _arcs(arcs)
+    bends = np.abs(a[..., 1] * a[..., 0])
+    max_bend = np.array([g.max_bend_rad for g in geometry.segments])
+    positions = lengths_to_positions(arcs_to_actuator_lengths(a, geometry), geometry)
+    ok_bend = np.all(bends <= max_bend + tol, axis=-1)
+    ok_pos = np.all(
+        (positions >= geometry.slack_margin_m - tol) & (positions <= geometry.stroke_m + tol),
+        axis=-1,
+    )
+    result: NDArray[np.bool_] = ok_bend & ok_pos
+    return result

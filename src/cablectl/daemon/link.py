@@ -119,15 +119,18 @@ class BoardLink:
         except TimeoutError as exc:
             raise LinkTimeoutError(f"board link not ready after {timeout} s") from exc
 
-    def estop(self) -> None:
-        """Latch the board's emergency stop now (and on every reconnect until cleared)."""
-        self._estop_wanted = True
-        self._write_with(lambda s, now: s.estop(now))
+    def estop(self) -> bool:
+        """Latch the board's emergency stop now (and on every reconnect until cleared).
 
-    def clear(self) -> None:
-        """Release the board's latches (emergency stop, sensor faults)."""
+        Returns whether it could be written now (else it goes out on the next connect).
+        """
+        self._estop_wanted = True
+        return self._write_with(lambda s, now: s.estop(now))
+
+    def clear(self) -> bool:
+        """Release the board's latches (emergency stop, sensor faults); False if not sent."""
         self._estop_wanted = False
-        self._write_with(lambda s, now: s.clear(now))
+        return self._write_with(lambda s, now: s.clear(now))
 
     def ping(self) -> None:
         """Send a PING (its PONG updates the round-trip time)."""

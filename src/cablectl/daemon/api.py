@@ -1,0 +1,222 @@
+"""The daemon's JSON-RPC methods (protocol.md Part 2): params models and handlers.
+
+Every request is validated by a pydantic model (wrong types, NaN/Inf, wrong
+counts are INVALID_PARAMS before any handler runs); the handlers delegate to the
+:class:`~cablectl.daemon.controller.Controller`, whose checks answer with the
+project's error codes. A failing request changes nothing.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import time
+from typing import Annotated, Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from cablectl import __version__
+from cablectl.daemon.controller import Controller
+from cablectl.rpc import OUT_OF_RANGE, ClientContext, Dispatcher, NoParams, RpcError
+
+_STRICT = ConfigDict(extra="forbid", frozen=True)
+
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+
+
+class SetCableLengthsParams(BaseModel):
+    """``set_cable_lengths``: six actuator-side cable lengths, cable 1 first."""
+
+    model_config = _STRICT
+    lengths_mm: list[FiniteFloat] = Field(min_length=6, max_length=6)
+
+
+class SegmentArc(BaseModel):
+    """Curvature and bending direction of one (inextensible) segment."""
+
+    model_config = _STRICT
+    kappa_per_m: FiniteFloat = Field(ge=0.0)
+    phi_rad: FiniteFloat
+
+
+class SetArcsParams(BaseModel):
+    """``set_arcs``: both segments' arc parameters, segment 1 first."""
+
+    model_config = _STRICT
+    segments: list[SegmentArc] = Field(min_length=2, max_length=2)
+
+
+class SetTipParams(BaseModel):
+    """``set_tip``: a tip position in the base frame, optionally a pointing direction."""
+
+    model_config = _STRICT
+    position_m: list[FiniteFloat] = Field(min_length=3, max_length=3)
+    direction: list[FiniteFloat] | None = Field(default=None, min_length=3, max_length=3)
+
+
+class SubscribeParams(BaseModel):
+    """``subscribe``: stream ``telemetry`` notifications at ``rate_hz``."""
+
+    model_config = _STRICT
+    rate_hz: FiniteFloat = Field(gt=0.0)
+
+
+class WaitParams(BaseModel):
+    """``wait_until_arrived``: block until the move has settled or ``timeout_s`` passes."""
+
+    model_config = _STRICT
+    timeout_s: FiniteFloat = Field(default=60.0, gt=0.0, le=600.0)
+
+
+def telemetry_notification(status: dict[str, Any]) -> dict[str, Any]:
+    """The compact per-sample view sent to subscribers."""
+    board = status["board"] or {}
+    return {
+        "board_time_us": board.get("board_time_us"),
+        "moving": status["moving"],
+        "estopped": status["estopped"],
+        "link_state": status["link"].get("state"),
+        "measured_mm": [a["measured_mm"] for a in status["axes"]],
+        "target_mm": [a["target_mm"] for a in status["axes"]],
+        "duty": [a["duty"] for a in status["axes"]],
+        "tip_position_m": status["tip_position_m"],
+    }
+
+
+class Subscriptions:
+    """Per-client telemetry streams, each its own task: a slow client delays nobody."""
+
+    def __init__(self, controller: Controller, max_rate_hz: float) -> None:
+        self._controller = controller
+        self._max_rate_hz = max_rate_hz
+        self._tasks: dict[ClientContext, asyncio.Task[None]] = {}
+
+    def __len__(self) -> int:
+        return len(self._tasks)
+
+    def start(self, ctx: ClientContext, rate_hz: float) -> float:
+        """(Re)start the stream of one client; return the rate granted."""
+        if rate_hz > self._max_rate_hz:
+            raise RpcError(
+                OUT_OF_RANGE,
+                f"rate_hz {rate_hz:g} is above the limit {self._max_rate_hz:g}",
+                {"max_rate_hz": self._max_rate_hz},
+            )
+        self.stop(ctx)
+        self._tasks[ctx] = asyncio.create_task(self._stream(ctx, rate_hz))
+        ctx.on_disconnect(self._on_disconnect)
+        return rate_hz
+
+    def stop(self, ctx: ClientContext) -> bool:
+        """End the stream of one client; return whether it had one."""
+        task = self._tasks.pop(ctx, None)
+        if task is None:
+            return False
+        task.cancel()
+        return True
+
+    async def _on_disconnect(self, ctx: ClientContext) -> None:
+        self.stop(ctx)
+
+    async def close(self) -> None:
+        """End every stream."""
+        tasks = list(self._tasks.values())
+        self._tasks.clear()
+        for task in tasks:
+            task.cancel()
+        for task in tasks:
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+
+    async def _stream(self, ctx: ClientContext, rate_hz: float) -> None:
+        period = 1.0 / rate_hz
+        deadline = time.monotonic()
+        while not ctx.closed:
+            ctx.notify("telemetry", telemetry_notification(self._controller.status()))
+            deadline += period
+            delay = deadline - time.monotonic()
+            if delay < 0:  # fell behind (a busy loop): skip ahead rather than burst
+                deadline = time.monotonic()
+                delay = 0.0
+            await asyncio.sleep(delay)
+
+
+def build_dispatcher(
+    controller: Controller, *, max_subscribe_hz: float
+) -> tuple[Dispatcher, Subscriptions]:
+    """Register every API method on a new dispatcher; return it and its subscriptions."""
+    rpc = Dispatcher(default_timeout_s=10.0)
+    subs = Subscriptions(controller, max_subscribe_hz)
+
+    @rpc.method("ping")
+    async def ping(params: NoParams, ctx: ClientContext) -> dict[str, Any]:
+        """Liveness check."""
+        return {"pong": True, "version": __version__}
+
+    @rpc.method("get_status")
+    async def get_status(params: NoParams, ctx: ClientContext) -> dict[str, Any]:
+        """Link, board, axes, errors and loop statistics."""
+        status = controller.status()
+        status["subscribers"] = len(subs)
+        return status
+
+    @rpc.method("get_config")
+    async def get_config(params: NoParams, ctx: ClientContext) -> dict[str, Any]:
+        """The configuration in force."""
+        return controller.config.model_dump(mode="json")
+
+    @rpc.method("set_cable_lengths")
+    async def set_cable_lengths(
+        params: SetCableLengthsParams, ctx: ClientContext
+    ) -> dict[str, Any]:
+        """Move to six actuator-side cable lengths (mm)."""
+        return controller.set_cable_lengths(params.lengths_mm)
+
+    @rpc.method("set_arcs")
+    async def set_arcs(params: SetArcsParams, ctx: ClientContext) -> dict[str, Any]:
+        """Bend both segments to the given curvatures and directions."""
+        return controller.set_arcs([(s.kappa_per_m, s.phi_rad) for s in params.segments])
+
+    @rpc.method("set_tip", timeout_s=5.0)
+    async def set_tip(params: SetTipParams, ctx: ClientContext) -> dict[str, Any]:
+        """Move the tip to a position through the inverse kinematics."""
+        if params.direction is not None and math.hypot(*params.direction) < 1e-9:
+            raise RpcError(OUT_OF_RANGE, "direction must be a non-zero vector")
+        return controller.set_tip(params.position_m, params.direction)
+
+    @rpc.method("stop")
+    async def stop(params: NoParams, ctx: ClientContext) -> dict[str, Any]:
+        """Controlled stop; hold position."""
+        return controller.stop()
+
+    @rpc.method("estop")
+    async def estop(params: NoParams, ctx: ClientContext) -> dict[str, Any]:
+        """Emergency stop, latched until reset."""
+        return controller.estop()
+
+    @rpc.method("reset")
+    async def reset(params: NoParams, ctx: ClientContext) -> dict[str, Any]:
+        """Release the emergency stop and latched board faults."""
+        return controller.reset()
+
+    @rpc.method("subscribe")
+    async def subscribe(params: SubscribeParams, ctx: ClientContext) -> dict[str, Any]:
+        """Start a ``telemetry`` notification stream to this client."""
+        return {"subscribed": True, "rate_hz": subs.start(ctx, params.rate_hz)}
+
+    @rpc.method("unsubscribe")
+    async def unsubscribe(params: NoParams, ctx: ClientContext) -> dict[str, Any]:
+        """End this client's stream."""
+        return {"subscribed": False, "was_subscribed": subs.stop(ctx)}
+
+    @rpc.method("wait_until_arrived", timeout_s=None)
+    async def wait_until_arrived(params: WaitParams, ctx: ClientContext) -> dict[str, Any]:
+        """Return once no move is in progress (or after ``timeout_s`` with arrived false)."""
+        deadline = time.monotonic() + params.timeout_s
+        while controller.loop.moving and time.monotonic() < deadline and not ctx.closed:
+            await asyncio.sleep(0.02)
+        status = controller.status()
+        return {"arrived": not status["moving"], "status": status}
+
+    return rpc, subs

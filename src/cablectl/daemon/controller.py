@@ -1,0 +1,393 @@
+"""The daemon's controller: telemetry in, motor command out, targets from the API.
+
+:class:`Controller` is the :class:`~cablectl.daemon.link.LinkHandler` of the board
+link. Each sample is calibrated (raw → actuator mm), stepped through the six-axis
+:class:`~cablectl.control.ControlLoop` on the board's clock, and answered with a
+MOTOR command. Targets arrive as cable lengths, arc parameters or a tip position;
+each is checked (stroke, inextensible backbone, bend limit, reachability) before
+anything moves, and refused with an :class:`~cablectl.errors.RpcError` otherwise.
+Everything here runs on the event loop's thread: no locks are needed.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import structlog
+
+from cablectl.control import ControlLoop, StrokeLimitError, TargetOutOfRangeError
+from cablectl.daemon.config import DaemonConfig
+from cablectl.daemon.session import BoardFault, LinkEvent, TelemetrySample
+from cablectl.errors import RpcError, UnreachableError, UsageError
+from cablectl.kinematics import (
+    actuator_lengths_to_arcs,
+    arcs_to_actuator_lengths,
+    tip_transform,
+)
+from cablectl.kinematics.ik import solve_ik
+from cablectl.protocol import FaultCode, Identify, StateFlag
+from cablectl.rpc import NOT_READY, OUT_OF_RANGE, REJECTED, UNREACHABLE
+
+if TYPE_CHECKING:
+    from cablectl.daemon.link import BoardLink
+
+_log = structlog.get_logger("cablectl.controller")
+
+#: How many recent errors get_status reports.
+ERROR_HISTORY = 20
+
+
+@dataclass(frozen=True, slots=True)
+class ErrorRecord:
+    """One entry of the recent-errors list."""
+
+    time_unix_s: float
+    source: str
+    message: str
+
+
+class Controller:
+    """Position control of the six axes and the target checks of the API."""
+
+    def __init__(self, config: DaemonConfig) -> None:
+        self.config = config
+        self.loop = ControlLoop(config.control)
+        self.calibration = config.calibration()
+        self.axis_map = config.axis_map()
+        self.geometry = config.geometry
+        self.link: BoardLink | None = None
+        self.estopped = False
+        self.identify: Identify | None = None
+        self.last_sample: TelemetrySample | None = None
+        self.positions_mm: tuple[float, ...] | None = None
+        self.errors: deque[ErrorRecord] = deque(maxlen=ERROR_HISTORY)
+        self._period_s = 1.0 / config.board.sample_rate_hz
+        self._rest_m = np.asarray(self.geometry.arrays.rest_length_m)
+        self.compute_time_max_s = 0.0
+        self.samples_while_estopped = 0
+
+    # -- helpers -----------------------------------------------------------------------------
+
+    def note_error(self, source: str, message: str) -> None:
+        """Remember an error for get_status and log it."""
+        self.errors.append(ErrorRecord(time.time(), source, message))
+        _log.warning("error", source=source, message=message)
+
+    @property
+    def board_time_s(self) -> float | None:
+        """Board time of the last sample, s."""
+        return None if self.last_sample is None else self.last_sample.board_time_us * 1e-6
+
+    @property
+    def link_ready(self) -> bool:
+        """Whether motor commands can flow."""
+        return self.link is not None and self.link.state.value == "ready"
+
+    # -- LinkHandler ---------------------------------------------------------------------------
+
+    def on_link_ready(self, identify: Identify) -> None:
+        """A (re)connected, configured board: start idle, measuring but not driving."""
+        self.identify = identify
+        self.loop.disable()
+        self.last_sample = None
+        _log.info("controller_ready", estopped=self.estopped)
+
+    def on_sample(self, sample: TelemetrySample) -> Sequence[int] | None:
+        """One control cycle: calibrate, step the loop, return the duties (None: send none)."""
+        started = time.perf_counter()
+        tel = sample.telemetry
+        positions = list(self.calibration.raw_to_mm(tel.raw))
+        rail = tel.rail_mask
+        if rail:
+            for i in range(6):
+                if rail & (1 << i):
+                    positions[i] = math.nan  # no drive on a channel whose sensor is lost
+        self.positions_mm = tuple(positions)
+        self.last_sample = sample
+        duty = self.loop.step(
+            sample.board_time_us * 1e-6, positions, lost_samples=sample.frames_lost_before
+        )
+        elapsed = time.perf_counter() - started
+        if elapsed > self.compute_time_max_s:
+            self.compute_time_max_s = elapsed
+        if elapsed > self._period_s:
+            self.loop.note_overrun()
+        if self.estopped:
+            self.samples_while_estopped += 1
+            return None
+        return duty
+
+    def on_link_event(self, event: LinkEvent) -> None:
+        """Record board faults."""
+        if isinstance(event, BoardFault):
+            f = event.fault
+            name = f.code.name if isinstance(f.code, FaultCode) else str(f.code)
+            where = "board" if f.channel == 255 else f"channel {f.channel}"
+            self.note_error("board", f"fault {name} on {where} (detail {f.detail})")
+
+    def on_link_down(self, reason: str) -> None:
+        """The link is gone: the board's watchdog has stopped the motors; cancel any move."""
+        if self.loop.moving:
+            self.note_error("link", f"link lost during a move ({reason}); the move is cancelled")
+        else:
+            self.note_error("link", f"link lost: {reason}")
+        self.loop.disable()
+        self.last_sample = None
+
+    # -- targets ---------------------------------------------------------------------------
+
+    def _require_motion_allowed(self) -> float:
+        if self.estopped:
+            raise RpcError(REJECTED, "emergency stop is latched; send reset first")
+        if not self.link_ready or self.last_sample is None:
+            state = self.link.state.value if self.link else "none"
+            raise RpcError(NOT_READY, f"board link is not ready (state: {state})")
+        tel = self.last_sample.telemetry
+        if tel.rail_mask:
+            bad = [i for i in range(6) if tel.rail_mask & (1 << i)]
+            raise RpcError(
+                REJECTED,
+                f"sensor fault latched on channel(s) {bad}; fix the wiring and send reset",
+                {"channels": bad},
+            )
+        assert self.board_time_s is not None
+        return self.board_time_s
+
+    def check_lengths(self, lengths_mm: Sequence[float]) -> tuple[float, ...]:
+        """Validate six cable lengths; return the actuator positions (mm) they need."""
+        try:
+            positions = self.axis_map.lengths_to_positions(lengths_mm)
+        except StrokeLimitError as exc:
+            raise RpcError(
+                OUT_OF_RANGE,
+                str(exc),
+                {
+                    "axis": exc.axis,
+                    "position_mm": exc.position_mm,
+                    "stroke_mm": [exc.stroke_min_mm, exc.stroke_max_mm],
+                },
+            ) from None
+        arcs = actuator_lengths_to_arcs(np.asarray(lengths_mm, dtype=float) * 1e-3, self.geometry)
+        tol_m = self.config.limits.arc_length_tolerance_mm * 1e-3
+        for seg in range(2):
+            s, kappa = float(arcs[seg, 0]), float(arcs[seg, 1])
+            rest = float(self._rest_m[seg])
+            if abs(s - rest) > tol_m:
+                nearest = arcs.copy()
+                nearest[:, 0] = self._rest_m
+                nearest_mm = (arcs_to_actuator_lengths(nearest, self.geometry) * 1e3).tolist()
+                raise RpcError(
+                    UNREACHABLE,
+                    f"segment {seg + 1}: these lengths need a backbone of {s * 1e3:.2f} mm but "
+                    f"it is {rest * 1e3:.2f} mm and inextensible (tolerance "
+                    f"{tol_m * 1e3:g} mm); no constant-curvature shape takes them",
+                    {
+                        "segment": seg + 1,
+                        "arc_length_mm": s * 1e3,
+                        "rest_length_mm": rest * 1e3,
+                        "nearest_lengths_mm": nearest_mm,
+                    },
+                )
+            max_bend = self.geometry.segments[seg].max_bend_rad
+            if abs(kappa * s) > max_bend + 1e-9:
+                raise RpcError(
+                    OUT_OF_RANGE,
+                    f"segment {seg + 1}: bend angle {math.degrees(kappa * s):.1f}° exceeds the "
+                    f"limit {math.degrees(max_bend):.1f}°",
+                    {"segment": seg + 1, "bend_deg": math.degrees(kappa * s)},
+                )
+        return positions
+
+    def _move_to_positions(self, positions_mm: Sequence[float], now: float) -> dict[str, Any]:
+        try:
+            profile = self.loop.set_target(positions_mm, now)
+        except TargetOutOfRangeError as exc:
+            raise RpcError(OUT_OF_RANGE, str(exc)) from None
+        except UsageError as exc:
+            raise RpcError(NOT_READY, str(exc)) from None
+        lengths = self.axis_map.positions_to_lengths(positions_mm)
+        _log.info("move", lengths_mm=[round(v, 3) for v in lengths], duration_s=profile.duration)
+        return {
+            "lengths_mm": list(lengths),
+            "positions_mm": list(positions_mm),
+            "duration_s": profile.duration,
+        }
+
+    def set_cable_lengths(self, lengths_mm: Sequence[float]) -> dict[str, Any]:
+        """Move to six actuator-side cable lengths (mm)."""
+        now = self._require_motion_allowed()
+        positions = self.check_lengths(lengths_mm)
+        return self._move_to_positions(positions, now)
+
+    def lengths_for_arcs(self, kappa_phi: Sequence[tuple[float, float]]) -> list[float]:
+        """Cable lengths (mm) of the inextensible robot bent to per-segment (kappa, phi)."""
+        arcs = np.zeros((2, 3))
+        arcs[:, 0] = self._rest_m
+        for seg, (kappa, phi) in enumerate(kappa_phi):
+            max_bend = self.geometry.segments[seg].max_bend_rad
+            if abs(kappa) * self._rest_m[seg] > max_bend + 1e-12:
+                raise RpcError(
+                    OUT_OF_RANGE,
+                    f"segment {seg + 1}: kappa {kappa:g} 1/m bends it "
+                    f"{math.degrees(abs(kappa) * self._rest_m[seg]):.1f}°, over the limit "
+                    f"{math.degrees(max_bend):.1f}°",
+                    {"segment": seg + 1},
+                )
+            arcs[seg, 1], arcs[seg, 2] = kappa, phi
+        return (arcs_to_actuator_lengths(arcs, self.geometry) * 1e3).tolist()  # type: ignore[no-any-return]
+
+    def set_arcs(self, kappa_phi: Sequence[tuple[float, float]]) -> dict[str, Any]:
+        """Bend both segments to (kappa [1/m], phi [rad]) each."""
+        now = self._require_motion_allowed()
+        lengths = self.lengths_for_arcs(kappa_phi)
+        positions = self.check_lengths(lengths)
+        return self._move_to_positions(positions, now)
+
+    def measured_arcs(self) -> np.ndarray | None:
+        """Arc parameters of the measured cable lengths (None before the first sample)."""
+        if self.positions_mm is None or not all(math.isfinite(p) for p in self.positions_mm):
+            return None
+        lengths = np.asarray(self.axis_map.positions_to_lengths(self.positions_mm)) * 1e-3
+        return actuator_lengths_to_arcs(lengths, self.geometry)
+
+    def set_tip(
+        self, position_m: Sequence[float], direction: Sequence[float] | None
+    ) -> dict[str, Any]:
+        """Move the tip to a position (m), optionally pointing along ``direction``."""
+        now = self._require_motion_allowed()
+        current = self.measured_arcs()
+        try:
+            result = solve_ik(
+                np.asarray(position_m, dtype=float),
+                self.geometry,
+                initial_arcs=current,
+                target_direction=None if direction is None else np.asarray(direction, float),
+                tolerance_m=1e-6,
+            )
+        except UnreachableError as exc:
+            raise RpcError(
+                UNREACHABLE,
+                str(exc),
+                {"nearest_position_m": list(exc.nearest_position_m or ())},
+            ) from None
+        lengths = (np.asarray(result.lengths_m) * 1e3).tolist()
+        positions = self.check_lengths(lengths)
+        reply = self._move_to_positions(positions, now)
+        reply["tip_error_m"] = result.tip_error_m
+        reply["arcs"] = _arcs_json(result.arcs)
+        return reply
+
+    def stop(self) -> dict[str, Any]:
+        """Controlled stop: decelerate together and hold where it ends."""
+        if self.board_time_s is None:
+            raise RpcError(NOT_READY, "no telemetry yet")
+        self.loop.stop(self.board_time_s)
+        return {"stopping": True}
+
+    def estop(self) -> dict[str, Any]:
+        """Emergency stop: the board zeroes every output at once and latches."""
+        self.estopped = True
+        self.loop.disable()
+        sent = self.link.estop() if self.link is not None else False
+        self.note_error("api", "emergency stop requested")
+        return {"estopped": True, "sent_to_board": sent}
+
+    def reset(self) -> dict[str, Any]:
+        """Release the emergency stop and the board's latched sensor faults; stay idle."""
+        self.estopped = False
+        self.loop.disable()
+        sent = self.link.clear() if self.link is not None else False
+        return {"estopped": False, "sent_to_board": sent}
+
+    def shutdown(self) -> None:
+        """Stop driving: idle the loop and send one all-zero command."""
+        self.loop.disable()
+        if self.link is not None:
+            self.link.send_motor([0] * 6)
+
+    # -- status --------------------------------------------------------------------------------
+
+    def status(self) -> dict[str, Any]:
+        """Everything get_status reports."""
+        st = self.loop.status()
+        sample = self.last_sample
+        tel = sample.telemetry if sample else None
+        positions = self.positions_mm
+        targets = st.targets_mm
+        lengths = self.axis_map.positions_to_lengths(positions) if positions else None
+        target_lengths = self.axis_map.positions_to_lengths(targets) if targets else None
+        axes = []
+        for i in range(6):
+            fault = None
+            if tel is not None:
+                if tel.rail_mask & (1 << i):
+                    fault = "sensor_rail"
+                elif tel.limit_mask & (1 << i):
+                    fault = "soft_limit"
+            axes.append(
+                {
+                    "index": i,
+                    "measured_mm": _finite(lengths[i]) if lengths else None,
+                    "target_mm": target_lengths[i] if target_lengths else None,
+                    "position_mm": _finite(positions[i]) if positions else None,
+                    "target_position_mm": targets[i] if targets else None,
+                    "raw": tel.raw[i] if tel else None,
+                    "duty": tel.duty[i] if tel else None,
+                    "fault": fault,
+                }
+            )
+        arcs = self.measured_arcs()
+        tip = None if arcs is None else tip_transform(arcs, self.geometry)[:3, 3].tolist()
+        flags = StateFlag(tel.state_flags) if tel else StateFlag(0)
+        ident = self.identify
+        s = st.stats
+        return {
+            "link": self.link.stats() if self.link else {"state": "none"},
+            "board": None
+            if ident is None
+            else {
+                "protocol_version": ident.protocol_version,
+                "build_id": f"{ident.build_id:08x}",
+                "channel_count": ident.channel_count,
+                "adc_max": ident.adc_max,
+                "sample_rate_hz": self.config.board.sample_rate_hz,
+                "board_time_us": sample.board_time_us if sample else None,
+                "flags": [f.name for f in StateFlag if f in flags],
+            },
+            "axes": axes,
+            "moving": st.moving,
+            "mode": st.mode,
+            "estopped": self.estopped,
+            "arcs": None if arcs is None else _arcs_json(arcs),
+            "tip_position_m": tip,
+            "errors": [
+                {"time_unix_s": e.time_unix_s, "source": e.source, "message": e.message}
+                for e in self.errors
+            ],
+            "loop": {
+                "samples": s.samples,
+                "missed_samples": s.missed_samples,
+                "overruns": s.overruns,
+                "refused_samples": s.refused_samples,
+                "replans": s.replans,
+                "max_abs_error_mm": list(s.max_abs_error_mm),
+                "rms_error_mm": list(s.rms_error_mm),
+                "compute_time_max_us": self.compute_time_max_s * 1e6,
+            },
+        }
+
+
+def _finite(value: float) -> float | None:
+    return value if math.isfinite(value) else None
+
+
+def _arcs_json(arcs: np.ndarray) -> list[dict[str, float]]:
+    return [
+        {"s_m": float(a[0]), "kappa_per_m": float(a[1]), "phi_rad": float(a[2])} for a in arcs
+    ]

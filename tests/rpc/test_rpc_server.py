@@ -15,7 +15,14 @@ from typing import Any
 import pytest
 from pydantic import BaseModel
 
-from cablectl.errors import ApiError, ConfigError, LinkError, LinkTimeoutError, UsageError
+from cablectl.errors import (
+    ApiError,
+    ConfigError,
+    LinkError,
+    LinkTimeoutError,
+    RemoteProtocolError,
+    UsageError,
+)
 from cablectl.rpc import (
     ClientContext,
     Dispatcher,
@@ -386,6 +393,25 @@ async def test_connection_loss_fails_pending_calls(sock_path: Path) -> None:
         with pytest.raises(LinkError):
             await c.call("again")
         await c.close()
+    finally:
+        srv.close()
+        await srv.wait_closed()
+
+
+async def test_garbage_from_the_server_fails_pending_calls(sock_path: Path) -> None:
+    async def babble(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        await reader.readline()
+        writer.write(b"<html>not json-rpc</html>\n")
+        await writer.drain()
+        await reader.read()
+        writer.close()
+
+    srv = await asyncio.start_unix_server(babble, path=str(sock_path))
+    try:
+        async with await RpcClient.connect_unix(sock_path) as c:
+            with pytest.raises(RemoteProtocolError, match="unparsable"):
+                await c.call("anything", timeout=T)
+            assert c.closed
     finally:
         srv.close()
         await srv.wait_closed()

@@ -26,6 +26,7 @@ log = structlog.get_logger(__name__)
 DisconnectCallback = Callable[["ClientContext"], Awaitable[object] | object]
 
 _client_ids = itertools.count(1)
+_background: set[asyncio.Task[None]] = set()
 
 
 @dataclass(frozen=True, slots=True)
@@ -141,7 +142,9 @@ class ClientContext:
         If the client is already gone the callback is scheduled right away.
         """
         if self._finalized:
-            asyncio.get_running_loop().create_task(_run_callback(callback, self))
+            task = asyncio.get_running_loop().create_task(_run_callback(callback, self))
+            _background.add(task)
+            task.add_done_callback(_background.discard)
         else:
             self._callbacks.append(callback)
 

@@ -176,7 +176,10 @@ class RpcServer:
         except (ConnectionError, OSError) as exc:
             ctx.close(f"read failed: {exc}")
         finally:
-            ctx.close(ctx.close_reason or "client disconnected")
+            ctx.close(
+                ctx.close_reason
+                or ("server shutting down" if self._closing else "client disconnected")
+            )
             # The writer flushes, bounded by drain_timeout, then closes the transport.
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(asyncio.shield(writer_task), self.config.drain_timeout + 2.0)

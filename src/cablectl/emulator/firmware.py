@@ -1,0 +1,406 @@
+"""The sketch's logic, sans-I/O: protocol.md Part 1 as the Uno firmware implements it.
+
+:class:`Firmware` runs on the board's own clock, an integer count of µs since
+the sketch started (plus ``clock_start_us``; reported mod 2**32 like
+``micros()``). The caller advances it with :meth:`Firmware.run_until` through
+the instants of its events (sample timer, command watchdog) and hands it
+received bytes with :meth:`Firmware.receive`; frames to send accumulate and are
+collected with :meth:`Firmware.take_output`. Its decoder is the project codec's
+:class:`~cablectl.protocol.FrameDecoder`, so the counters are the protocol's.
+"""
+
+from __future__ import annotations
+
+import enum
+from typing import Protocol
+
+from cablectl.protocol import (
+    ADC_MAX,
+    CHANNELS,
+    PROTOCOL_VERSION,
+    Ack,
+    BoardConfig,
+    Clear,
+    DecoderCounters,
+    Direction,
+    EStop,
+    Fault,
+    FaultCode,
+    FrameDecoder,
+    FrameEncoder,
+    Hello,
+    Identify,
+    Message,
+    MotorCommand,
+    MsgType,
+    Nack,
+    NackCode,
+    Ping,
+    Pong,
+    StateFlag,
+    Telemetry,
+)
+
+__all__ = ["BoardPins", "BoardState", "Firmware", "FirmwareCounters"]
+
+U32 = 0xFFFF_FFFF
+ESTOP_NACK_INTERVAL_US = 100_000  # at most one NACK ESTOP_LATCHED per 100 ms
+BOARD_CHANNEL = 255
+SOFT_LIMIT_HYSTERESIS_RAW = 32  # a held soft limit releases 2 ADC counts (0.4 mm) inside
+_ZERO = (0,) * CHANNELS
+
+
+class BoardState(enum.StrEnum):
+    """The board's protocol state (protocol.md §1.3)."""
+
+    BOOT = "boot"
+    WAIT_HELLO = "wait_hello"
+    ARMED = "armed"
+
+
+class BoardPins(Protocol):
+    """What the firmware touches: the six PWM/direction outputs and the six ADC inputs."""
+
+    def apply(self, motor_duty: tuple[int, ...]) -> None:
+        """Drive the motors with these signed duties (‰)."""
+        ...
+
+    def read(self, oversample: int) -> tuple[int, ...]:
+        """Read the six SoftPots (raw units)."""
+        ...
+
+
+class FirmwareCounters:
+    """Frames the firmware sent, by kind."""
+
+    __slots__ = ("faults", "frames", "nacks", "telemetry")
+
+    def __init__(self) -> None:
+        self.frames = 0
+        self.telemetry = 0
+        self.nacks = 0
+        self.faults = 0
+
+    def as_dict(self) -> dict[str, int]:
+        """Plain-int snapshot."""
+        return {
+            "frames": self.frames,
+            "telemetry": self.telemetry,
+            "nacks": self.nacks,
+            "faults": self.faults,
+        }
+
+
+class Firmware:
+    """One run of the sketch, from its first instruction to the next reset."""
+
+    def __init__(
+        self,
+        pins: BoardPins,
+        *,
+        build_id: int,
+        reset_cause: int,
+        start_us: int = 0,
+    ) -> None:
+        self._pins = pins
+        self._build_id = build_id
+        self.reset_cause = reset_cause
+        self.now_us = start_us
+        self.state = BoardState.BOOT
+        self.config = BoardConfig()
+        self.decoder = FrameDecoder(Direction.HOST_TO_BOARD)
+        self._encoder = FrameEncoder()
+        self._tx = bytearray()
+        self.counters = FirmwareCounters()
+        self.commanded: tuple[int, ...] = _ZERO
+        self.applied: tuple[int, ...] = _ZERO
+        self.raw: tuple[int, ...] = _ZERO
+        self.estop_latched = False
+        self.watchdog_tripped = False
+        self.rx_overflow_seen = False
+        self.rail_mask = 0
+        self.limit_mask = 0
+        self._at_max_mask = 0
+        self._at_min_mask = 0
+        self.last_motor_seq = 0
+        self._last_motor_us = start_us
+        self._last_estop_nack_us: int | None = None
+        self._sample_origin_us = start_us
+        self._sample_index = 0
+        self._next_sample_us = start_us
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def start(self) -> None:
+        """The sketch's setup(): outputs 0, IDENTIFY unsolicited, HW_RESET if the dog bit."""
+        self._pins.apply(_ZERO)
+        self._send(self._identify())
+        if self.reset_cause & 0x08:
+            self._fault(FaultCode.HW_RESET, BOARD_CHANNEL, self.reset_cause)
+        self.state = BoardState.WAIT_HELLO
+        self._restart_sampling(self.now_us)
+
+    def take_output(self) -> bytes:
+        """Return and forget the bytes queued for sending."""
+        data = bytes(self._tx)
+        self._tx.clear()
+        return data
+
+    @property
+    def board_time_us(self) -> int:
+        """The board clock as ``micros()`` reports it (wraps at 2**32)."""
+        return self.now_us & U32
+
+    @property
+    def decoder_counters(self) -> DecoderCounters:
+        """The board's receive counters (protocol.md §1.2)."""
+        return self.decoder.counters
+
+    @property
+    def state_flags(self) -> StateFlag:
+        """TELEMETRY state_flags as of now."""
+        flags = StateFlag(0)
+        if self.estop_latched:
+            flags |= StateFlag.ESTOP
+        if self.watchdog_tripped:
+            flags |= StateFlag.WATCHDOG
+        if self.state is BoardState.ARMED:
+            flags |= StateFlag.ARMED
+        if self.rx_overflow_seen:
+            flags |= StateFlag.RX_OVERFLOW
+        return flags
+
+    # ------------------------------------------------------------------ time
+
+    def next_event_us(self) -> int:
+        """The board time of the next timed event (sample instant or watchdog deadline)."""
+        event = self._next_sample_us
+        if self.state is BoardState.ARMED and not self.watchdog_tripped:
+            event = min(event, self._watchdog_deadline_us())
+        return event
+
+    def run_until(self, t_us: int) -> None:
+        """Set the clock to ``t_us`` (which must not lie past :meth:`next_event_us`).
+
+        Handles the event due at ``t_us``, if any.
+        """
+        self.now_us = max(self.now_us, t_us)
+        if self.state is BoardState.BOOT:
+            return
+        if (
+            self.state is BoardState.ARMED
+            and not self.watchdog_tripped
+            and self.now_us >= self._watchdog_deadline_us()
+        ):
+            self._trip_watchdog()
+        if self.now_us >= self._next_sample_us:
+            self._sample()
+            self._sample_index += 1
+            self._next_sample_us = self._sample_time(self._sample_index)
+            if self._next_sample_us <= self.now_us:  # we were stalled: skip missed instants
+                self._restart_sampling(self.now_us)
+
+    def _sample_time(self, index: int) -> int:
+        return self._sample_origin_us + index * 1_000_000 // self.config.sample_rate_hz
+
+    def _restart_sampling(self, t_us: int) -> None:
+        """Re-phase the sample timer: the next sample one period after ``t_us``."""
+        self._sample_origin_us = t_us
+        self._sample_index = 1
+        self._next_sample_us = self._sample_time(1)
+
+    def _watchdog_deadline_us(self) -> int:
+        return self._last_motor_us + self.config.watchdog_ms * 1000
+
+    def _trip_watchdog(self) -> None:
+        self.watchdog_tripped = True
+        self.commanded = _ZERO
+        self._update_outputs()
+        since_ms = min((self.now_us - self._last_motor_us) // 1000, 0xFFFF)
+        self._fault(FaultCode.WATCHDOG, BOARD_CHANNEL, since_ms)
+
+    # ------------------------------------------------------------------ sampling & safety
+
+    def _sample(self) -> None:
+        cfg = self.config
+        self.raw = self._pins.read(cfg.oversample)
+        for ch, raw in enumerate(self.raw):
+            bit = 1 << ch
+            if (raw <= cfg.rail_low or raw >= cfg.rail_high) and not self.rail_mask & bit:
+                self.rail_mask |= bit
+                self._fault(FaultCode.SENSOR_RAIL, ch, raw)
+            # a limit is held from the reading reaching it until it is left by the hysteresis,
+            # so that noise at the boundary neither chatters the drive nor repeats the FAULT
+            if raw >= cfg.soft_max[ch]:
+                self._at_max_mask |= bit
+            elif raw < cfg.soft_max[ch] - SOFT_LIMIT_HYSTERESIS_RAW:
+                self._at_max_mask &= ~bit
+            if raw <= cfg.soft_min[ch]:
+                self._at_min_mask |= bit
+            elif raw > cfg.soft_min[ch] + SOFT_LIMIT_HYSTERESIS_RAW:
+                self._at_min_mask &= ~bit
+            if (self._at_max_mask | self._at_min_mask) & bit and not self.limit_mask & bit:
+                self._fault(FaultCode.SOFT_LIMIT, ch, raw)
+        self.limit_mask = self._at_max_mask | self._at_min_mask
+        self._update_outputs()
+        if self.state is BoardState.ARMED:
+            self._send(
+                Telemetry(
+                    board_time_us=self.board_time_us,
+                    raw=self.raw,
+                    duty=self.applied,
+                    state_flags=self.state_flags,
+                    rail_mask=self.rail_mask,
+                    limit_mask=self.limit_mask,
+                    last_motor_seq=self.last_motor_seq,
+                )
+            )
+            self.counters.telemetry += 1
+            self.rx_overflow_seen = False
+
+    def _allowed(self, ch: int, duty: int) -> int:
+        """``duty`` for channel ``ch`` after the channel's safety rules."""
+        if duty == 0 or self.rail_mask >> ch & 1:
+            return 0
+        raises = (duty > 0) != bool(self.config.invert_mask >> ch & 1)
+        if raises and self._at_max_mask >> ch & 1:
+            return 0
+        if not raises and self._at_min_mask >> ch & 1:
+            return 0
+        return duty
+
+    def _update_outputs(self) -> None:
+        if self.state is not BoardState.ARMED or self.estop_latched or self.watchdog_tripped:
+            applied = _ZERO
+        else:
+            applied = tuple(self._allowed(ch, d) for ch, d in enumerate(self.commanded))
+        self.applied = applied
+        invert = self.config.invert_mask
+        self._pins.apply(tuple(-d if invert >> ch & 1 else d for ch, d in enumerate(applied)))
+
+    # ------------------------------------------------------------------ receiving
+
+    def note_rx_overflow(self) -> None:
+        """The serial RX buffer overflowed (bytes were lost before the decoder saw them)."""
+        if self.state is BoardState.BOOT:
+            return
+        self.rx_overflow_seen = True
+        self._fault(FaultCode.RX_OVERFLOW, BOARD_CHANNEL, 0)
+
+    def receive(self, data: bytes) -> None:
+        """Decode ``data`` and act on every complete frame, at the present clock."""
+        if self.state is BoardState.BOOT:
+            return  # the bootloader swallows whatever arrives
+        for frame in self.decoder.feed(data):
+            self._handle(frame.seq, frame.message)
+
+    def _handle(self, seq: int, msg: Message) -> None:
+        if isinstance(msg, MotorCommand):
+            self._on_motor(seq, msg)
+        elif isinstance(msg, EStop):
+            self._on_estop(seq)
+        elif isinstance(msg, Hello):
+            self._on_hello(seq, msg)
+        elif isinstance(msg, BoardConfig):
+            self._on_config(seq, msg)
+        elif isinstance(msg, Clear):
+            self.estop_latched = False
+            self.rail_mask = 0
+            self.commanded = _ZERO
+            self._update_outputs()
+            self._send(Ack(acked_seq=seq, acked_type=MsgType.CLEAR))
+        elif isinstance(msg, Ping):
+            self._send(Pong(token=msg.token, board_time_us=self.board_time_us))
+        else:  # a board→host type can't get past the decoder; be defensive anyway
+            self._nack(seq, msg.TYPE, NackCode.UNKNOWN_TYPE)
+
+    def _on_estop(self, seq: int) -> None:
+        """ESTOP: outputs to 0 first, then ACK, then FAULT ESTOP (once per latch)."""
+        already = self.estop_latched
+        self.estop_latched = True
+        self.commanded = _ZERO
+        self._update_outputs()
+        self._send(Ack(acked_seq=seq, acked_type=MsgType.ESTOP))
+        if not already:
+            self._fault(FaultCode.ESTOP, BOARD_CHANNEL, 0)
+
+    def _on_hello(self, seq: int, msg: Hello) -> None:
+        self._send(self._identify())
+        if msg.protocol_version != PROTOCOL_VERSION:
+            self._nack(seq, MsgType.HELLO, NackCode.VERSION)
+            self.state = BoardState.WAIT_HELLO
+            self.commanded = _ZERO
+            self._update_outputs()
+            return
+        self.state = BoardState.ARMED
+        self.commanded = _ZERO
+        self.watchdog_tripped = False
+        self._last_motor_us = self.now_us
+        self._update_outputs()
+
+    def _on_motor(self, seq: int, msg: MotorCommand) -> None:
+        if self.state is not BoardState.ARMED:
+            self._nack(seq, MsgType.MOTOR, NackCode.NOT_ARMED)
+            return
+        if self.estop_latched:
+            last = self._last_estop_nack_us
+            if last is None or self.now_us - last >= ESTOP_NACK_INTERVAL_US:
+                self._last_estop_nack_us = self.now_us
+                self._nack(seq, MsgType.MOTOR, NackCode.ESTOP_LATCHED)
+            return
+        if msg.validation_error() is not None:
+            self._nack(seq, MsgType.MOTOR, NackCode.BAD_VALUE)
+            return
+        self.commanded = tuple(msg.duty)
+        self.last_motor_seq = seq
+        self._last_motor_us = self.now_us
+        self.watchdog_tripped = False
+        self._update_outputs()
+
+    def _on_config(self, seq: int, msg: BoardConfig) -> None:
+        if self.state is not BoardState.ARMED:
+            self._nack(seq, MsgType.CONFIG, NackCode.NOT_ARMED)
+            return
+        if msg.validation_error() is not None:
+            self._nack(seq, MsgType.CONFIG, NackCode.BAD_VALUE)
+            return
+        rate_changed = msg.sample_rate_hz != self.config.sample_rate_hz
+        self.config = msg
+        if rate_changed:
+            self._restart_sampling(self.now_us)
+        self._update_outputs()
+        self._send(Ack(acked_seq=seq, acked_type=MsgType.CONFIG))
+
+    # ------------------------------------------------------------------ sending
+
+    def _identify(self) -> Identify:
+        cfg = self.config
+        return Identify(
+            protocol_version=PROTOCOL_VERSION,
+            build_id=self._build_id,
+            channel_count=CHANNELS,
+            adc_max=ADC_MAX,
+            sample_rate_hz=cfg.sample_rate_hz,
+            oversample=cfg.oversample,
+            watchdog_ms=cfg.watchdog_ms,
+            reset_cause=self.reset_cause,
+        )
+
+    def _nack(self, seq: int, acked_type: int, code: NackCode) -> None:
+        self._send(Nack(acked_seq=seq, acked_type=acked_type, code=code))
+        self.counters.nacks += 1
+
+    def _fault(self, code: FaultCode, channel: int, detail: int) -> None:
+        self._send(
+            Fault(
+                code=code,
+                channel=channel,
+                detail=min(max(detail, 0), 0xFFFF),
+                board_time_us=self.board_time_us,
+            )
+        )
+        self.counters.faults += 1
+
+    def _send(self, msg: Message) -> None:
+        self._tx += self._encoder.encode(msg)
+        self.counters.frames += 1

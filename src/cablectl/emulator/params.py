@@ -1,0 +1,136 @@
+"""Parameters of the emulated hardware: actuators, SoftPots, board and clock.
+
+Every figure the emulator uses lives here with its unit in its name, so tests
+and the daemon can derive expectations from the same numbers instead of
+copying magic constants.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from cablectl.errors import ConfigError
+
+__all__ = [
+    "ADC_COUNTS_MAX",
+    "RAW_PER_COUNT",
+    "ActuatorParams",
+    "BoardParams",
+    "EmulatorParams",
+    "SensorParams",
+]
+
+ADC_COUNTS_MAX = 1023  # the Uno's 10-bit ADC
+RAW_PER_COUNT = 16  # raw units are 1/16 of an ADC count (protocol.md §1.4)
+
+
+@dataclass(frozen=True, slots=True)
+class ActuatorParams:
+    """One linear actuator (all six share these figures)."""
+
+    stroke_mm: float = 150.0
+    """Hard end stops at 0 and ``stroke_mm``."""
+    start_mm: float = 75.0
+    """Position at power-on: mid-stroke, the straight rest shape (the daemon's default zero)."""
+    full_speed_mm_s: float = 5.7
+    """Unloaded speed at full duty (|duty| = 1000 ‰)."""
+    deadband_duty: int = 60
+    """|duty| in ‰ at or below which the motor does not turn (about 6 %)."""
+    time_constant_s: float = 0.05
+    """First-order mechanical time constant of the speed."""
+    pull_slowdown: float = 0.04
+    """Fractional speed loss when pulling against cable tension at full stroke.
+
+    Pulling (moving toward higher positions, shortening the cable) is slower by
+    ``pull_slowdown × (0.5 + 0.5 × position/stroke)``: 2 % at 0 mm, 4 % at 150 mm
+    with the default. Releasing runs at the unloaded speed.
+    """
+    backlash_mm: float = 0.0
+    """Total play between the drive and the rod (0 = none)."""
+    pwm_levels: int = 255
+    """The firmware maps |duty| ‰ to ``|duty| × pwm_levels // 1000`` (8-bit PWM)."""
+
+    def __post_init__(self) -> None:
+        if self.stroke_mm <= 0 or not 0 <= self.start_mm <= self.stroke_mm:
+            raise ConfigError("actuator: need stroke_mm > 0 and 0 <= start_mm <= stroke_mm")
+        if self.full_speed_mm_s <= 0 or self.time_constant_s < 0:
+            raise ConfigError("actuator: need full_speed_mm_s > 0 and time_constant_s >= 0")
+        if not 0 <= self.deadband_duty < 1000:
+            raise ConfigError("actuator: deadband_duty must be in 0…999 ‰")
+        if not 0 <= self.pull_slowdown < 1 or self.backlash_mm < 0:
+            raise ConfigError("actuator: need 0 <= pull_slowdown < 1 and backlash_mm >= 0")
+
+
+@dataclass(frozen=True, slots=True)
+class SensorParams:
+    """One SoftPot and its ADC channel.
+
+    Nominal mapping between actuator position and raw reading::
+
+        position_mm = raw / adc_max × active_length_mm − offset_mm
+        raw         = (position_mm + offset_mm) / active_length_mm × adc_max
+
+    with ``adc_max = 16368``: the 150 mm stroke sits inside the 200 mm active
+    track, 25 mm from each end (raw 2046 at 0 mm, 8184 at 75 mm, 14322 at 150 mm).
+    """
+
+    active_length_mm: float = 200.0
+    offset_mm: float = 25.0
+    nonlinearity_mm: float = 1.5
+    """Peak deviation of the track from linear (a seeded sine series vanishing at both ends)."""
+    nonlinearity_terms: int = 3
+    noise_counts: float = 0.5
+    """Standard deviation of the noise of one 10-bit conversion, in ADC counts (LSB)."""
+
+    def __post_init__(self) -> None:
+        if self.active_length_mm <= 0:
+            raise ConfigError("sensor: active_length_mm must be > 0")
+        if self.nonlinearity_mm < 0 or self.noise_counts < 0 or self.nonlinearity_terms < 1:
+            raise ConfigError("sensor: nonlinearity_mm, noise_counts >= 0; terms >= 1")
+
+    def raw_from_position(self, position_mm: float) -> float:
+        """The ideal (noise-free, linear) raw reading at ``position_mm``."""
+        return (
+            (position_mm + self.offset_mm) / self.active_length_mm * ADC_COUNTS_MAX * RAW_PER_COUNT
+        )
+
+    def position_from_raw(self, raw: float) -> float:
+        """The nominal inverse mapping: position in mm for a raw reading."""
+        return raw / (ADC_COUNTS_MAX * RAW_PER_COUNT) * self.active_length_mm - self.offset_mm
+
+
+@dataclass(frozen=True, slots=True)
+class BoardParams:
+    """The emulated Uno: firmware identity, boot and clock behaviour."""
+
+    build_id: int = 0x454D5531  # "EMU1"
+    boot_delay_s: float = 1.0
+    """Bootloader time between a reset and the sketch's first instruction."""
+    clock_ppm: float = 0.0
+    """Board clock error: positive = the board's µs tick runs fast against true time."""
+    clock_start_us: int = 0
+    """micros() at sketch start (set near 2**32 to exercise the wrap)."""
+    reset_on_open: bool = True
+    """Model the Uno's DTR auto-reset: opening the port reboots the board."""
+
+    def __post_init__(self) -> None:
+        if self.boot_delay_s < 0 or not 0 <= self.clock_start_us < 2**32:
+            raise ConfigError("board: need boot_delay_s >= 0 and 0 <= clock_start_us < 2**32")
+        if not 0 <= self.build_id < 2**32 or abs(self.clock_ppm) >= 1e5:
+            raise ConfigError("board: build_id must fit u32 and |clock_ppm| < 1e5")
+
+
+@dataclass(frozen=True, slots=True)
+class EmulatorParams:
+    """Everything that defines one emulated robot; ``EmulatorParams()`` is the prototype."""
+
+    seed: int = 0
+    actuator: ActuatorParams = field(default_factory=ActuatorParams)
+    sensor: SensorParams = field(default_factory=SensorParams)
+    board: BoardParams = field(default_factory=BoardParams)
+    max_physics_step_s: float = 0.001
+    """Longest physics integration step between events."""
+
+    def __post_init__(self) -> None:
+        if not 0 < self.max_physics_step_s <= 0.01:
+            raise ConfigError("max_physics_step_s must be in (0, 0.01] s")

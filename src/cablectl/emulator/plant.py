@@ -1,0 +1,47 @@
+"""The plant: six actuators with their SoftPots, as the board's pins see them."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from cablectl.emulator.actuators import ActuatorBank
+from cablectl.emulator.params import EmulatorParams
+from cablectl.emulator.sensors import SoftPotBank
+from cablectl.protocol import CHANNELS
+
+__all__ = ["Plant"]
+
+
+class Plant:
+    """Actuators + sensors; the firmware drives it through :meth:`apply` and :meth:`read`."""
+
+    __slots__ = ("_max_step_s", "actuators", "reversed_wiring_mask", "sensors")
+
+    def __init__(self, params: EmulatorParams | None = None) -> None:
+        params = params or EmulatorParams()
+        self.actuators = ActuatorBank(params.actuator)
+        self.sensors = SoftPotBank(params.sensor, seed=params.seed)
+        self.reversed_wiring_mask = 0
+        """Bit i: channel i's motor is wired reversed (positive drive lowers its reading)."""
+        self._max_step_s = params.max_physics_step_s
+
+    def apply(self, motor_duty: Sequence[int]) -> None:
+        """Set the duty on the motor pins (after the firmware's direction mapping)."""
+        wired = [
+            -d if self.reversed_wiring_mask >> i & 1 else d
+            for i, d in zip(range(CHANNELS), motor_duty, strict=True)
+        ]
+        self.actuators.set_drive(wired)
+
+    def read(self, oversample: int) -> tuple[int, ...]:
+        """Sample the six SoftPots now, in raw units."""
+        return self.sensors.read(self.actuators.positions_mm, oversample)
+
+    def step(self, dt_s: float) -> None:
+        """Advance the mechanics by ``dt_s`` in sub-steps of at most the physics step."""
+        if dt_s <= 0:
+            return
+        steps = max(1, int(-(-dt_s // self._max_step_s)))
+        h = dt_s / steps
+        for _ in range(steps):
+            self.actuators.step(h)

@@ -1,0 +1,335 @@
+"""The asyncio shell around :class:`~cablectl.emulator.board.BoardModel`.
+
+:class:`Emulator` owns a board model, a *port* (an in-memory pair or a pty,
+through which the host reaches the board) and a clock, and shuttles bytes
+between them. Three clocks:
+
+* ``realtime`` (default): emulated time = wall time since start.
+* ``paced``: emulated time = ``speed`` × wall time.
+* ``fast``: emulated time advances by ``tick_s`` per event-loop pass, as fast as
+  the loop runs (deterministic with a seed: every byte is stamped with the
+  emulated time at which the emulator saw it).
+
+Usage in-process (the daemon's tests)::
+
+    emu = Emulator.memory(EmulatorParams(seed=1, board=BoardParams(boot_delay_s=0)),
+                          clock=ClockMode.FAST)
+    async with emu:
+        host = emu.host            # a MemoryStream: the daemon's end of the cable
+        ...
+        emu.truth().tip_position_m
+        await emu.inject_fault("sensor_open", channel=2)
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import enum
+import os
+from collections.abc import Callable
+from typing import Any, Generic, Self, TypeVar
+
+from cablectl.emulator.board import BoardModel
+from cablectl.emulator.faults import FaultKind, FaultSpec, apply_board_fault, fault_from_kwargs
+from cablectl.emulator.params import EmulatorParams
+from cablectl.emulator.truth import Truth
+from cablectl.errors import LinkError, UsageError
+from cablectl.protocol import ResetCause
+from cablectl.transport import ByteStream
+from cablectl.transport.memory import MemoryStream, memory_pair
+from cablectl.transport.pty import TIOCPKT_FLUSHREAD, PtyMasterStream, PtyPort
+
+__all__ = ["ClockMode", "Emulator", "MemoryPortFactory", "PortFactory", "PtyPortFactory"]
+
+HostT = TypeVar("HostT")
+
+
+class ClockMode(enum.StrEnum):
+    """How emulated time relates to wall time."""
+
+    REALTIME = "realtime"
+    PACED = "paced"
+    FAST = "fast"
+
+
+class PortFactory(Generic[HostT]):
+    """Creates the board's port on every plug-in; the host handle is what the host opens."""
+
+    def open(self) -> tuple[ByteStream, HostT]:
+        """Plug in: return the board's stream and the host's handle to it."""
+        raise NotImplementedError
+
+    async def unplug(self, board_stream: ByteStream) -> None:
+        """Pull the cable: the port goes away."""
+        await board_stream.close()
+
+    def cleanup(self) -> None:
+        """Remove whatever the factory left behind (symlinks)."""
+
+
+class MemoryPortFactory(PortFactory[MemoryStream]):
+    """Ports are in-memory pairs; the host handle is the host's :class:`MemoryStream`."""
+
+    def __init__(self, pair: Callable[[], tuple[MemoryStream, MemoryStream]] = memory_pair) -> None:
+        self._pair = pair
+
+    def open(self) -> tuple[ByteStream, MemoryStream]:
+        """A fresh pair: ``(board end, host end)``."""
+        host, board = self._pair()
+        host.name, board.name = "host", "board"
+        return board, host
+
+
+class PtyPortFactory(PortFactory[str]):
+    """Ports are ptys; the host handle is the slave path, optionally behind a stable symlink."""
+
+    def __init__(self, link: str | os.PathLike[str] | None = None) -> None:
+        self.link = os.fspath(link) if link is not None else None
+        self.port: PtyPort | None = None
+
+    def open(self) -> tuple[ByteStream, str]:
+        """A new pty; point the link at it."""
+        self.port = PtyPort()
+        if self.link is not None:
+            tmp = f"{self.link}.tmp{os.getpid()}"
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+            os.symlink(self.port.slave_path, tmp)
+            os.replace(tmp, self.link)
+        return self.port.stream(), self.port.slave_path
+
+    async def unplug(self, board_stream: ByteStream) -> None:
+        """Close the master (the device node vanishes) and remove the link like udev does."""
+        self._remove_link()
+        await board_stream.close()
+
+    def _remove_link(self) -> None:
+        if self.link is not None and os.path.islink(self.link):
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(self.link)
+
+    def cleanup(self) -> None:
+        """Remove the link and close the pty."""
+        self._remove_link()
+        if self.port is not None:
+            self.port.close()
+
+
+class Emulator(Generic[HostT]):
+    """A running virtual board; see the module docstring."""
+
+    def __init__(
+        self,
+        params: EmulatorParams | None,
+        ports: PortFactory[HostT],
+        *,
+        clock: ClockMode | str = ClockMode.REALTIME,
+        speed: float = 1.0,
+        tick_s: float = 0.001,
+        yields_per_tick: int = 1,
+    ) -> None:
+        self.params = params or EmulatorParams()
+        self.clock = ClockMode(clock)
+        if speed <= 0 or tick_s <= 0 or yields_per_tick < 1:
+            raise UsageError("need speed > 0, tick_s > 0 and yields_per_tick >= 1")
+        self.speed = speed if self.clock is ClockMode.PACED else 1.0
+        self.tick_s = tick_s
+        self.yields_per_tick = yields_per_tick
+        self.board = BoardModel(self.params, 0.0, powered=False)
+        self._ports = ports
+        self._stream: ByteStream | None = None
+        self._host: HostT | None = None
+        self._fast_now = 0.0
+        self._wall_origin = 0.0
+        self._main: asyncio.Task[None] | None = None
+        self._reader: asyncio.Task[None] | None = None
+        self._wake = asyncio.Event()
+        self._running = False
+        self.plugs = 0
+
+    # ------------------------------------------------------------------ constructors
+
+    @classmethod
+    def memory(
+        cls,
+        params: EmulatorParams | None = None,
+        *,
+        pair: Callable[[], tuple[MemoryStream, MemoryStream]] = memory_pair,
+        **kwargs: Any,
+    ) -> Emulator[MemoryStream]:
+        """An emulator reached through in-memory pairs (``pair()`` returns ``(host, board)``)."""
+        return Emulator(params, MemoryPortFactory(pair), **kwargs)
+
+    @classmethod
+    def pty(
+        cls,
+        params: EmulatorParams | None = None,
+        *,
+        link: str | os.PathLike[str] | None = None,
+        **kwargs: Any,
+    ) -> Emulator[str]:
+        """An emulator on a pty; ``host`` is the slave path, ``link`` a stable symlink to it."""
+        return Emulator(params, PtyPortFactory(link), **kwargs)
+
+    # ------------------------------------------------------------------ lifecycle
+
+    @property
+    def host(self) -> HostT:
+        """What the host uses to reach the board: a MemoryStream, or the pty path."""
+        if self._host is None:
+            raise LinkError("the emulator is not plugged in")
+        return self._host
+
+    @property
+    def link_path(self) -> str | None:
+        """The stable symlink of a pty emulator (None for memory or without --link)."""
+        return self._ports.link if isinstance(self._ports, PtyPortFactory) else None
+
+    @property
+    def plugged(self) -> bool:
+        """Whether the cable is in."""
+        return self._stream is not None
+
+    def now(self) -> float:
+        """Emulated time in seconds since :meth:`start`."""
+        if self.clock is ClockMode.FAST:
+            return self._fast_now
+        loop = asyncio.get_running_loop()
+        return (loop.time() - self._wall_origin) * self.speed
+
+    async def start(self) -> HostT:
+        """Plug in, power the board and start serving; return the host handle."""
+        if self._running:
+            raise UsageError("emulator already started")
+        self._running = True
+        self._wall_origin = asyncio.get_running_loop().time()
+        self._fast_now = 0.0
+        host = self._plug()
+        self._main = asyncio.create_task(self._run(), name="emulator-clock")
+        return host
+
+    async def stop(self) -> None:
+        """Stop serving, close the port and remove any symlink."""
+        self._running = False
+        for task in (self._main, self._reader):
+            if task is not None:
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await task
+        self._main = self._reader = None
+        if self._stream is not None:
+            await self._stream.close()
+            self._stream = None
+        self._ports.cleanup()
+
+    async def __aenter__(self) -> Self:
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.stop()
+
+    def _plug(self) -> HostT:
+        stream, host = self._ports.open()
+        self._stream = stream
+        self._host = host
+        self.plugs += 1
+        if isinstance(stream, PtyMasterStream):
+            stream.on_flush = self._on_port_flush
+        self.board.reset(self.now(), ResetCause.POWER_ON)
+        self._reader = asyncio.create_task(self._read(stream), name="emulator-reader")
+        self._wake.set()
+        return host
+
+    def _on_port_flush(self, status: int) -> None:
+        if status & TIOCPKT_FLUSHREAD and self.params.board.reset_on_open:
+            self.board.reset(self.now(), ResetCause.EXTERNAL)  # the Uno's DTR auto-reset
+            self._wake.set()
+
+    async def unplug(self) -> None:
+        """Pull the cable: the port goes away (host I/O fails) and the board loses power."""
+        stream = self._stream
+        if stream is None:
+            return
+        self._stream = None
+        self._host = None
+        if self._reader is not None:
+            self._reader.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._reader
+            self._reader = None
+        self.board.power_off(self.now())
+        await self._ports.unplug(stream)
+
+    async def replug(self) -> HostT:
+        """Plug back in (unplugging first if needed): a new port, the board boots."""
+        await self.unplug()
+        return self._plug()
+
+    # ------------------------------------------------------------------ serving
+
+    def _send(self, data: bytes) -> None:
+        if data and self._stream is not None and not self._stream.is_closed:
+            with contextlib.suppress(LinkError):
+                self._stream.write(data)
+
+    async def _read(self, stream: ByteStream) -> None:
+        while True:
+            try:
+                data = await stream.read()
+            except LinkError:
+                return  # the host closed its end; the board runs on, unheard
+            self._send(self.board.receive(data, self.now()))
+
+    async def _run(self) -> None:
+        while True:
+            now = self.now()
+            self._send(self.board.advance(now))
+            if self.clock is ClockMode.FAST:
+                for _ in range(self.yields_per_tick):
+                    await asyncio.sleep(0)
+                self._fast_now = now + self.tick_s
+                continue
+            due = self.board.next_event_time()
+            wait_s = 0.05 if due is None else min(max(due - now, 0.0), 0.05)
+            self._wake.clear()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._wake.wait(), wait_s / self.speed)
+
+    # ------------------------------------------------------------------ control
+
+    def truth(self) -> Truth:
+        """The robot's true state now."""
+        self._send(self.board.advance(self.now()))
+        return self.board.truth()
+
+    def stats(self) -> dict[str, Any]:
+        """Board and link counters."""
+        self._send(self.board.advance(self.now()))
+        stats = self.board.stats()
+        stats["plugged"] = self.plugged
+        stats["plugs"] = self.plugs
+        stats["time_s"] = self.now()
+        stream = self._stream
+        if isinstance(stream, PtyMasterStream):
+            stats["pty_tx_dropped"] = stream.tx_dropped
+        return stats
+
+    async def inject_fault(self, spec: FaultSpec | str | FaultKind, **fields: Any) -> None:
+        """Inject a fault: a :class:`FaultSpec`, or its kind and fields as keywords."""
+        if not isinstance(spec, FaultSpec):
+            spec = fault_from_kwargs(spec, **fields)
+        elif fields:
+            raise UsageError("give either a FaultSpec or a kind with fields, not both")
+        if spec.kind is FaultKind.UNPLUG:
+            await self.unplug()
+        elif spec.kind is FaultKind.REPLUG:
+            await self.replug()
+        else:
+            self._send(apply_board_fault(self.board, spec, self.now()))
+        self._wake.set()
+
+    def clear_faults(self) -> None:
+        """Repair every injected board and link fault (a pulled cable stays pulled)."""
+        self.board.clear_faults()

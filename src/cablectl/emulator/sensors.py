@@ -1,0 +1,94 @@
+"""The six SoftPots and the Uno's ADC: nonlinearity, noise, 10-bit quantisation, oversampling.
+
+A reading follows the firmware: ``oversample`` 10-bit conversions of the wiper
+voltage, summed, scaled by 16 and divided by the count, giving raw units of 1/16
+ADC count (0 … 16368). A lost wiper contact reads 0 through the pull-down; a
+wiper shorted to the supply reads full scale.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import random
+from collections.abc import Sequence
+
+from cablectl.emulator.params import ADC_COUNTS_MAX, RAW_PER_COUNT, SensorParams
+from cablectl.errors import UsageError
+from cablectl.protocol import CHANNELS
+
+__all__ = ["SensorMode", "SoftPotBank"]
+
+
+class SensorMode(enum.StrEnum):
+    """The electrical state of one SoftPot channel."""
+
+    OK = "ok"
+    OPEN = "open"  # wiper lost contact: the pull-down reads 0
+    SHORT = "short"  # wiper tied to 5 V: full scale
+
+
+class SoftPotBank:
+    """Six SoftPots with seeded per-sensor nonlinearity and noise."""
+
+    __slots__ = ("_amplitudes", "_params", "_rng", "modes")
+
+    def __init__(self, params: SensorParams | None = None, seed: int = 0) -> None:
+        self._params = params or SensorParams()
+        self._rng = random.Random(f"softpot-noise-{seed}")
+        shape_rng = random.Random(f"softpot-shape-{seed}")
+        self._amplitudes = [
+            self._shape(shape_rng, self._params.nonlinearity_mm) for _ in range(CHANNELS)
+        ]
+        self.modes: list[SensorMode] = [SensorMode.OK] * CHANNELS
+
+    def _shape(self, rng: random.Random, peak_mm: float) -> tuple[float, ...]:
+        """Seeded sine-series amplitudes whose sum peaks at exactly ``peak_mm``."""
+        terms = self._params.nonlinearity_terms
+        raw = [rng.uniform(-1.0, 1.0) / (k + 1) for k in range(terms)]
+        grid = [j / 400 for j in range(401)]
+        peak = max(abs(self._series(raw, u)) for u in grid)
+        scale = peak_mm / peak if peak > 0 else 0.0
+        return tuple(a * scale for a in raw)
+
+    @staticmethod
+    def _series(amplitudes: Sequence[float], u: float) -> float:
+        return sum(a * math.sin((k + 1) * math.pi * u) for k, a in enumerate(amplitudes))
+
+    @property
+    def params(self) -> SensorParams:
+        """The SoftPot figures."""
+        return self._params
+
+    def nonlinearity_mm(self, channel: int, position_mm: float) -> float:
+        """The track's deviation from linear at ``position_mm`` (what the sensor reads extra)."""
+        p = self._params
+        u = (position_mm + p.offset_mm) / p.active_length_mm
+        return self._series(self._amplitudes[channel], min(max(u, 0.0), 1.0))
+
+    def wiper_fraction(self, channel: int, position_mm: float) -> float:
+        """Noise-free wiper voltage as a fraction of the supply (mode included)."""
+        mode = self.modes[channel]
+        if mode is SensorMode.OPEN:
+            return 0.0
+        if mode is SensorMode.SHORT:
+            return 1.0
+        p = self._params
+        seen_mm = position_mm + self.nonlinearity_mm(channel, position_mm)
+        return min(max((seen_mm + p.offset_mm) / p.active_length_mm, 0.0), 1.0)
+
+    def read(self, positions_mm: Sequence[float], oversample: int) -> tuple[int, ...]:
+        """One reading of all six channels in raw units, as the firmware computes it."""
+        if not 1 <= oversample <= 64:
+            raise UsageError("oversample must be 1…64")
+        sigma = self._params.noise_counts
+        gauss = self._rng.gauss
+        out: list[int] = []
+        for channel in range(CHANNELS):
+            ideal = self.wiper_fraction(channel, positions_mm[channel]) * ADC_COUNTS_MAX
+            total = 0
+            for _ in range(oversample):
+                value = ideal + gauss(0.0, sigma) if sigma > 0 else ideal
+                total += min(max(math.floor(value + 0.5), 0), ADC_COUNTS_MAX)
+            out.append(total * RAW_PER_COUNT // oversample)
+        return tuple(out)

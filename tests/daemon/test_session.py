@@ -58,7 +58,8 @@ def handshake(session: Session, board: Board) -> None:
     assert [m.TYPE for _, m in hello] == [MsgType.HELLO]
     events, reply = session.receive(board.send(identify()), 0.01)
     assert isinstance(events[0], BoardIdentified)
-    [(seq, config)] = board.got(reply)
+    [(_, hello), (seq, config)] = board.got(reply)
+    assert hello.TYPE is MsgType.HELLO
     assert config == BoardConfig()
     events, _ = session.receive(board.send(Ack(seq, MsgType.CONFIG)), 0.02)
     assert any(isinstance(e, LinkReady) for e in events)
@@ -95,11 +96,21 @@ def test_config_nack_refuses_the_board() -> None:
     session, board = Session(), Board()
     session.poll(0.0)
     _, reply = session.receive(board.send(identify()), 0.01)
-    [(seq, _)] = board.got(reply)
+    [_, (seq, _)] = board.got(reply)
     events, _ = session.receive(board.send(Nack(seq, MsgType.CONFIG, NackCode.BAD_VALUE)), 0.02)
     assert isinstance(events[0], CommandRejected)
     assert session.state is SessionState.REFUSED
     assert session.poll(1.0) == b""  # CONFIG is no longer re-sent
+
+
+def test_config_nack_not_armed_restarts_the_handshake() -> None:
+    session, board = Session(), Board()
+    session.poll(0.0)
+    _, reply = session.receive(board.send(identify()), 0.01)
+    [_, (seq, _)] = board.got(reply)
+    session.receive(board.send(Nack(seq, MsgType.CONFIG, NackCode.NOT_ARMED)), 0.02)
+    assert session.state is SessionState.HANDSHAKING
+    assert [m.TYPE for _, m in board.got(session.poll(0.03))] == [MsgType.HELLO]
 
 
 def test_estop_retransmitted_until_acked() -> None:

@@ -213,9 +213,8 @@ def build_dispatcher(
     @rpc.method("wait_until_arrived", timeout_s=None)
     async def wait_until_arrived(params: WaitParams, ctx: ClientContext) -> dict[str, Any]:
         """Return once no move is in progress (or after ``timeout_s`` with arrived false)."""
-        deadline = time.monotonic() + params.timeout_s
-        while controller.loop.moving and time.monotonic() < deadline and not ctx.closed:
-            await asyncio.sleep(0.02)
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(controller.arrived.wait(), params.timeout_s)
         status = controller.status()
         return {"arrived": not status["moving"], "status": status}
 

@@ -11,6 +11,7 @@ Everything here runs on the event loop's thread: no locks are needed.
 
 from __future__ import annotations
 
+import asyncio
 import math
 import time
 from collections import deque
@@ -71,6 +72,9 @@ class Controller:
         self._rest_m = np.asarray(self.geometry.arrays.rest_length_m)
         self.compute_time_max_s = 0.0
         self.samples_while_estopped = 0
+        #: Set whenever no move is in progress (wait_until_arrived waits on it).
+        self.arrived = asyncio.Event()
+        self.arrived.set()
 
     # -- helpers -----------------------------------------------------------------------------
 
@@ -94,7 +98,7 @@ class Controller:
     def on_link_ready(self, identify: Identify) -> None:
         """A (re)connected, configured board: start idle, measuring but not driving."""
         self.identify = identify
-        self.loop.disable()
+        self._idle()
         self.last_sample = None
         _log.info("controller_ready", estopped=self.estopped)
 
@@ -113,6 +117,8 @@ class Controller:
         duty = self.loop.step(
             sample.board_time_us * 1e-6, positions, lost_samples=sample.frames_lost_before
         )
+        if not self.loop.moving:
+            self.arrived.set()
         elapsed = time.perf_counter() - started
         if elapsed > self.compute_time_max_s:
             self.compute_time_max_s = elapsed
@@ -137,8 +143,12 @@ class Controller:
             self.note_error("link", f"link lost during a move ({reason}); the move is cancelled")
         else:
             self.note_error("link", f"link lost: {reason}")
-        self.loop.disable()
+        self._idle()
         self.last_sample = None
+
+    def _idle(self) -> None:
+        self.loop.disable()
+        self.arrived.set()
 
     # -- targets ---------------------------------------------------------------------------
 
@@ -211,6 +221,7 @@ class Controller:
             raise RpcError(OUT_OF_RANGE, str(exc)) from None
         except UsageError as exc:
             raise RpcError(NOT_READY, str(exc)) from None
+        self.arrived.clear()
         lengths = self.axis_map.positions_to_lengths(positions_mm)
         _log.info("move", lengths_mm=[round(v, 3) for v in lengths], duration_s=profile.duration)
         return {
@@ -288,12 +299,13 @@ class Controller:
         if self.board_time_s is None:
             raise RpcError(NOT_READY, "no telemetry yet")
         self.loop.stop(self.board_time_s)
+        self.arrived.clear()
         return {"stopping": True}
 
     def estop(self) -> dict[str, Any]:
         """Emergency stop: the board zeroes every output at once and latches."""
         self.estopped = True
-        self.loop.disable()
+        self._idle()
         sent = self.link.estop() if self.link is not None else False
         self.note_error("api", "emergency stop requested")
         return {"estopped": True, "sent_to_board": sent}
@@ -301,13 +313,13 @@ class Controller:
     def reset(self) -> dict[str, Any]:
         """Release the emergency stop and the board's latched sensor faults; stay idle."""
         self.estopped = False
-        self.loop.disable()
+        self._idle()
         sent = self.link.clear() if self.link is not None else False
         return {"estopped": False, "sent_to_board": sent}
 
     def shutdown(self) -> None:
         """Stop driving: idle the loop and send one all-zero command."""
-        self.loop.disable()
+        self._idle()
         if self.link is not None:
             self.link.send_motor([0] * 6)
 
@@ -388,6 +400,4 @@ def _finite(value: float) -> float | None:
 
 
 def _arcs_json(arcs: np.ndarray) -> list[dict[str, float]]:
-    return [
-        {"s_m": float(a[0]), "kappa_per_m": float(a[1]), "phi_rad": float(a[2])} for a in arcs
-    ]
+    return [{"s_m": float(a[0]), "kappa_per_m": float(a[1]), "phi_rad": float(a[2])} for a in arcs]

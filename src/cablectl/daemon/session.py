@@ -281,9 +281,8 @@ class HostSession:
             self.state = SessionState.REFUSED
             self._pending.clear()
             raise VersionMismatchError(PROTOCOL_VERSION, msg.protocol_version)
-        rebooted = self.identify is not None and self.state is not SessionState.HANDSHAKING
-        if rebooted:
-            # An unsolicited IDENTIFY mid-session: the board reset. Start over.
+        if self.state is SessionState.READY:
+            # We send no HELLO once READY: an IDENTIFY now is a board that reset. Start over.
             self.stats.reboots += 1
             self._rx_seq.reset()
             self._last_time_raw = None
@@ -295,7 +294,11 @@ class HostSession:
             return [BoardIdentified(msg, rebooted=True)]
         self.identify = msg
         if self.state is SessionState.HANDSHAKING:
+            # This IDENTIFY may be the unsolicited boot announcement, sent before our HELLO
+            # reached a board still in its bootloader: say HELLO again right before CONFIG,
+            # so the board is armed when CONFIG arrives whichever IDENTIFY this was.
             self.state = SessionState.CONFIGURING
+            reply += self._send(Hello(PROTOCOL_VERSION))
             self._pending[MsgType.CONFIG] = _Pending(self.board_config, now)
             reply += self.poll(now)
         return [BoardIdentified(msg, rebooted=False)]
@@ -322,8 +325,13 @@ class HostSession:
         self.stats.nacks += 1
         pending = self._take_pending(msg.acked_type, msg.acked_seq)
         if pending is not None and msg.acked_type == MsgType.CONFIG:
-            # The board refuses our configuration: never arm it with a config it rejected.
-            self.state = SessionState.REFUSED
+            if msg.code == NackCode.NOT_ARMED:
+                # The board was not (or no longer) armed: handshake again.
+                self.state = SessionState.HANDSHAKING
+                self._next_hello = float("-inf")
+            else:
+                # The board refuses our configuration: never drive it with one it rejected.
+                self.state = SessionState.REFUSED
         return CommandRejected(msg.acked_type, msg.acked_seq, msg.code)
 
     # -- statistics -----------------------------------------------------------------------

@@ -1,0 +1,54 @@
+"""``cablectl daemon``: run the control daemon (the systemd service's ExecStart)."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import sys
+
+from cablectl.daemon.config import DaemonConfig
+
+
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """Add the ``daemon`` command."""
+    p = subparsers.add_parser(
+        "daemon",
+        help="run the control daemon",
+        description="Own the board link, run the six position loops, serve the socket API.",
+    )
+    p.add_argument("--config", metavar="FILE", help="TOML configuration file")
+    p.add_argument("--port", metavar="PATH", help="serial port (overrides link.port)")
+    p.add_argument("--socket", metavar="PATH", help="API socket path (overrides api.socket)")
+    p.add_argument(
+        "--print-config",
+        action="store_true",
+        help="print the effective configuration as TOML and exit",
+    )
+    p.set_defaults(handler=_run)
+
+
+def load_config(args: argparse.Namespace) -> DaemonConfig:
+    """The configuration from ``--config`` with the command-line overrides applied."""
+    config = DaemonConfig.load(args.config) if args.config else DaemonConfig()
+    if args.port:
+        config = config.model_copy(
+            update={"link": config.link.model_copy(update={"port": args.port})}
+        )
+    if args.socket:
+        config = config.model_copy(
+            update={"api": config.api.model_copy(update={"socket": args.socket})}
+        )
+    return config
+
+
+def _run(args: argparse.Namespace) -> int:
+    from cablectl.daemon.app import run_daemon
+    from cablectl.service import configure_logging
+
+    config = load_config(args)
+    if args.print_config:
+        sys.stdout.write(config.to_toml())
+        return 0
+    configure_logging(json=config.logging.json_output, level=config.logging.level)
+    asyncio.run(run_daemon(config))
+    return 0

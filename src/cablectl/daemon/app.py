@@ -20,6 +20,7 @@ from cablectl.daemon.api import build_dispatcher
 from cablectl.daemon.config import DaemonConfig
 from cablectl.daemon.controller import Controller
 from cablectl.daemon.link import BoardLink, LinkTiming, Opener
+from cablectl.errors import LinkTimeoutError
 from cablectl.rpc import RpcServer, serve_unix
 from cablectl.service import Notifier, watchdog_ping_interval
 from cablectl.transport import ByteStream
@@ -80,6 +81,16 @@ class Daemon:
     async def wait_started(self, timeout: float = 5.0) -> None:
         """Wait until the API socket is listening."""
         await asyncio.wait_for(self._started.wait(), timeout)
+
+    async def wait_ready(self, timeout: float) -> None:
+        """Wait until the board link is up and telemetry flows (targets can be accepted)."""
+        try:
+            await asyncio.wait_for(self.controller.sampling.wait(), timeout)
+        except TimeoutError as exc:
+            raise LinkTimeoutError(
+                f"board not ready after {timeout} s (link {self.link.state.value}: "
+                f"{self.link.last_error or 'no error'})"
+            ) from exc
 
     async def run(self) -> None:
         """Serve until :meth:`request_stop`; always leaves the motors stopped."""

@@ -75,6 +75,8 @@ class Controller:
         #: Set whenever no move is in progress (wait_until_arrived waits on it).
         self.arrived = asyncio.Event()
         self.arrived.set()
+        #: Set once telemetry flows on a ready link (cleared when the link goes down).
+        self.sampling = asyncio.Event()
 
     # -- helpers -----------------------------------------------------------------------------
 
@@ -100,6 +102,7 @@ class Controller:
         self.identify = identify
         self._idle()
         self.last_sample = None
+        self.sampling.clear()
         _log.info("controller_ready", estopped=self.estopped)
 
     def on_sample(self, sample: TelemetrySample) -> Sequence[int] | None:
@@ -114,6 +117,7 @@ class Controller:
                     positions[i] = math.nan  # no drive on a channel whose sensor is lost
         self.positions_mm = tuple(positions)
         self.last_sample = sample
+        self.sampling.set()
         duty = self.loop.step(
             sample.board_time_us * 1e-6, positions, lost_samples=sample.frames_lost_before
         )
@@ -145,6 +149,7 @@ class Controller:
             self.note_error("link", f"link lost: {reason}")
         self._idle()
         self.last_sample = None
+        self.sampling.clear()
 
     def _idle(self) -> None:
         self.loop.disable()

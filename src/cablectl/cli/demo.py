@@ -1,0 +1,28 @@
+"""``cablectl demo``: emulator + daemon + a scripted sequence of moves."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+
+
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """Add the ``demo`` command."""
+    p = subparsers.add_parser(
+        "demo",
+        help="run the daemon on the emulator through a scripted sequence",
+        description="Start the emulator (pty) and the daemon, bend each segment, make an "
+        "S-shape, reach a tip target, go straight; print target vs reached and the tip error.",
+    )
+    p.add_argument("--seed", type=int, default=7, help="emulator noise seed")
+    p.add_argument("--verbose", action="store_true", help="show the daemon's log")
+    p.set_defaults(handler=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from cablectl.demo import run_demo
+    from cablectl.service import configure_logging
+
+    configure_logging(json=False, level="info" if args.verbose else "error")
+    results = asyncio.run(run_demo(seed=args.seed))
+    return 0 if all(r.arrived for r in results) else 1

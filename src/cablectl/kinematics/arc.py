@@ -145,7 +145,8 @@ def lengths_to_arc(
     exp(j sigma_i)`` and ``m`` the mean length, ``phi = atan2(Im z, Re z)`` (full quadrant),
     ``kappa = |z| / (d m)``, ``s = m`` (continuous) or ``s = (2n/kappa) asin(kappa m/(2n))``
     (n-section), evaluated as ``m asin(x)/x`` so it tends to ``m`` as ``kappa -> 0``.
-    For the straight shape ``kappa = 0`` and ``phi = 0``.
+    For equal lengths ``kappa`` is 0 up to rounding of ``cos/sin(sigma)`` (~1e-16 1/m)
+    and ``phi`` is then meaningless (``atan2(0, 0) = 0``).
 
     Parameters
     ----------

@@ -166,3 +166,11 @@ def test_cli_workspace_png(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
     assert data[:8] == b"\x89PNG\r\n\x1a\n"
     assert len(data) > 10_000
     assert str(out) in capsys.readouterr().out
+
+
+def test_equality_and_hash_ignore_the_cached_arrays() -> None:
+    a, b = RobotGeometry(), RobotGeometry()
+    assert a.arrays is not b.arrays  # both computed
+    assert a == b
+    assert hash(a) == hash(b)
+    assert a != RobotGeometry(stroke_m=0.2)

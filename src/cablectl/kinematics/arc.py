@@ -61,6 +61,24 @@ def arc_transform(kappa: ArrayLike, phi: ArrayLike, s: ArrayLike) -> FloatArray:
     T : ndarray, shape (..., 4, 4)
         Tip pose in the base frame; translation in metres.
     """
+    rot, pos = pose_components(kappa, phi, s)
+    out = np.zeros((*pos[0].shape, 4, 4))
+    for i in range(3):
+        for j in range(3):
+            out[..., i, j] = rot[i][j]
+        out[..., i, 3] = pos[i]
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def pose_components(
+    kappa: ArrayLike, phi: ArrayLike, s: ArrayLike
+) -> tuple[list[list[FloatArray]], list[FloatArray]]:
+    """Entries of the arc transform as separate arrays: ``R[i][j]`` and ``p[i]`` (shape (...)).
+
+    The structure-of-arrays form lets the robot module chain segments without building and
+    multiplying (..., 4, 4) stacks.
+    """
     kappa_a, phi_a, s_a = np.broadcast_arrays(
         np.asarray(kappa, dtype=np.float64),
         np.asarray(phi, dtype=np.float64),
@@ -75,21 +93,15 @@ def arc_transform(kappa: ArrayLike, phi: ArrayLike, s: ArrayLike) -> FloatArray:
     radial = s_a * np.sin(half) * sinc(half)  # (1 - c) / kappa
     axial = s_a * sinc(theta)  # n / kappa
     cm1 = c - 1.0
-    out = np.zeros((*theta.shape, 4, 4))
-    out[..., 0, 0] = cp * cp * cm1 + 1.0
-    out[..., 0, 1] = sp * cp * cm1
-    out[..., 0, 2] = cp * n
-    out[..., 1, 0] = out[..., 0, 1]
-    out[..., 1, 1] = sp * sp * cm1 + 1.0
-    out[..., 1, 2] = sp * n
-    out[..., 2, 0] = -cp * n
-    out[..., 2, 1] = -sp * n
-    out[..., 2, 2] = c
-    out[..., 0, 3] = cp * radial
-    out[..., 1, 3] = sp * radial
-    out[..., 2, 3] = axial
-    out[..., 3, 3] = 1.0
-    return out
+    off = sp * cp * cm1
+    cpn = cp * n
+    spn = sp * n
+    rot = [
+        [cp * cp * cm1 + 1.0, off, cpn],
+        [off, sp * sp * cm1 + 1.0, spn],
+        [-cpn, -spn, c],
+    ]
+    return rot, [cp * radial, sp * radial, axial]
 
 
 def arc_to_lengths(

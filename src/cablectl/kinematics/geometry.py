@@ -110,9 +110,13 @@ _DEFAULT_SEGMENT2 = SegmentGeometry(
 )
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False)
 class GeometryArrays:
-    """The geometry as numpy arrays, precomputed once per geometry for the vectorised code."""
+    """The geometry as numpy arrays, precomputed once per geometry for the vectorised code.
+
+    Compared by identity (``eq=False``) so that comparing two geometries, which pydantic
+    does on their ``__dict__`` first, never compares arrays.
+    """
 
     rest_length_m: NDArray[np.float64]  # (2,)
     half_inv_sections: tuple[float, float]  # 1/(2n), 0 for a continuous segment

@@ -22,6 +22,7 @@ from cablectl.kinematics.arc import (
     cable_jacobian_u,
     cable_lengths_u,
     lengths_to_arc,
+    pose_components,
     segment_jacobian_u,
     segment_pose_u,
 )
@@ -156,9 +157,16 @@ def segment_transforms(arcs: ArrayLike, geometry: RobotGeometry | None = None) -
 def tip_transform(arcs: ArrayLike, geometry: RobotGeometry | None = None) -> FloatArray:
     """Pose (..., 4, 4) of the robot tip in the base frame: ``T_tip = T1 T2`` (metres)."""
     a = _arcs(arcs)
-    t1 = arc_transform(a[..., 0, 1], a[..., 0, 2], a[..., 0, 0])
-    t2 = arc_transform(a[..., 1, 1], a[..., 1, 2], a[..., 1, 0])
-    return _compose(t1, t2)
+    r1, p1 = pose_components(a[..., 0, 1], a[..., 0, 2], a[..., 0, 0])
+    r2, p2 = pose_components(a[..., 1, 1], a[..., 1, 2], a[..., 1, 0])
+    out = np.zeros((*a.shape[:-2], 4, 4))
+    for i in range(3):
+        ri = r1[i]
+        for k in range(3):
+            out[..., i, k] = ri[0] * r2[0][k] + ri[1] * r2[1][k] + ri[2] * r2[2][k]
+        out[..., i, 3] = ri[0] * p2[0] + ri[1] * p2[1] + ri[2] * p2[2] + p1[i]
+    out[..., 3, 3] = 1.0
+    return out
 
 
 def _intervals(sections: int | None) -> int:

@@ -21,8 +21,23 @@ _TERMS = 9  # x**16 / 19! at x = 0.5 is ~1e-22 of the leading term
 
 
 def sinc(x: FloatArray) -> FloatArray:
-    """Unnormalised ``sin(x) / x`` with ``sinc(0) = 1`` (branch-free, via ``np.sinc``)."""
-    return np.sinc(x / np.pi)
+    """Unnormalised ``sin(x) / x`` with ``sinc(0) = 1``.
+
+    Computed like ``np.sinc`` (which substitutes 1e-20 for an exact 0, where
+    ``sin(1e-20) / 1e-20 == 1`` exactly), without its Python-level overhead and scaling.
+    """
+    y = np.where(x == 0, 1.0e-20, x)
+    result: FloatArray = np.sin(y) / y
+    return result
+
+
+def cross_columns(a: FloatArray, b: FloatArray) -> FloatArray:
+    """Cross product along axis -2 of ``a`` (..., 3, k) with ``b`` (..., 3, 1) or (..., 3, k)."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0, :] = a[..., 1, :] * b[..., 2, :] - a[..., 2, :] * b[..., 1, :]
+    out[..., 1, :] = a[..., 2, :] * b[..., 0, :] - a[..., 0, :] * b[..., 2, :]
+    out[..., 2, :] = a[..., 0, :] * b[..., 1, :] - a[..., 1, :] * b[..., 0, :]
+    return out
 
 
 def one_minus_cos_over_sq(x: FloatArray) -> FloatArray:

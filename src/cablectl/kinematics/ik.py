@@ -34,6 +34,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cablectl.errors import UnreachableError, UsageError
+from cablectl.kinematics._special import cross_columns
 from cablectl.kinematics.arc import segment_jacobian_u, segment_pose_u
 from cablectl.kinematics.geometry import RobotGeometry
 from cablectl.kinematics.robot import _lengths_u_and_jacobian, lengths_to_positions
@@ -165,7 +166,7 @@ def _evaluate(
     arm = np.einsum("mij,mj->mi", r1, pos[:, 1])
     tip = pos[:, 0] + arm
     jp = np.empty((q.shape[0], 3, 4))
-    jp[:, :, 0:2] = dp[:, 0, :, 1:] + np.cross(dw[:, 0, :, 1:], arm[:, :, None], axis=1)
+    jp[:, :, 0:2] = dp[:, 0, :, 1:] + cross_columns(dw[:, 0, :, 1:], arm[:, :, None])
     jp[:, :, 2:4] = r1 @ dp[:, 1, :, 1:]
     axis = jaxis = None
     if want_axis:
@@ -173,7 +174,7 @@ def _evaluate(
         jw = np.empty((q.shape[0], 3, 4))
         jw[:, :, 0:2] = dw[:, 0, :, 1:]
         jw[:, :, 2:4] = r1 @ dw[:, 1, :, 1:]
-        jaxis = np.cross(jw, axis[:, :, None], axis=1)
+        jaxis = cross_columns(jw, axis[:, :, None])
     lengths, dl_du = _lengths_u_and_jacobian(u, geometry)
     dl_dq = dl_du[:, :, [1, 2, 4, 5]]
     return tip, jp, axis, jaxis, lengths, dl_dq
@@ -184,7 +185,8 @@ def _null_vectors(jp: FloatArray) -> FloatArray:
     c = [jp[:, :, i] for i in range(4)]
 
     def det(a: FloatArray, b: FloatArray, d: FloatArray) -> FloatArray:
-        result: FloatArray = np.einsum("mi,mi->m", a, np.cross(b, d))
+        bd = cross_columns(b[:, :, None], d[:, :, None])[:, :, 0]
+        result: FloatArray = np.einsum("mi,mi->m", a, bd)
         return result
 
     n = np.stack(

@@ -16,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from cablectl.kinematics._special import cross_columns
 from cablectl.kinematics.arc import (
     arc_to_lengths,
     arc_transform,
@@ -240,7 +241,7 @@ def jacobian_curvature_vectors(u: ArrayLike, geometry: RobotGeometry | None = No
     arm = np.einsum("...ij,...j->...i", r1, pos[..., 1, :])  # R1 p2: tip relative to T1
     jac = np.empty((*a.shape[:-2], 6, 6))
     # segment 1 moves the whole segment 2 rigidly: v = dp1 + w1 x arm
-    jac[..., :3, :3] = dp[..., 0, :, :] + np.cross(dw[..., 0, :, :], arm[..., :, None], axis=-2)
+    jac[..., :3, :3] = dp[..., 0, :, :] + cross_columns(dw[..., 0, :, :], arm[..., :, None])
     jac[..., 3:, :3] = dw[..., 0, :, :]
     jac[..., :3, 3:] = r1 @ dp[..., 1, :, :]
     jac[..., 3:, 3:] = r1 @ dw[..., 1, :, :]

@@ -6,9 +6,11 @@ import asyncio
 import contextlib
 import json
 import os
+import shutil
 import socket
 import stat
-from collections.abc import AsyncIterator
+import tempfile
+from collections.abc import AsyncIterator, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +40,16 @@ from cablectl.rpc import (
 )
 
 T = 5.0  # upper bound of every wait inside a test, seconds
+
+
+@pytest.fixture
+def sock_path() -> Iterator[Path]:
+    """A short socket path: AF_UNIX allows 107 bytes, pytest's tmp_path may be longer."""
+    directory = Path(tempfile.mkdtemp(prefix="rpc", dir="/tmp"))
+    try:
+        yield directory / "s.sock"
+    finally:
+        shutil.rmtree(directory, ignore_errors=True)
 
 
 class AddParams(BaseModel):

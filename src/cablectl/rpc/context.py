@@ -102,7 +102,7 @@ class ClientContext:
         return len(self._queue)
 
     def notify(self, method: str, params: object = None) -> bool:
-        """Queue a server→client notification without ever blocking.
+        """Queue a server→client notification without ever blocking (event-loop thread only).
 
         Returns False when it was not queued: the client is closed, or its queue is full (the
         notification is dropped and counted). Raises ``LocalProtocolError`` if ``params`` is not

@@ -2,36 +2,20 @@
 
 from __future__ import annotations
 
-import importlib.util
 import inspect
 import re
 import shutil
 import subprocess
 import sys
 import tempfile
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
 from cablectl.rpc import serve_unix
 from cablectl.service.sdnotify import watchdog_ping_interval
-
-
-def _load_require_tool() -> Callable[..., None]:
-    # Not "from conftest import require_tool": pytest re-binds sys.modules["conftest"] to
-    # whichever conftest.py it loaded last (e.g. tests/daemon/conftest.py).
-    path = Path(__file__).resolve().parents[1] / "conftest.py"
-    spec = importlib.util.spec_from_file_location("_cablectl_tests_conftest", path)
-    assert spec is not None
-    assert spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    func: Callable[..., None] = module.require_tool
-    return func
-
-
-require_tool = _load_require_tool()
+from toolcheck import require_tool
 
 PACKAGING = Path(__file__).resolve().parents[2] / "packaging"
 UNIT = PACKAGING / "cablectl.service"

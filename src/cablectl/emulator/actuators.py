@@ -86,17 +86,20 @@ class ActuatorBank:
 
     def target_speed_mm_s(self, channel: int) -> float:
         """The steady speed the present drive would reach at the present position."""
+        if channel in self.stalled:
+            return 0.0
+        return self._target(self._drive_u[channel], self._rod_mm[channel])
+
+    def _target(self, u: float, rod_mm: float) -> float:
         p = self._params
-        u = self._drive_u[channel]
         deadband = p.deadband_duty / DUTY_MAX
         magnitude = abs(u)
-        if magnitude <= deadband or channel in self.stalled:
+        if magnitude <= deadband:
             return 0.0
         speed = p.full_speed_mm_s * (magnitude - deadband) / (1.0 - deadband)
         if u > 0:  # pulling the cable against its tension
-            load = 0.5 + 0.5 * self._rod_mm[channel] / p.stroke_mm
-            speed *= 1.0 - p.pull_slowdown * load
-            return speed
+            load = 0.5 + 0.5 * rod_mm / p.stroke_mm
+            return speed * (1.0 - p.pull_slowdown * load)
         return -speed
 
     def step(self, dt_s: float) -> None:
@@ -106,33 +109,54 @@ class ActuatorBank:
         p = self._params
         tau = p.time_constant_s
         blend = 1.0 - math.exp(-dt_s / tau) if tau > 0 else 1.0
+        lag_s = tau * blend if tau > 0 else 0.0
         half_play = p.backlash_mm / 2
         stroke = p.stroke_mm
+        deadband = p.deadband_duty / DUTY_MAX
+        gain = p.full_speed_mm_s / (1.0 - deadband)
+        pull_k = p.pull_slowdown
+        rods, drives, speeds, drive_u = (
+            self._rod_mm,
+            self._drive_mm,
+            self._speed_mm_s,
+            self._drive_u,
+        )
+        stalled, slips = self.stalled, self.slips
         for i in range(CHANNELS):
-            target = self.target_speed_mm_s(i)
-            v0 = self._speed_mm_s[i]
-            if i in self.stalled:
-                v0 = 0.0
+            v0 = speeds[i]
+            u = drive_u[i]
+            slip = slips.get(i) if slips else None
+            if v0 == 0.0 and u == 0.0 and slip is None:
+                continue  # at rest and undriven
+            rod = rods[i]
+            if stalled and i in stalled:
+                target = v0 = 0.0
+            elif u > deadband:  # pulling the cable against its tension: a little slower
+                target = gain * (u - deadband) * (1.0 - pull_k * (0.5 + 0.5 * rod / stroke))
+            elif u < -deadband:
+                target = gain * (u + deadband)
+            else:
+                target = 0.0
             # exact integral of the first-order lag over dt at a constant target
-            moved = target * dt_s + (v0 - target) * (tau * blend if tau > 0 else 0.0)
+            drive = drives[i] + target * dt_s + (v0 - target) * lag_s
             v1 = v0 + (target - v0) * blend
-            drive = self._drive_mm[i] + moved
-            rod = self._rod_mm[i]
+            if target == 0.0 and -1e-9 < v1 < 1e-9:
+                v1 = 0.0
             new_rod = rod
             if drive - rod > half_play:
                 new_rod = drive - half_play
             elif rod - drive > half_play:
                 new_rod = drive + half_play
-            slip = self.slips.get(i)
             if slip is not None:
-                kept = (new_rod - rod) * (1.0 - slip.loss_fraction) + slip.drift_mm_s * dt_s
-                new_rod = rod + kept
+                new_rod = (
+                    rod + (new_rod - rod) * (1.0 - slip.loss_fraction) + slip.drift_mm_s * dt_s
+                )
                 # the drive/rod relation shifts by the slipped amount
                 drive = min(max(drive, new_rod - half_play), new_rod + half_play)
             if new_rod < 0.0 or new_rod > stroke:
                 new_rod = min(max(new_rod, 0.0), stroke)
                 drive = min(max(drive, new_rod - half_play), new_rod + half_play)
                 v1 = 0.0  # against the end stop
-            self._rod_mm[i] = new_rod
-            self._drive_mm[i] = drive
-            self._speed_mm_s[i] = v1
+            rods[i] = new_rod
+            drives[i] = drive
+            speeds[i] = v1

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import enum
 import random
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -146,12 +147,14 @@ class BoardModel:
     def power_off(self, now: float) -> None:
         """Cut the board's power (USB unplugged): outputs float to 0, nothing runs."""
         self._run_to(now)
+        self._sync_plant()
         self.firmware = None
         self._boot_done_at = None
         self._hang_until = None
         self.plant.apply((0,) * CHANNELS)
 
     def _do_reset(self, at: float, cause: ResetCause) -> None:
+        self._step_plant(at)
         self.firmware = None
         self._hang_until = None
         self.plant.apply((0,) * CHANNELS)
@@ -178,6 +181,21 @@ class BoardModel:
         if t > self._plant_time:
             self.plant.step(t - self._plant_time)
             self._plant_time = t
+
+    def _sync_plant(self) -> None:
+        self._step_plant(self._now)
+
+    def set_positions_mm(self, positions_mm: Sequence[float], now: float) -> None:
+        """Teleport the actuators to ``positions_mm`` (at rest) at ``now``: test set-up."""
+        self._run_to(now)
+        self._sync_plant()
+        self.plant.actuators.set_positions_mm(positions_mm)
+
+    @property
+    def positions_mm(self) -> tuple[float, ...]:
+        """The true actuator positions at :attr:`now`."""
+        self._sync_plant()
+        return self.plant.actuators.positions_mm
 
     def next_event_time(self) -> float | None:
         """True time of the next internal event (boot, sample, watchdog, hang end), if any."""
@@ -215,7 +233,7 @@ class BoardModel:
             self._step_plant(min(max(self._true_time(due_us), self._plant_time), now))
             fw.run_until(due_us)
             self._collect()
-        self._step_plant(now)
+        # the plant is integrated lazily: up to the next event, input or query (_sync_plant)
         if self.firmware is not None and self._hang_until is None:
             self.firmware.run_until(self._board_us(now))
             self._collect()
@@ -253,6 +271,7 @@ class BoardModel:
             self._hang_rx += data[: max(room, 0)]
             self._hang_rx_lost += max(len(data) - max(room, 0), 0)
         else:
+            self._sync_plant()
             fw.receive(data)
             self._collect()
         return self._take()
@@ -325,6 +344,7 @@ class BoardModel:
             self._rx.garbage += count
             fw = self.firmware
             if fw is not None and not self.silent and self._hang_until is None:
+                self._sync_plant()
                 fw.receive(garbage)
                 self._collect()
         return self._take()
@@ -336,6 +356,7 @@ class BoardModel:
     def set_stall(self, channel: int, stalled: bool = True) -> None:
         """Block (or free) an actuator: it does not move whatever the duty."""
         ch = _channel(channel)
+        self._sync_plant()
         if stalled:
             self.plant.actuators.stalled.add(ch)
         else:
@@ -344,6 +365,7 @@ class BoardModel:
     def set_slip(self, channel: int, slip: SlipFault | None) -> None:
         """Make an actuator slip (moves less than commanded, may creep), or stop it slipping."""
         ch = _channel(channel)
+        self._sync_plant()
         if slip is None:
             self.plant.actuators.slips.pop(ch, None)
         else:
@@ -418,7 +440,7 @@ class BoardModel:
         """The true state of the robot now: positions, cable lengths, tip pose."""
         fw = self.firmware
         return compute_truth(
-            self.plant.actuators.positions_mm,
+            self.positions_mm,
             board_time_us=fw.board_time_us if fw is not None else None,
             time_s=self._now,
         )

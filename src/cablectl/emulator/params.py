@@ -128,8 +128,9 @@ class EmulatorParams:
     actuator: ActuatorParams = field(default_factory=ActuatorParams)
     sensor: SensorParams = field(default_factory=SensorParams)
     board: BoardParams = field(default_factory=BoardParams)
-    max_physics_step_s: float = 0.001
-    """Longest physics integration step between events."""
+    max_physics_step_s: float = 0.005
+    """Longest physics integration step (the speed lag is integrated exactly within a step;
+    the step bounds the error of the load model, end stops and backlash)."""
 
     def __post_init__(self) -> None:
         if not 0 < self.max_physics_step_s <= 0.01:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 from cablectl.emulator.actuators import ActuatorBank
@@ -41,7 +42,7 @@ class Plant:
         """Advance the mechanics by ``dt_s`` in sub-steps of at most the physics step."""
         if dt_s <= 0:
             return
-        steps = max(1, int(-(-dt_s // self._max_step_s)))
+        steps = max(1, math.ceil(dt_s / self._max_step_s - 1e-9))
         h = dt_s / steps
         for _ in range(steps):
             self.actuators.step(h)

@@ -13,6 +13,8 @@ import math
 import random
 from collections.abc import Sequence
 
+import numpy as np
+
 from cablectl.emulator.params import ADC_COUNTS_MAX, RAW_PER_COUNT, SensorParams
 from cablectl.errors import UsageError
 from cablectl.protocol import CHANNELS
@@ -31,7 +33,7 @@ class SensorMode(enum.StrEnum):
 class SoftPotBank:
     """Six SoftPots with seeded per-sensor nonlinearity and noise."""
 
-    __slots__ = ("_amplitudes", "_params", "_rng", "modes")
+    __slots__ = ("_amp_matrix", "_amplitudes", "_harmonics", "_np_rng", "_params", "_rng", "modes")
 
     def __init__(self, params: SensorParams | None = None, seed: int = 0) -> None:
         self._params = params or SensorParams()
@@ -40,6 +42,9 @@ class SoftPotBank:
         self._amplitudes = [
             self._shape(shape_rng, self._params.nonlinearity_mm) for _ in range(CHANNELS)
         ]
+        self._amp_matrix = np.array(self._amplitudes)  # (6, terms)
+        self._harmonics = np.pi * np.arange(1, self._params.nonlinearity_terms + 1)
+        self._np_rng = np.random.default_rng(self._rng.getrandbits(64))
         self.modes: list[SensorMode] = [SensorMode.OK] * CHANNELS
 
     def _shape(self, rng: random.Random, peak_mm: float) -> tuple[float, ...]:
@@ -81,14 +86,19 @@ class SoftPotBank:
         """One reading of all six channels in raw units, as the firmware computes it."""
         if not 1 <= oversample <= 64:
             raise UsageError("oversample must be 1…64")
-        sigma = self._params.noise_counts
-        gauss = self._rng.gauss
-        out: list[int] = []
-        for channel in range(CHANNELS):
-            ideal = self.wiper_fraction(channel, positions_mm[channel]) * ADC_COUNTS_MAX
-            total = 0
-            for _ in range(oversample):
-                value = ideal + gauss(0.0, sigma) if sigma > 0 else ideal
-                total += min(max(math.floor(value + 0.5), 0), ADC_COUNTS_MAX)
-            out.append(total * RAW_PER_COUNT // oversample)
-        return tuple(out)
+        p = self._params
+        positions = np.asarray(positions_mm, dtype=np.float64)
+        u = np.clip((positions + p.offset_mm) / p.active_length_mm, 0.0, 1.0)
+        seen_mm = positions + (self._amp_matrix * np.sin(np.outer(u, self._harmonics))).sum(axis=1)
+        fraction = np.clip((seen_mm + p.offset_mm) / p.active_length_mm, 0.0, 1.0)
+        for channel, mode in enumerate(self.modes):
+            if mode is SensorMode.OPEN:
+                fraction[channel] = 0.0
+            elif mode is SensorMode.SHORT:
+                fraction[channel] = 1.0
+        volts = np.repeat((fraction * ADC_COUNTS_MAX)[:, None], oversample, axis=1)
+        if p.noise_counts > 0:
+            volts += self._np_rng.normal(0.0, p.noise_counts, size=volts.shape)
+        counts = np.clip(np.floor(volts + 0.5), 0, ADC_COUNTS_MAX).astype(np.int64)
+        raw = counts.sum(axis=1) * RAW_PER_COUNT // oversample
+        return tuple(int(r) for r in raw)

@@ -1,0 +1,164 @@
+"""``cablectl emulator``: a virtual board on a pseudo-terminal, with an optional control socket.
+
+On start it prints one JSON line to stdout and flushes it::
+
+    {"pty": "/dev/pts/7", "link": "/tmp/cablectl-board" | null, "control": PATH | null,
+     "seed": 0, "clock": "realtime", "speed": 1.0, "boot_delay_s": 1.0}
+
+Open ``pty`` (or the stable ``link``) like the board's serial port. After a
+re-plug through the control socket, another line ``{"event": "replug", "pty": ...}``
+follows. Runs until SIGINT/SIGTERM, then removes the pty, the link and the socket.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import signal
+import sys
+from typing import Any
+
+from cablectl.emulator.board import LinkDirection
+from cablectl.emulator.control import serve_control
+from cablectl.emulator.params import ActuatorParams, BoardParams, EmulatorParams, SensorParams
+from cablectl.emulator.runner import ClockMode, Emulator
+from cablectl.errors import UsageError
+from cablectl.service.logging import configure_logging
+
+__all__ = ["params_from_args", "register"]
+
+
+def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """Add ``cablectl emulator``."""
+    defaults_a, defaults_s, defaults_b = ActuatorParams(), SensorParams(), BoardParams()
+    p = subparsers.add_parser(
+        "emulator",
+        help="run a virtual board (actuators, SoftPots, robot) on a pty",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--link", metavar="PATH", help="keep a symlink to the pty here (like udev)")
+    p.add_argument("--control", metavar="PATH", help="serve the JSON-RPC control socket here")
+    p.add_argument("--seed", type=int, default=0, help="seed of all noise (default 0)")
+    p.add_argument(
+        "--boot-delay",
+        type=float,
+        default=defaults_b.boot_delay_s,
+        metavar="S",
+        help=f"bootloader delay after a reset, s (default {defaults_b.boot_delay_s})",
+    )
+    clock = p.add_mutually_exclusive_group()
+    clock.add_argument(
+        "--realtime", action="store_const", const="realtime", dest="clock", help="(default)"
+    )
+    clock.add_argument(
+        "--fast",
+        action="store_const",
+        const="fast",
+        dest="clock",
+        help="advance emulated time by --tick-s per loop pass, as fast as possible",
+    )
+    clock.add_argument(
+        "--speed", type=float, metavar="X", help="paced: emulated time runs X times wall time"
+    )
+    p.add_argument("--tick-s", type=float, default=0.001, help="fast-clock tick (default 1 ms)")
+    p.add_argument(
+        "--no-reset-on-open", action="store_true", help="opening the port does not reset the board"
+    )
+    p.add_argument("--build-id", type=lambda s: int(s, 0), default=defaults_b.build_id)
+    p.add_argument("--clock-ppm", type=float, default=0.0, help="board clock error, ppm")
+    p.add_argument("--full-speed", type=float, default=defaults_a.full_speed_mm_s, metavar="MM_S")
+    p.add_argument("--deadband", type=int, default=defaults_a.deadband_duty, metavar="PERMILLE")
+    p.add_argument("--time-constant", type=float, default=defaults_a.time_constant_s, metavar="S")
+    p.add_argument("--pull-slowdown", type=float, default=defaults_a.pull_slowdown)
+    p.add_argument("--backlash", type=float, default=defaults_a.backlash_mm, metavar="MM")
+    p.add_argument("--noise", type=float, default=defaults_s.noise_counts, metavar="LSB")
+    p.add_argument("--nonlinearity", type=float, default=defaults_s.nonlinearity_mm, metavar="MM")
+    p.add_argument("--drop-rate", type=float, default=0.0, help="per-byte loss, both ways")
+    p.add_argument("--corrupt-rate", type=float, default=0.0, help="per-byte bit flips, both ways")
+    p.add_argument("--log-level", default="warning", help="stderr log level (default warning)")
+    p.set_defaults(handler=_run)
+
+
+def params_from_args(args: argparse.Namespace) -> EmulatorParams:
+    """The emulator parameters the command line asks for."""
+    return EmulatorParams(
+        seed=args.seed,
+        actuator=ActuatorParams(
+            full_speed_mm_s=args.full_speed,
+            deadband_duty=args.deadband,
+            time_constant_s=args.time_constant,
+            pull_slowdown=args.pull_slowdown,
+            backlash_mm=args.backlash,
+        ),
+        sensor=SensorParams(noise_counts=args.noise, nonlinearity_mm=args.nonlinearity),
+        board=BoardParams(
+            build_id=args.build_id,
+            boot_delay_s=args.boot_delay,
+            clock_ppm=args.clock_ppm,
+            reset_on_open=not args.no_reset_on_open,
+        ),
+    )
+
+
+def _emit(line: dict[str, Any]) -> None:
+    print(json.dumps(line), flush=True)
+
+
+async def _serve(args: argparse.Namespace) -> int:
+    params = params_from_args(args)
+    if args.speed is not None:
+        clock, speed = ClockMode.PACED, float(args.speed)
+    else:
+        clock, speed = ClockMode(args.clock or "realtime"), 1.0
+    emu = Emulator.pty(params, link=args.link, clock=clock, speed=speed, tick_s=args.tick_s)
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    path = await emu.start()
+    server = None
+    try:
+        if args.drop_rate or args.corrupt_rate:
+            emu.board.set_link_noise(
+                LinkDirection.BOTH, drop_rate=args.drop_rate, corrupt_rate=args.corrupt_rate
+            )
+        if args.control:
+            server = await serve_control(args.control, emu)
+        _emit(
+            {
+                "pty": path,
+                "link": args.link,
+                "control": args.control,
+                "seed": args.seed,
+                "clock": clock.value,
+                "speed": speed,
+                "boot_delay_s": params.board.boot_delay_s,
+            }
+        )
+        plugs = emu.plugs
+        while not stop.is_set():
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(stop.wait(), 0.1)
+            if emu.plugs != plugs and emu.plugged:
+                plugs = emu.plugs
+                _emit({"event": "replug", "pty": emu.host, "link": args.link})
+    finally:
+        if server is not None:
+            await server.aclose()
+        await emu.stop()
+    return 0
+
+
+def _run(args: argparse.Namespace) -> int:
+    if args.tick_s <= 0 or (args.speed is not None and args.speed <= 0):
+        raise UsageError("--tick-s and --speed must be > 0")
+    configure_logging(level=args.log_level)  # stderr: stdout carries only the JSON lines
+    try:
+        return asyncio.run(_serve(args))
+    except KeyboardInterrupt:  # pragma: no cover - the signal handler normally wins
+        return 130
+    finally:
+        sys.stdout.flush()

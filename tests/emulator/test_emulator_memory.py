@@ -20,7 +20,7 @@ from cablectl.protocol import (
     ResetCause,
     Telemetry,
 )
-from cablectl.transport.memory import trickle_pair
+from cablectl.transport.memory import lossy_pair, trickle_pair
 
 FULL = (1000,) * CHANNELS
 
@@ -192,3 +192,36 @@ async def test_paced_clock_runs_faster_than_wall_time() -> None:
         await asyncio.sleep(0.05)
         assert emu.now() >= 0.5  # at least 10 × the wall time slept
         await host.stop()
+
+
+async def test_attach_to_an_existing_pair_end_and_lossy_link() -> None:
+    host_end, board_end = lossy_pair(corrupt_rate=0.002, seed=4)
+    async with Emulator.attach(board_end, fast_params(), clock=ClockMode.FAST) as emu:
+        host = AsyncHost.on_stream(host_end)
+        ident = await host.wait_type(Identify)
+        assert ident.reset_cause == ResetCause.POWER_ON
+        while not host.of(Telemetry):  # HELLO may be corrupted: retry like the daemon does
+            host.send(Hello())
+            for _ in range(50):
+                await asyncio.sleep(0)
+        await drive_until(host, (0,) * 6, lambda t: len(host.of(Telemetry)) >= 2000)
+        assert host.decoder.counters.crc_errors > 0
+        assert emu.stats()["decoder"]["crc_errors"] > 0
+        await emu.unplug()
+        with pytest.raises(LinkError):
+            await emu.replug()
+        await host.stop()
+
+
+async def test_fast_clock_is_deterministic_per_seed() -> None:
+    async def run(seed: int) -> list[tuple[int, tuple[int, ...]]]:
+        async with Emulator.memory(fast_params(seed=seed), clock=ClockMode.FAST) as emu:
+            host = AsyncHost.on_stream(emu.host)
+            await handshake(host)
+            seen = await drive_until(host, (300,) * 6, lambda t: len(host.of(Telemetry)) >= 200)
+            await host.stop()
+            return [(t.board_time_us, t.raw) for t in seen]
+
+    first = await run(21)
+    assert first == await run(21)
+    assert first != await run(22)

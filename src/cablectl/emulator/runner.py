@@ -40,7 +40,14 @@ from cablectl.transport import ByteStream
 from cablectl.transport.memory import MemoryStream, memory_pair
 from cablectl.transport.pty import TIOCPKT_FLUSHREAD, PtyMasterStream, PtyPort
 
-__all__ = ["ClockMode", "Emulator", "MemoryPortFactory", "PortFactory", "PtyPortFactory"]
+__all__ = [
+    "ClockMode",
+    "Emulator",
+    "FixedStreamPort",
+    "MemoryPortFactory",
+    "PortFactory",
+    "PtyPortFactory",
+]
 
 HostT = TypeVar("HostT")
 
@@ -79,6 +86,23 @@ class MemoryPortFactory(PortFactory[MemoryStream]):
         host, board = self._pair()
         host.name, board.name = "host", "board"
         return board, host
+
+
+class FixedStreamPort(PortFactory[ByteStream]):
+    """A port that is one given stream (the board's end of a pair made by the caller).
+
+    It can be plugged once: after an unplug there is no new cable, so a replug fails.
+    """
+
+    def __init__(self, board_stream: ByteStream) -> None:
+        self._stream: ByteStream | None = board_stream
+
+    def open(self) -> tuple[ByteStream, ByteStream]:
+        """The given stream, once."""
+        if self._stream is None:
+            raise LinkError("a fixed stream cannot be plugged in again; use Emulator.memory()")
+        stream, self._stream = self._stream, None
+        return stream, stream
 
 
 class PtyPortFactory(PortFactory[str]):
@@ -160,6 +184,16 @@ class Emulator(Generic[HostT]):
     ) -> Emulator[MemoryStream]:
         """An emulator reached through in-memory pairs (``pair()`` returns ``(host, board)``)."""
         return Emulator(params, MemoryPortFactory(pair), **kwargs)
+
+    @classmethod
+    def attach(
+        cls, board_stream: ByteStream, params: EmulatorParams | None = None, **kwargs: Any
+    ) -> Emulator[ByteStream]:
+        """An emulator serving an existing stream (e.g. the ``b`` end of ``memory_pair()``).
+
+        ``host`` is then that board-side stream itself; there is no replug.
+        """
+        return Emulator(params, FixedStreamPort(board_stream), **kwargs)
 
     @classmethod
     def pty(

@@ -365,17 +365,22 @@ def test_soft_limit_refuses_drive_toward_it_and_allows_away() -> None:
     assert not host.telemetry()[-1].limit_mask & 1
 
 
-def test_invert_mask_flips_direction_and_soft_limit_sense() -> None:
+def test_invert_mask_only_flips_the_soft_limit_sense() -> None:
     host = Host()
     host.arm()
     host.send(BoardConfig(invert_mask=0b1))
     host.run(1.0, duty=HALF)
     pos = host.positions_mm()
-    assert pos[0] < 75.0 < pos[1]  # positive duty lowers channel 0's reading
-    # soft_min on channel 0 just below the present reading: positive duty now drives into it
+    assert pos[0] > 75.0  # the mask does not change what a duty does at the pins
+    assert pos[1] > 75.0
+    # Channel 0 is declared inverted: the board takes positive duty as lowering its reading,
+    # so a soft_min just below the present reading refuses positive duty on that channel.
     raw0 = host.telemetry()[-1].raw[0]
     host.send(BoardConfig(invert_mask=0b1, soft_min=(raw0 - 200, 0, 0, 0, 0, 0)))
-    host.run(2.0, duty=HALF)
+    host.run(0.2, duty=HALF)
+    assert host.telemetry()[-1].duty[0] == HALF[0]  # still above soft_min: allowed
+    host.send(BoardConfig(invert_mask=0b1, soft_min=(raw0 + 2000, 0, 0, 0, 0, 0)))
+    host.run(0.2, duty=HALF)
     last = host.telemetry()[-1]
     assert last.limit_mask & 1
     assert last.duty[0] == 0

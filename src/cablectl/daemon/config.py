@@ -242,7 +242,10 @@ class DaemonConfig(BaseModel):
             soft_max.append(max(1, min(ADC_MAX, math.ceil(high))))
         invert = 0
         for i, axis in enumerate(calibration.axes):
-            if not axis.increasing:
+            # Positive duty raises the position when duty_sign is +1; the reading rises with
+            # the position when the calibration is increasing. Tell the board where they differ.
+            raises_reading = (self.control.duty_sign[i] > 0) == axis.increasing
+            if not raises_reading:
                 invert |= 1 << i
         return BoardConfig(
             sample_rate_hz=b.sample_rate_hz,

@@ -275,8 +275,9 @@ class Firmware:
         else:
             applied = tuple(self._allowed(ch, d) for ch, d in enumerate(self.commanded))
         self.applied = applied
-        invert = self.config.invert_mask
-        self._pins.apply(tuple(-d if invert >> ch & 1 else d for ch, d in enumerate(applied)))
+        # invert_mask only tells the safety rules which way a duty moves the reading
+        # (protocol.md §1.4); the firmware never changes what a duty means at the pins.
+        self._pins.apply(applied)
 
     # ------------------------------------------------------------------ receiving
 

@@ -69,21 +69,6 @@ class WaitParams(BaseModel):
     timeout_s: FiniteFloat = Field(default=60.0, gt=0.0, le=600.0)
 
 
-def telemetry_notification(status: dict[str, Any]) -> dict[str, Any]:
-    """The compact per-sample view sent to subscribers."""
-    board = status["board"] or {}
-    return {
-        "board_time_us": board.get("board_time_us"),
-        "moving": status["moving"],
-        "estopped": status["estopped"],
-        "link_state": status["link"].get("state"),
-        "measured_mm": [a["measured_mm"] for a in status["axes"]],
-        "target_mm": [a["target_mm"] for a in status["axes"]],
-        "duty": [a["duty"] for a in status["axes"]],
-        "tip_position_m": status["tip_position_m"],
-    }
-
-
 class Subscriptions:
     """Per-client telemetry streams, each its own task: a slow client delays nobody."""
 
@@ -133,7 +118,7 @@ class Subscriptions:
         period = 1.0 / rate_hz
         deadline = time.monotonic()
         while not ctx.closed:
-            ctx.notify("telemetry", telemetry_notification(self._controller.status()))
+            ctx.notify("telemetry", self._controller.snapshot())
             deadline += period
             delay = deadline - time.monotonic()
             if delay < 0:  # fell behind (a busy loop): skip ahead rather than burst

@@ -328,6 +328,27 @@ class Controller:
         if self.link is not None:
             self.link.send_motor([0] * 6)
 
+    def snapshot(self) -> dict[str, Any]:
+        """The compact per-sample view streamed to subscribers (cheap: no link statistics)."""
+        st = self.loop.status()
+        sample = self.last_sample
+        positions = self.positions_mm
+        lengths = self.axis_map.positions_to_lengths(positions) if positions else None
+        targets = self.axis_map.positions_to_lengths(st.targets_mm) if st.targets_mm else None
+        arcs = self.measured_arcs()
+        return {
+            "board_time_us": sample.board_time_us if sample else None,
+            "moving": st.moving,
+            "estopped": self.estopped,
+            "link_state": self.link.state.value if self.link else None,
+            "measured_mm": [_finite(v) for v in lengths] if lengths else [None] * 6,
+            "target_mm": list(targets) if targets else [None] * 6,
+            "duty": list(sample.telemetry.duty) if sample else [None] * 6,
+            "tip_position_m": None
+            if arcs is None
+            else tip_transform(arcs, self.geometry)[:3, 3].tolist(),
+        }
+
     # -- status --------------------------------------------------------------------------------
 
     def status(self) -> dict[str, Any]:

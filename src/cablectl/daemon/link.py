@@ -30,6 +30,7 @@ from cablectl.daemon.session import (
     SessionState,
     TelemetrySample,
 )
+from cablectl.daemon.stats import LatencyRecorder
 from cablectl.errors import CablectlError, LinkError, LinkTimeoutError, VersionMismatchError
 from cablectl.protocol import BoardConfig, Identify
 from cablectl.transport import ByteStream
@@ -104,6 +105,8 @@ class BoardLink:
         self._estop_wanted = False
         self._totals: dict[str, int] = {}
         self._reached_ready = False
+        #: Host latency from a telemetry read to its MOTOR written, per control cycle.
+        self.cycle_latency = LatencyRecorder(8192)
 
     # -- commands from the layer above ---------------------------------------------------------
 
@@ -154,6 +157,7 @@ class BoardLink:
         for key, value in self._totals.items():
             out.setdefault(key, value)
         out.update(state=self.state.value, connects=self.connects, disconnects=self.disconnects)
+        out["cycle_latency"] = self.cycle_latency.summary_us()
         out["last_error"] = self.last_error
         return out
 
@@ -246,8 +250,10 @@ class BoardLink:
         self, stream: ByteStream, session: HostSession, last_rx: list[float]
     ) -> None:
         handler = self._handler
+        perf = time.perf_counter
         while True:
             data = await stream.read()
+            t_in = perf()
             now = self._clock()
             last_rx[0] = now
             events, reply = session.receive(data, now)
@@ -258,6 +264,7 @@ class BoardLink:
                     duty = handler.on_sample(event)
                     if duty is not None and session.state is SessionState.READY:
                         stream.write(session.motor(list(duty)))
+                        self.cycle_latency.record(perf() - t_in)
                     continue
                 self._log_event(event)
                 if isinstance(event, LinkReady):

@@ -1,0 +1,128 @@
+# Builds the cablectl Uno sketch with plain avr-gcc against the Debian Arduino core (the way
+# the Arduino IDE does: core objects in core.a, sketch objects linked against it), and the
+# host test harness of the codec and board logic.
+#
+#   make              AVR build: $(BUILD)/cablectl.elf and .hex, size report and limits
+#   make check-size   fail if flash > 32256 bytes (Optiboot leaves that) or RAM > 2048 bytes
+#   make host         $(BUILD)/host/fw_harness (g++, with sanitizers)
+#   make flash        avrdude upload to $(PORT)
+#   make clean
+#
+# Override BUILD=<dir> to build elsewhere (the tests do), ARDUINO_AVR=<dir> for another core.
+
+SKETCH      := cablectl
+SKETCH_DIR  := arduino/$(SKETCH)
+BUILD       ?= build
+ARDUINO_AVR ?= /usr/share/arduino/hardware/arduino/avr
+CORE_DIR    := $(ARDUINO_AVR)/cores/arduino
+VARIANT_DIR := $(ARDUINO_AVR)/variants/standard
+
+MCU         := atmega328p
+F_CPU       := 16000000L
+FLASH_MAX   := 32256
+RAM_MAX     := 2048
+RAM_WARN    := 1536
+PORT        ?= /dev/ttyACM0
+
+BUILD_ID    ?= $(or $(shell git rev-parse --short=8 HEAD 2>/dev/null | sed 's/^/0x/'),0)
+
+AVR_CC      := avr-gcc
+AVR_CXX     := avr-g++
+AVR_AR      := avr-ar
+AVR_OBJCOPY := avr-objcopy
+AVR_SIZE    := avr-size
+HOST_CXX    ?= g++
+SANITIZE    ?= -fsanitize=address,undefined -fno-sanitize-recover=all
+
+AVR_DEFS    := -mmcu=$(MCU) -DF_CPU=$(F_CPU) -DARDUINO=10807 -DARDUINO_AVR_UNO -DARDUINO_ARCH_AVR
+AVR_INC     := -I$(CORE_DIR) -I$(VARIANT_DIR)
+AVR_OPT     := -Os -g -ffunction-sections -fdata-sections -MMD
+AVR_CXXSTD  := -std=gnu++11 -fno-exceptions -fno-threadsafe-statics
+# gcc-avr 5.4's float.h lacks DECIMAL_DIG, which the core's WString.cpp uses.
+CORE_FLAGS  := $(AVR_DEFS) $(AVR_INC) $(AVR_OPT) -w -DDECIMAL_DIG=__DECIMAL_DIG__
+SKETCH_FLAGS := $(AVR_DEFS) $(AVR_INC) -I$(SKETCH_DIR) $(AVR_OPT) -Wall -Wextra \
+                -DCABLECTL_BUILD_ID=$(BUILD_ID)UL
+
+CORE_SRC    := $(wildcard $(CORE_DIR)/*.c $(CORE_DIR)/*.cpp $(CORE_DIR)/*.S)
+CORE_OBJ    := $(addprefix $(BUILD)/core/,$(addsuffix .o,$(notdir $(CORE_SRC))))
+SKETCH_CPP  := $(wildcard $(SKETCH_DIR)/*.cpp)
+SKETCH_HDR  := $(wildcard $(SKETCH_DIR)/*.h)
+SKETCH_OBJ  := $(BUILD)/sketch/$(SKETCH).ino.cpp.o \
+               $(addprefix $(BUILD)/sketch/,$(addsuffix .o,$(notdir $(SKETCH_CPP))))
+
+ELF := $(BUILD)/$(SKETCH).elf
+HEX := $(BUILD)/$(SKETCH).hex
+HARNESS := $(BUILD)/host/fw_harness
+
+.PHONY: all size check-size host flash clean
+.DELETE_ON_ERROR:
+
+all: $(HEX) check-size
+
+$(BUILD)/core/%.c.o: $(CORE_DIR)/%.c
+	@mkdir -p $(@D)
+	$(AVR_CC) -c -std=gnu11 $(CORE_FLAGS) $< -o $@
+
+$(BUILD)/core/%.cpp.o: $(CORE_DIR)/%.cpp
+	@mkdir -p $(@D)
+	$(AVR_CXX) -c $(AVR_CXXSTD) $(CORE_FLAGS) $< -o $@
+
+$(BUILD)/core/%.S.o: $(CORE_DIR)/%.S
+	@mkdir -p $(@D)
+	$(AVR_CC) -c -x assembler-with-cpp $(CORE_FLAGS) $< -o $@
+
+$(BUILD)/core.a: $(CORE_OBJ)
+	@rm -f $@
+	$(AVR_AR) rcs $@ $^
+
+# Like the IDE: the .ino becomes a .cpp that includes Arduino.h first.
+$(BUILD)/sketch/$(SKETCH).ino.cpp: $(SKETCH_DIR)/$(SKETCH).ino
+	@mkdir -p $(@D)
+	{ printf '#include <Arduino.h>\n#line 1 "%s"\n' "$(abspath $<)"; cat $<; } > $@
+
+$(BUILD)/sketch/$(SKETCH).ino.cpp.o: $(BUILD)/sketch/$(SKETCH).ino.cpp $(SKETCH_HDR)
+	$(AVR_CXX) -c $(AVR_CXXSTD) $(SKETCH_FLAGS) $< -o $@
+
+$(BUILD)/sketch/%.cpp.o: $(SKETCH_DIR)/%.cpp $(SKETCH_HDR)
+	@mkdir -p $(@D)
+	$(AVR_CXX) -c $(AVR_CXXSTD) $(SKETCH_FLAGS) $< -o $@
+
+$(ELF): $(SKETCH_OBJ) $(BUILD)/core.a
+	$(AVR_CC) -mmcu=$(MCU) -Os -Wl,--gc-sections -Wl,-Map,$(BUILD)/$(SKETCH).map \
+	    -o $@ $(SKETCH_OBJ) $(BUILD)/core.a -lm
+
+$(HEX): $(ELF)
+	$(AVR_OBJCOPY) -O ihex -R .eeprom $< $@
+
+size: $(ELF)
+	$(AVR_SIZE) $<
+
+# avr-size (Berkeley): text data bss. Flash holds text + data (the .data initialisers), RAM
+# holds data + bss; the stack grows down into what is left of the 2048 bytes.
+check-size: $(ELF)
+	@$(AVR_SIZE) $(ELF)
+	@$(AVR_SIZE) $(ELF) | awk -v fmax=$(FLASH_MAX) -v rmax=$(RAM_MAX) -v rwarn=$(RAM_WARN) \
+	  'NR == 2 { flash = $$1 + $$2; ram = $$2 + $$3; \
+	    printf "flash: %d of %d bytes (%.1f%%)\n", flash, fmax, 100 * flash / fmax; \
+	    printf "ram: %d of %d bytes (%.1f%%), %d left for the stack\n", ram, rmax, 100 * ram / rmax, rmax - ram; \
+	    bad = 0; \
+	    if (flash > fmax) { print "FAIL: flash exceeds the Uno limit"; bad = 1 } \
+	    if (ram > rmax) { print "FAIL: RAM exceeds the Uno limit"; bad = 1 } \
+	    else if (ram > rwarn) print "WARNING: static RAM above " rwarn " bytes leaves little stack"; \
+	    exit bad }'
+
+# Host harness: the same codec and board logic, with fake hardware (firmware/host/).
+host: $(HARNESS)
+
+$(HARNESS): host/harness.cpp $(SKETCH_DIR)/proto.cpp $(SKETCH_DIR)/board.cpp $(SKETCH_HDR)
+	@mkdir -p $(@D)
+	$(HOST_CXX) -std=c++11 -O1 -g -Wall -Wextra $(SANITIZE) -I$(SKETCH_DIR) \
+	    host/harness.cpp $(SKETCH_DIR)/proto.cpp $(SKETCH_DIR)/board.cpp -o $@
+
+flash: $(HEX)
+	avrdude -p atmega328p -c arduino -P $(PORT) -b 115200 -U flash:w:$(HEX):i
+
+clean:
+	rm -rf $(BUILD)
+
+-include $(wildcard $(BUILD)/core/*.d $(BUILD)/sketch/*.d)

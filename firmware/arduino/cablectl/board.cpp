@@ -1,0 +1,391 @@
+// Board logic of cablectl: see board.h and protocol.md §1.3-§1.5.
+#include "board.h"
+
+#include <string.h>
+
+#include "hal.h"
+
+using namespace proto;
+
+namespace {
+const uint8_t MAX_RX_BYTES_PER_POLL = 64;  // keeps one pass short even under a byte flood
+}
+
+Board::Board() : decoder_(HOST_TO_BOARD) {
+    config_defaults(cfg_);
+    state_ = BOOT;
+    tx_seq_ = 0;
+    reset_cause_ = 0;
+    build_id_ = 0;
+    memset(commanded_, 0, sizeof commanded_);
+    memset(applied_, 0, sizeof applied_);
+    memset(raw_, 0, sizeof raw_);
+    have_raw_ = false;
+    estop_ = false;
+    watchdog_tripped_ = false;
+    rail_mask_ = 0;
+    limit_mask_ = 0;
+    last_motor_seq_ = 0;
+    last_motor_us_ = 0;
+    sampling_ = false;
+    acq_oversample_ = 1;
+    sample_time_us_ = 0;
+    next_sample_us_ = 0;
+    next_sample_frac_ = 0;
+    rx_overflow_since_telemetry_ = false;
+    estop_nack_blocked_ = false;
+    estop_nack_us_ = 0;
+    overflow_fault_blocked_ = false;
+    overflow_fault_us_ = 0;
+    telemetry_dropped_ = 0;
+    last_rx_us_ = 0;
+}
+
+void Board::begin(uint32_t now_us, uint8_t reset_cause, uint32_t build_id) {
+    reset_cause_ = reset_cause;
+    build_id_ = build_id;
+    state_ = BOOT;
+    zero_outputs_now();
+    send_identify();
+    state_ = WAIT_HELLO;
+    if (reset_cause & RESET_WATCHDOG) {
+        send_fault(FAULT_HW_RESET, FAULT_CHANNEL_BOARD, reset_cause, now_us);
+    }
+}
+
+uint8_t Board::state_flags() const {
+    uint8_t flags = 0;
+    if (estop_) flags |= FLAG_ESTOP;
+    if (watchdog_tripped_) flags |= FLAG_WATCHDOG;
+    if (state_ == ARMED) flags |= FLAG_ARMED;
+    if (rx_overflow_since_telemetry_) flags |= FLAG_RX_OVERFLOW;
+    return flags;
+}
+
+void Board::poll(uint32_t now_us) {
+    if (estop_nack_blocked_ && now_us - estop_nack_us_ >= REPEAT_GAP_US) estop_nack_blocked_ = false;
+    if (overflow_fault_blocked_ && now_us - overflow_fault_us_ >= REPEAT_GAP_US) {
+        overflow_fault_blocked_ = false;
+    }
+
+    uint8_t byte;
+    for (uint8_t n = 0; n < MAX_RX_BYTES_PER_POLL && hal_rx_read(&byte); ++n) {
+        decoder_.push(byte);
+        last_rx_us_ = now_us;
+        drain_decoder(now_us);
+    }
+    // A LEN-like byte left by garbage makes step 2 wait for bytes that may never come, and
+    // holds back the frames queued behind it (an ESTOP!). Once the line has been idle for
+    // RX_STALL_US, nothing is in transit: drop the head and re-test until the buffer is empty.
+    while (decoder_.pending() && now_us - last_rx_us_ >= RX_STALL_US) {
+        decoder_.drop_head();
+        drain_decoder(now_us);
+    }
+
+    if (hal_rx_take_overflow()) {
+        rx_overflow_since_telemetry_ = true;
+        if (!overflow_fault_blocked_) {
+            overflow_fault_blocked_ = true;
+            overflow_fault_us_ = now_us;
+            send_fault(FAULT_RX_OVERFLOW, FAULT_CHANNEL_BOARD, 0, now_us);
+        }
+    }
+
+    check_watchdog(now_us);
+
+    uint16_t sums[CHANNELS];
+    if (sampling_ && hal_adc_poll(sums)) {
+        sampling_ = false;
+        if (state_ == ARMED) on_sample(sums);  // else disarmed meanwhile: discard
+    }
+    if (state_ == ARMED) schedule_sample(now_us);
+}
+
+void Board::drain_decoder(uint32_t now_us) {
+    FrameView f;
+    Decoder::Event ev;
+    while ((ev = decoder_.poll(f)) != Decoder::NONE) {
+        if (ev == Decoder::FRAME) {
+            handle_frame(f, now_us);
+        } else {
+            send_nack(f, NACK_UNKNOWN_TYPE);
+        }
+    }
+}
+
+// ---------------------------------------------------------------- messages
+
+void Board::handle_frame(const FrameView& f, uint32_t now_us) {
+    switch (f.type) {
+        case HELLO: {
+            Hello m;
+            unpack_hello(f.payload, m);
+            memset(commanded_, 0, sizeof commanded_);
+            watchdog_tripped_ = false;
+            last_motor_us_ = now_us;
+            if (m.protocol_version == PROTOCOL_VERSION) {
+                if (state_ != ARMED) {
+                    have_raw_ = false;  // nothing was sampled while disarmed
+                    next_sample_us_ = now_us;
+                    next_sample_frac_ = 0;
+                }
+                state_ = ARMED;
+                apply_outputs();
+                send_identify();
+            } else {
+                state_ = WAIT_HELLO;
+                apply_outputs();
+                send_identify();
+                send_nack(f, NACK_VERSION);
+            }
+            break;
+        }
+        case MOTOR: {
+            if (state_ != ARMED) {
+                send_nack(f, NACK_NOT_ARMED);
+                break;
+            }
+            if (estop_) {
+                if (!estop_nack_blocked_) {
+                    estop_nack_blocked_ = true;
+                    estop_nack_us_ = now_us;
+                    send_nack(f, NACK_ESTOP_LATCHED);
+                }
+                break;
+            }
+            Motor m;
+            unpack_motor(f.payload, m);
+            if (!motor_valid(m)) {
+                send_nack(f, NACK_BAD_VALUE);
+                break;
+            }
+            memcpy(commanded_, m.duty, sizeof commanded_);
+            last_motor_seq_ = f.seq;
+            last_motor_us_ = now_us;
+            watchdog_tripped_ = false;
+            apply_outputs();
+            break;
+        }
+        case CONFIG: {
+            if (state_ != ARMED) {
+                send_nack(f, NACK_NOT_ARMED);
+                break;
+            }
+            Config c;
+            unpack_config(f.payload, c);
+            if (!config_valid(c)) {
+                send_nack(f, NACK_BAD_VALUE);
+                break;
+            }
+            if (c.sample_rate_hz != cfg_.sample_rate_hz) next_sample_frac_ = 0;
+            cfg_ = c;  // applies at once; soft limits and rails from the next sample
+            send_ack(f);
+            break;
+        }
+        case ESTOP: {
+            zero_outputs_now();  // before anything else, the ACK included
+            memset(commanded_, 0, sizeof commanded_);
+            const bool newly = !estop_;
+            estop_ = true;
+            send_ack(f);
+            if (newly) send_fault(FAULT_ESTOP, FAULT_CHANNEL_BOARD, 0, now_us);
+            break;
+        }
+        case CLEAR: {
+            estop_ = false;
+            rail_mask_ = 0;
+            estop_nack_blocked_ = false;
+            memset(commanded_, 0, sizeof commanded_);  // outputs stay 0 until the next MOTOR
+            apply_outputs();
+            send_ack(f);
+            break;
+        }
+        case PING: {
+            Ping m;
+            unpack_ping(f.payload, m);
+            Pong r;
+            r.token = m.token;
+            r.board_time_us = now_us;
+            uint8_t p[PONG_SIZE];
+            send(PONG, p, pack_pong(r, p), false);
+            break;
+        }
+        default:
+            break;  // the decoder only hands out known types
+    }
+}
+
+// ---------------------------------------------------------------- safety
+
+void Board::check_watchdog(uint32_t now_us) {
+    if (state_ != ARMED || watchdog_tripped_) return;
+    const uint32_t elapsed_us = now_us - last_motor_us_;
+    if (elapsed_us < (uint32_t)cfg_.watchdog_ms * 1000u) return;
+    watchdog_tripped_ = true;
+    apply_outputs();
+    const uint32_t elapsed_ms = elapsed_us / 1000u;
+    send_fault(FAULT_WATCHDOG, FAULT_CHANNEL_BOARD,
+               (uint16_t)(elapsed_ms > 0xFFFFu ? 0xFFFFu : elapsed_ms), now_us);
+}
+
+void Board::apply_outputs() {
+    for (uint8_t ch = 0; ch < CHANNELS; ++ch) {
+        const uint8_t bit = (uint8_t)(1u << ch);
+        int16_t duty = commanded_[ch];
+        if (state_ != ARMED || estop_ || watchdog_tripped_ || !have_raw_ || (rail_mask_ & bit)) {
+            duty = 0;
+        } else if (duty != 0) {
+            const bool inverted = (cfg_.invert_mask & bit) != 0;
+            const bool raises = (duty > 0) != inverted;
+            if (raises && raw_[ch] >= cfg_.soft_max[ch]) duty = 0;
+            if (!raises && raw_[ch] <= cfg_.soft_min[ch]) duty = 0;
+        }
+        if (duty != applied_[ch]) {
+            applied_[ch] = duty;
+            hal_set_output(ch, duty);
+        }
+    }
+}
+
+void Board::zero_outputs_now() {
+    for (uint8_t ch = 0; ch < CHANNELS; ++ch) {
+        applied_[ch] = 0;
+        hal_set_output(ch, 0);
+    }
+}
+
+// ---------------------------------------------------------------- sampling
+
+void Board::advance_sample_time() {
+    const uint16_t rate = cfg_.sample_rate_hz;
+    next_sample_us_ += 1000000u / rate;
+    next_sample_frac_ = (uint16_t)(next_sample_frac_ + 1000000u % rate);
+    if (next_sample_frac_ >= rate) {
+        next_sample_frac_ = (uint16_t)(next_sample_frac_ - rate);
+        ++next_sample_us_;
+    }
+}
+
+void Board::schedule_sample(uint32_t now_us) {
+    if ((int32_t)(now_us - next_sample_us_) < 0) return;
+    // An instant that comes due while the previous acquisition is still running is skipped
+    // rather than served late, so every sample stays on the t0 + k / rate grid (the host
+    // sees a board_time_us step of two periods).
+    if (!sampling_) {
+        sample_time_us_ = now_us;
+        acq_oversample_ = cfg_.oversample;
+        sampling_ = true;
+        hal_adc_start(acq_oversample_);
+    }
+    do advance_sample_time();
+    while ((int32_t)(now_us - next_sample_us_) >= 0);
+}
+
+void Board::on_sample(const uint16_t sums[CHANNELS]) {
+    const uint8_t k = acq_oversample_;
+    for (uint8_t ch = 0; ch < CHANNELS; ++ch) {
+        // floor(16 * sum / k) in 16-bit arithmetic: 16*sum = 16*(q*k + r).
+        const uint16_t q = (uint16_t)(sums[ch] / k);
+        const uint8_t r = (uint8_t)(sums[ch] % k);
+        raw_[ch] = (uint16_t)((q << 4) + (uint8_t)((uint8_t)(r << 4) / k));
+    }
+    have_raw_ = true;
+
+    uint8_t new_rail = 0;
+    uint8_t new_limit = 0;
+    uint8_t limit = 0;
+    for (uint8_t ch = 0; ch < CHANNELS; ++ch) {
+        const uint8_t bit = (uint8_t)(1u << ch);
+        const uint16_t raw = raw_[ch];
+        if (!(rail_mask_ & bit) && (raw <= cfg_.rail_low || raw >= cfg_.rail_high)) {
+            new_rail |= bit;
+        }
+        // A rail-latched channel's reading is not trusted for the soft limits.
+        if (!((rail_mask_ | new_rail) & bit) &&
+            (raw >= cfg_.soft_max[ch] || raw <= cfg_.soft_min[ch])) {
+            limit |= bit;
+        }
+    }
+    new_limit = (uint8_t)(limit & ~limit_mask_);
+    rail_mask_ |= new_rail;
+    limit_mask_ = limit;
+
+    apply_outputs();  // the pins first, then the reports
+
+    for (uint8_t ch = 0; ch < CHANNELS; ++ch) {
+        const uint8_t bit = (uint8_t)(1u << ch);
+        if (new_rail & bit) send_fault(FAULT_SENSOR_RAIL, ch, raw_[ch], sample_time_us_);
+        if (new_limit & bit) send_fault(FAULT_SOFT_LIMIT, ch, raw_[ch], sample_time_us_);
+    }
+    send_telemetry();
+}
+
+// ---------------------------------------------------------------- transmit
+
+bool Board::send(uint8_t type, const uint8_t* payload, uint8_t n, bool droppable) {
+    uint8_t frame[MAX_FRAME_LEN];
+    const uint8_t len = encode_frame(frame, tx_seq_, type, payload, n);
+    if (droppable && hal_tx_room() < len) {
+        ++telemetry_dropped_;
+        return false;  // never sent, so it takes no SEQ
+    }
+    hal_tx_write(frame, len);
+    ++tx_seq_;
+    return true;
+}
+
+void Board::send_identify() {
+    Identify m;
+    m.protocol_version = PROTOCOL_VERSION;
+    m.build_id = build_id_;
+    m.channel_count = CHANNELS;
+    m.adc_max = ADC_MAX;
+    m.sample_rate_hz = cfg_.sample_rate_hz;
+    m.oversample = cfg_.oversample;
+    m.watchdog_ms = cfg_.watchdog_ms;
+    m.reset_cause = reset_cause_;
+    uint8_t p[IDENTIFY_SIZE];
+    send(IDENTIFY, p, pack_identify(m, p), false);
+}
+
+void Board::send_ack(const FrameView& f) {
+    Ack m;
+    m.acked_seq = f.seq;
+    m.acked_type = f.type;
+    uint8_t p[ACK_SIZE];
+    send(ACK, p, pack_ack(m, p), false);
+}
+
+void Board::send_nack(const FrameView& f, uint8_t code) {
+    Nack m;
+    m.acked_seq = f.seq;
+    m.acked_type = f.type;
+    m.code = code;
+    uint8_t p[NACK_SIZE];
+    send(NACK, p, pack_nack(m, p), false);
+}
+
+void Board::send_fault(uint8_t code, uint8_t channel, uint16_t detail, uint32_t time_us) {
+    Fault m;
+    m.code = code;
+    m.channel = channel;
+    m.detail = detail;
+    m.board_time_us = time_us;
+    uint8_t p[FAULT_SIZE];
+    send(FAULT, p, pack_fault(m, p), false);
+}
+
+void Board::send_telemetry() {
+    Telemetry m;
+    m.board_time_us = sample_time_us_;
+    for (uint8_t ch = 0; ch < CHANNELS; ++ch) {
+        m.raw[ch] = raw_[ch];
+        m.duty[ch] = applied_[ch];
+    }
+    m.state_flags = state_flags();
+    m.rail_mask = rail_mask_;
+    m.limit_mask = limit_mask_;
+    m.last_motor_seq = last_motor_seq_;
+    uint8_t p[TELEMETRY_SIZE];
+    if (send(TELEMETRY, p, pack_telemetry(m, p), true)) rx_overflow_since_telemetry_ = false;
+}

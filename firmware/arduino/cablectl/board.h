@@ -1,0 +1,94 @@
+// Board logic of cablectl (protocol.md §1.3-§1.5): handshake and state machine, message
+// handling, telemetry scheduling, command watchdog, emergency-stop latch, soft limits and
+// sensor-rail faults. Plain C++: it reaches the hardware only through hal.h and is handed
+// the clock (`now_us`, the board's microsecond clock, wrapping at 2^32) by its caller, so
+// the host harness runs exactly this code against a fake clock.
+#ifndef CABLECTL_BOARD_H
+#define CABLECTL_BOARD_H
+
+#include <stdint.h>
+
+#include "proto.h"
+
+class Board {
+  public:
+    enum State { BOOT = 0, WAIT_HELLO = 1, ARMED = 2 };
+
+    // Minimum spacing of the rate-limited replies (NACK ESTOP_LATCHED, FAULT RX_OVERFLOW).
+    static const uint32_t REPEAT_GAP_US = 100000;
+    // Line idle this long with bytes pending in the receiver: they are no frame's beginning
+    // (a 64-byte frame takes 2.56 ms on the wire), so the receiver flushes them.
+    static const uint32_t RX_STALL_US = 10000;
+
+    Board();
+
+    // After reset: outputs 0, IDENTIFY sent (unsolicited), and FAULT HW_RESET when
+    // `reset_cause` has the watchdog bit. Leaves the board in WAIT_HELLO.
+    void begin(uint32_t now_us, uint8_t reset_cause, uint32_t build_id);
+
+    // One pass of the main loop: handle received bytes, RX overflow, the command watchdog,
+    // the sample schedule and a finished acquisition (-> safety rules, TELEMETRY).
+    void poll(uint32_t now_us);
+
+    // Read-only views for the harness.
+    State state() const { return state_; }
+    const int16_t* applied() const { return applied_; }
+    const proto::Config& config() const { return cfg_; }
+    const proto::Counters& rx_counters() const { return decoder_.counters(); }
+    uint8_t state_flags() const;
+    uint32_t telemetry_dropped() const { return telemetry_dropped_; }
+
+  private:
+    void drain_decoder(uint32_t now_us);
+    void handle_frame(const proto::FrameView& f, uint32_t now_us);
+    void on_sample(const uint16_t sums[proto::CHANNELS]);
+    void check_watchdog(uint32_t now_us);
+    void schedule_sample(uint32_t now_us);
+    void apply_outputs();
+    void zero_outputs_now();
+    void advance_sample_time();
+
+    bool send(uint8_t type, const uint8_t* payload, uint8_t n, bool droppable);
+    void send_identify();
+    void send_ack(const proto::FrameView& f);
+    void send_nack(const proto::FrameView& f, uint8_t code);
+    void send_fault(uint8_t code, uint8_t channel, uint16_t detail, uint32_t time_us);
+    void send_telemetry();
+
+    proto::Decoder decoder_;
+    proto::Config cfg_;
+    State state_;
+    uint8_t tx_seq_;
+    uint8_t reset_cause_;
+    uint32_t build_id_;
+
+    int16_t commanded_[proto::CHANNELS];  // last accepted MOTOR (0 after HELLO/ESTOP/CLEAR)
+    int16_t applied_[proto::CHANNELS];    // after every safety rule: what the pins get
+    uint16_t raw_[proto::CHANNELS];       // latest sample, raw units
+    bool have_raw_;                       // a sample exists since arming
+
+    bool estop_;
+    bool watchdog_tripped_;
+    uint8_t rail_mask_;
+    uint8_t limit_mask_;
+    uint8_t last_motor_seq_;
+    uint32_t last_motor_us_;
+
+    // Sampling: instants are t0 + k / sample_rate_hz on the board clock (exact on average:
+    // the period's remainder is carried), acquisition runs in the background.
+    bool sampling_;
+    uint8_t acq_oversample_;
+    uint32_t sample_time_us_;   // board_time_us of the acquisition in progress / last one
+    uint32_t next_sample_us_;
+    uint16_t next_sample_frac_;  // remainder of 1e6 / rate carried between periods
+
+    bool rx_overflow_since_telemetry_;
+    bool estop_nack_blocked_;
+    uint32_t estop_nack_us_;
+    bool overflow_fault_blocked_;
+    uint32_t overflow_fault_us_;
+    uint32_t telemetry_dropped_;
+    uint32_t last_rx_us_;
+};
+
+#endif  // CABLECTL_BOARD_H

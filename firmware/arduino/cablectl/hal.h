@@ -1,0 +1,36 @@
+// The hardware the board logic (board.cpp) needs, as a handful of free functions.
+//
+// hal_avr.cpp implements them on the Uno (registers and ISRs); the host test harness
+// (firmware/host/harness.cpp) implements them with fakes driven by a fake clock. Chosen at
+// link time, so the AVR build pays nothing for the indirection.
+#ifndef CABLECTL_HAL_H
+#define CABLECTL_HAL_H
+
+#include <stdint.h>
+
+// Drive channel `ch` (0..5) with a signed duty in per mille (-1000..+1000): the sign selects
+// the direction pin, |duty| x 255 / 1000 the 8-bit PWM compare value. 0 turns the PWM off.
+void hal_set_output(uint8_t ch, int16_t duty_permille);
+
+// Start one acquisition: `oversample` rounds of 10-bit conversions of the six SoftPot
+// inputs, interleaved channel 0..5 per round, in the background.
+void hal_adc_start(uint8_t oversample);
+
+// True once, when the acquisition started by hal_adc_start() has finished; then `sums[ch]`
+// holds the sum of its `oversample` conversions of channel ch (at most 16 x 1023).
+bool hal_adc_poll(uint16_t sums[6]);
+
+// Next received byte, if any.
+bool hal_rx_read(uint8_t* byte);
+
+// True (once) if received bytes were lost since the last call: the RX queue was full or the
+// UART overran.
+bool hal_rx_take_overflow();
+
+// Free space in the transmit queue, in bytes.
+uint8_t hal_tx_room();
+
+// Queue `len` bytes for transmission; waits for room if the queue is full.
+void hal_tx_write(const uint8_t* data, uint8_t len);
+
+#endif  // CABLECTL_HAL_H

@@ -1,0 +1,626 @@
+// Host test harness for the firmware's codec (proto.cpp) and board logic (board.cpp).
+//
+// The exact same sources as the sketch, with hal.h implemented by fakes: a fake clock, fake
+// SoftPot conversions, a captured TX stream and an injectable RX stream. Python drives it
+// over stdin/stdout, one command per line; every reply is JSON lines followed by a line
+// "ok" (or "err <reason>"). Commands:
+//
+//   crc <hex>                          {"crc": n}
+//   encode <TYPE> <seq> <v>...         {"hex": ...}; values in protocol.md field order,
+//                                      x6 fields flattened (channel 0 first)
+//   decode <direction> [<hex>]         one {"seq","type","fields"} per accepted frame,
+//                                      {"unknown_type": {...}} per good-CRC unknown TYPE,
+//                                      then {"counters": {...}, "pending": n}
+//   boot <reset_cause> <build_id> <t0_us>   fresh Board at clock t0, Board::begin()
+//   rx <hex>                           queue bytes for the board, then one poll
+//   advance <us> [<step_us>]           move the clock, polling every step (default 100)
+//   adc <v0..v5> / adc2 <v0..v5>       10-bit conversion values (adc2: odd rounds)
+//   adctime <us>                       conversion time per conversion (default 104)
+//   txroom <n>                         free TX space the fake reports (default 255)
+//   overflow                           make hal_rx_take_overflow() report a loss
+//   state                              {"state": ..., "applied": [...], ...}
+//
+// While the board runs, the fakes print events as they happen:
+//   {"t": us, "out": ch, "duty": d}                          every hal_set_output()
+//   {"t": us, "adc_start": k}                                every hal_adc_start()
+//   {"t": us, "tx": {"seq","type","fields"}, "hex": ...}     every frame the board sends
+#include <stdint.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include <deque>
+#include <iostream>
+#include <new>
+#include <sstream>
+#include <string>
+#include <vector>
+
+#include "board.h"
+#include "hal.h"
+#include "proto.h"
+
+using namespace proto;
+
+// ---------------------------------------------------------------- output helpers
+
+static std::string hex_of(const uint8_t* data, size_t n) {
+    static const char digits[] = "0123456789abcdef";
+    std::string s;
+    for (size_t i = 0; i < n; ++i) {
+        s += digits[data[i] >> 4];
+        s += digits[data[i] & 15];
+    }
+    return s;
+}
+
+static bool parse_hex(const std::string& s, std::vector<uint8_t>& out) {
+    if (s.size() % 2) return false;
+    out.clear();
+    for (size_t i = 0; i < s.size(); i += 2) {
+        char pair[3] = {s[i], s[i + 1], 0};
+        char* end = 0;
+        long v = strtol(pair, &end, 16);
+        if (*end) return false;
+        out.push_back((uint8_t)v);
+    }
+    return true;
+}
+
+struct Json {
+    std::ostringstream o;
+    bool first;
+    Json() : first(true) { o << "{"; }
+    void key(const char* k) {
+        if (!first) o << ",";
+        first = false;
+        o << "\"" << k << "\":";
+    }
+    void num(const char* k, long long v) {
+        key(k);
+        o << v;
+    }
+    template <class T>
+    void arr(const char* k, const T* v) {
+        key(k);
+        o << "[";
+        for (int i = 0; i < CHANNELS; ++i) o << (i ? "," : "") << (long long)v[i];
+        o << "]";
+    }
+    void raw(const char* k, const std::string& json) {
+        key(k);
+        o << json;
+    }
+    void str(const char* k, const char* v) {
+        key(k);
+        o << "\"" << v << "\"";
+    }
+    std::string done() { return o.str() + "}"; }
+};
+
+static const char* type_name(uint8_t t) {
+    switch (t) {
+        case HELLO: return "HELLO";
+        case MOTOR: return "MOTOR";
+        case CONFIG: return "CONFIG";
+        case ESTOP: return "ESTOP";
+        case CLEAR: return "CLEAR";
+        case PING: return "PING";
+        case IDENTIFY: return "IDENTIFY";
+        case TELEMETRY: return "TELEMETRY";
+        case ACK: return "ACK";
+        case NACK: return "NACK";
+        case FAULT: return "FAULT";
+        case PONG: return "PONG";
+        default: return 0;
+    }
+}
+
+static int type_of(const std::string& name) {
+    static const uint8_t all[] = {HELLO, MOTOR, CONFIG, ESTOP, CLEAR, PING,
+                                  IDENTIFY, TELEMETRY, ACK, NACK, FAULT, PONG};
+    for (size_t i = 0; i < sizeof all; ++i) {
+        if (name == type_name(all[i])) return all[i];
+    }
+    return -1;
+}
+
+// The payload's fields as a JSON object, named as in protocol.md.
+static std::string fields_json(uint8_t type, const uint8_t* p) {
+    Json j;
+    switch (type) {
+        case HELLO: {
+            Hello m;
+            unpack_hello(p, m);
+            j.num("protocol_version", m.protocol_version);
+            break;
+        }
+        case MOTOR: {
+            Motor m;
+            unpack_motor(p, m);
+            j.arr("duty", m.duty);
+            break;
+        }
+        case CONFIG: {
+            Config m;
+            unpack_config(p, m);
+            j.num("sample_rate_hz", m.sample_rate_hz);
+            j.num("oversample", m.oversample);
+            j.num("watchdog_ms", m.watchdog_ms);
+            j.num("rail_low", m.rail_low);
+            j.num("rail_high", m.rail_high);
+            j.arr("soft_min", m.soft_min);
+            j.arr("soft_max", m.soft_max);
+            j.num("invert_mask", m.invert_mask);
+            break;
+        }
+        case ESTOP:
+        case CLEAR:
+            break;
+        case PING: {
+            Ping m;
+            unpack_ping(p, m);
+            j.num("token", m.token);
+            break;
+        }
+        case IDENTIFY: {
+            Identify m;
+            unpack_identify(p, m);
+            j.num("protocol_version", m.protocol_version);
+            j.num("build_id", m.build_id);
+            j.num("channel_count", m.channel_count);
+            j.num("adc_max", m.adc_max);
+            j.num("sample_rate_hz", m.sample_rate_hz);
+            j.num("oversample", m.oversample);
+            j.num("watchdog_ms", m.watchdog_ms);
+            j.num("reset_cause", m.reset_cause);
+            break;
+        }
+        case TELEMETRY: {
+            Telemetry m;
+            unpack_telemetry(p, m);
+            j.num("board_time_us", m.board_time_us);
+            j.arr("raw", m.raw);
+            j.arr("duty", m.duty);
+            j.num("state_flags", m.state_flags);
+            j.num("rail_mask", m.rail_mask);
+            j.num("limit_mask", m.limit_mask);
+            j.num("last_motor_seq", m.last_motor_seq);
+            break;
+        }
+        case ACK: {
+            Ack m;
+            unpack_ack(p, m);
+            j.num("acked_seq", m.acked_seq);
+            j.num("acked_type", m.acked_type);
+            break;
+        }
+        case NACK: {
+            Nack m;
+            unpack_nack(p, m);
+            j.num("acked_seq", m.acked_seq);
+            j.num("acked_type", m.acked_type);
+            j.num("code", m.code);
+            break;
+        }
+        case FAULT: {
+            Fault m;
+            unpack_fault(p, m);
+            j.num("code", m.code);
+            j.num("channel", m.channel);
+            j.num("detail", m.detail);
+            j.num("board_time_us", m.board_time_us);
+            break;
+        }
+        case PONG: {
+            Pong m;
+            unpack_pong(p, m);
+            j.num("token", m.token);
+            j.num("board_time_us", m.board_time_us);
+            break;
+        }
+        default:
+            break;
+    }
+    return j.done();
+}
+
+static std::string frame_json(const FrameView& f) {
+    Json j;
+    j.num("seq", f.seq);
+    j.str("type", type_name(f.type));
+    j.raw("fields", fields_json(f.type, f.payload));
+    return j.done();
+}
+
+// ---------------------------------------------------------------- encode
+
+// Reads the values for `type` from `in` (protocol.md order, x6 flattened) into a payload.
+static bool read_payload(uint8_t type, std::istringstream& in, uint8_t* p, uint8_t& n) {
+    long long v[40];
+    int count = 0;
+    while (count < 40 && (in >> v[count])) ++count;
+    int need = -1;
+    switch (type) {
+        case HELLO: {
+            need = 1;
+            if (count != need) return false;
+            Hello m;
+            m.protocol_version = (uint8_t)v[0];
+            n = pack_hello(m, p);
+            break;
+        }
+        case MOTOR: {
+            need = 6;
+            if (count != need) return false;
+            Motor m;
+            for (int i = 0; i < 6; ++i) m.duty[i] = (int16_t)v[i];
+            n = pack_motor(m, p);
+            break;
+        }
+        case CONFIG: {
+            need = 18;
+            if (count != need) return false;
+            Config m;
+            m.sample_rate_hz = (uint16_t)v[0];
+            m.oversample = (uint8_t)v[1];
+            m.watchdog_ms = (uint16_t)v[2];
+            m.rail_low = (uint16_t)v[3];
+            m.rail_high = (uint16_t)v[4];
+            for (int i = 0; i < 6; ++i) m.soft_min[i] = (uint16_t)v[5 + i];
+            for (int i = 0; i < 6; ++i) m.soft_max[i] = (uint16_t)v[11 + i];
+            m.invert_mask = (uint8_t)v[17];
+            n = pack_config(m, p);
+            break;
+        }
+        case ESTOP:
+        case CLEAR:
+            if (count != 0) return false;
+            n = 0;
+            break;
+        case PING: {
+            if (count != 1) return false;
+            Ping m;
+            m.token = (uint32_t)v[0];
+            n = pack_ping(m, p);
+            break;
+        }
+        case IDENTIFY: {
+            if (count != 8) return false;
+            Identify m;
+            m.protocol_version = (uint8_t)v[0];
+            m.build_id = (uint32_t)v[1];
+            m.channel_count = (uint8_t)v[2];
+            m.adc_max = (uint16_t)v[3];
+            m.sample_rate_hz = (uint16_t)v[4];
+            m.oversample = (uint8_t)v[5];
+            m.watchdog_ms = (uint16_t)v[6];
+            m.reset_cause = (uint8_t)v[7];
+            n = pack_identify(m, p);
+            break;
+        }
+        case TELEMETRY: {
+            if (count != 17) return false;
+            Telemetry m;
+            m.board_time_us = (uint32_t)v[0];
+            for (int i = 0; i < 6; ++i) m.raw[i] = (uint16_t)v[1 + i];
+            for (int i = 0; i < 6; ++i) m.duty[i] = (int16_t)v[7 + i];
+            m.state_flags = (uint8_t)v[13];
+            m.rail_mask = (uint8_t)v[14];
+            m.limit_mask = (uint8_t)v[15];
+            m.last_motor_seq = (uint8_t)v[16];
+            n = pack_telemetry(m, p);
+            break;
+        }
+        case ACK: {
+            if (count != 2) return false;
+            Ack m;
+            m.acked_seq = (uint8_t)v[0];
+            m.acked_type = (uint8_t)v[1];
+            n = pack_ack(m, p);
+            break;
+        }
+        case NACK: {
+            if (count != 3) return false;
+            Nack m;
+            m.acked_seq = (uint8_t)v[0];
+            m.acked_type = (uint8_t)v[1];
+            m.code = (uint8_t)v[2];
+            n = pack_nack(m, p);
+            break;
+        }
+        case FAULT: {
+            if (count != 4) return false;
+            Fault m;
+            m.code = (uint8_t)v[0];
+            m.channel = (uint8_t)v[1];
+            m.detail = (uint16_t)v[2];
+            m.board_time_us = (uint32_t)v[3];
+            n = pack_fault(m, p);
+            break;
+        }
+        case PONG: {
+            if (count != 2) return false;
+            Pong m;
+            m.token = (uint32_t)v[0];
+            m.board_time_us = (uint32_t)v[1];
+            n = pack_pong(m, p);
+            break;
+        }
+        default:
+            return false;
+    }
+    return true;
+}
+
+// ---------------------------------------------------------------- fake hardware
+
+static uint32_t g_now_us = 0;
+static int16_t g_output[CHANNELS];
+static std::deque<uint8_t> g_rx;
+static bool g_rx_lost = false;
+static unsigned g_tx_room = 255;
+static Decoder g_tx_decoder(BOARD_TO_HOST);  // checks every byte the board sends
+
+static uint16_t g_adc_value[CHANNELS];
+static uint16_t g_adc_value_odd[CHANNELS];
+static uint32_t g_adc_conv_us = 104;
+static bool g_adc_busy = false;
+static uint8_t g_adc_k = 0;
+static uint32_t g_adc_start_us = 0;
+
+void hal_set_output(uint8_t ch, int16_t duty_permille) {
+    if (ch >= CHANNELS) abort();
+    g_output[ch] = duty_permille;
+    printf("{\"t\":%u,\"out\":%u,\"duty\":%d}\n", g_now_us, ch, duty_permille);
+}
+
+void hal_adc_start(uint8_t oversample) {
+    if (g_adc_busy) abort();  // the board must never restart a running acquisition
+    g_adc_busy = true;
+    g_adc_k = oversample;
+    g_adc_start_us = g_now_us;
+    printf("{\"t\":%u,\"adc_start\":%u}\n", g_now_us, oversample);
+}
+
+bool hal_adc_poll(uint16_t sums[6]) {
+    if (!g_adc_busy) return false;
+    if (g_now_us - g_adc_start_us < g_adc_conv_us * CHANNELS * g_adc_k) return false;
+    for (int ch = 0; ch < CHANNELS; ++ch) {
+        uint32_t sum = 0;
+        for (int round = 0; round < g_adc_k; ++round) {
+            sum += (round & 1) ? g_adc_value_odd[ch] : g_adc_value[ch];
+        }
+        sums[ch] = (uint16_t)sum;
+    }
+    g_adc_busy = false;
+    return true;
+}
+
+bool hal_rx_read(uint8_t* byte) {
+    if (g_rx.empty()) return false;
+    *byte = g_rx.front();
+    g_rx.pop_front();
+    return true;
+}
+
+bool hal_rx_take_overflow() {
+    bool lost = g_rx_lost;
+    g_rx_lost = false;
+    return lost;
+}
+
+uint8_t hal_tx_room() { return (uint8_t)(g_tx_room > 255 ? 255 : g_tx_room); }
+
+void hal_tx_write(const uint8_t* data, uint8_t len) {
+    int frames = 0;
+    for (uint8_t i = 0; i < len; ++i) {
+        g_tx_decoder.push(data[i]);
+        FrameView f;
+        Decoder::Event ev;
+        while ((ev = g_tx_decoder.poll(f)) != Decoder::NONE) {
+            if (ev != Decoder::FRAME) abort();
+            printf("{\"t\":%u,\"tx\":%s,\"hex\":\"%s\"}\n", g_now_us, frame_json(f).c_str(),
+                   hex_of(data, len).c_str());
+            ++frames;
+        }
+    }
+    // Every write is exactly one well-formed frame.
+    if (frames != 1 || g_tx_decoder.pending() != 0) abort();
+}
+
+// ---------------------------------------------------------------- commands
+
+static Board* g_board = 0;
+alignas(Board) static unsigned char g_board_store[sizeof(Board)];
+
+static const char* state_name(Board::State s) {
+    switch (s) {
+        case Board::BOOT: return "BOOT";
+        case Board::WAIT_HELLO: return "WAIT_HELLO";
+        case Board::ARMED: return "ARMED";
+    }
+    return "?";
+}
+
+static std::string counters_json(const Counters& c) {
+    Json j;
+    j.num("frames", c.frames);
+    j.num("crc_errors", c.crc_errors);
+    j.num("malformed", c.malformed);
+    j.num("bytes_skipped", c.bytes_skipped);
+    j.num("resyncs", c.resyncs);
+    return j.done();
+}
+
+static bool need_board(std::string& err) {
+    if (g_board) return true;
+    err = "no board: boot first";
+    return false;
+}
+
+static bool run(const std::string& line, std::string& err) {
+    std::istringstream in(line);
+    std::string cmd;
+    in >> cmd;
+    if (cmd.empty()) return true;
+    if (cmd == "crc") {
+        std::string hex;
+        in >> hex;
+        std::vector<uint8_t> data;
+        if (!parse_hex(hex, data) || data.size() > 255) return err = "bad hex", false;
+        printf("{\"crc\":%u}\n", crc16(data.data(), (uint8_t)data.size()));
+        return true;
+    }
+    if (cmd == "encode") {
+        std::string name;
+        long seq = -1;
+        in >> name >> seq;
+        int type = type_of(name);
+        if (type < 0) return err = "unknown type " + name, false;
+        if (seq < 0 || seq > 255) return err = "bad seq", false;
+        uint8_t payload[MAX_PAYLOAD];
+        uint8_t n = 0;
+        if (!read_payload((uint8_t)type, in, payload, n)) return err = "bad field values", false;
+        uint8_t frame[MAX_FRAME_LEN];
+        uint8_t len = encode_frame(frame, (uint8_t)seq, (uint8_t)type, payload, n);
+        printf("{\"hex\":\"%s\"}\n", hex_of(frame, len).c_str());
+        return true;
+    }
+    if (cmd == "decode") {
+        std::string dir, hex;
+        in >> dir >> hex;
+        Direction d;
+        if (dir == "host_to_board") {
+            d = HOST_TO_BOARD;
+        } else if (dir == "board_to_host") {
+            d = BOARD_TO_HOST;
+        } else {
+            return err = "bad direction", false;
+        }
+        std::vector<uint8_t> data;
+        if (!parse_hex(hex, data)) return err = "bad hex", false;
+        Decoder dec(d);
+        for (size_t i = 0; i < data.size(); ++i) {
+            if (!dec.push(data[i])) return err = "decoder buffer overrun", false;
+            FrameView f;
+            Decoder::Event ev;
+            while ((ev = dec.poll(f)) != Decoder::NONE) {
+                if (ev == Decoder::FRAME) {
+                    printf("%s\n", frame_json(f).c_str());
+                } else {
+                    Json j;
+                    j.num("seq", f.seq);
+                    j.num("type", f.type);
+                    j.num("len", f.len);
+                    printf("{\"unknown_type\":%s}\n", j.done().c_str());
+                }
+            }
+        }
+        printf("{\"counters\":%s,\"pending\":%u}\n", counters_json(dec.counters()).c_str(),
+               dec.pending());
+        return true;
+    }
+    if (cmd == "boot") {
+        long long cause = 0, build = 0, t0 = 0;
+        if (!(in >> cause >> build >> t0)) return err = "usage: boot <cause> <build_id> <t0>", false;
+        if (g_board) g_board->~Board();
+        g_board = new (g_board_store) Board();
+        g_now_us = (uint32_t)t0;
+        g_rx.clear();
+        g_rx_lost = false;
+        g_adc_busy = false;
+        g_tx_decoder.reset();
+        g_board->begin(g_now_us, (uint8_t)cause, (uint32_t)build);
+        return true;
+    }
+    if (cmd == "rx") {
+        if (!need_board(err)) return false;
+        std::string hex;
+        in >> hex;
+        std::vector<uint8_t> data;
+        if (!parse_hex(hex, data)) return err = "bad hex", false;
+        g_rx.insert(g_rx.end(), data.begin(), data.end());
+        g_board->poll(g_now_us);
+        return true;
+    }
+    if (cmd == "advance") {
+        if (!need_board(err)) return false;
+        long long us = 0, step = 100;
+        in >> us;
+        if (!(in >> step)) step = 100;
+        if (us < 0 || step <= 0) return err = "bad advance", false;
+        for (long long done = 0; done < us;) {
+            long long dt = us - done < step ? us - done : step;
+            g_now_us += (uint32_t)dt;
+            done += dt;
+            g_board->poll(g_now_us);
+        }
+        return true;
+    }
+    if (cmd == "adc" || cmd == "adc2") {
+        uint16_t* target = cmd == "adc" ? g_adc_value : g_adc_value_odd;
+        long v[6];
+        for (int i = 0; i < 6; ++i) {
+            if (!(in >> v[i]) || v[i] < 0 || v[i] > 1023) return err = "adc: six values 0..1023", false;
+        }
+        for (int i = 0; i < 6; ++i) {
+            target[i] = (uint16_t)v[i];
+            if (cmd == "adc") g_adc_value_odd[i] = (uint16_t)v[i];
+        }
+        return true;
+    }
+    if (cmd == "adctime") {
+        long v = 0;
+        if (!(in >> v) || v < 0) return err = "bad adctime", false;
+        g_adc_conv_us = (uint32_t)v;
+        return true;
+    }
+    if (cmd == "txroom") {
+        long v = 0;
+        if (!(in >> v) || v < 0) return err = "bad txroom", false;
+        g_tx_room = (unsigned)v;
+        return true;
+    }
+    if (cmd == "overflow") {
+        g_rx_lost = true;
+        return true;
+    }
+    if (cmd == "state") {
+        if (!need_board(err)) return false;
+        Json j;
+        j.num("t", g_now_us);
+        j.str("state", state_name(g_board->state()));
+        j.arr("applied", g_board->applied());
+        j.arr("outputs", g_output);
+        j.num("state_flags", g_board->state_flags());
+        j.raw("rx_counters", counters_json(g_board->rx_counters()));
+        j.num("telemetry_dropped", g_board->telemetry_dropped());
+        const Config& c = g_board->config();
+        uint8_t p[CONFIG_SIZE];
+        pack_config(c, p);
+        j.raw("config", fields_json(CONFIG, p));
+        printf("%s\n", j.done().c_str());
+        return true;
+    }
+    err = "unknown command " + cmd;
+    return false;
+}
+
+int main() {
+    std::string line;
+    while (std::getline(std::cin, line)) {
+        while (!line.empty() && (line[line.size() - 1] == '\n' || line[line.size() - 1] == '\r')) {
+            line.erase(line.size() - 1);
+        }
+        std::string err;
+        if (run(line, err)) {
+            printf("ok\n");
+        } else {
+            printf("err %s\n", err.c_str());
+        }
+        fflush(stdout);
+    }
+    if (g_board) g_board->~Board();
+    return 0;
+}

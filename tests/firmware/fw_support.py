@@ -1,0 +1,249 @@
+"""Helpers for the firmware tests: builds via firmware/Makefile and a driver for the harness."""
+
+from __future__ import annotations
+
+import functools
+import importlib.util
+import json
+import struct
+import subprocess
+from collections.abc import Callable
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+FIRMWARE_DIR = REPO_ROOT / "firmware"
+VECTORS_DIR = REPO_ROOT / "tests" / "vectors"
+
+
+@functools.cache
+def _root_conftest() -> ModuleType:
+    # tests/conftest.py is not a package module; pytest may register other conftest.py files
+    # under the same module name "conftest", so load the root one by its path.
+    path = REPO_ROOT / "tests" / "conftest.py"
+    spec = importlib.util.spec_from_file_location("cablectl_tests_root_conftest", path)
+    assert spec is not None
+    assert spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def require_tool(*names: str) -> None:
+    """tests/conftest.py's require_tool: skip locally when a tool is missing, fail in CI."""
+    check: Callable[..., None] = _root_conftest().require_tool
+    check(*names)
+
+
+def make(build_dir: Path, *targets: str) -> subprocess.CompletedProcess[str]:
+    """Run firmware/Makefile with BUILD=build_dir; raise with its output if it fails."""
+    proc = subprocess.run(
+        ["make", "-C", str(FIRMWARE_DIR), f"BUILD={build_dir}", "-j2", *targets],
+        capture_output=True,
+        text=True,
+        timeout=240,
+        check=False,
+    )
+    if proc.returncode != 0:
+        raise AssertionError(
+            f"make {' '.join(targets)} failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}"
+        )
+    return proc
+
+
+@functools.cache
+def build_harness(build_dir: Path) -> Path:
+    """Build the host harness once per build_dir and return the executable."""
+    make(build_dir, "host")
+    return build_dir / "host" / "fw_harness"
+
+
+class HarnessError(RuntimeError):
+    """The harness answered a command with ``err``."""
+
+
+class Harness:
+    """Line protocol client of firmware/host/harness.cpp (see the comment at its top)."""
+
+    def __init__(self, exe: Path) -> None:
+        self._proc = subprocess.Popen(
+            [str(exe)],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+            bufsize=1,
+        )
+
+    def cmd(self, line: str) -> list[dict[str, Any]]:
+        """Send one command; return the JSON lines it printed."""
+        assert self._proc.stdin is not None
+        assert self._proc.stdout is not None
+        self._proc.stdin.write(line + "\n")
+        self._proc.stdin.flush()
+        out: list[dict[str, Any]] = []
+        while True:
+            reply = self._proc.stdout.readline()
+            if not reply:
+                code = self._proc.wait(timeout=10)
+                raise HarnessError(f"harness exited ({code}) during {line!r}")
+            reply = reply.rstrip("\n")
+            if reply == "ok":
+                return out
+            if reply.startswith("err"):
+                raise HarnessError(f"{line!r}: {reply}")
+            out.append(json.loads(reply))
+
+    def close(self) -> None:
+        """Close stdin and wait; a sanitizer report makes the exit code non-zero."""
+        assert self._proc.stdin is not None
+        self._proc.stdin.close()
+        code = self._proc.wait(timeout=30)
+        assert code == 0, f"harness exited with {code}"
+
+
+def load_vectors(name: str) -> dict[str, Any]:
+    """Load tests/vectors/<name>.json."""
+    data: dict[str, Any] = json.loads((VECTORS_DIR / f"{name}.json").read_text(encoding="utf-8"))
+    return data
+
+
+# Field order of every payload, as in protocol.md §1.4 (the harness's `encode` takes values
+# in this order, x6 fields flattened).
+FIELD_ORDER: dict[str, tuple[str, ...]] = {
+    "HELLO": ("protocol_version",),
+    "MOTOR": ("duty",),
+    "CONFIG": (
+        "sample_rate_hz",
+        "oversample",
+        "watchdog_ms",
+        "rail_low",
+        "rail_high",
+        "soft_min",
+        "soft_max",
+        "invert_mask",
+    ),
+    "ESTOP": (),
+    "CLEAR": (),
+    "PING": ("token",),
+    "IDENTIFY": (
+        "protocol_version",
+        "build_id",
+        "channel_count",
+        "adc_max",
+        "sample_rate_hz",
+        "oversample",
+        "watchdog_ms",
+        "reset_cause",
+    ),
+    "TELEMETRY": (
+        "board_time_us",
+        "raw",
+        "duty",
+        "state_flags",
+        "rail_mask",
+        "limit_mask",
+        "last_motor_seq",
+    ),
+    "ACK": ("acked_seq", "acked_type"),
+    "NACK": ("acked_seq", "acked_type", "code"),
+    "FAULT": ("code", "channel", "detail", "board_time_us"),
+    "PONG": ("token", "board_time_us"),
+}
+
+
+def flatten_fields(type_name: str, fields: dict[str, Any]) -> list[int]:
+    """Field values in wire order, x6 lists flattened; exactly the fields of type_name."""
+    assert set(fields) == set(FIELD_ORDER[type_name]), (type_name, sorted(fields))
+    flat: list[int] = []
+    for name in FIELD_ORDER[type_name]:
+        value = fields[name]
+        if isinstance(value, list):
+            assert len(value) == 6
+            flat.extend(int(v) for v in value)
+        else:
+            flat.append(int(value))
+    return flat
+
+
+# ---------------------------------------------------------------- host -> board frames
+# A deliberately separate, minimal encoder (struct + a bit-by-bit CRC) so the board tests do
+# not depend on the firmware's own codec to build what they send.
+
+TYPE_CODES = {
+    "HELLO": 0x01,
+    "MOTOR": 0x02,
+    "CONFIG": 0x03,
+    "ESTOP": 0x04,
+    "CLEAR": 0x05,
+    "PING": 0x06,
+}
+DEFAULT_CONFIG: dict[str, Any] = {
+    "sample_rate_hz": 200,
+    "oversample": 4,
+    "watchdog_ms": 100,
+    "rail_low": 64,
+    "rail_high": 16304,
+    "soft_min": [0] * 6,
+    "soft_max": [16368] * 6,
+    "invert_mask": 0,
+}
+
+
+def crc16_mcrf4xx(data: bytes) -> int:
+    """CRC-16/MCRF4XX (reflected 0x1021, init 0xFFFF, no final XOR), bit by bit."""
+    crc = 0xFFFF
+    for byte in data:
+        crc ^= byte
+        for _ in range(8):
+            crc = (crc >> 1) ^ 0x8408 if crc & 1 else crc >> 1
+    return crc
+
+
+def frame(type_code: int, seq: int, payload: bytes = b"") -> str:
+    """Hex of one frame LEN SEQ TYPE PAYLOAD CRC SYNC."""
+    head = bytes((len(payload) + 6, seq & 0xFF, type_code)) + payload
+    return (head + struct.pack("<H", crc16_mcrf4xx(head)) + b"\x7e").hex()
+
+
+def hello(seq: int, version: int = 1) -> str:
+    """HELLO frame hex."""
+    return frame(0x01, seq, bytes((version,)))
+
+
+def motor(seq: int, duty: list[int]) -> str:
+    """MOTOR frame hex."""
+    return frame(0x02, seq, struct.pack("<6h", *duty))
+
+
+def config(seq: int, **changes: Any) -> str:
+    """CONFIG frame hex: the defaults with ``changes`` applied."""
+    c = {**DEFAULT_CONFIG, **changes}
+    payload = struct.pack(
+        "<HBHHH6H6HB",
+        c["sample_rate_hz"],
+        c["oversample"],
+        c["watchdog_ms"],
+        c["rail_low"],
+        c["rail_high"],
+        *c["soft_min"],
+        *c["soft_max"],
+        c["invert_mask"],
+    )
+    assert len(payload) == 34
+    return frame(0x03, seq, payload)
+
+
+def estop(seq: int) -> str:
+    """ESTOP frame hex."""
+    return frame(0x04, seq)
+
+
+def clear(seq: int) -> str:
+    """CLEAR frame hex."""
+    return frame(0x05, seq)
+
+
+def ping(seq: int, token: int) -> str:
+    """PING frame hex."""
+    return frame(0x06, seq, struct.pack("<I", token))

@@ -5,6 +5,7 @@
 #   make              AVR build: $(BUILD)/cablectl.elf and .hex, size report and limits
 #   make check-size   fail if flash > 32256 bytes (Optiboot leaves that) or RAM > 2048 bytes
 #   make host         $(BUILD)/host/fw_harness (g++, with sanitizers)
+#   make sim          $(BUILD)/sim/simrun: the ELF in simavr (needs libsimavr-dev)
 #   make flash        avrdude upload to $(PORT)
 #   make clean
 #
@@ -54,7 +55,7 @@ ELF := $(BUILD)/$(SKETCH).elf
 HEX := $(BUILD)/$(SKETCH).hex
 HARNESS := $(BUILD)/host/fw_harness
 
-.PHONY: all size check-size host flash clean
+.PHONY: all size check-size host sim flash clean
 .DELETE_ON_ERROR:
 
 all: $(HEX) check-size
@@ -118,6 +119,15 @@ $(HARNESS): host/harness.cpp $(SKETCH_DIR)/proto.cpp $(SKETCH_DIR)/board.cpp $(S
 	@mkdir -p $(@D)
 	$(HOST_CXX) -std=c++11 -O1 -g -Wall -Wextra $(SANITIZE) -I$(SKETCH_DIR) \
 	    host/harness.cpp $(SKETCH_DIR)/proto.cpp $(SKETCH_DIR)/board.cpp -o $@
+
+# simavr runner for the real ELF (firmware/sim/simrun.c).
+SIMRUN := $(BUILD)/sim/simrun
+SIMAVR_INC ?= /usr/include/simavr
+sim: $(SIMRUN) $(ELF)
+
+$(SIMRUN): sim/simrun.c
+	@mkdir -p $(@D)
+	$(CC) -std=gnu11 -O2 -Wall -Wextra -I$(SIMAVR_INC) $< -o $@ -lsimavr
 
 flash: $(HEX)
 	avrdude -p atmega328p -c arduino -P $(PORT) -b 115200 -U flash:w:$(HEX):i

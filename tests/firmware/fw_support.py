@@ -12,6 +12,8 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
+import pytest
+
 REPO_ROOT = Path(__file__).resolve().parents[2]
 FIRMWARE_DIR = REPO_ROOT / "firmware"
 VECTORS_DIR = REPO_ROOT / "tests" / "vectors"
@@ -34,6 +36,16 @@ def require_tool(*names: str) -> None:
     """tests/conftest.py's require_tool: skip locally when a tool is missing, fail in CI."""
     check: Callable[..., None] = _root_conftest().require_tool
     check(*names)
+
+
+def require_path(path: Path, package: str) -> None:
+    """Like require_tool, for a file a package installs (e.g. a library's header)."""
+    if path.exists():
+        return
+    reason = f"needs {path} (apt-get install {package})"
+    if _root_conftest().IN_CI:
+        pytest.fail(f"required in CI: {reason}")
+    pytest.skip(reason)
 
 
 def make(build_dir: Path, *targets: str) -> subprocess.CompletedProcess[str]:

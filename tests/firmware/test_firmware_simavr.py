@@ -1,0 +1,271 @@
+"""The real firmware ELF in simavr: UART, ADC, PWM registers and the hardware watchdog.
+
+firmware/sim/simrun.c loads build/cablectl.elf into simavr's ATmega328P at 16 MHz and
+exposes the UART, the six ADC inputs and the I/O registers; simulated time advances only on
+``run``. Frames from the board are decoded with ``cablectl.protocol`` (not the firmware's own
+codec); frames to it come from fw_support's separate encoder.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import subprocess
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import fw_support as fw
+import pytest
+
+from cablectl import protocol
+
+SIMAVR_HEADER = Path("/usr/include/simavr/sim_avr.h")
+# simavr's UART model runs at about 88 us per byte here (it ignores U2X), so waits below are
+# sized for that rather than the real link's 40 us.
+ADC_FULL_MV = 5000
+
+
+class SimAvr:
+    """Client of simrun's line protocol, with a host-side decoder of the board's frames."""
+
+    def __init__(self, simrun: Path, elf: Path) -> None:
+        self._proc = subprocess.Popen(
+            [str(simrun), str(elf)],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+            text=True,
+            bufsize=1,
+        )
+        self.decoder = protocol.FrameDecoder(protocol.Direction.BOARD_TO_HOST)
+        self.now_us = 0
+        self.host_seq = 0
+
+    def _cmd(self, line: str) -> list[dict[str, Any]]:
+        assert self._proc.stdin is not None
+        assert self._proc.stdout is not None
+        self._proc.stdin.write(line + "\n")
+        self._proc.stdin.flush()
+        out: list[dict[str, Any]] = []
+        while True:
+            reply = self._proc.stdout.readline()
+            if not reply:
+                raise AssertionError(f"simrun exited during {line!r}")
+            if reply.startswith("{"):
+                out.append(json.loads(reply))
+            elif reply.startswith("ok"):
+                return out
+            elif reply.startswith("err"):
+                raise AssertionError(f"simrun: {reply.strip()} (during {line!r})")
+            # anything else is simavr's own chatter ("Loaded ... .text")
+
+    def run(self, us: int) -> list[tuple[int, protocol.Frame]]:
+        """Simulate ``us`` microseconds; return (time of its last byte, frame) per frame."""
+        (result,) = self._cmd(f"run {us}")
+        self.now_us = result["t_us"]
+        frames: list[tuple[int, protocol.Frame]] = []
+        for byte, time_us in zip(bytes.fromhex(result["tx"]), result["tx_us"], strict=True):
+            frames.extend((time_us, frame) for frame in self.decoder.feed(bytes((byte,))))
+        return frames
+
+    def send(self, frame_hex: str) -> None:
+        self._cmd(f"rx {frame_hex}")
+
+    def seq(self) -> int:
+        s = self.host_seq
+        self.host_seq = (s + 1) & 0xFF
+        return s
+
+    def adc(self, millivolts: list[int]) -> None:
+        self._cmd("adc " + " ".join(map(str, millivolts)))
+
+    def regs(self) -> dict[str, int]:
+        (regs,) = self._cmd("regs")
+        return regs
+
+    def jump(self, address: int) -> None:
+        self._cmd(f"jump {address}")
+
+    def close(self) -> None:
+        assert self._proc.stdin is not None
+        self._proc.stdin.close()
+        self._proc.wait(timeout=30)
+
+
+def messages(frames: list[tuple[int, protocol.Frame]], kind: type[Any]) -> list[Any]:
+    return [f.message for _, f in frames if isinstance(f.message, kind)]
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    fw.require_tool("avr-gcc", "avr-g++", "avr-objcopy", "avr-size", "avr-nm", "make", "cc")
+    fw.require_path(SIMAVR_HEADER, "libsimavr-dev")
+    build = tmp_path_factory.getbasetemp() / "fw-build"
+    fw.make(build, "all", "sim")
+    return build / "sim" / "simrun", build / "cablectl.elf"
+
+
+@pytest.fixture
+def board(built: tuple[Path, Path]) -> Iterator[SimAvr]:
+    sim = SimAvr(*built)
+    yield sim
+    sim.close()
+
+
+def _symbol(elf: Path, name: str) -> int:
+    out = subprocess.run(["avr-nm", str(elf)], capture_output=True, text=True, check=True).stdout
+    for line in out.splitlines():
+        parts = line.split()
+        if len(parts) == 3 and parts[2] == name:
+            return int(parts[0], 16)
+    raise AssertionError(f"{name} not in {elf}")
+
+
+def _armed(board: SimAvr) -> list[tuple[int, protocol.Frame]]:
+    frames = board.run(20_000)
+    board.send(fw.hello(board.seq()))
+    return frames + board.run(10_000)
+
+
+def _pwm_on(regs: dict[str, int]) -> dict[int, bool]:
+    """Channel -> its timer output is connected to the pin (COMxy1 set)."""
+    return {
+        0: bool(regs["TCCR2A"] & 0x20),  # COM2B1
+        1: bool(regs["TCCR0A"] & 0x20),  # COM0B1
+        2: bool(regs["TCCR0A"] & 0x80),  # COM0A1
+        3: bool(regs["TCCR1A"] & 0x80),  # COM1A1
+        4: bool(regs["TCCR1A"] & 0x20),  # COM1B1
+        5: bool(regs["TCCR2A"] & 0x80),  # COM2A1
+    }
+
+
+def test_boot_configures_the_hardware_and_sends_identify(board: SimAvr) -> None:
+    frames = board.run(20_000)
+    (identify,) = messages(frames, protocol.Identify)
+    assert frames[0][1].seq == 0
+    assert identify.protocol_version == 1
+    assert identify.channel_count == 6
+    assert identify.adc_max == 16368
+    assert (identify.sample_rate_hz, identify.oversample, identify.watchdog_ms) == (200, 4, 100)
+    regs = board.regs()
+    assert regs["UBRR0L"] == 7
+    assert regs["UCSR0A"] & 0x02  # U2X: 250000 baud exactly
+    assert regs["UCSR0B"] & 0x98 == 0x98  # RXCIE, RXEN, TXEN
+    assert regs["TCCR0A"] & 0x03 == 0x03  # Timer0 fast PWM, as the core set it
+    assert regs["TCCR0B"] & 0x07 == 0x03  # /64: millis()/micros() untouched
+    assert regs["TCCR1A"] & 0x03 == 0x01
+    assert regs["TCCR1B"] & 0x1F == 0x0B  # Timer1 fast PWM 8-bit, /64
+    assert regs["TCCR2A"] & 0x03 == 0x03
+    assert regs["TCCR2B"] & 0x0F == 0x04  # Timer2 fast PWM, /64
+    assert regs["DDRD"] & 0xFC == 0xFC  # D2..D7 outputs
+    assert regs["DDRB"] & 0x3F == 0x3F  # D8..D13 outputs
+    assert regs["DIDR0"] == 0x3F
+    assert regs["WDTCSR"] & 0x4F == 0x4C  # WDIE + WDE, 250 ms
+    assert not any(_pwm_on(regs).values())
+
+
+def test_telemetry_streams_on_a_200hz_grid_with_scaled_readings(board: SimAvr) -> None:
+    millivolts = [0, 1000, 2500, 4000, 4700, 2000]
+    board.adc(millivolts)
+    first = _armed(board)
+    frames = board.run(300_000)
+    telemetry = messages(frames, protocol.Telemetry)
+    assert len(telemetry) >= 59
+    times = [t.board_time_us for t in telemetry]
+    steps = [b - a for a, b in itertools.pairwise(times)]
+    assert all(abs(s - 5000) <= 100 for s in steps), steps  # start jitter: main-loop latency
+    assert abs((times[-1] - times[0]) / len(steps) - 5000) < 5  # on the grid, no drift
+    expected = [mv * 16368 / ADC_FULL_MV for mv in millivolts]
+    for t in telemetry:
+        assert all(abs(r - e) <= 32 for r, e in zip(t.raw, expected, strict=True)), t.raw
+        assert t.state_flags & protocol.StateFlag.ARMED
+    # ch0 at 0 V is at the rail: latched at the first sample, reported once
+    faults = messages(first + frames, protocol.Fault)
+    rails = [f for f in faults if f.code == protocol.FaultCode.SENSOR_RAIL]
+    assert [(f.channel, f.detail) for f in rails] == [(0, 0)]
+    assert all(t.rail_mask == 0b000001 for t in telemetry)
+
+
+def test_motor_sets_pwm_compare_values_and_direction_pins(board: SimAvr) -> None:
+    board.adc([2500] * 6)
+    _armed(board)
+    board.send(fw.motor(board.seq(), [1000, -500, 250, 0, 100, -1000]))
+    board.run(3_000)
+    regs = board.regs()
+    assert _pwm_on(regs) == {0: True, 1: True, 2: True, 3: False, 4: True, 5: True}
+    assert regs["OCR2B"] == 255  # ch0: 1000 per mille
+    assert regs["OCR0B"] == 127  # ch1: 500 x 255 / 1000
+    assert regs["OCR0A"] == 63  # ch2: 250 x 255 / 1000
+    assert regs["OCR1BL"] == 25  # ch4: 100 x 255 / 1000
+    assert regs["OCR2A"] == 255  # ch5
+    assert regs["PORTD"] & 0x04  # D2 = ch0 DIR: positive
+    assert not regs["PORTD"] & 0x10  # D4 = ch1 DIR: negative
+    assert regs["PORTD"] & 0x80  # D7 = ch2 DIR: positive
+    assert regs["PORTB"] & 0x10  # D12 = ch4 DIR: positive
+    assert not regs["PORTB"] & 0x20  # D13 = ch5 DIR: negative
+    frames = board.run(6_000)
+    assert messages(frames, protocol.Telemetry)[-1].duty == (1000, -500, 250, 0, 100, -1000)
+
+
+def test_command_watchdog_and_estop_switch_the_pwm_off(board: SimAvr) -> None:
+    board.adc([2500] * 6)
+    _armed(board)
+    board.send(fw.motor(board.seq(), [600] * 6))
+    board.run(3_000)
+    assert all(_pwm_on(board.regs()).values())
+    frames = board.run(110_000)
+    (fault,) = messages(frames, protocol.Fault)
+    assert fault.code == protocol.FaultCode.WATCHDOG
+    assert 100 <= fault.detail <= 101
+    assert not any(_pwm_on(board.regs()).values())
+
+    board.send(fw.motor(board.seq(), [600] * 6))
+    board.run(3_000)
+    assert all(_pwm_on(board.regs()).values())
+    sent_at = board.now_us
+    board.send(fw.estop(board.seq()))
+    frames = board.run(4_000)
+    acks = [(t, f) for t, f in frames if isinstance(f.message, protocol.Ack)]
+    assert len(acks) == 1
+    ack_time, ack = acks[0]
+    assert ack.message.acked_type == protocol.MsgType.ESTOP
+    assert ack_time - sent_at < 2_000  # 6 bytes on the wire, then at once
+    assert not any(_pwm_on(board.regs()).values())
+    assert [f.code for f in messages(frames, protocol.Fault)] == [protocol.FaultCode.ESTOP]
+
+
+def test_ping_reports_the_board_clock(board: SimAvr) -> None:
+    board.run(50_000)
+    board.send(fw.ping(board.seq(), 0x01020304))
+    frames = board.run(5_000)
+    (pong,) = messages(frames, protocol.Pong)
+    assert pong.token == 0x01020304
+    assert 50_000 <= pong.board_time_us <= board.now_us
+
+
+def test_hung_main_loop_is_caught_by_the_hardware_watchdog(
+    board: SimAvr, built: tuple[Path, Path]
+) -> None:
+    board.adc([2500] * 6)
+    _armed(board)
+    board.send(fw.motor(board.seq(), [700] * 6))
+    board.run(3_000)
+    assert all(_pwm_on(board.regs()).values())
+    # park the CPU in an endless loop with interrupts on: the main loop stops feeding the
+    # watchdog while the timers keep the PWM running
+    board.jump(_symbol(built[1], "__stop_program"))
+    board.run(200_000)
+    assert all(_pwm_on(board.regs()).values())
+    board.run(100_000)  # past the first 250 ms time-out: the watchdog interrupt ran
+    assert not any(_pwm_on(board.regs()).values())
+    frames = board.run(400_000)  # the second time-out resets; the sketch boots again
+    identify = messages(frames, protocol.Identify)
+    assert len(identify) == 1
+    assert identify[0].reset_cause & protocol.ResetCause.WATCHDOG
+    (fault,) = messages(frames, protocol.Fault)
+    assert fault.code == protocol.FaultCode.HW_RESET
+    assert fault.detail & 0x08
+    reboot_seq = [f.seq for _, f in frames if isinstance(f.message, protocol.Identify)]
+    assert reboot_seq == [0]  # SEQ restarts after reset
+    assert not any(_pwm_on(board.regs()).values())

@@ -1,0 +1,143 @@
+"""Daemon control-cycle benchmark: telemetry frame in → motor command out, over minutes.
+
+The emulator runs in its own process on a pty (real time); the daemon runs in this process,
+opens the pty with pyserial-asyncio and moves the robot continuously (alternating bends) so
+every cycle does real work. For each telemetry rate it prints the host latency from reading
+a telemetry frame to writing its MOTOR (p50/p99/p99.9/max), missed samples, loop overruns,
+board watchdog trips, sequence gaps and the CPU use of the daemon process.
+
+    .venv/bin/python benchmarks/bench_daemon.py                 # 200 Hz and 500 Hz, 180 s each
+    .venv/bin/python benchmarks/bench_daemon.py --duration-s 30 --rates 200
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+from cablectl.daemon.app import Daemon
+from cablectl.daemon.config import ApiConfig, BoardSettings, DaemonConfig, LinkConfig
+from cablectl.daemon.stats import LatencyRecorder
+from cablectl.service import configure_logging
+
+
+def _proc_cpu_s(pid: int) -> float:
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    ticks = os.sysconf("SC_CLK_TCK")
+    return (int(fields[11]) + int(fields[12])) / ticks
+
+
+def _self_cpu_s() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+async def run_rate(rate_hz: int, duration_s: float, workdir: str) -> dict[str, object]:
+    link = os.path.join(workdir, f"board{rate_hz}")
+    emulator = await asyncio.create_subprocess_exec(
+        sys.executable,
+        *("-m", "cablectl", "emulator", "--link", link, "--seed", "1"),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+    )
+    lag = LatencyRecorder(1 << 20)
+
+    async def probe() -> None:
+        """Event-loop lag: how late a 1 ms sleep wakes up (blocking work or descheduling)."""
+        loop = asyncio.get_running_loop()
+        while True:
+            t0 = loop.time()
+            await asyncio.sleep(0.001)
+            lag.record(loop.time() - t0 - 0.001)
+
+    try:
+        assert emulator.stdout is not None
+        json.loads(await emulator.stdout.readline())  # the emulator is up
+        oversample = 4 if rate_hz <= 300 else 3  # protocol.md §1.6: ADC budget at 500 Hz
+        config = DaemonConfig(
+            link=LinkConfig(port=link),
+            board=BoardSettings(sample_rate_hz=rate_hz, oversample=oversample),
+            api=ApiConfig(socket=os.path.join(workdir, f"api{rate_hz}.sock")),
+        )
+        daemon = Daemon(config)
+        daemon.link.cycle_latency = LatencyRecorder(int(rate_hz * (duration_s + 30)))
+        served = asyncio.create_task(daemon.run())
+        await daemon.wait_ready(15.0)
+        controller = daemon.controller
+        cpu0, emu_cpu0, wall0 = _self_cpu_s(), _proc_cpu_s(emulator.pid), time.monotonic()
+        stats0 = controller.loop.status().stats
+        link0 = daemon.link.stats()
+        prober = asyncio.create_task(probe())
+        shapes = [[(1.5, 0.0), (2.0, 1.0)], [(1.5, 3.1), (2.0, -2.0)], [(0.5, 1.5), (0.0, 0.0)]]
+        i = 0
+        while time.monotonic() - wall0 < duration_s:
+            controller.set_arcs(shapes[i % len(shapes)])
+            i += 1
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(controller.arrived.wait(), 30)
+        wall = time.monotonic() - wall0
+        cpu = _self_cpu_s() - cpu0
+        emu_cpu = _proc_cpu_s(emulator.pid) - emu_cpu0
+        stats = controller.loop.status().stats
+        link_stats = daemon.link.stats()
+        latencies = daemon.link.cycle_latency.values() * 1e6
+        errors = [e.message for e in controller.errors]
+        prober.cancel()
+        daemon.request_stop()
+        await served
+    finally:
+        emulator.terminate()
+        await emulator.wait()
+    lags = lag.values() * 1e3
+    p50, p99, p999 = np.percentile(latencies, [50, 99, 99.9])
+    return {
+        "rate_hz": rate_hz,
+        "duration_s": round(wall, 1),
+        "moves": i,
+        "cycles": int(stats.samples - stats0.samples),
+        "latency_p50_us": round(float(p50), 1),
+        "latency_p99_us": round(float(p99), 1),
+        "latency_p999_us": round(float(p999), 1),
+        "latency_max_us": round(float(latencies.max()), 1),
+        "missed_samples": stats.missed_samples - stats0.missed_samples,
+        "overruns": stats.overruns - stats0.overruns,
+        "seq_gaps": int(link_stats["seq_gaps"]) - int(link0["seq_gaps"]),  # type: ignore[call-overload]
+        "board_faults": int(link_stats["faults"]) - int(link0["faults"]),  # type: ignore[call-overload]
+        "loop_lag_p99_ms": round(float(np.percentile(lags, 99)), 2),
+        "loop_lag_max_ms": round(float(lags.max()), 2),
+        "errors": errors[-5:],
+        "daemon_cpu_percent": round(100 * cpu / wall, 1),
+        "emulator_cpu_percent": round(100 * emu_cpu / wall, 1),
+    }
+
+
+async def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--duration-s", type=float, default=180.0)
+    parser.add_argument("--rates", type=int, nargs="+", default=[200, 500])
+    args = parser.parse_args()
+    configure_logging(json=False, level="error")
+    workdir = tempfile.mkdtemp(prefix="cbl-bench-", dir="/tmp")
+    try:
+        print(f"load average before: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+        for rate in args.rates:
+            result = await run_rate(rate, args.duration_s, workdir)
+            print(json.dumps(result))
+    finally:
+        shutil.rmtree(workdir, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    asyncio.run(main())

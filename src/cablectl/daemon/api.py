@@ -168,7 +168,7 @@ def build_dispatcher(
         """Move the tip to a position through the inverse kinematics."""
         if params.direction is not None and math.hypot(*params.direction) < 1e-9:
             raise RpcError(OUT_OF_RANGE, "direction must be a non-zero vector")
-        return controller.set_tip(params.position_m, params.direction)
+        return await controller.set_tip(params.position_m, params.direction)
 
     @rpc.method("stop")
     async def stop(params: NoParams, ctx: ClientContext) -> dict[str, Any]:

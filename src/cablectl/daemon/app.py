@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import signal
+import sys
 from typing import Any
 
 import structlog
@@ -30,6 +31,9 @@ _log = structlog.get_logger("cablectl.daemon")
 
 #: How long shutdown waits for telemetry confirming all duties are zero, s.
 SHUTDOWN_CONFIRM_S = 0.5
+#: GIL switch interval while the daemon runs: a worker thread (the IK) holds the GIL for at
+#: most this long before the control loop gets it back (CPython's default is 5 ms).
+GIL_SWITCH_INTERVAL_S = 0.0005
 
 
 def serial_opener(config: DaemonConfig) -> Opener:
@@ -145,6 +149,7 @@ class Daemon:
 
 async def run_daemon(config: DaemonConfig, **kwargs: Any) -> None:
     """Run a daemon until SIGTERM or SIGINT."""
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     daemon = Daemon(config, **kwargs)
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):

@@ -272,14 +272,19 @@ class Controller:
         lengths = np.asarray(self.axis_map.positions_to_lengths(self.positions_mm)) * 1e-3
         return actuator_lengths_to_arcs(lengths, self.geometry)
 
-    def set_tip(
+    async def set_tip(
         self, position_m: Sequence[float], direction: Sequence[float] | None
     ) -> dict[str, Any]:
-        """Move the tip to a position (m), optionally pointing along ``direction``."""
-        now = self._require_motion_allowed()
+        """Move the tip to a position (m), optionally pointing along ``direction``.
+
+        The inverse kinematics runs in a worker thread: a hard or unreachable target can take
+        a while to solve, and the control loop on the event loop must not wait for it.
+        """
+        self._require_motion_allowed()
         current = self.measured_arcs()
         try:
-            result = solve_ik(
+            result = await asyncio.to_thread(
+                solve_ik,
                 np.asarray(position_m, dtype=float),
                 self.geometry,
                 initial_arcs=current,
@@ -292,6 +297,7 @@ class Controller:
                 str(exc),
                 {"nearest_position_m": list(exc.nearest_position_m or ())},
             ) from None
+        now = self._require_motion_allowed()  # the state may have changed while solving
         lengths = (np.asarray(result.lengths_m) * 1e3).tolist()
         positions = self.check_lengths(lengths)
         reply = self._move_to_positions(positions, now)

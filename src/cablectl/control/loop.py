@@ -112,7 +112,7 @@ class ControlConfig(BaseModel):
         ),
     )
     velocity_lead_s: float = Field(
-        default=0.05,
+        default=0.08,
         ge=0.0,
         le=0.5,
         description=(
@@ -127,6 +127,23 @@ class ControlConfig(BaseModel):
         description=(
             "Time constant of the low-pass on |target − measured| used by the settle test, s,"
             " so sensor noise alone does not keep an axis 'moving' (0: unfiltered)."
+        ),
+    )
+    slowdown_error_mm: float = Field(
+        default=0.5,
+        gt=0.0,
+        description=(
+            "When any axis trails its setpoint by more than this (mm), the whole profile is"
+            " slowed down, so an actuator that cannot keep up (load, low supply) keeps the"
+            " six axes coordinated instead of falling behind and winding up (inf: never)."
+        ),
+    )
+    stall_error_mm: float = Field(
+        default=2.0,
+        gt=0.0,
+        description=(
+            "Tracking error (mm) at which the profile clock stops altogether; between"
+            " slowdown_error_mm and this the profile speed falls linearly."
         ),
     )
     replan_gap_s: float = Field(
@@ -157,6 +174,8 @@ class ControlConfig(BaseModel):
     def _check_range(self) -> ControlConfig:
         if not self.position_min_mm < self.position_max_mm:
             raise ValueError("position_min_mm must be below position_max_mm")
+        if not self.slowdown_error_mm < self.stall_error_mm:
+            raise ValueError("slowdown_error_mm must be below stall_error_mm")
         return self
 
     def gains_for(self, axis: int) -> PidGains:
@@ -197,6 +216,7 @@ class ControlStatus:
     errors_mm: tuple[float, ...] | None
     target_errors_mm: tuple[float, ...] | None
     duties: tuple[int, ...]
+    time_scale: float
     move_start_s: float | None
     move_end_s: float | None
     stats: LoopStats
@@ -220,6 +240,11 @@ class ControlLoop:
         self._measured: tuple[float, ...] | None = None
         self._duties: tuple[int, ...] = (0,) * AXIS_COUNT
         self._last_time: float | None = None
+        # Profile clock: advances at `_rate` (≤ 1) times board time; slowed by tracking lag.
+        self._ptime = 0.0
+        self._clock_ref = 0.0
+        self._rate = 1.0
+        self._lag_mm = 0.0
         self._moving = False
         self._settle_count = 0
         self._settle_err: list[float] | None = None
@@ -284,10 +309,16 @@ class ControlLoop:
                 )
         return out
 
+    def _profile_time(self, now: float) -> float:
+        dt = now - self._clock_ref
+        return self._ptime + self._rate * dt if dt > 0.0 else self._ptime
+
     def _start_state(self, now: float) -> tuple[tuple[float, ...], tuple[float, ...]]:
         """Where a new profile starts: the current profile's state, or the measurement."""
         if self._profile is not None and self._mode != "idle":
-            return self._profile.sample(now)
+            p, v = self._profile.sample(self._profile_time(now))
+            r = self._rate
+            return p, tuple(r * x for x in v)
         if self._measured is None or not all(math.isfinite(p) for p in self._measured):
             raise UsageError("no valid measurement yet: step() the loop before setting a target")
         return self._measured, (0.0,) * AXIS_COUNT
@@ -296,6 +327,9 @@ class ControlLoop:
         if self._mode == "idle":
             for pid in self._pids:
                 pid.reset()
+        self._ptime = self._clock_ref = profile.start_time_s
+        self._rate = 1.0
+        self._lag_mm = 0.0
         self._profile = profile
         self._targets = targets
         self._mode = "moving"
@@ -382,11 +416,36 @@ class ControlLoop:
             self._duties = (0,) * AXIS_COUNT
             return self._duties
 
-        done = profile.done(now)
-        setpoints, velocities = profile.sample(now)
+        ptime = self._ptime
+        rate = self._rate
+        if not profile.done(ptime):
+            cfg = self._config
+            lag = self._lag_mm
+            slow = cfg.slowdown_error_mm
+            if lag <= slow:
+                target_rate = 1.0
+            else:
+                target_rate = 1.0 - (lag - slow) / (cfg.stall_error_mm - slow)
+                target_rate = target_rate if target_rate > 0.0 else 0.0
+            # Rate slewed so that v·dr/dt stays within the acceleration limit.
+            max_dr = gap * cfg.profile.max_accel_mm_s2 / cfg.profile.max_speed_mm_s
+            dr = target_rate - rate
+            rate += max_dr if dr > max_dr else (-max_dr if dr < -max_dr else dr)
+            self._rate = rate
+        dt_clock = now - self._clock_ref
+        if dt_clock > 0.0:
+            ptime += rate * dt_clock
+        self._ptime = ptime
+        self._clock_ref = now
+        done = profile.done(ptime)
+        setpoints, velocities = profile.sample(ptime)
         self._setpoints = setpoints
-        if self._lead > 0.0 and not done:
-            velocities = profile.sample(now + self._lead)[1]
+        if not done:
+            if self._lead > 0.0:
+                velocities = profile.sample(ptime + self._lead * rate)[1]
+            if rate != 1.0:
+                velocities = tuple(rate * v for v in velocities)
+        lag = 0.0
         targets = self._targets if self._targets is not None else setpoints
         duties = []
         in_position = True
@@ -411,6 +470,8 @@ class ControlLoop:
             duties.append(1000 if d > 1000 else (-1000 if d < -1000 else d))
             e = sp - m
             ae = e if e >= 0.0 else -e
+            if ae > lag:
+                lag = ae
             if ae > err_max[i]:
                 err_max[i] = ae
             err_sq[i] += e * e
@@ -422,6 +483,7 @@ class ControlLoop:
                 in_position = False
         self._err_n += 1
         self._in_position = in_position
+        self._lag_mm = lag
 
         if done:
             if self._mode == "moving":
@@ -440,7 +502,11 @@ class ControlLoop:
         if self._targets is None or not all(math.isfinite(p) for p in positions_mm):
             return
         start = tuple(float(p) for p in positions_mm)
-        self._profile = MotionProfile.plan(start, self._targets, now, self._config.profile)
+        profile = MotionProfile.plan(start, self._targets, now, self._config.profile)
+        self._profile = profile
+        self._ptime = self._clock_ref = now
+        self._rate = 1.0
+        self._lag_mm = 0.0
         self._mode = "moving"
         self._settle_count = 0
 
@@ -484,7 +550,12 @@ class ControlLoop:
             errors_mm=errors,
             target_errors_mm=target_errors,
             duties=self._duties,
+            time_scale=self._rate,
             move_start_s=profile.start_time_s if profile is not None else None,
-            move_end_s=profile.end_time_s if profile is not None else None,
+            move_end_s=(
+                self._clock_ref + max(profile.end_time_s - self._ptime, 0.0)
+                if profile is not None
+                else None
+            ),
             stats=stats,
         )

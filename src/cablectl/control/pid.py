@@ -45,9 +45,9 @@ class PidGains(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    kp: float = Field(default=600.0, ge=0.0, description="Proportional gain, ‰ per mm of error.")
+    kp: float = Field(default=1000.0, ge=0.0, description="Proportional gain, ‰ per mm of error.")
     ki: float = Field(
-        default=300.0, ge=0.0, description="Integral gain, ‰ per (mm·s) of accumulated error."
+        default=1500.0, ge=0.0, description="Integral gain, ‰ per (mm·s) of accumulated error."
     )
     kd: float = Field(
         default=15.0,
@@ -71,7 +71,7 @@ class PidGains(BaseModel):
         description="Largest rate of change of the output, ‰ per second (inf: no limit).",
     )
     integral_limit: float = Field(
-        default=300.0, ge=0.0, description="Largest |integral term|, ‰ of full duty."
+        default=700.0, ge=0.0, description="Largest |integral term|, ‰ of full duty."
     )
     anti_windup: AntiWindup = Field(
         default="conditional",
@@ -89,6 +89,14 @@ class PidGains(BaseModel):
             " kd = 0 (as control_toolbox)."
         ),
     )
+    integrate_in_motion: bool = Field(
+        default=False,
+        description=(
+            "Also integrate while the profile moves (velocity_ff ≠ 0). Off: the integrator"
+            " keeps its value during moves and acts at standstill, so tracking lag (or an"
+            " actuator running at its speed limit) cannot wind it up before the target."
+        ),
+    )
     deadband_duty: float = Field(
         default=40.0,
         ge=0.0,
@@ -99,7 +107,7 @@ class PidGains(BaseModel):
         ),
     )
     deadband_error_mm: float = Field(
-        default=0.03,
+        default=0.08,
         ge=0.0,
         description=(
             "The deadband offset is applied only while |error| exceeds this, mm (or while the"
@@ -145,6 +153,7 @@ class PidController:
         "_gains",
         "_guarded",
         "_ilim",
+        "_imotion",
         "_integral",
         "_kd",
         "_ki",
@@ -175,6 +184,7 @@ class PidController:
         self._olim = g.output_limit
         self._slew = g.slew_limit_per_s
         self._ilim = g.integral_limit
+        self._imotion = g.integrate_in_motion
         self._aw_back_calc = g.anti_windup == "back_calculation"
         self._tt = g.effective_tracking_time_s()
         self._db_duty = g.deadband_duty
@@ -281,7 +291,7 @@ class PidController:
             elif u < prev - max_step:
                 u = prev - max_step
             ki = self._ki
-            if ki > 0.0:
+            if ki > 0.0 and (velocity_ff == 0.0 or self._imotion):
                 if self._aw_back_calc:
                     k = dt / self._tt
                     integral += ki * error * dt + (u - v) * (k if k < 1.0 else 1.0)

@@ -23,6 +23,8 @@ from cablectl.errors import UsageError
 __all__ = ["AxisGeometry", "AxisMap", "StrokeLimitError", "default_axis_geometries"]
 
 STROKE_MM = 150.0
+STROKE_TOLERANCE_MM = 1e-9
+"""Float rounding allowed beyond a stroke end (the result is clamped onto it)."""
 
 
 class StrokeLimitError(UsageError):
@@ -106,11 +108,11 @@ class AxisMap(BaseModel):
         out = []
         for i, (geo, length) in enumerate(zip(self.axes, lengths_mm, strict=True)):
             p = geo.position_mm(float(length))
-            if not geo.stroke_min_mm <= p <= geo.stroke_max_mm:
-                raise StrokeLimitError(
-                    i, p, geo.stroke_min_mm, geo.stroke_max_mm, f"cable length {length:.3f} mm"
-                )
-            out.append(p)
+            lo, hi = geo.stroke_min_mm, geo.stroke_max_mm
+            if not lo - STROKE_TOLERANCE_MM <= p <= hi + STROKE_TOLERANCE_MM:
+                raise StrokeLimitError(i, p, lo, hi, f"cable length {length:.3f} mm")
+            # Rounding at the very ends of the stroke is not a violation.
+            out.append(lo if p < lo else (hi if p > hi else p))
         return tuple(out)
 
     def positions_to_lengths(self, positions_mm: Sequence[float]) -> tuple[float, ...]:
@@ -124,7 +126,6 @@ class AxisMap(BaseModel):
         if len(positions_mm) != len(self.axes):
             raise UsageError(f"expected {len(self.axes)} positions, got {len(positions_mm)}")
         for i, (geo, p) in enumerate(zip(self.axes, positions_mm, strict=True)):
-            if not geo.stroke_min_mm <= p <= geo.stroke_max_mm:
-                raise StrokeLimitError(
-                    i, float(p), geo.stroke_min_mm, geo.stroke_max_mm, "the target"
-                )
+            lo, hi = geo.stroke_min_mm, geo.stroke_max_mm
+            if not lo - STROKE_TOLERANCE_MM <= p <= hi + STROKE_TOLERANCE_MM:
+                raise StrokeLimitError(i, float(p), lo, hi, "the target")

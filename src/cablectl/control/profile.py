@@ -146,7 +146,15 @@ class MotionProfile:
     holds the goal exactly, with zero velocity.
     """
 
-    __slots__ = ("_axes", "_duration", "_goal", "_start", "_start_time", "_start_velocity")
+    __slots__ = (
+        "_axes",
+        "_duration",
+        "_end_time",
+        "_goal",
+        "_start",
+        "_start_time",
+        "_start_velocity",
+    )
 
     def __init__(
         self,
@@ -164,6 +172,7 @@ class MotionProfile:
         self._start_velocity = start_velocity_mm_s
         self._goal = goal_mm
         self._duration = duration_s
+        self._end_time = start_time_s + duration_s
         self._axes = axes
 
     @classmethod
@@ -210,7 +219,9 @@ class MotionProfile:
             a = amax
             if ref > 0.0 and d != 0.0:
                 a_scaled = amax * min(abs(d) / ref, 1.0)
-                vc = _solve_cruise(d, v, a_scaled, duration, vmax)
+                # (A vanishing distance would underflow the scaled acceleration.)
+                if a_scaled > 1e-9 * amax:
+                    vc = _solve_cruise(d, v, a_scaled, duration, vmax)
                 if vc is not None:
                     a = a_scaled
                     if vc * v < 0.0:
@@ -244,7 +255,7 @@ class MotionProfile:
     @property
     def end_time_s(self) -> float:
         """Board time at which every axis arrives, s."""
-        return self._start_time + self._duration
+        return self._end_time
 
     @property
     def start_mm(self) -> tuple[float, ...]:
@@ -258,13 +269,13 @@ class MotionProfile:
 
     def done(self, now: float) -> bool:
         """Whether the profile has reached its goal at board time ``now``."""
-        return now - self._start_time >= self._duration
+        return now >= self._end_time
 
     def sample(self, now: float) -> tuple[tuple[float, ...], tuple[float, ...]]:
         """Return (positions mm, velocities mm/s) at board time ``now``."""
-        t = now - self._start_time
-        if t >= self._duration:
+        if now >= self._end_time:
             return self._goal, (0.0,) * len(self._goal)
+        t = now - self._start_time
         if t <= 0.0:
             return self._start, self._start_velocity
         duration = self._duration

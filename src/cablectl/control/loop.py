@@ -16,10 +16,22 @@ lowers the calibrated position, e.g. a reversed SoftPot without ``invert_mask``)
 
 Modes: **idle** (no target yet, or after :meth:`ControlLoop.disable`): duties 0.
 **moving**: following a :class:`~cablectl.control.profile.MotionProfile` toward
-the target. **holding**: the profile has ended; the PIDs hold the target. The
-``moving`` flag is true from :meth:`set_target` until every axis has been within
-``settle_tolerance_mm`` of its target for ``settle_samples`` consecutive samples
-after the profile ended ("arrived"); it then stays false until the next target.
+the target. **holding**: the profile has ended; the PIDs hold the target.
+
+Each PID gets the profile position as setpoint and, as velocity feed-forward,
+the profile velocity ``velocity_lead_s`` ahead (the actuators lag by about their
+time constant). The profile runs on its own clock: it advances at ``time_scale``
+× board time, 1 normally, falling linearly to 0 while the worst tracking error
+grows from ``slowdown_error_mm`` to ``stall_error_mm`` (slew-limited so the
+extra acceleration stays within the limit). An actuator that cannot keep up —
+load, a soft limit, a jam — thus holds the others back and the six stay
+coordinated; at ``time_scale`` ≤ 5 % the status reports the move ``stalled``.
+
+Arrival: the ``moving`` flag is true from :meth:`ControlLoop.set_target` until,
+after the profile has ended, every axis's low-pass-filtered (``settle_filter_s``)
+|target − measured| has stayed below ``settle_tolerance_mm`` for
+``settle_samples`` consecutive samples; it then stays false (holding) until the
+next target, even if a disturbance later pushes an axis away.
 
 Timing: a board-time gap larger than 1.5 nominal periods counts the missing
 samples (``round(gap/period) − 1``, or ``lost_samples`` if larger). A gap longer
@@ -54,6 +66,8 @@ __all__ = [
 
 AXIS_COUNT = 6
 LoopMode = Literal["idle", "moving", "holding"]
+STALLED_TIME_SCALE = 0.05
+"""A move whose profile clock runs at or below this fraction of real time is 'stalled'."""
 
 
 class TargetOutOfRangeError(UsageError):
@@ -174,7 +188,7 @@ class ControlConfig(BaseModel):
     def _check_range(self) -> ControlConfig:
         if not self.position_min_mm < self.position_max_mm:
             raise ValueError("position_min_mm must be below position_max_mm")
-        if not self.slowdown_error_mm < self.stall_error_mm:
+        if not (self.slowdown_error_mm < self.stall_error_mm or math.isinf(self.slowdown_error_mm)):
             raise ValueError("slowdown_error_mm must be below stall_error_mm")
         return self
 
@@ -204,7 +218,15 @@ class LoopStats:
 
 @dataclass(frozen=True, slots=True)
 class ControlStatus:
-    """A snapshot of the loop after its last sample."""
+    """A snapshot of the loop after its last sample.
+
+    ``targets_mm``: the goal; ``setpoints_mm``: where the profile is now;
+    ``errors_mm`` = setpoint − measured (what the PIDs see); ``target_errors_mm``
+    = target − measured; ``in_position``: every filtered target error within the
+    settle tolerance; ``time_scale``: speed of the profile clock (1 = as planned);
+    ``move_end_s``: expected arrival in board time at the current scale 1.
+    All ``None`` while idle.
+    """
 
     time_s: float
     mode: LoopMode
@@ -217,6 +239,7 @@ class ControlStatus:
     target_errors_mm: tuple[float, ...] | None
     duties: tuple[int, ...]
     time_scale: float
+    stalled: bool
     move_start_s: float | None
     move_end_s: float | None
     stats: LoopStats
@@ -551,6 +574,7 @@ class ControlLoop:
             target_errors_mm=target_errors,
             duties=self._duties,
             time_scale=self._rate,
+            stalled=self._mode == "moving" and self._rate <= STALLED_TIME_SCALE,
             move_start_s=profile.start_time_s if profile is not None else None,
             move_end_s=(
                 self._clock_ref + max(profile.end_time_s - self._ptime, 0.0)

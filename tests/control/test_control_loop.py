@@ -280,7 +280,7 @@ def test_every_config_field_is_documented(model: type[BaseModel]) -> None:
         assert info.description, f"{model.__name__}.{name} has no description"
 
 
-def test_set_gains_is_bumpless_at_loop_level() -> None:
+def test_reconfigure_is_bumpless_at_loop_level() -> None:
     loop = ControlLoop()
     loop.step(0.0, [50.0] * 6)
     loop.set_target([50.2] * 6, 0.0)
@@ -288,6 +288,6 @@ def test_set_gains_is_bumpless_at_loop_level() -> None:
     for _ in range(400):
         before = loop.step(t, [50.0] * 6)
         t += P
-    loop.set_gains(ControlConfig(gains=PidGains(kp=2000.0, ki=500.0)))
+    loop.reconfigure(ControlConfig(gains=PidGains(kp=2000.0, ki=500.0)))
     after = loop.step(t, [50.0] * 6)
     assert max(abs(a - b) for a, b in zip(after, before, strict=True)) <= 2

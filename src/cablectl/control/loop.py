@@ -302,8 +302,8 @@ class ControlLoop:
         """The motion profile being followed (None when idle)."""
         return self._profile
 
-    def set_gains(self, config: ControlConfig) -> None:
-        """Adopt a new configuration's gains bumplessly (other fields are taken as well)."""
+    def reconfigure(self, config: ControlConfig) -> None:
+        """Adopt a new configuration: gains change bumplessly, limits apply from the next move."""
         self._config = config
         for i, pid in enumerate(self._pids):
             pid.set_gains(config.gains_for(i))
@@ -520,9 +520,14 @@ class ControlLoop:
 
     def _replan_after_gap(self, now: float, positions_mm: Sequence[float]) -> None:
         self._replans += 1
+        # Derivative and slew state are stale; the integral (the static load) is not.
         for pid in self._pids:
-            pid.reset()
-        if self._targets is None or not all(math.isfinite(p) for p in positions_mm):
+            pid.reset(integral=pid.integral)
+        if (
+            self._mode != "moving"
+            or self._targets is None
+            or not all(math.isfinite(p) for p in positions_mm)
+        ):
             return
         start = tuple(float(p) for p in positions_mm)
         profile = MotionProfile.plan(start, self._targets, now, self._config.profile)

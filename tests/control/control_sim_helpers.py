@@ -56,17 +56,18 @@ def make_sim(
     calibration: Calibration | None = None,
     config: ControlConfig | None = None,
     drop_probability: float = 0.0,
+    rate_hz: float = RATE_HZ,
 ) -> tuple[ClosedLoopSim, ControlLoop, ActuatorBank]:
     rng = np.random.default_rng(seed)
     bank = ActuatorBank(params, start_mm)
     sensors = SoftPotBank([sensor or SensorParams(noise_counts=noise_counts)] * 6, rng)
-    loop = ControlLoop(config)
+    loop = ControlLoop(config or ControlConfig(sample_rate_hz=rate_hz))
     sim = ClosedLoopSim(
         loop,
         bank,
         sensors,
         calibration=calibration or Calibration.nominal(),
-        sample_rate_hz=RATE_HZ,
+        sample_rate_hz=rate_hz,
         drop_probability=drop_probability,
     )
     return sim, loop, bank

@@ -53,6 +53,14 @@ def test_mixed_six_axis_move() -> None:
     assert_meets_spec(r)
 
 
+def test_same_gains_work_at_500_hz() -> None:
+    # oversample 3 at 500 Hz (protocol.md §1.6): a little more noise per reading.
+    sensor = SensorParams(oversample=3)
+    r = run_move(NOMINAL, MIXED_START, MIXED_GOAL, seed=13, rate_hz=500.0, sensor=sensor)
+    assert_meets_spec(r)
+    assert r.loop.status().stats.missed_samples == 0
+
+
 def test_axes_arrive_together() -> None:
     r = run_move(NOMINAL, MIXED_START, MIXED_GOAL, seed=3)
     goal = np.array(MIXED_GOAL)

@@ -19,6 +19,7 @@ The control law, evaluated once per sample with ``dt = now − previous now``::
     I     += (ki · e + (u − v) / Tt) · dt     # back-calculation, or
     I     += ki · e · dt  unless saturated and e pushes further  # conditional
     I      = clamp(I, ±integral_limit)
+    (I is updated only at standstill, velocity_ff = 0, unless integrate_in_motion)
 
 The derivative acts on the measured rate, relative to the profile's own velocity
 ``velocity_ff`` (zero for a plain setpoint): a step of the setpoint changes only
@@ -26,6 +27,16 @@ The derivative acts on the measured rate, relative to the profile's own velocity
 it. The integrator stores ``I`` in ‰ (it accumulates ``ki · e``), so a change of
 ``ki`` never makes the output jump; :meth:`PidController.set_gains` additionally
 moves the change of the other terms into ``I`` (bumpless transfer).
+
+Why the integrator rests while the profile moves (default): with velocity
+feed-forward the tracking error during a move is the actuator's lag, not a
+steady load; integrating it winds ``I`` up — worst when an actuator runs at its
+speed limit — and the move then overshoots its target. ``I`` keeps the value it
+had at standstill (the static load) and resumes as the profile arrives.
+
+The defaults are tuned (``tests/control/test_control_closed_loop.py``) for the
+prototype's actuators: 5.7 mm/s at full duty, a static deadband of 5–8 % duty,
+time constant 30–80 ms, ±5 % speed spread, at 200–500 Hz.
 """
 
 from __future__ import annotations

@@ -259,7 +259,6 @@ class ControlLoop:
         self._profile: MotionProfile | None = None
         self._targets: tuple[float, ...] | None = None
         self._setpoints: tuple[float, ...] | None = None
-        self._velocities: tuple[float, ...] = (0.0,) * AXIS_COUNT
         self._measured: tuple[float, ...] | None = None
         self._duties: tuple[int, ...] = (0,) * AXIS_COUNT
         self._last_time: float | None = None

@@ -19,6 +19,7 @@ The control law, evaluated once per sample with ``dt = now − previous now``::
     I     += (ki · e + (u − v) / Tt) · dt     # back-calculation, or
     I     += ki · e · dt  unless saturated and e pushes further  # conditional
     I      = clamp(I, ±integral_limit)
+    (I is updated only at standstill, velocity_ff = 0, unless integrate_in_motion)
 
 The derivative acts on the measured rate, relative to the profile's own velocity
 ``velocity_ff`` (zero for a plain setpoint): a step of the setpoint changes only
@@ -26,6 +27,16 @@ The derivative acts on the measured rate, relative to the profile's own velocity
 it. The integrator stores ``I`` in ‰ (it accumulates ``ki · e``), so a change of
 ``ki`` never makes the output jump; :meth:`PidController.set_gains` additionally
 moves the change of the other terms into ``I`` (bumpless transfer).
+
+Why the integrator rests while the profile moves (default): with velocity
+feed-forward the tracking error during a move is the actuator's lag, not a
+steady load; integrating it winds ``I`` up — worst when an actuator runs at its
+speed limit — and the move then overshoots its target. ``I`` keeps the value it
+had at standstill (the static load) and resumes as the profile arrives.
+
+The defaults are tuned (``tests/control/test_control_closed_loop.py``) for the
+prototype's actuators: 5.7 mm/s at full duty, a static deadband of 5–8 % duty,
+time constant 30–80 ms, ±5 % speed spread, at 200–500 Hz.
 """
 
 from __future__ import annotations
@@ -45,9 +56,9 @@ class PidGains(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    kp: float = Field(default=600.0, ge=0.0, description="Proportional gain, ‰ per mm of error.")
+    kp: float = Field(default=1000.0, ge=0.0, description="Proportional gain, ‰ per mm of error.")
     ki: float = Field(
-        default=300.0, ge=0.0, description="Integral gain, ‰ per (mm·s) of accumulated error."
+        default=1500.0, ge=0.0, description="Integral gain, ‰ per (mm·s) of accumulated error."
     )
     kd: float = Field(
         default=15.0,
@@ -71,7 +82,7 @@ class PidGains(BaseModel):
         description="Largest rate of change of the output, ‰ per second (inf: no limit).",
     )
     integral_limit: float = Field(
-        default=300.0, ge=0.0, description="Largest |integral term|, ‰ of full duty."
+        default=700.0, ge=0.0, description="Largest |integral term|, ‰ of full duty."
     )
     anti_windup: AntiWindup = Field(
         default="conditional",
@@ -89,6 +100,14 @@ class PidGains(BaseModel):
             " kd = 0 (as control_toolbox)."
         ),
     )
+    integrate_in_motion: bool = Field(
+        default=False,
+        description=(
+            "Also integrate while the profile moves (velocity_ff ≠ 0). Off: the integrator"
+            " keeps its value during moves and acts at standstill, so tracking lag (or an"
+            " actuator running at its speed limit) cannot wind it up before the target."
+        ),
+    )
     deadband_duty: float = Field(
         default=40.0,
         ge=0.0,
@@ -99,7 +118,7 @@ class PidGains(BaseModel):
         ),
     )
     deadband_error_mm: float = Field(
-        default=0.03,
+        default=0.08,
         ge=0.0,
         description=(
             "The deadband offset is applied only while |error| exceeds this, mm (or while the"
@@ -145,6 +164,7 @@ class PidController:
         "_gains",
         "_guarded",
         "_ilim",
+        "_imotion",
         "_integral",
         "_kd",
         "_ki",
@@ -175,6 +195,7 @@ class PidController:
         self._olim = g.output_limit
         self._slew = g.slew_limit_per_s
         self._ilim = g.integral_limit
+        self._imotion = g.integrate_in_motion
         self._aw_back_calc = g.anti_windup == "back_calculation"
         self._tt = g.effective_tracking_time_s()
         self._db_duty = g.deadband_duty
@@ -281,7 +302,7 @@ class PidController:
             elif u < prev - max_step:
                 u = prev - max_step
             ki = self._ki
-            if ki > 0.0:
+            if ki > 0.0 and (velocity_ff == 0.0 or self._imotion):
                 if self._aw_back_calc:
                     k = dt / self._tt
                     integral += ki * error * dt + (u - v) * (k if k < 1.0 else 1.0)

@@ -6,7 +6,6 @@ Real time: every move here takes the seconds the actuators need.
 from __future__ import annotations
 
 import asyncio
-import math
 
 import pytest
 from daemon_rig import Rig
@@ -34,68 +33,62 @@ def slowest_axis_min_time_s(rig: Rig, start_mm: list[float], goal_mm: list[float
     return worst
 
 
-async def move_and_watch(rig: Rig, kappa_phi: list[tuple[float, float]]) -> dict[str, object]:
-    """Command a move, stream telemetry at 100 Hz until it settles, then hold 0.5 s."""
-    status = await rig.client.get_status()
-    start = [a["measured_mm"] for a in status["axes"]]
-    samples: list[list[float]] = []
-    stream = rig.client.telemetry(100.0)
-    collector_started = asyncio.Event()
-
-    async def collect() -> None:
-        async for note in stream:
-            collector_started.set()
-            samples.append(note["measured_mm"])
-
-    collector = asyncio.create_task(collect())
-    await asyncio.wait_for(collector_started.wait(), 5)
-    loop = asyncio.get_running_loop()
-    t0 = loop.time()
-    reply = await rig.client.set_arcs(kappa_phi)
-    done = await rig.client.wait_until_arrived(60)
-    elapsed = loop.time() - t0
-    await asyncio.sleep(0.5)
-    collector.cancel()
-    await rig.client.rpc.call("unsubscribe")
-    final = await rig.client.get_status()
-    return {
-        "start": start,
-        "goal": reply["lengths_mm"],
-        "arrived": done["arrived"],
-        "elapsed_s": elapsed,
-        "samples": samples,
-        "final": [a["measured_mm"] for a in final["axes"]],
-    }
-
-
-def overshoot_mm(start: list[float], goal: list[float], samples: list[list[float]]) -> float:
-    """Largest excursion past the goal, in the direction of travel, over all axes."""
+def true_overshoot_mm(track: list[tuple[float, ...]], start: tuple[float, ...]) -> float:
+    """Physical overshoot: excursion past where each actuator finally rests, along its travel."""
+    rest = track[-1]
     worst = 0.0
     for i in range(6):
-        direction = math.copysign(1.0, goal[i] - start[i])
-        if abs(goal[i] - start[i]) < 1.0:
-            continue  # an axis that barely moves has no direction to overshoot in
-        for s in samples:
-            worst = max(worst, (s[i] - goal[i]) * direction)
+        travel = rest[i] - start[i]
+        if abs(travel) < 0.5:
+            continue
+        sign = 1.0 if travel > 0 else -1.0
+        worst = max(worst, max((p[i] - rest[i]) * sign for p in track))
     return worst
 
 
-async def test_moves_reach_targets_fast_and_without_overshoot(rig: Rig) -> None:
-    for kappa_phi in ([(1.6, 0.0), (0.0, 0.0)], [(1.0, math.pi), (3.0, 0.5)]):
-        result = await move_and_watch(rig, kappa_phi)
-        goal, final = result["goal"], result["final"]
-        assert result["arrived"] is True
-        errors = [abs(f - g) for f, g in zip(final, goal, strict=True)]  # type: ignore[arg-type]
+async def test_moves_reach_targets_fast_and_without_overshoot(fast_rig: Rig) -> None:
+    """Measured on the board's clock, with the emulator in deterministic mode over the pty."""
+    rig = fast_rig
+    # Long moves (~25-43 mm on the longest cable, 4.5-8 s): the fixed costs of a move
+    # (acceleration, settling) are ~0.2 s, so the 10 % bound means something only past ~20 mm.
+    for kappa_phi in ([(4.5, 0.0), (0.0, 0.0)], [(0.0, 0.0), (0.0, 0.0)], [(2.5, 2.0), (5.0, -1)]):
+        start = [a["measured_mm"] for a in (await rig.client.get_status())["axes"]]
+        true_start = rig.emulator.truth().positions_mm
+        track: list[tuple[float, ...]] = []
+        reply = await rig.client.set_arcs(kappa_phi)
+        waiting = asyncio.create_task(rig.client.wait_until_arrived(60))
+        while not waiting.done():  # the true positions at (nearly) every emulated millisecond
+            track.append(rig.emulator.truth().positions_mm)
+            await asyncio.sleep(0)
+        done = waiting.result()
+        assert done["arrived"] is True
+        move = done["status"]["last_move"]
+        assert move["start_board_time_us"] == reply["start_board_time_us"]
+        goal = reply["lengths_mm"]
+        # hold for 0.5 s (emulated) and look again: still on target, no late overshoot
+        t_arrived = move["arrived_board_time_us"]
+        while rig.emulator.truth().board_time_us < t_arrived + 500_000:  # type: ignore[operator]
+            track.append(rig.emulator.truth().positions_mm)
+            await asyncio.sleep(0)
+        status = await rig.client.get_status()
+        final = [a["measured_mm"] for a in status["axes"]]
+        errors = [abs(f - g) for f, g in zip(final, goal, strict=True)]
+        t_min = slowest_axis_min_time_s(rig, start, goal)
+        over = true_overshoot_mm(track, true_start)
+        print(
+            f"move {kappa_phi}: {move['duration_s']:.3f} s vs minimum {t_min:.3f} s "
+            f"({move['duration_s'] / t_min:.3f}x), final error {max(errors):.3f} mm (measured), "
+            f"overshoot {over:.3f} mm (true), {max(status['last_move']['overshoot_mm']):.3f} mm "
+            f"(measured, incl. sensor noise), {len(track)} truth samples"
+        )
         assert max(errors) <= TOLERANCE_MM, errors
-        t_min = slowest_axis_min_time_s(rig, result["start"], goal)  # type: ignore[arg-type]
-        assert t_min > 1.5  # a move long enough for the 10 % bound to mean something
-        assert result["elapsed_s"] <= 1.10 * t_min, (result["elapsed_s"], t_min)
-        over = overshoot_mm(result["start"], goal, result["samples"])  # type: ignore[arg-type]
+        assert t_min > 4.0  # long enough for the 10 % bound to mean something
+        assert move["duration_s"] <= 1.10 * t_min, (move["duration_s"], t_min)
         assert over <= TOLERANCE_MM, over
-        # Task space: the emulator's true tip agrees with the model to the sensor's accuracy.
+        # Task space: the emulator's true cable lengths agree to the sensors' accuracy.
         truth = rig.emulator.truth()
-        true_err = [abs(t - g) for t, g in zip(truth.cable_lengths_mm, goal, strict=True)]  # type: ignore[arg-type]
-        assert max(true_err) < 2.0  # uncalibrated SoftPot nonlinearity is up to ±1.5 mm
+        true_err = [abs(t - g) for t, g in zip(truth.cable_lengths_mm, goal, strict=True)]
+        assert max(true_err) < 2.0  # the uncalibrated SoftPot nonlinearity is up to ±1.5 mm
 
 
 async def test_bad_requests_get_structured_errors_and_change_nothing(rig: Rig) -> None:

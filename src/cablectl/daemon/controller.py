@@ -16,7 +16,7 @@ import math
 import time
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -53,6 +53,39 @@ class ErrorRecord:
     message: str
 
 
+@dataclass(slots=True)
+class MoveRecord:
+    """Timing and overshoot of the latest move, on the board's clock."""
+
+    start_board_time_us: int
+    start_mm: tuple[float, ...]
+    goal_mm: tuple[float, ...]
+    arrived_board_time_us: int | None = None
+    overshoot_mm: list[float] = field(default_factory=lambda: [0.0] * 6)
+
+    def observe(self, board_time_us: int, positions_mm: Sequence[float], moving: bool) -> None:
+        """Update with one sample (overshoot: excursion past the goal in the travel direction)."""
+        for i in range(6):
+            travel = self.goal_mm[i] - self.start_mm[i]
+            if -0.5 < travel < 0.5:
+                continue  # an axis that barely moves has no direction to overshoot in
+            over = (positions_mm[i] - self.goal_mm[i]) * (1.0 if travel > 0 else -1.0)
+            if over > self.overshoot_mm[i]:
+                self.overshoot_mm[i] = over
+        if not moving and self.arrived_board_time_us is None:
+            self.arrived_board_time_us = board_time_us
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready form for get_status."""
+        end = self.arrived_board_time_us
+        return {
+            "start_board_time_us": self.start_board_time_us,
+            "arrived_board_time_us": end,
+            "duration_s": None if end is None else (end - self.start_board_time_us) * 1e-6,
+            "overshoot_mm": list(self.overshoot_mm),
+        }
+
+
 class Controller:
     """Position control of the six axes and the target checks of the API."""
 
@@ -72,6 +105,7 @@ class Controller:
         self._rest_m = np.asarray(self.geometry.arrays.rest_length_m)
         self.compute_time_max_s = 0.0
         self.samples_while_estopped = 0
+        self.last_move: MoveRecord | None = None
         #: Set whenever no move is in progress (wait_until_arrived waits on it).
         self.arrived = asyncio.Event()
         self.arrived.set()
@@ -121,7 +155,10 @@ class Controller:
         duty = self.loop.step(
             sample.board_time_us * 1e-6, positions, lost_samples=sample.frames_lost_before
         )
-        if not self.loop.moving:
+        moving = self.loop.moving
+        if self.last_move is not None:
+            self.last_move.observe(sample.board_time_us, positions, moving)
+        if not moving:
             self.arrived.set()
         elapsed = time.perf_counter() - started
         if elapsed > self.compute_time_max_s:
@@ -227,12 +264,18 @@ class Controller:
         except UsageError as exc:
             raise RpcError(NOT_READY, str(exc)) from None
         self.arrived.clear()
+        sample, measured = self.last_sample, self.positions_mm
+        if sample is None or measured is None:  # guarded by _require_motion_allowed
+            raise RpcError(NOT_READY, "no telemetry yet")
+        start_us = sample.board_time_us
+        self.last_move = MoveRecord(start_us, measured, tuple(positions_mm))
         lengths = self.axis_map.positions_to_lengths(positions_mm)
         _log.info("move", lengths_mm=[round(v, 3) for v in lengths], duration_s=profile.duration)
         return {
             "lengths_mm": list(lengths),
             "positions_mm": list(positions_mm),
             "duration_s": profile.duration,
+            "start_board_time_us": start_us,
         }
 
     def set_cable_lengths(self, lengths_mm: Sequence[float]) -> dict[str, Any]:
@@ -424,6 +467,7 @@ class Controller:
                 "rms_error_mm": list(s.rms_error_mm),
                 "compute_time_max_us": self.compute_time_max_s * 1e6,
             },
+            "last_move": None if self.last_move is None else self.last_move.as_dict(),
         }
 
 

@@ -33,6 +33,23 @@ def slowest_axis_min_time_s(rig: Rig, start_mm: list[float], goal_mm: list[float
     return worst
 
 
+async def advance_emulated(
+    rig: Rig, duration_us: int, track: list[tuple[float, ...]] | None = None
+) -> None:
+    """Yield to the event loop until emulated time has advanced ``duration_us``.
+
+    With ``track``, record the true positions at every pass (about every emulated ms).
+    """
+    end = (rig.emulator.truth().board_time_us or 0) + duration_us
+    while True:
+        truth = rig.emulator.truth()
+        if track is not None:
+            track.append(truth.positions_mm)
+        if (truth.board_time_us or 0) >= end:
+            return
+        await asyncio.sleep(0)
+
+
 def true_overshoot_mm(track: list[tuple[float, ...]], start: tuple[float, ...]) -> float:
     """Physical overshoot: excursion past where each actuator finally rests, along its travel."""
     rest = track[-1]
@@ -66,12 +83,14 @@ async def test_moves_reach_targets_fast_and_without_overshoot(fast_rig: Rig) -> 
         assert move["start_board_time_us"] == reply["start_board_time_us"]
         goal = reply["lengths_mm"]
         # hold for 0.5 s (emulated) and look again: still on target, no late overshoot
-        t_arrived = move["arrived_board_time_us"]
-        while rig.emulator.truth().board_time_us < t_arrived + 500_000:  # type: ignore[operator]
-            track.append(rig.emulator.truth().positions_mm)
-            await asyncio.sleep(0)
-        status = await rig.client.get_status()
-        final = [a["measured_mm"] for a in status["axes"]]
+        await advance_emulated(rig, 500_000, track)
+        # The SoftPot reading is noisy (σ ≈ 0.05 mm): judge the average over 200 ms of holding.
+        readings = []
+        for _ in range(20):
+            await advance_emulated(rig, 10_000)
+            status = await rig.client.get_status()
+            readings.append([a["measured_mm"] for a in status["axes"]])
+        final = [sum(col) / len(col) for col in zip(*readings, strict=True)]
         errors = [abs(f - g) for f, g in zip(final, goal, strict=True)]
         t_min = slowest_axis_min_time_s(rig, start, goal)
         over = true_overshoot_mm(track, true_start)

@@ -145,7 +145,9 @@ async def run_demo(
         f"worst cable error (measured) {worst:.3f} mm; worst tip error (truth) {tip:.2f} mm"
     )
     out(
-        "note: the tip error includes the SoftPots' uncalibrated nonlinearity (up to ±1.5 mm per "
-        "cable in the emulator); a calibration file removes most of it."
+        "note: the daemon runs on the nominal (uncalibrated) SoftPot mapping here, so the true "
+        "cable lengths carry the sensors' nonlinearity (up to ±1.5 mm each in the emulator) and "
+        "the tip error is dominated by it; a fitted calibration (axes.calibration_file, see "
+        "cablectl.control.calibration) takes it out."
     )
     return results

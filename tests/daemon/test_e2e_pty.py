@@ -168,14 +168,19 @@ async def test_raw_garbage_and_oversized_lines_on_the_socket(rig: Rig) -> None:
     assert (await rig.client.rpc.call("ping"))["pong"] is True
 
 
+async def assert_actuators_at_rest(rig: Rig, coast_s: float, tolerance_mm: float = 0.01) -> None:
+    """After ``coast_s`` (the actuators' run-down), the true positions stay put for 0.5 s."""
+    await asyncio.sleep(coast_s)
+    frozen = rig.emulator.truth().positions_mm
+    await asyncio.sleep(0.5)
+    assert rig.emulator.truth().positions_mm == pytest.approx(frozen, abs=tolerance_mm)
+
+
 async def test_estop_latches_until_reset(rig: Rig) -> None:
     await rig.client.set_arcs([(1.5, 0.0), (0.0, 0.0)])
     await asyncio.sleep(0.5)
     await rig.client.estop()
-    await asyncio.sleep(0.2)
-    frozen = rig.emulator.truth().positions_mm
-    await asyncio.sleep(0.5)
-    assert rig.emulator.truth().positions_mm == pytest.approx(frozen, abs=0.01)
+    await assert_actuators_at_rest(rig, coast_s=0.2)
     status = await rig.client.get_status()
     assert status["estopped"] is True
     assert "ESTOP" in status["board"]["flags"]
@@ -192,10 +197,7 @@ async def test_unplug_mid_move_stops_motors_and_daemon_reconnects(rig: Rig) -> N
     await rig.client.set_arcs([(2.0, 1.0), (0.0, 0.0)])
     await asyncio.sleep(1.0)
     await rig.emulator.unplug()
-    await asyncio.sleep(0.5)
-    frozen = rig.emulator.truth().positions_mm
-    await asyncio.sleep(0.5)
-    assert rig.emulator.truth().positions_mm == pytest.approx(frozen, abs=0.01)
+    await assert_actuators_at_rest(rig, coast_s=0.5)
     status = await rig.client.get_status()
     assert status["link"]["state"] != "ready"
     await rig.emulator.replug()
@@ -214,9 +216,7 @@ async def test_silent_host_trips_the_board_watchdog(rig: Rig) -> None:
     await rig.emulator.inject_fault("drop", rate=1.0, direction="to_board")
     await asyncio.sleep(0.15)  # watchdog_ms = 100, plus a telemetry period and margin
     assert rig.emulator.stats()["applied_duty"] == [0] * 6
-    await asyncio.sleep(0.3)  # the actuators coast to rest (time constant 50 ms)
-    frozen = rig.emulator.truth().positions_mm
-    await asyncio.sleep(0.3)
-    assert rig.emulator.truth().positions_mm == pytest.approx(frozen, abs=0.005)
+    # the actuators coast to rest (time constant 50 ms)
+    await assert_actuators_at_rest(rig, coast_s=0.3, tolerance_mm=0.005)
     status = await rig.client.get_status()
     assert any("WATCHDOG" in e["message"] for e in status["errors"])

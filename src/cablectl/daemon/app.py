@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import signal
 import sys
 from typing import Any
@@ -151,6 +152,10 @@ async def run_daemon(config: DaemonConfig, **kwargs: Any) -> None:
     """Run a daemon until SIGTERM or SIGINT."""
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     daemon = Daemon(config, **kwargs)
+    # Everything built so far lives as long as the process: keep it out of the collector's
+    # scans, so collections during operation stay short.
+    gc.collect()
+    gc.freeze()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
         with contextlib.suppress(NotImplementedError, RuntimeError):

@@ -35,20 +35,28 @@ class PortInfo:
     description: str
 
 
-def list_board_ports(ids: Iterable[tuple[int, int]] = KNOWN_BOARD_IDS) -> list[PortInfo]:
-    """Return the serial ports whose USB VID/PID is one of ``ids``, sorted by device path."""
-    wanted = set(ids)
-    found = [
+def system_ports() -> list[PortInfo]:
+    """Every serial port pyserial finds on this system."""
+    return [
         PortInfo(p.device, p.vid, p.pid, p.serial_number, p.description)
         for p in list_ports.comports()
-        if (p.vid, p.pid) in wanted
     ]
-    return sorted(found, key=lambda p: p.device)
 
 
-def find_board_port(ids: Iterable[tuple[int, int]] = KNOWN_BOARD_IDS) -> str:
+def list_board_ports(
+    ids: Iterable[tuple[int, int]] = KNOWN_BOARD_IDS, ports: Iterable[PortInfo] | None = None
+) -> list[PortInfo]:
+    """The ports (default: the system's) whose USB VID/PID is one of ``ids``, by device path."""
+    wanted = set(ids)
+    candidates = system_ports() if ports is None else ports
+    return sorted((p for p in candidates if (p.vid, p.pid) in wanted), key=lambda p: p.device)
+
+
+def find_board_port(
+    ids: Iterable[tuple[int, int]] = KNOWN_BOARD_IDS, ports: Iterable[PortInfo] | None = None
+) -> str:
     """Return the device path of the one attached board; raise ``LinkError`` if none or several."""
-    ports = list_board_ports(ids)
+    ports = list_board_ports(ids, ports)
     if not ports:
         raise LinkError("no board found by USB VID/PID; give the port path explicitly")
     if len(ports) > 1:

@@ -29,6 +29,7 @@ import numpy as np
 from cablectl.daemon.app import Daemon
 from cablectl.daemon.config import ApiConfig, BoardSettings, DaemonConfig, LinkConfig
 from cablectl.daemon.stats import LatencyRecorder
+from cablectl.errors import RpcError
 from cablectl.service import configure_logging
 
 
@@ -83,7 +84,11 @@ async def run_rate(rate_hz: int, duration_s: float, workdir: str) -> dict[str, o
         shapes = [[(1.5, 0.0), (2.0, 1.0)], [(1.5, 3.1), (2.0, -2.0)], [(0.5, 1.5), (0.0, 0.0)]]
         i = 0
         while time.monotonic() - wall0 < duration_s:
-            controller.set_arcs(shapes[i % len(shapes)])
+            try:
+                controller.set_arcs(shapes[i % len(shapes)])
+            except RpcError:  # the link went down (it is counted below): wait for it
+                await daemon.wait_ready(30.0)
+                continue
             i += 1
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(controller.arrived.wait(), 30)
@@ -115,6 +120,7 @@ async def run_rate(rate_hz: int, duration_s: float, workdir: str) -> dict[str, o
         "overruns": stats.overruns - stats0.overruns,
         "seq_gaps": int(link_stats["seq_gaps"]) - int(link0["seq_gaps"]),  # type: ignore[call-overload]
         "board_faults": int(link_stats["faults"]) - int(link0["faults"]),  # type: ignore[call-overload]
+        "reconnects": int(link_stats["connects"]) - int(link0["connects"]),  # type: ignore[call-overload]
         "loop_lag_p99_ms": round(float(np.percentile(lags, 99)), 2),
         "loop_lag_max_ms": round(float(lags.max()), 2),
         "errors": errors[-5:],

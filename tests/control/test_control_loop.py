@@ -140,6 +140,20 @@ def test_time_that_does_not_advance_is_refused() -> None:
     assert fresh.status().stats.refused_samples == 1
 
 
+def test_restart_clock_takes_a_new_time_base() -> None:
+    loop = ControlLoop()
+    stepped(loop, [4000.0, 4000.0 + P])  # a board that ran for an hour ...
+    loop.disable()
+    loop.restart_clock()  # ... then reset: its clock starts again near 0
+    loop.step(0.001, [50.0] * 6)
+    loop.step(0.001 + P, [50.0] * 6)
+    stats = loop.status().stats
+    assert stats.refused_samples == 0
+    assert stats.missed_samples == 0
+    loop.set_target([55.0] * 6, 0.001 + P)  # and it controls again
+    assert any(loop.step(0.001 + 2 * P, [50.0] * 6))
+
+
 def test_overruns_are_counted() -> None:
     loop = ControlLoop()
     loop.note_overrun()

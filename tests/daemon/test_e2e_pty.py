@@ -207,6 +207,15 @@ async def test_unplug_mid_move_stops_motors_and_daemon_reconnects(rig: Rig) -> N
     assert status["link"]["connects"] >= 2
     assert any("during a move" in e["message"] for e in status["errors"])
     assert status["moving"] is False  # the interrupted move is cancelled, not resumed blindly
+    # The rebooted board's clock started again near 0: the loop takes the new time base.
+    before = status["loop"]
+    await rig.client.set_arcs([(0.5, 1.0), (0.0, 0.0)])
+    done = await rig.client.wait_until_arrived(30)
+    assert done["arrived"] is True
+    after = done["status"]["loop"]
+    assert after["refused_samples"] == before["refused_samples"]
+    assert after["missed_samples"] - before["missed_samples"] < 20
+    assert after["samples"] > before["samples"] + 50
 
 
 async def test_silent_host_trips_the_board_watchdog(rig: Rig) -> None:

@@ -402,6 +402,15 @@ class ControlLoop:
         for pid in self._pids:
             pid.reset()
 
+    def restart_clock(self) -> None:
+        """Forget the last sample's time: the next sample starts a new time base.
+
+        For a new connection (a board that reset restarts its clock near 0): without this
+        the loop would take the jump back as samples out of order and refuse them.
+        """
+        self._last_time = None
+        self._measured = None
+
     def step(
         self, now: float, positions_mm: Sequence[float], *, lost_samples: int = 0
     ) -> tuple[int, ...]:

@@ -135,6 +135,7 @@ class Controller:
         """A (re)connected, configured board: start idle, measuring but not driving."""
         self.identify = identify
         self._idle()
+        self.loop.restart_clock()
         self.last_sample = None
         self.sampling.clear()
         _log.info("controller_ready", estopped=self.estopped)

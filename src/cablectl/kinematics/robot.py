@@ -16,14 +16,13 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from cablectl.errors import KinematicsError
 from cablectl.kinematics._special import cross_columns
 from cablectl.kinematics.arc import (
     arc_to_lengths,
     arc_transform,
     cable_jacobian_u,
     cable_lengths_u,
-    lengths_to_arc,
-    pose_components,
     segment_jacobian_u,
     segment_pose_u,
 )
@@ -109,25 +108,80 @@ def arcs_to_actuator_lengths(arcs: ArrayLike, geometry: RobotGeometry) -> FloatA
     return np.concatenate([own1, through1 + own2], axis=-1)
 
 
+_CHUNK = 8192  # rows per block: keeps every temporary of the batched FK in cache
+
+
+def _segment_from_z(
+    mean: FloatArray,
+    re: FloatArray,
+    im: FloatArray,
+    radius_m: float,
+    half_inv_sections: float,
+    out: FloatArray,
+) -> float:
+    """Write ``(s, kappa, phi)`` of one segment into ``out`` (m, 3); return max ``kappa m/(2n)``.
+
+    ``mean`` is the mean of the three cable lengths and ``re + j im = mean kappa d exp(j phi)``.
+    """
+    magnitude = np.sqrt(re * re + im * im)
+    np.arctan2(im, re, out=out[:, 2])
+    np.divide(magnitude, radius_m * mean, out=out[:, 1])
+    if not half_inv_sections:
+        out[:, 0] = mean
+        return 0.0
+    # s = mean asin(x) / x with x = kappa mean / (2n); asin(x)/x -> 1 as x -> 0 (and exactly
+    # 1 for x <= 1e-20, where the true value differs from 1 by x**2 / 6)
+    x = magnitude * (half_inv_sections / radius_m)
+    worst = float(np.max(x)) if x.size else 0.0
+    np.clip(x, 1e-20, 1.0, out=x)
+    np.multiply(mean, np.arcsin(x), out=out[:, 0])
+    out[:, 0] /= x
+    return worst
+
+
 def actuator_lengths_to_arcs(lengths_m: ArrayLike, geometry: RobotGeometry) -> FloatArray:
     """Configuration (..., 2, 3) from the six actuator-side cable lengths [m].
 
     Segment 1 is solved from cables 1-3; the segment-1 part of each segment-2 cable is then
     subtracted and segment 2 solved from the remainder (see :func:`lengths_to_arc`).
+    Both steps are linear in the lengths before the final ``atan2``/``asin``: the segment-1
+    part of the segment-2 cables has mean ``chord_1`` (= the mean of cables 1-3) and complex
+    moment ``(d2_in_1 / d1) z_1``, so ``z_2 = z(L_4..6) - (d2_in_1 / d1) z_1`` and
+    ``mean_2 = mean(L_4..6) - mean(L_1..3)``; no trigonometry of segment 1 is needed.
+
+    Raises
+    ------
+    KinematicsError
+        If the lengths of a segment do not belong to any n-section arc.
     """
     lengths = _lengths6(lengths_m)
-    g1, g2 = geometry.segments
-    s1, k1, p1 = lengths_to_arc(
-        lengths[..., :3], g1.cable_radius_m, g1.cable_angles_rad, g1.sections
-    )
-    through1 = arc_to_lengths(s1, k1, p1, geometry.d2_in_1_m, g2.cable_angles_rad, g1.sections)
-    s2, k2, p2 = lengths_to_arc(
-        lengths[..., 3:] - through1, g2.cable_radius_m, g2.cable_angles_rad, g2.sections
-    )
-    out = np.empty((*lengths.shape[:-1], 2, 3))
-    out[..., 0, 0], out[..., 0, 1], out[..., 0, 2] = s1, k1, p1
-    out[..., 1, 0], out[..., 1, 1], out[..., 1, 2] = s2, k2, p2
-    return out
+    batch_shape = lengths.shape[:-1]
+    flat = lengths.reshape(-1, 6)
+    ga = geometry.arrays
+    hin1, hin2 = ga.half_inv_sections
+    d1, d2 = (float(v) for v in ga.cable_radius_m)
+    beta = ga.d2_in_1_m / d1
+    (c1, c2), (s1, s2) = (-2.0 / 3.0 * ga.cos_sigma).tolist(), (-2.0 / 3.0 * ga.sin_sigma).tolist()
+    out = np.empty((flat.shape[0], 2, 3))
+    worst = [0.0, 0.0]
+    for start in range(0, flat.shape[0], _CHUNK):
+        block = flat[start : start + _CHUNK]
+        res = out[start : start + _CHUNK]
+        l0, l1, l2, l3, l4, l5 = (block[:, i] for i in range(6))
+        mean1 = (l0 + l1 + l2) / 3.0
+        re1 = c1[0] * l0 + c1[1] * l1 + c1[2] * l2
+        im1 = s1[0] * l0 + s1[1] * l1 + s1[2] * l2
+        mean2 = (l3 + l4 + l5) / 3.0 - mean1
+        re2 = c2[0] * l3 + c2[1] * l4 + c2[2] * l5 - beta * re1
+        im2 = s2[0] * l3 + s2[1] * l4 + s2[2] * l5 - beta * im1
+        worst[0] = max(worst[0], _segment_from_z(mean1, re1, im1, d1, hin1, res[:, 0]))
+        worst[1] = max(worst[1], _segment_from_z(mean2, re2, im2, d2, hin2, res[:, 1]))
+    if max(worst) > 1.0 + 1e-12:
+        raise KinematicsError(
+            "cable lengths differ more than any n-section arc allows "
+            f"(kappa*mean/(2n) up to {max(worst):.6g} > 1)"
+        )
+    return out.reshape(*batch_shape, 2, 3)
 
 
 def _compose(t1: FloatArray, t2: FloatArray) -> FloatArray:
@@ -155,19 +209,62 @@ def segment_transforms(arcs: ArrayLike, geometry: RobotGeometry | None = None) -
     return out
 
 
+def _segment_rotation_position(
+    s: FloatArray, kappa: FloatArray, phi: FloatArray
+) -> tuple[tuple[FloatArray, ...], tuple[FloatArray, FloatArray, FloatArray]]:
+    """Entries of one arc transform from the half bend angle ``h = kappa s / 2`` (one block).
+
+    Returns the six distinct rotation entries ``(r00, r01, r02, r11, r12, r22)`` (``r10 =
+    r01``, ``r20 = -r02``, ``r21 = -r12``) and the position. With ``sh, ch = sin h, cos h``
+    and ``sinc h = sh / h``: ``cos(kappa s) - 1 = -2 sh^2``, ``sin(kappa s) = 2 sh ch``,
+    ``(1 - cos(kappa s)) / kappa = s sh sinc(h)``, ``sin(kappa s) / kappa = s ch sinc(h)``:
+    two trigonometric calls per segment, exact and branch-free at ``kappa = 0``.
+    """
+    h = 0.5 * kappa * s
+    sh = np.sin(h)
+    ch = np.cos(h)
+    sinc_h = np.ones_like(h)
+    np.divide(sh, h, out=sinc_h, where=h != 0.0)
+    s_sinc = s * sinc_h
+    cp = np.cos(phi)
+    sp = np.sin(phi)
+    cm1 = -2.0 * sh * sh
+    n = 2.0 * sh * ch
+    radial = s_sinc * sh
+    cp_cm1 = cp * cm1
+    rot = (cp_cm1 * cp + 1.0, cp_cm1 * sp, cp * n, sp * sp * cm1 + 1.0, sp * n, cm1 + 1.0)
+    return rot, (cp * radial, sp * radial, s_sinc * ch)
+
+
 def tip_transform(arcs: ArrayLike, geometry: RobotGeometry | None = None) -> FloatArray:
-    """Pose (..., 4, 4) of the robot tip in the base frame: ``T_tip = T1 T2`` (metres)."""
+    """Pose (..., 4, 4) of the robot tip in the base frame: ``T_tip = T1 T2`` (metres).
+
+    Evaluated block-wise on the flattened batch with the product written out entry by
+    entry (no (..., 4, 4) intermediates).
+    """
     a = _arcs(arcs)
-    r1, p1 = pose_components(a[..., 0, 1], a[..., 0, 2], a[..., 0, 0])
-    r2, p2 = pose_components(a[..., 1, 1], a[..., 1, 2], a[..., 1, 0])
-    out = np.zeros((*a.shape[:-2], 4, 4))
-    for i in range(3):
-        ri = r1[i]
-        for k in range(3):
-            out[..., i, k] = ri[0] * r2[0][k] + ri[1] * r2[1][k] + ri[2] * r2[2][k]
-        out[..., i, 3] = ri[0] * p2[0] + ri[1] * p2[1] + ri[2] * p2[2] + p1[i]
-    out[..., 3, 3] = 1.0
-    return out
+    flat = a.reshape(-1, 2, 3)
+    out = np.empty((flat.shape[0], 4, 4))
+    for start in range(0, flat.shape[0], _CHUNK):
+        block = flat[start : start + _CHUNK]
+        res = out[start : start + _CHUNK]
+        (a00, a01, a02, a11, a12, a22), p1 = _segment_rotation_position(
+            block[:, 0, 0], block[:, 0, 1], block[:, 0, 2]
+        )
+        (b00, b01, b02, b11, b12, b22), p2 = _segment_rotation_position(
+            block[:, 1, 0], block[:, 1, 1], block[:, 1, 2]
+        )
+        r1 = ((a00, a01, a02), (a01, a11, a12), (-a02, -a12, a22))
+        # columns of R2: (b00, b01, -b02), (b01, b11, -b12), (b02, b12, b22)
+        for i in range(3):
+            x, y, z = r1[i]
+            np.add(x * b00 + y * b01, -(z * b02), out=res[:, i, 0])
+            np.add(x * b01 + y * b11, -(z * b12), out=res[:, i, 1])
+            np.add(x * b02 + y * b12, z * b22, out=res[:, i, 2])
+            np.add(x * p2[0] + y * p2[1] + z * p2[2], p1[i], out=res[:, i, 3])
+        res[:, 3, :3] = 0.0
+        res[:, 3, 3] = 1.0
+    return out.reshape(*a.shape[:-2], 4, 4)
 
 
 def _intervals(sections: int | None) -> int:

@@ -27,6 +27,7 @@ nearest point found inside the limits (a local minimum of the tip distance).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -34,6 +35,17 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cablectl.errors import UnreachableError, UsageError
+from cablectl.kinematics._ik_scalar import (
+    Evaluation,
+    ScalarModel,
+    Vec3,
+    Vec4,
+    det3,
+    dot3,
+    dot4,
+    scalar_model,
+    solve_spd,
+)
 from cablectl.kinematics._special import cross_columns
 from cablectl.kinematics.arc import segment_jacobian_u, segment_pose_u
 from cablectl.kinematics.geometry import RobotGeometry
@@ -366,6 +378,255 @@ def _iterate(
 
 
 # ---------------------------------------------------------------------------
+# The same iteration for one target on Python floats (see _ik_scalar.py for why).
+# ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class _OneState:
+    """Model values at the current iterate of a single target."""
+
+    q: Vec4
+    ev: Evaluation
+    r: Vec3
+    c: tuple[float, ...]
+    limits_ok: bool
+    merit: float
+
+
+def _one_state(model: ScalarModel, q: Vec4, target: Vec3, want_axis: bool) -> _OneState:
+    ev = model.evaluate(q, want_axis)
+    tip = ev.tip
+    r = (tip[0] - target[0], tip[1] - target[1], tip[2] - target[2])
+    merit = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
+    limits_ok = True
+    c = _NO_PENALTY
+    lengths = ev.lengths
+    for k in range(6):
+        value = lengths[k]
+        if not model.inner_min[k] <= value <= model.inner_max[k]:
+            c = tuple(
+                v - lo if v < lo else (v - hi if v > hi else 0.0)
+                for v, lo, hi in zip(lengths, model.inner_min, model.inner_max, strict=True)
+            )
+            merit += _PENALTY_WEIGHT**2 * sum(ck * ck for ck in c)
+            limits_ok = all(
+                lo <= v <= hi
+                for v, lo, hi in zip(lengths, model.min_lengths, model.max_lengths, strict=True)
+            )
+            break
+    return _OneState(q, ev, r, c, limits_ok, merit)
+
+
+_NO_PENALTY: tuple[float, ...] = (0.0,) * 6
+
+
+def _null_vector_one(jp: tuple[Vec3, Vec3, Vec3, Vec3]) -> Vec4:
+    """Unit null vector of one 3 x 4 Jacobian given by columns (0 where the rank is below 3)."""
+    c0, c1, c2, c3 = jp
+    n = (det3(c1, c2, c3), -det3(c0, c2, c3), det3(c0, c1, c3), -det3(c0, c1, c2))
+    norm = math.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2] + n[3] * n[3])
+    scale = max(map(abs, (*c0, *c1, *c2, *c3))) ** 3
+    if not norm > 1e-9 * scale:
+        return (0.0, 0.0, 0.0, 0.0)
+    return (n[0] / norm, n[1] / norm, n[2] / norm, n[3] / norm)
+
+
+def _iterate_one(
+    model: ScalarModel,
+    target: Vec3,
+    q_start: Vec4,
+    q_ref: Vec4,
+    direction: Vec3 | None,
+    tolerance_m: float,
+    max_iterations: int,
+) -> tuple[Vec4, bool, int]:
+    """:func:`_iterate` for one target; return q, converged, iterations."""
+    w2 = _PENALTY_WEIGHT**2
+    want_axis = direction is not None
+    st = _one_state(model, model.project_bend(q_start), target, want_axis)
+    lam2 = _INITIAL_DAMPING * max(dot3(col, col) for col in st.ev.jp) + _DAMPING_MIN
+    nu = 2.0
+    force_far = False
+    near_steps = 0
+    iterations = 0
+    for it in range(max_iterations + 1):
+        q, r, c, ev = st.q, st.r, st.c, st.ev
+        jp, dl = ev.jp, ev.dl
+        n = _null_vector_one(jp)
+        err = math.sqrt(dot3(r, r))
+        # secondary objective along n: limit penalty + reference (or direction)
+        grad = [_REFERENCE_WEIGHT * (q[i] - q_ref[i]) for i in range(4)]
+        curv = _REFERENCE_WEIGHT
+        if c is not _NO_PENALTY:
+            for k in range(6):
+                if c[k] != 0.0:
+                    row = dl[k]
+                    wc = w2 * c[k]
+                    for i in range(4):
+                        grad[i] += wc * row[i]
+                    dn = dot4(row, n)
+                    curv += w2 * dn * dn
+        if direction is not None and ev.jaxis is not None:
+            ja = ev.jaxis
+            diff = (ev.axis[0] - direction[0], ev.axis[1] - direction[1], ev.axis[2] - direction[2])
+            for i in range(4):
+                grad[i] += dot3(ja[i], diff)
+            jn = [sum(ja[i][k] * n[i] for i in range(4)) for k in range(3)]
+            curv += jn[0] * jn[0] + jn[1] * jn[1] + jn[2] * jn[2]
+        t = -dot4(n, grad) / curv
+        if near_steps >= _SECONDARY_BUDGET:
+            t = 0.0
+        if err < tolerance_m and st.limits_ok and abs(t) < _NULL_TOLERANCE:
+            return q, True, iterations
+        if it == max_iterations:
+            break
+        near = err < _NEAR_M and not force_far
+        if near:
+            rows = [(jp[0][a], jp[1][a], jp[2][a], jp[3][a]) for a in range(3)]
+            jjt = [[dot4(rows[a], rows[b]) for b in range(3)] for a in range(3)]
+            for a in range(3):
+                jjt[a][a] += _NEAR_DAMPING
+            y = solve_spd(jjt, list(r))
+            t = min(max(t, -_MAX_NULL_STEP), _MAX_NULL_STEP)
+            dq = [t * n[i] - dot3(jp[i], y) for i in range(4)]
+        else:
+            dq, jtj, jtb = _far_step_one(st, lam2)
+        size = math.sqrt(dot4(dq, dq))
+        scale = min(1.0, _MAX_STEP / max(size, 1e-300))
+        step = (dq[0] * scale, dq[1] * scale, dq[2] * scale, dq[3] * scale)
+        q_trial = model.project_bend(
+            (q[0] + step[0], q[1] + step[1], q[2] + step[2], q[3] + step[3])
+        )
+        trial = _one_state(model, q_trial, target, want_axis)
+        if near:
+            accept = dot3(trial.r, trial.r) < _NEAR_M**2
+            force_far = not accept
+            near_steps += 1
+        else:
+            pred = -2.0 * dot4(step, jtb) - dot4(step, [dot4(row, step) for row in jtj])
+            accept = trial.merit < st.merit
+            if accept and pred > 0:
+                rho = (st.merit - trial.merit) / max(pred, 1e-300)
+                lam2 *= max(1.0 / 3.0, 1.0 - (2.0 * min(max(rho, 0.0), 1.0) - 1.0) ** 3)
+                nu = 2.0
+                force_far = False
+            elif not accept:
+                lam2 *= nu
+                nu *= 2.0
+        lam2 = min(max(lam2, _DAMPING_MIN), 1e6)
+        if accept:
+            st = trial
+        iterations += 1
+    return st.q, False, iterations
+
+
+def _far_step_one(st: _OneState, lam2: float) -> tuple[list[float], list[list[float]], list[float]]:
+    """Levenberg-Marquardt step on tip error + active limit penalty rows; and J^T J, J^T b."""
+    w2 = _PENALTY_WEIGHT**2
+    jp, dl, r, c = st.ev.jp, st.ev.dl, st.r, st.c
+    jtj = [[dot3(jp[i], jp[j]) for j in range(4)] for i in range(4)]
+    jtb = [dot3(jp[i], r) for i in range(4)]
+    for k in range(6):
+        if c[k] != 0.0:
+            row = dl[k]
+            for i in range(4):
+                jtb[i] += w2 * row[i] * c[k]
+                for j in range(4):
+                    jtj[i][j] += w2 * row[i] * row[j]
+    damped = [row[:] for row in jtj]
+    for i in range(4):
+        damped[i][i] += lam2
+    return solve_spd(damped, [-v for v in jtb]), jtj, jtb
+
+
+def _shrink_to_feasible_one(model: ScalarModel, q: Vec4) -> Vec4:
+    """:func:`_shrink_to_feasible` for one configuration."""
+    if model.feasible(q):
+        return q
+    lo, hi = 0.0, 1.0
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        if model.feasible((q[0] * mid, q[1] * mid, q[2] * mid, q[3] * mid)):
+            lo = mid
+        else:
+            hi = mid
+    return (q[0] * lo, q[1] * lo, q[2] * lo, q[3] * lo)
+
+
+def _solve_one(
+    target_a: FloatArray,
+    q_ref_a: FloatArray,
+    direction_a: FloatArray | None,
+    geometry: RobotGeometry,
+    tolerance_m: float,
+    max_iterations: int,
+    restarts: bool,
+) -> IkBatchResult:
+    """:func:`solve_ik_batch` for one target (inputs validated, shapes (1, 3) / (1, 4))."""
+    model = scalar_model(geometry, _LIMIT_MARGIN_M)
+    target: Vec3 = tuple(target_a[0].tolist())
+    q_ref: Vec4 = tuple(q_ref_a[0].tolist())
+    direction: Vec3 | None = None
+    if direction_a is not None:
+        direction = tuple(direction_a[0].tolist())
+    q, converged, iterations = _iterate_one(
+        model, target, q_ref, q_ref, direction, tolerance_m, max_iterations
+    )
+    if restarts and not converged:
+        seeds, seed_tips = _seed_library(geometry)
+        order = np.argsort(np.linalg.norm(target_a - seed_tips, axis=1))[:_SEEDS_TRIED]
+        best = _distance(model.tip(q)[0], target)
+        for index in order.tolist():
+            q_try, ok, it = _iterate_one(
+                model,
+                target,
+                tuple(seeds[index].tolist()),
+                q_ref,
+                direction,
+                tolerance_m,
+                max_iterations,
+            )
+            iterations += it
+            dist = _distance(model.tip(q_try)[0], target)
+            if ok or dist < best:
+                q, best = q_try, dist
+            if ok:
+                converged = True
+                break
+    if not converged:
+        q = _shrink_to_feasible_one(model, q)
+    tip, axis = model.tip(q)
+    lengths = np.array([model.lengths(q)])
+    dir_err = None
+    if direction is not None:
+        cos_angle = min(max(dot3(axis, direction), -1.0), 1.0)
+        dir_err = np.array([math.acos(cos_angle)])
+    arcs = np.array(
+        [
+            [
+                [model.s1, math.hypot(q[0], q[1]), math.atan2(q[1], q[0])],
+                [model.s2, math.hypot(q[2], q[3]), math.atan2(q[3], q[2])],
+            ]
+        ]
+    )
+    return IkBatchResult(
+        arcs=arcs,
+        lengths_m=lengths,
+        positions_m=lengths_to_positions(lengths, geometry),
+        tip_position_m=np.array([tip]),
+        tip_error_m=np.array([_distance(tip, target)]),
+        direction_error_rad=dir_err,
+        converged=np.array([converged and model.feasible(q)]),
+        iterations=np.array([iterations], dtype=np.int64),
+    )
+
+
+def _distance(a: Vec3, b: Vec3) -> float:
+    return math.sqrt((a[0] - b[0]) ** 2 + (a[1] - b[1]) ** 2 + (a[2] - b[2]) ** 2)
+
+
+# ---------------------------------------------------------------------------
 # Seeds for restarts.
 # ---------------------------------------------------------------------------
 
@@ -492,6 +753,10 @@ def solve_ik_batch(
         if np.any(norms == 0):
             raise UsageError("target_directions must be non-zero vectors")
         directions = directions / norms
+    if batch == 1:
+        return _solve_one(
+            targets, q_ref, directions, geometry, tolerance_m, max_iterations, restarts
+        )
     q, converged, iterations = _iterate(
         targets, q_ref, q_ref, directions, geometry, tolerance_m, max_iterations
     )

@@ -69,6 +69,9 @@ _MAX_STEP = 3.0  # [1/m] trust region on the curvature-vector step
 _MAX_NULL_STEP = 1.0  # [1/m] largest secondary step per iteration
 _NULL_TOLERANCE = 1e-6  # [1/m] secondary step size below which the redundancy is resolved
 _SEEDS_TRIED = 8
+_CURVATURE = True
+_CURVATURE_STEP = 1e-3  # [1/m] central difference along the null vector
+_WORKING_SET_SOLVES = 4
 
 
 @dataclass(frozen=True, slots=True)
@@ -247,22 +250,28 @@ class _State:
     """Model values at the current iterate of the active targets."""
 
     q: FloatArray
+    tip: FloatArray  # (M, 3)
     r: FloatArray  # tip - target (M, 3)
     jp: FloatArray  # (M, 3, 4)
     axis: FloatArray | None
     jaxis: FloatArray | None
+    lengths: FloatArray  # (M, 6)
     c: FloatArray  # penalty residual (M, 6), 0 inside the bounds
     dl: FloatArray  # (M, 6, 4)
     limits_ok: BoolArray
     merit: FloatArray  # |r|^2 + w^2 |c|^2
 
+    _FIELDS = ("q", "tip", "r", "jp", "axis", "jaxis", "lengths", "c", "dl", "limits_ok", "merit")
+
     def take(self, keep: NDArray[np.bool_] | NDArray[np.intp]) -> _State:
         return _State(
             self.q[keep],
+            self.tip[keep],
             self.r[keep],
             self.jp[keep],
             None if self.axis is None else self.axis[keep],
             None if self.jaxis is None else self.jaxis[keep],
+            self.lengths[keep],
             self.c[keep],
             self.dl[keep],
             self.limits_ok[keep],
@@ -270,7 +279,7 @@ class _State:
         )
 
     def update(self, mask: BoolArray, other: _State) -> None:
-        for name in ("q", "r", "jp", "axis", "jaxis", "c", "dl", "limits_ok", "merit"):
+        for name in self._FIELDS:
             mine = getattr(self, name)
             if mine is not None:
                 mine[mask] = getattr(other, name)[mask]
@@ -285,7 +294,92 @@ def _state(q: FloatArray, targets: FloatArray, geometry: RobotGeometry, want_axi
     )
     limits_ok = np.all((lengths >= ga.min_lengths_m) & (lengths <= ga.max_lengths_m), axis=1)
     merit = np.einsum("mk,mk->m", r, r) + _PENALTY_WEIGHT**2 * np.einsum("mk,mk->m", c, c)
-    return _State(q, r, jp, axis, jaxis, c, dl, limits_ok, merit)
+    return _State(q, tip, r, jp, axis, jaxis, lengths, c, dl, limits_ok, merit)
+
+
+def _penalty_rows(
+    side: FloatArray, lengths: FloatArray, lo: FloatArray, hi: FloatArray
+) -> tuple[BoolArray, FloatArray]:
+    """Active rows (side != 0) and their residual ``L - bound`` (0 on inactive rows)."""
+    act = side != 0
+    e: FloatArray = np.where(side < 0, lengths - lo, lengths - hi) * act
+    return act, e
+
+
+def _side_of(lengths: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
+    result: FloatArray = np.where(lengths < lo, -1.0, np.where(lengths > hi, 1.0, 0.0))
+    return result
+
+
+def _far_steps(
+    st: _State, lam2: FloatArray, lo: FloatArray, hi: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Batched :func:`_far_step_one`: LM steps with look-ahead penalty rows; J^T J, J^T b."""
+    w2 = _PENALTY_WEIGHT**2
+    base = np.einsum("mki,mkj->mij", st.jp, st.jp)
+    base_b = np.einsum("mki,mk->mi", st.jp, st.r)
+    damping = lam2[:, None, None] * np.eye(4)
+    side = np.sign(st.c)
+    for _ in range(_WORKING_SET_SOLVES):
+        act, e = _penalty_rows(side, st.lengths, lo, hi)
+        jtj = base + w2 * np.einsum("mk,mki,mkj->mij", act, st.dl, st.dl)
+        jtb = base_b + w2 * np.einsum("mki,mk->mi", st.dl, e)
+        dq = np.linalg.solve(jtj + damping, -jtb[:, :, None])[:, :, 0]
+        scale = np.minimum(1.0, _MAX_STEP / np.maximum(np.linalg.norm(dq, axis=1), 1e-300))
+        predicted = st.lengths + scale[:, None] * np.einsum("mki,mi->mk", st.dl, dq)
+        new_side = _side_of(predicted, lo, hi)
+        if np.array_equal(new_side, side):
+            break
+        side = new_side
+    return dq, jtj, jtb
+
+
+def _model_merits(st: _State, step: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
+    """Batched :func:`_model_merit_one`."""
+    r = st.r + np.einsum("mki,mi->mk", st.jp, step)
+    lengths = st.lengths + np.einsum("mki,mi->mk", st.dl, step)
+    c = lengths - np.clip(lengths, lo, hi)
+    result: FloatArray = np.einsum("mk,mk->m", r, r) + _PENALTY_WEIGHT**2 * np.einsum(
+        "mk,mk->m", c, c
+    )
+    return result
+
+
+def _secondary_steps(
+    st: _State,
+    n: FloatArray,
+    slope: FloatArray,
+    curv: FloatArray,
+    lo: FloatArray,
+    hi: FloatArray,
+) -> FloatArray:
+    """Batched :func:`_secondary_step_one`."""
+    w2 = _PENALTY_WEIGHT**2
+    along = np.einsum("mki,mi->mk", st.dl, n)
+    side = np.sign(st.c)
+    for _ in range(_WORKING_SET_SOLVES):
+        act, e = _penalty_rows(side, st.lengths, lo, hi)
+        g = slope + w2 * np.einsum("mk,mk->m", along, e)
+        h = curv + w2 * np.einsum("mk,mk,mk->m", act, along, along)
+        t: FloatArray = -g / h
+        new_side = _side_of(st.lengths + along * t[:, None], lo, hi)
+        if np.array_equal(new_side, side):
+            break
+        side = new_side
+    return t
+
+
+def _manifold_bends(
+    st: _State, n: FloatArray, grad: FloatArray, jjt: FloatArray, rest: FloatArray
+) -> FloatArray:
+    """Batched :func:`_manifold_bend` (for every row; the caller keeps the near ones)."""
+    full = grad + _PENALTY_WEIGHT**2 * np.einsum("mki,mk->mi", st.dl, st.c)
+    lam = -np.linalg.solve(jjt, np.einsum("mik,mk->mi", st.jp, full)[:, :, None])[:, :, 0]
+    eps = _CURVATURE_STEP
+    plus = _tip(st.q + eps * n, rest)[0]
+    minus = _tip(st.q - eps * n, rest)[0]
+    result: FloatArray = np.einsum("mk,mk->m", lam, plus + minus - 2.0 * st.tip) / (eps * eps)
+    return result
 
 
 def _iterate(
@@ -299,7 +393,8 @@ def _iterate(
 ) -> tuple[FloatArray, BoolArray, IntArray]:
     """Run the Levenberg-Marquardt iteration on a batch; return q, converged, iterations."""
     ga = geometry.arrays
-    w2 = _PENALTY_WEIGHT**2
+    lo = ga.min_lengths_m + _LIMIT_MARGIN_M
+    hi = ga.max_lengths_m - _LIMIT_MARGIN_M
     want_axis = directions is not None
     q_out = _project_bend(q_start, ga.max_curvature_per_m)
     m_total = q_out.shape[0]
@@ -310,23 +405,25 @@ def _iterate(
     jtj0 = np.einsum("mki,mkj->mij", st.jp, st.jp)
     lam2 = _INITIAL_DAMPING * np.max(np.einsum("mii->mi", jtj0), axis=1) + _DAMPING_MIN
     nu = np.full(m_total, 2.0)
-    eye = np.eye(4)
     force_far = np.zeros(m_total, dtype=bool)
     near_steps = np.zeros(m_total, dtype=np.int64)
     for _ in range(max_iterations + 1):
         n = _null_vectors(st.jp)
         err = np.sqrt(np.einsum("mk,mk->m", st.r, st.r))
-        # Secondary objective, minimised along n: limit penalty + reference (or direction).
-        mask = st.c != 0
-        dq_ref = q_ref[active] - st.q
-        grad = w2 * np.einsum("mki,mk->mi", st.dl, st.c) - _REFERENCE_WEIGHT * dq_ref
-        dn = np.einsum("mki,mi->mk", st.dl, n)
-        curv = w2 * np.einsum("mk,mk,mk->m", mask, dn, dn) + _REFERENCE_WEIGHT
+        # Secondary objective, minimised along n: reference (or direction) + limit penalty.
+        grad = _REFERENCE_WEIGHT * (st.q - q_ref[active])
+        curv = np.full(active.size, _REFERENCE_WEIGHT)
         if directions is not None and st.axis is not None and st.jaxis is not None:
             grad = grad + np.einsum("mki,mk->mi", st.jaxis, st.axis - directions[active])
             jn = np.einsum("mki,mi->mk", st.jaxis, n)
             curv = curv + np.einsum("mk,mk->m", jn, jn)
-        t = -np.einsum("mi,mi->m", n, grad) / curv
+        near = (err < _NEAR_M) & ~force_far
+        jjt = np.einsum("mik,mjk->mij", st.jp, st.jp) + _NEAR_DAMPING * np.eye(3)
+        bends = near & np.any(n != 0, axis=1)
+        if np.any(bends):
+            bend = _manifold_bends(st, n, grad, jjt, ga.rest_length_m)
+            curv = np.where(bends, np.maximum(curv + bend, 0.2 * curv), curv)
+        t = _secondary_steps(st, n, np.einsum("mi,mi->m", n, grad), curv, lo, hi)
         # the secondary objective gets a budget of steps, then only the tip is polished
         t = np.where(near_steps < _SECONDARY_BUDGET, t, 0.0)
         done = (err < tolerance_m) & st.limits_ok & (np.abs(t) < _NULL_TOLERANCE)
@@ -336,28 +433,22 @@ def _iterate(
             keep = ~done
             active = active[keep]
             st = st.take(keep)
-            n, t, err, mask = n[keep], t[keep], err[keep], mask[keep]
+            n, t, near, jjt = n[keep], t[keep], near[keep], jjt[keep]
             lam2, nu, force_far = lam2[keep], nu[keep], force_far[keep]
             near_steps = near_steps[keep]
         if active.size == 0 or _ == max_iterations:
             break
-        near = (err < _NEAR_M) & ~force_far
         # near: Gauss-Newton on the tip position alone (minimum-norm, row space of J_p),
         # plus the secondary step along the null vector
-        jjt = np.einsum("mik,mjk->mij", st.jp, st.jp)
-        y = np.linalg.solve(jjt + _NEAR_DAMPING * np.eye(3), st.r[:, :, None])[:, :, 0]
+        y = np.linalg.solve(jjt, st.r[:, :, None])[:, :, 0]
         t = np.clip(t, -_MAX_NULL_STEP, _MAX_NULL_STEP)
         dq_near = -np.einsum("mki,mk->mi", st.jp, y) + t[:, None] * n
         # far: Levenberg-Marquardt on tip error + stiff limit penalty rows
-        jtj = np.einsum("mki,mkj->mij", st.jp, st.jp) + w2 * np.einsum(
-            "mk,mki,mkj->mij", mask, st.dl, st.dl
-        )
-        jtb = np.einsum("mki,mk->mi", st.jp, st.r) + w2 * np.einsum("mki,mk->mi", st.dl, st.c)
-        dq_far = np.linalg.solve(jtj + lam2[:, None, None] * eye, -jtb[:, :, None])[:, :, 0]
+        dq_far, _jtj, _jtb = _far_steps(st, lam2, lo, hi)
         dq = np.where(near[:, None], dq_near, dq_far)
         size = np.linalg.norm(dq, axis=1)
         dq *= np.minimum(1.0, _MAX_STEP / np.maximum(size, 1e-300))[:, None]
-        pred = -2.0 * np.einsum("mi,mi->m", dq, jtb) - np.einsum("mi,mij,mj->m", dq, jtj, dq)
+        pred = st.merit - _model_merits(st, dq, lo, hi)
         q_trial = _project_bend(st.q + dq, ga.max_curvature_per_m)
         trial = _state(q_trial, targets[active], geometry, want_axis)
         trial_err2 = np.einsum("mk,mk->m", trial.r, trial.r)
@@ -455,18 +546,9 @@ def _iterate_one(
         jp, dl = ev.jp, ev.dl
         n = _null_vector_one(jp)
         err = math.sqrt(dot3(r, r))
-        # secondary objective along n: limit penalty + reference (or direction)
+        # secondary objective along n: reference (or direction) + limit penalty
         grad = [_REFERENCE_WEIGHT * (q[i] - q_ref[i]) for i in range(4)]
         curv = _REFERENCE_WEIGHT
-        if c is not _NO_PENALTY:
-            for k in range(6):
-                if c[k] != 0.0:
-                    row = dl[k]
-                    wc = w2 * c[k]
-                    for i in range(4):
-                        grad[i] += wc * row[i]
-                    dn = dot4(row, n)
-                    curv += w2 * dn * dn
         if direction is not None and ev.jaxis is not None:
             ja = ev.jaxis
             diff = (ev.axis[0] - direction[0], ev.axis[1] - direction[1], ev.axis[2] - direction[2])
@@ -474,13 +556,6 @@ def _iterate_one(
                 grad[i] += dot3(ja[i], diff)
             jn = [sum(ja[i][k] * n[i] for i in range(4)) for k in range(3)]
             curv += jn[0] * jn[0] + jn[1] * jn[1] + jn[2] * jn[2]
-        t = -dot4(n, grad) / curv
-        if near_steps >= _SECONDARY_BUDGET:
-            t = 0.0
-        if err < tolerance_m and st.limits_ok and abs(t) < _NULL_TOLERANCE:
-            return q, True, iterations
-        if it == max_iterations:
-            break
         near = err < _NEAR_M and not force_far
         if near:
             rows = [(jp[0][a], jp[1][a], jp[2][a], jp[3][a]) for a in range(3)]
@@ -488,10 +563,27 @@ def _iterate_one(
             for a in range(3):
                 jjt[a][a] += _NEAR_DAMPING
             y = solve_spd(jjt, list(r))
+            if _CURVATURE and (n[0] or n[1] or n[2] or n[3]):
+                full = grad[:]
+                if c is not _NO_PENALTY:
+                    for k in range(6):
+                        if c[k] != 0.0:
+                            for i in range(4):
+                                full[i] += w2 * c[k] * dl[k][i]
+                bend = _manifold_bend(model, q, ev.tip, n, jjt, rows, full)
+                curv = max(curv + bend, 0.2 * curv)
+        t = _secondary_step_one(st, model, n, dot4(n, grad), curv)
+        if near_steps >= _SECONDARY_BUDGET:
+            t = 0.0
+        if err < tolerance_m and st.limits_ok and abs(t) < _NULL_TOLERANCE:
+            return q, True, iterations
+        if it == max_iterations:
+            break
+        if near:
             t = min(max(t, -_MAX_NULL_STEP), _MAX_NULL_STEP)
             dq = [t * n[i] - dot3(jp[i], y) for i in range(4)]
         else:
-            dq, jtj, jtb = _far_step_one(st, lam2)
+            dq, jtj, jtb = _far_step_one(st, model, lam2)
         size = math.sqrt(dot4(dq, dq))
         scale = min(1.0, _MAX_STEP / max(size, 1e-300))
         step = (dq[0] * scale, dq[1] * scale, dq[2] * scale, dq[3] * scale)
@@ -504,7 +596,10 @@ def _iterate_one(
             force_far = not accept
             near_steps += 1
         else:
-            pred = -2.0 * dot4(step, jtb) - dot4(step, [dot4(row, step) for row in jtj])
+            if _WORKING_SET_SOLVES:
+                pred = st.merit - _model_merit_one(st, model, step)
+            else:
+                pred = -2.0 * dot4(step, jtb) - dot4(step, [dot4(row, step) for row in jtj])
             accept = trial.merit < st.merit
             if accept and pred > 0:
                 rho = (st.merit - trial.merit) / max(pred, 1e-300)
@@ -521,23 +616,130 @@ def _iterate_one(
     return st.q, False, iterations
 
 
-def _far_step_one(st: _OneState, lam2: float) -> tuple[list[float], list[list[float]], list[float]]:
-    """Levenberg-Marquardt step on tip error + active limit penalty rows; and J^T J, J^T b."""
+def _manifold_bend(
+    model: ScalarModel,
+    q: Vec4,
+    st_tip: Vec3,
+    n: Vec4,
+    jjt: list[list[float]],
+    rows: list[Vec4],
+    grad: list[float],
+) -> float:
+    """Curvature the solution curve adds to the secondary objective along ``n``.
+
+    Moving along the null vector also bends away from the curve of exact solutions, which
+    adds ``lambda . d2tip/dt2`` to ``n^T H n`` with the multipliers ``lambda = -(J J^T)^-1
+    J grad`` (the Hessian of the Lagrangian); without it the secondary iteration converges
+    only linearly. The second derivative of the tip along ``n`` is a central difference.
+    """
+    lam = solve_spd([row[:] for row in jjt], [-dot4(row, grad) for row in rows])
+    eps = _CURVATURE_STEP
+    plus = model.tip((q[0] + eps * n[0], q[1] + eps * n[1], q[2] + eps * n[2], q[3] + eps * n[3]))[
+        0
+    ]
+    minus = model.tip((q[0] - eps * n[0], q[1] - eps * n[1], q[2] - eps * n[2], q[3] - eps * n[3]))[
+        0
+    ]
+    centre = st_tip
+    return sum(lam[a] * (plus[a] + minus[a] - 2.0 * centre[a]) for a in range(3)) / (eps * eps)
+
+
+def _secondary_step_one(
+    st: _OneState, model: ScalarModel, n: Vec4, slope: float, curv: float
+) -> float:
+    """Newton step along the null vector on the secondary objective + one-sided penalty.
+
+    ``slope``/``curv`` are those of the objective without the limit penalty. The penalty
+    rows that count are those violated at the *end* of the step (a few passes of a 1-D
+    semi-smooth Newton): otherwise a step toward the reference jumps over a limit, the next
+    one jumps back, and the iteration alternates until its budget is spent.
+    """
     w2 = _PENALTY_WEIGHT**2
-    jp, dl, r, c = st.ev.jp, st.ev.dl, st.r, st.c
-    jtj = [[dot3(jp[i], jp[j]) for j in range(4)] for i in range(4)]
-    jtb = [dot3(jp[i], r) for i in range(4)]
+    lengths, dl, c = st.ev.lengths, st.ev.dl, st.c
+    lo, hi = model.inner_min, model.inner_max
+    side = tuple((-1 if ck < 0.0 else (1 if ck > 0.0 else 0)) for ck in c)
+    along = [dot4(dl[k], n) for k in range(6)]
+    t = 0.0
+    for _ in range(_WORKING_SET_SOLVES if _WORKING_SET_SOLVES else 1):
+        g, h = slope, curv
+        for k in range(6):
+            if side[k]:
+                e = lengths[k] - (lo[k] if side[k] < 0 else hi[k])
+                g += w2 * along[k] * e
+                h += w2 * along[k] * along[k]
+        t = -g / h
+        if not _WORKING_SET_SOLVES:
+            break
+        new_side = []
+        for k in range(6):
+            predicted = lengths[k] + along[k] * t
+            new_side.append(-1 if predicted < lo[k] else (1 if predicted > hi[k] else 0))
+        if tuple(new_side) == side:
+            break
+        side = tuple(new_side)
+    return t
+
+
+def _far_step_one(
+    st: _OneState, model: ScalarModel, lam2: float
+) -> tuple[list[float], list[list[float]], list[float]]:
+    """Levenberg-Marquardt step on tip error + one-sided limit penalty rows.
+
+    The penalty rows that count are those the *step* leaves violated (semi-smooth Newton
+    on the piecewise-quadratic model, a few solves): without that look-ahead a step
+    ignores the limits it is about to cross and the iteration chatters along them.
+    Returns the step and the normal matrix / gradient of the last active set.
+    """
+    w2 = _PENALTY_WEIGHT**2
+    jp, dl, lengths, r = st.ev.jp, st.ev.dl, st.ev.lengths, st.r
+    lo, hi = model.inner_min, model.inner_max
+    base = [[dot3(jp[i], jp[j]) for j in range(4)] for i in range(4)]
+    base_b = [dot3(jp[i], r) for i in range(4)]
+    side = tuple((-1 if ck < 0.0 else (1 if ck > 0.0 else 0)) for ck in st.c)
+    for _ in range(_WORKING_SET_SOLVES if _WORKING_SET_SOLVES else 1):
+        jtj = [row[:] for row in base]
+        jtb = base_b[:]
+        for k in range(6):
+            if side[k]:
+                row = dl[k]
+                e = w2 * (lengths[k] - (lo[k] if side[k] < 0 else hi[k]))
+                for i in range(4):
+                    jtb[i] += e * row[i]
+                    wi = w2 * row[i]
+                    for j in range(4):
+                        jtj[i][j] += wi * row[j]
+        damped = [row[:] for row in jtj]
+        for i in range(4):
+            damped[i][i] += lam2
+        dq = solve_spd(damped, [-v for v in jtb])
+        if not _WORKING_SET_SOLVES:
+            break
+        # look ahead along the step actually taken (after the trust-region cut)
+        scale = min(1.0, _MAX_STEP / max(math.sqrt(dot4(dq, dq)), 1e-300))
+        new_side = []
+        for k in range(6):
+            predicted = lengths[k] + scale * dot4(dl[k], dq)
+            new_side.append(-1 if predicted < lo[k] else (1 if predicted > hi[k] else 0))
+        if tuple(new_side) == side:
+            break
+        side = tuple(new_side)
+    return dq, jtj, jtb
+
+
+def _model_merit_one(st: _OneState, model: ScalarModel, step: Vec4) -> float:
+    """Merit predicted by the linearised model after ``step`` (one-sided penalty rows)."""
+    jp, dl, lengths, r = st.ev.jp, st.ev.dl, st.ev.lengths, st.r
+    total = 0.0
+    for a in range(3):
+        v = r[a] + jp[0][a] * step[0] + jp[1][a] * step[1] + jp[2][a] * step[2] + jp[3][a] * step[3]
+        total += v * v
+    penalty = 0.0
     for k in range(6):
-        if c[k] != 0.0:
-            row = dl[k]
-            for i in range(4):
-                jtb[i] += w2 * row[i] * c[k]
-                for j in range(4):
-                    jtj[i][j] += w2 * row[i] * row[j]
-    damped = [row[:] for row in jtj]
-    for i in range(4):
-        damped[i][i] += lam2
-    return solve_spd(damped, [-v for v in jtb]), jtj, jtb
+        value = lengths[k] + dot4(dl[k], step)
+        lo, hi = model.inner_min[k], model.inner_max[k]
+        ck = value - lo if value < lo else (value - hi if value > hi else 0.0)
+        penalty += ck * ck
+    return total + _PENALTY_WEIGHT**2 * penalty
 
 
 def _shrink_to_feasible_one(model: ScalarModel, q: Vec4) -> Vec4:

@@ -69,9 +69,10 @@ _MAX_STEP = 3.0  # [1/m] trust region on the curvature-vector step
 _MAX_NULL_STEP = 1.0  # [1/m] largest secondary step per iteration
 _NULL_TOLERANCE = 1e-6  # [1/m] secondary step size below which the redundancy is resolved
 _SEEDS_TRIED = 8
-_CURVATURE = True
 _CURVATURE_STEP = 1e-3  # [1/m] central difference along the null vector
-_WORKING_SET_SOLVES = 4
+_STALL_ITERATIONS = 15  # an attempt ends after this many steps without getting nearer
+_STALL_GAIN = 1e-2  # ... by this fraction of the merit
+_LOOK_AHEAD_SOLVES = 4  # solves per step while the predicted set of limit rows changes
 
 
 @dataclass(frozen=True, slots=True)
@@ -311,16 +312,14 @@ def _side_of(lengths: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
     return result
 
 
-def _far_steps(
-    st: _State, lam2: FloatArray, lo: FloatArray, hi: FloatArray
-) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Batched :func:`_far_step_one`: LM steps with look-ahead penalty rows; J^T J, J^T b."""
+def _far_steps(st: _State, lam2: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
+    """Batched :func:`_far_step_one`: LM steps with look-ahead penalty rows."""
     w2 = _PENALTY_WEIGHT**2
     base = np.einsum("mki,mkj->mij", st.jp, st.jp)
     base_b = np.einsum("mki,mk->mi", st.jp, st.r)
     damping = lam2[:, None, None] * np.eye(4)
     side = np.sign(st.c)
-    for _ in range(_WORKING_SET_SOLVES):
+    for _ in range(_LOOK_AHEAD_SOLVES):
         act, e = _penalty_rows(side, st.lengths, lo, hi)
         jtj = base + w2 * np.einsum("mk,mki,mkj->mij", act, st.dl, st.dl)
         jtb = base_b + w2 * np.einsum("mki,mk->mi", st.dl, e)
@@ -331,7 +330,7 @@ def _far_steps(
         if np.array_equal(new_side, side):
             break
         side = new_side
-    return dq, jtj, jtb
+    return dq
 
 
 def _model_merits(st: _State, step: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
@@ -357,7 +356,7 @@ def _secondary_steps(
     w2 = _PENALTY_WEIGHT**2
     along = np.einsum("mki,mi->mk", st.dl, n)
     side = np.sign(st.c)
-    for _ in range(_WORKING_SET_SOLVES):
+    for _ in range(_LOOK_AHEAD_SOLVES):
         act, e = _penalty_rows(side, st.lengths, lo, hi)
         g = slope + w2 * np.einsum("mk,mk->m", along, e)
         h = curv + w2 * np.einsum("mk,mk,mk->m", act, along, along)
@@ -382,6 +381,39 @@ def _manifold_bends(
     return result
 
 
+def _bend_boxes(
+    q: FloatArray, dq0: FloatArray, n: FloatArray, t: FloatArray, kmax: FloatArray
+) -> FloatArray:
+    """Batched :func:`_bend_box_one`."""
+    lo = np.full(t.shape, -np.inf)
+    hi = np.full(t.shape, np.inf)
+    active = np.zeros((t.shape[0], 2), dtype=bool)
+    for _ in range(2):
+        grown = np.zeros(t.shape, dtype=bool)
+        for seg in range(2):
+            a, b = 2 * seg, 2 * seg + 1
+            base_x, base_y = q[:, a] + dq0[:, a], q[:, b] + dq0[:, b]
+            px, py = base_x + t * n[:, a], base_y + t * n[:, b]
+            size = np.hypot(px, py)
+            hit = ~active[:, seg] & (size > kmax[seg])
+            inv = np.where(hit, 1.0 / np.where(hit, size, 1.0), 0.0)
+            ux, uy = px * inv, py * inv
+            rate = ux * n[:, a] + uy * n[:, b]
+            hit &= rate != 0.0
+            bound = (kmax[seg] - ux * base_x - uy * base_y) / np.where(hit, rate, 1.0)
+            hi = np.where(hit & (rate > 0.0), np.minimum(hi, bound), hi)
+            lo = np.where(hit & (rate < 0.0), np.maximum(lo, bound), lo)
+            active[:, seg] |= hit
+            grown |= hit
+        if not np.any(grown):
+            break
+        empty = lo > hi  # then both bounds are finite
+        middle = 0.5 * (np.where(empty, lo, 0.0) + np.where(empty, hi, 0.0))
+        boxed = np.where(empty, middle, np.clip(t, lo, hi))
+        t = np.where(grown, boxed, t)
+    return t
+
+
 def _iterate(
     targets: FloatArray,
     q_start: FloatArray,
@@ -391,22 +423,50 @@ def _iterate(
     tolerance_m: float,
     max_iterations: int,
 ) -> tuple[FloatArray, BoolArray, IntArray]:
-    """Run the Levenberg-Marquardt iteration on a batch; return q, converged, iterations."""
+    """Run the Levenberg-Marquardt iteration on a batch; return q, converged, iterations.
+
+    A target that is not reached returns the nearest point within the limits seen during
+    the iteration (or the last iterate if none was within them).
+    """
     ga = geometry.arrays
     lo = ga.min_lengths_m + _LIMIT_MARGIN_M
     hi = ga.max_lengths_m - _LIMIT_MARGIN_M
+    kmax = ga.max_curvature_per_m
     want_axis = directions is not None
-    q_out = _project_bend(q_start, ga.max_curvature_per_m)
+    q_out = _project_bend(q_start, kmax)
     m_total = q_out.shape[0]
     converged = np.zeros(m_total, dtype=bool)
     iterations = np.zeros(m_total, dtype=np.int64)
     active = np.arange(m_total)
     st = _state(q_out.copy(), targets, geometry, want_axis)
+    # nearest feasible point seen per target, and the stall counters (see _iterate_one)
+    best_q = q_out.copy()
+    best_err2 = np.where(st.limits_ok, np.einsum("mk,mk->m", st.r, st.r), np.inf)
     jtj0 = np.einsum("mki,mkj->mij", st.jp, st.jp)
-    lam2 = _INITIAL_DAMPING * np.max(np.einsum("mii->mi", jtj0), axis=1) + _DAMPING_MIN
-    nu = np.full(m_total, 2.0)
-    force_far = np.zeros(m_total, dtype=bool)
-    near_steps = np.zeros(m_total, dtype=np.int64)
+    per = {  # per-active-target state besides st
+        "lam2": _INITIAL_DAMPING * np.max(np.einsum("mii->mi", jtj0), axis=1) + _DAMPING_MIN,
+        "nu": np.full(m_total, 2.0),
+        "force_far": np.zeros(m_total, dtype=bool),
+        "near_steps": np.zeros(m_total, dtype=np.int64),
+        "best_merit": st.merit.copy(),
+        "stalled": np.zeros(m_total, dtype=np.int64),
+    }
+
+    def retire(mask: BoolArray, reached: bool) -> None:
+        nonlocal active, st
+        ids = active[mask]
+        if reached:
+            converged[ids] = True
+            q_out[ids] = st.q[mask]
+        else:
+            found = np.isfinite(best_err2[ids])
+            q_out[ids] = np.where(found[:, None], best_q[ids], st.q[mask])
+        keep = ~mask
+        active = active[keep]
+        st = st.take(keep)
+        for key in per:
+            per[key] = per[key][keep]
+
     for _ in range(max_iterations + 1):
         n = _null_vectors(st.jp)
         err = np.sqrt(np.einsum("mk,mk->m", st.r, st.r))
@@ -417,7 +477,7 @@ def _iterate(
             grad = grad + np.einsum("mki,mk->mi", st.jaxis, st.axis - directions[active])
             jn = np.einsum("mki,mi->mk", st.jaxis, n)
             curv = curv + np.einsum("mk,mk->m", jn, jn)
-        near = (err < _NEAR_M) & ~force_far
+        near = (err < _NEAR_M) & ~per["force_far"]
         jjt = np.einsum("mik,mjk->mij", st.jp, st.jp) + _NEAR_DAMPING * np.eye(3)
         bends = near & np.any(n != 0, axis=1)
         if np.any(bends):
@@ -425,46 +485,63 @@ def _iterate(
             curv = np.where(bends, np.maximum(curv + bend, 0.2 * curv), curv)
         t = _secondary_steps(st, n, np.einsum("mi,mi->m", n, grad), curv, lo, hi)
         # the secondary objective gets a budget of steps, then only the tip is polished
-        t = np.where(near_steps < _SECONDARY_BUDGET, t, 0.0)
+        t = np.where(per["near_steps"] < _SECONDARY_BUDGET, t, 0.0)
+        # near: Gauss-Newton on the tip position alone (minimum-norm, row space of J_p),
+        # plus the secondary step along the null vector, boxed by the bend limits
+        y = np.linalg.solve(jjt, st.r[:, :, None])[:, :, 0]
+        gauss_newton = -np.einsum("mki,mk->mi", st.jp, y)
+        t = np.where(near, _bend_boxes(st.q, gauss_newton, n, t, kmax), t)
         done = (err < tolerance_m) & st.limits_ok & (np.abs(t) < _NULL_TOLERANCE)
         if np.any(done):
-            converged[active[done]] = True
-            q_out[active[done]] = st.q[done]
             keep = ~done
-            active = active[keep]
-            st = st.take(keep)
-            n, t, near, jjt = n[keep], t[keep], near[keep], jjt[keep]
-            lam2, nu, force_far = lam2[keep], nu[keep], force_far[keep]
-            near_steps = near_steps[keep]
+            n, t, near, gauss_newton = n[keep], t[keep], near[keep], gauss_newton[keep]
+            retire(done, True)
         if active.size == 0 or _ == max_iterations:
             break
-        # near: Gauss-Newton on the tip position alone (minimum-norm, row space of J_p),
-        # plus the secondary step along the null vector
-        y = np.linalg.solve(jjt, st.r[:, :, None])[:, :, 0]
         t = np.clip(t, -_MAX_NULL_STEP, _MAX_NULL_STEP)
-        dq_near = -np.einsum("mki,mk->mi", st.jp, y) + t[:, None] * n
+        dq_near = gauss_newton + t[:, None] * n
         # far: Levenberg-Marquardt on tip error + stiff limit penalty rows
-        dq_far, _jtj, _jtb = _far_steps(st, lam2, lo, hi)
+        dq_far = _far_steps(st, per["lam2"], lo, hi)
         dq = np.where(near[:, None], dq_near, dq_far)
         size = np.linalg.norm(dq, axis=1)
         dq *= np.minimum(1.0, _MAX_STEP / np.maximum(size, 1e-300))[:, None]
         pred = st.merit - _model_merits(st, dq, lo, hi)
-        q_trial = _project_bend(st.q + dq, ga.max_curvature_per_m)
+        q_trial = _project_bend(st.q + dq, kmax)
         trial = _state(q_trial, targets[active], geometry, want_axis)
         trial_err2 = np.einsum("mk,mk->m", trial.r, trial.r)
         accept = np.where(near, trial_err2 < _NEAR_M**2, trial.merit < st.merit)
         rho = (st.merit - trial.merit) / np.maximum(pred, 1e-300)
         st.update(accept, trial)
-        q_out[active] = st.q
+        lam2, nu = per["lam2"], per["nu"]
         far_ok = ~near & accept & (pred > 0)
         shrink = np.maximum(1.0 / 3.0, 1.0 - (2.0 * np.clip(rho, 0.0, 1.0) - 1.0) ** 3)
         lam2 = np.where(far_ok, lam2 * shrink, lam2)
         far_bad = ~near & ~accept
-        lam2 = np.clip(np.where(far_bad, lam2 * nu, lam2), _DAMPING_MIN, 1e6)
-        nu = np.where(far_bad, nu * 2.0, np.where(far_ok, 2.0, nu))
-        force_far = np.where(near, ~accept, force_far & ~far_ok)
-        near_steps += near
+        per["lam2"] = np.clip(np.where(far_bad, lam2 * nu, lam2), _DAMPING_MIN, 1e6)
+        per["nu"] = np.where(far_bad, nu * 2.0, np.where(far_ok, 2.0, nu))
+        per["force_far"] = np.where(near, ~accept, per["force_far"] & ~far_ok)
+        per["near_steps"] += near
         iterations[active] += 1
+        err2 = np.einsum("mk,mk->m", st.r, st.r)
+        nearer = st.limits_ok & (err2 < best_err2[active])
+        best_q[active[nearer]] = st.q[nearer]
+        best_err2[active[nearer]] = err2[nearer]
+        progress = (
+            (st.merit < per["best_merit"] * (1.0 - _STALL_GAIN))
+            | (st.limits_ok & (err2 < tolerance_m * tolerance_m))
+            | (near & (np.abs(t) >= _NULL_TOLERANCE))
+        )
+        per["best_merit"] = np.where(
+            progress, np.minimum(per["best_merit"], st.merit), per["best_merit"]
+        )
+        per["stalled"] = np.where(progress, 0, per["stalled"] + 1)
+        stop = per["stalled"] >= _STALL_ITERATIONS
+        if np.any(stop):
+            retire(stop, False)
+            if active.size == 0:
+                break
+    if active.size:
+        retire(np.ones(active.size, dtype=bool), False)
     return q_out, converged, iterations
 
 
@@ -541,6 +618,11 @@ def _iterate_one(
     force_far = False
     near_steps = 0
     iterations = 0
+    # the nearest feasible point seen (returned when the target is not reached), and
+    # the stall counter that ends an attempt which no longer gets any nearer
+    best_q, best_err2 = (st.q, dot3(st.r, st.r)) if st.limits_ok else (None, math.inf)
+    best_merit = st.merit
+    stalled = 0
     for it in range(max_iterations + 1):
         q, r, c, ev = st.q, st.r, st.c, st.ev
         jp, dl = ev.jp, ev.dl
@@ -563,7 +645,7 @@ def _iterate_one(
             for a in range(3):
                 jjt[a][a] += _NEAR_DAMPING
             y = solve_spd(jjt, list(r))
-            if _CURVATURE and (n[0] or n[1] or n[2] or n[3]):
+            if n[0] or n[1] or n[2] or n[3]:
                 full = grad[:]
                 if c is not _NO_PENALTY:
                     for k in range(6):
@@ -575,15 +657,18 @@ def _iterate_one(
         t = _secondary_step_one(st, model, n, dot4(n, grad), curv)
         if near_steps >= _SECONDARY_BUDGET:
             t = 0.0
+        if near:
+            gauss_newton = [-dot3(jp[i], y) for i in range(4)]
+            t = _bend_box_one(model, q, gauss_newton, n, t)
         if err < tolerance_m and st.limits_ok and abs(t) < _NULL_TOLERANCE:
             return q, True, iterations
         if it == max_iterations:
             break
         if near:
             t = min(max(t, -_MAX_NULL_STEP), _MAX_NULL_STEP)
-            dq = [t * n[i] - dot3(jp[i], y) for i in range(4)]
+            dq = [gauss_newton[i] + t * n[i] for i in range(4)]
         else:
-            dq, jtj, jtb = _far_step_one(st, model, lam2)
+            dq = _far_step_one(st, model, lam2)
         size = math.sqrt(dot4(dq, dq))
         scale = min(1.0, _MAX_STEP / max(size, 1e-300))
         step = (dq[0] * scale, dq[1] * scale, dq[2] * scale, dq[3] * scale)
@@ -596,10 +681,7 @@ def _iterate_one(
             force_far = not accept
             near_steps += 1
         else:
-            if _WORKING_SET_SOLVES:
-                pred = st.merit - _model_merit_one(st, model, step)
-            else:
-                pred = -2.0 * dot4(step, jtb) - dot4(step, [dot4(row, step) for row in jtj])
+            pred = st.merit - _model_merit_one(st, model, step)
             accept = trial.merit < st.merit
             if accept and pred > 0:
                 rho = (st.merit - trial.merit) / max(pred, 1e-300)
@@ -613,7 +695,22 @@ def _iterate_one(
         if accept:
             st = trial
         iterations += 1
-    return st.q, False, iterations
+        err2 = dot3(st.r, st.r)
+        if st.limits_ok and err2 < best_err2:
+            best_q, best_err2 = st.q, err2
+        # no stall while the position is reached or the redundancy is still moving
+        if (
+            st.merit < best_merit * (1.0 - _STALL_GAIN)
+            or (st.limits_ok and err2 < tolerance_m * tolerance_m)
+            or (near and abs(t) >= _NULL_TOLERANCE)
+        ):
+            best_merit = min(best_merit, st.merit)
+            stalled = 0
+        else:
+            stalled += 1
+            if stalled >= _STALL_ITERATIONS:
+                break
+    return (st.q if best_q is None else best_q), False, iterations
 
 
 def _manifold_bend(
@@ -660,7 +757,7 @@ def _secondary_step_one(
     side = tuple((-1 if ck < 0.0 else (1 if ck > 0.0 else 0)) for ck in c)
     along = [dot4(dl[k], n) for k in range(6)]
     t = 0.0
-    for _ in range(_WORKING_SET_SOLVES if _WORKING_SET_SOLVES else 1):
+    for _ in range(_LOOK_AHEAD_SOLVES):
         g, h = slope, curv
         for k in range(6):
             if side[k]:
@@ -668,8 +765,6 @@ def _secondary_step_one(
                 g += w2 * along[k] * e
                 h += w2 * along[k] * along[k]
         t = -g / h
-        if not _WORKING_SET_SOLVES:
-            break
         new_side = []
         for k in range(6):
             predicted = lengths[k] + along[k] * t
@@ -680,15 +775,53 @@ def _secondary_step_one(
     return t
 
 
-def _far_step_one(
-    st: _OneState, model: ScalarModel, lam2: float
-) -> tuple[list[float], list[list[float]], list[float]]:
+def _bend_box_one(model: ScalarModel, q: Vec4, dq0: list[float], n: Vec4, t: float) -> float:
+    """Clamp the null-vector coefficient so the near step respects the bend limits.
+
+    The near step is ``dq0 + t n``. A segment that this step would bend past its limit gets
+    the linearised constraint ``u . (k + dk) <= kappa_max`` (``u`` the unit direction of
+    the predicted curvature vector), an interval for ``t``; the redundancy then serves the
+    limit instead of the secondary objective. Two passes, as clamping for one segment can
+    push the other one out. Without this, steps along a bend limit are cut back by the
+    projection each time and the iteration only creeps along it.
+    """
+    kmax = (model.kmax1, model.kmax2)
+    lo, hi = -math.inf, math.inf
+    active = [False, False]
+    for _ in range(2):
+        grown = False
+        for seg in range(2):
+            if active[seg]:
+                continue
+            a, b = 2 * seg, 2 * seg + 1
+            base_x, base_y = q[a] + dq0[a], q[b] + dq0[b]
+            px, py = base_x + t * n[a], base_y + t * n[b]
+            size = math.hypot(px, py)
+            if size <= kmax[seg]:
+                continue
+            ux, uy = px / size, py / size
+            rate = ux * n[a] + uy * n[b]
+            if rate == 0.0:
+                continue
+            bound = (kmax[seg] - ux * base_x - uy * base_y) / rate
+            if rate > 0.0:
+                hi = min(hi, bound)
+            else:
+                lo = max(lo, bound)
+            active[seg] = True
+            grown = True
+        if not grown:
+            break
+        t = 0.5 * (lo + hi) if lo > hi else min(max(t, lo), hi)
+    return t
+
+
+def _far_step_one(st: _OneState, model: ScalarModel, lam2: float) -> list[float]:
     """Levenberg-Marquardt step on tip error + one-sided limit penalty rows.
 
     The penalty rows that count are those the *step* leaves violated (semi-smooth Newton
     on the piecewise-quadratic model, a few solves): without that look-ahead a step
     ignores the limits it is about to cross and the iteration chatters along them.
-    Returns the step and the normal matrix / gradient of the last active set.
     """
     w2 = _PENALTY_WEIGHT**2
     jp, dl, lengths, r = st.ev.jp, st.ev.dl, st.ev.lengths, st.r
@@ -696,7 +829,7 @@ def _far_step_one(
     base = [[dot3(jp[i], jp[j]) for j in range(4)] for i in range(4)]
     base_b = [dot3(jp[i], r) for i in range(4)]
     side = tuple((-1 if ck < 0.0 else (1 if ck > 0.0 else 0)) for ck in st.c)
-    for _ in range(_WORKING_SET_SOLVES if _WORKING_SET_SOLVES else 1):
+    for _ in range(_LOOK_AHEAD_SOLVES):
         jtj = [row[:] for row in base]
         jtb = base_b[:]
         for k in range(6):
@@ -712,8 +845,6 @@ def _far_step_one(
         for i in range(4):
             damped[i][i] += lam2
         dq = solve_spd(damped, [-v for v in jtb])
-        if not _WORKING_SET_SOLVES:
-            break
         # look ahead along the step actually taken (after the trust-region cut)
         scale = min(1.0, _MAX_STEP / max(math.sqrt(dot4(dq, dq)), 1e-300))
         new_side = []
@@ -723,7 +854,7 @@ def _far_step_one(
         if tuple(new_side) == side:
             break
         side = tuple(new_side)
-    return dq, jtj, jtb
+    return dq
 
 
 def _model_merit_one(st: _OneState, model: ScalarModel, step: Vec4) -> float:

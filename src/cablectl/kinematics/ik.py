@@ -68,9 +68,12 @@ _REFERENCE_WEIGHT = 1e-6  # [m^2] pull toward the reference configuration, secon
 _MAX_STEP = 3.0  # [1/m] trust region on the curvature-vector step
 _MAX_NULL_STEP = 1.0  # [1/m] largest secondary step per iteration
 _NULL_TOLERANCE = 1e-6  # [1/m] secondary step size below which the redundancy is resolved
-_SEEDS_TRIED = 8
+_SEEDS_TRIED = 4
+_FRUITLESS_RESTARTS = 2  # restarts in a row without a clearly nearer point end the search
+_NEARER = 0.05  # ... "clearly": by this fraction of the distance
+_SEED_ITERATIONS = 30  # iteration cap of a restart (a seed near a reachable target needs few)
 _CURVATURE_STEP = 1e-3  # [1/m] central difference along the null vector
-_STALL_ITERATIONS = 15  # an attempt ends after this many steps without getting nearer
+_STALL_ITERATIONS = 8  # an attempt ends after this many steps without getting nearer
 _STALL_GAIN = 1e-2  # ... by this fraction of the merit
 _LOOK_AHEAD_SOLVES = 4  # solves per step while the predicted set of limit rows changes
 
@@ -910,6 +913,7 @@ def _solve_one(
         seeds, seed_tips = _seed_library(geometry)
         order = np.argsort(np.linalg.norm(target_a - seed_tips, axis=1))[:_SEEDS_TRIED]
         best = _distance(model.tip(q)[0], target)
+        fruitless = 0  # restarts in a row that found no clearly nearer point
         for index in order.tolist():
             q_try, ok, it = _iterate_one(
                 model,
@@ -918,15 +922,18 @@ def _solve_one(
                 q_ref,
                 direction,
                 tolerance_m,
-                max_iterations,
+                min(max_iterations, _SEED_ITERATIONS),
             )
             iterations += it
             dist = _distance(model.tip(q_try)[0], target)
+            fruitless = 0 if dist < (1.0 - _NEARER) * best else fruitless + 1
             if ok or dist < best:
                 q, best = q_try, dist
             if ok:
                 converged = True
                 break
+            if fruitless >= _FRUITLESS_RESTARTS:
+                break  # the same nearest point again: out of reach
     if not converged:
         q = _shrink_to_feasible_one(model, q)
     tip, axis = model.tip(q)
@@ -1098,6 +1105,8 @@ def solve_ik_batch(
         failed = np.nonzero(~converged)[0]
         dist = np.linalg.norm(targets[failed, None, :] - seed_tips[None, :, :], axis=2)
         order = np.argsort(dist, axis=1)[:, :_SEEDS_TRIED]
+        best = np.linalg.norm(_tip(q[failed], ga.rest_length_m)[0] - targets[failed], axis=1)
+        fruitless = np.zeros(failed.size, dtype=np.int64)
         for attempt in range(order.shape[1]):
             if failed.size == 0:
                 break
@@ -1108,17 +1117,22 @@ def solve_ik_batch(
                 None if directions is None else directions[failed],
                 geometry,
                 tolerance_m,
-                max_iterations,
+                min(max_iterations, _SEED_ITERATIONS),
             )
             iterations[failed] += it
-            better = ok | (
-                np.linalg.norm(_tip(q_try, ga.rest_length_m)[0] - targets[failed], axis=1)
-                < np.linalg.norm(_tip(q[failed], ga.rest_length_m)[0] - targets[failed], axis=1)
-            )
+            reached = np.linalg.norm(_tip(q_try, ga.rest_length_m)[0] - targets[failed], axis=1)
+            fruitless = np.where(reached < (1.0 - _NEARER) * best, 0, fruitless + 1)
+            better = ok | (reached < best)
             q[failed[better]] = q_try[better]
+            best = np.where(better, reached, best)
             converged[failed[ok]] = True
-            order = order[~ok]
-            failed = failed[~ok]
+            go_on = ~ok & (fruitless < _FRUITLESS_RESTARTS)
+            order, failed, best, fruitless = (
+                order[go_on],
+                failed[go_on],
+                best[go_on],
+                fruitless[go_on],
+            )
     # the nearest point of a failed target must itself respect the limits
     if not np.all(converged):
         bad = np.nonzero(~converged)[0]

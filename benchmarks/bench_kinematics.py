@@ -1,12 +1,28 @@
 """Kinematics benchmarks: batch forward kinematics and IK time per target.
 
-Run: .venv/bin/python benchmarks/bench_kinematics.py [--quick]
+Run: .venv/bin/python benchmarks/bench_kinematics.py [--quick] [--repeats N]
+
+Every figure is measured ``N`` times (default 5; 3 with ``--quick``) and the median of the
+runs is printed, with the spread (min-max) beside it: the machine is shared, so single runs
+are noisy. The load average before and after is printed too.
+
+- FK: ``tip_transform(actuator_lengths_to_arcs(L))`` for 10^6 random valid configurations in
+  one batch (target: < 1 s), and the ``arcs -> tip`` part alone.
+- IK, single calls of ``solve_ik`` (what the daemon does per ``set_tip``): median and p99 per
+  call over all targets of a run, for reachable targets from the straight shape, for 2 mm
+  moves from the current configuration (split into reachable and unreachable: a 2 mm step
+  from a boundary configuration can leave the workspace), and for unreachable targets
+  drawn in a box around the robot (those that raise ``UnreachableError``).
+- IK batch: ``solve_ik_batch`` on 10^4 targets from the straight shape, time per target.
 """
 
 from __future__ import annotations
 
+import os
+import statistics
 import sys
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -21,72 +37,120 @@ from cablectl.kinematics.ik import solve_ik, solve_ik_batch
 from cablectl.kinematics.workspace import sample_valid_arcs
 
 
-def best_of(repeats: int, fn: object) -> float:
-    times = []
-    for _ in range(repeats):
+def load() -> str:
+    """The 1/5/15-minute load averages."""
+    return "{:.2f} {:.2f} {:.2f}".format(*os.getloadavg())
+
+
+def timed(fn: Callable[[], object]) -> float:
+    """Wall time of one call [s]."""
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+def spread(values: list[float], unit: str, fmt: str = ".3f") -> str:
+    """``median (min-max) unit`` of the runs."""
+    return (
+        f"{statistics.median(values):{fmt}} {unit} (runs {min(values):{fmt}}-{max(values):{fmt}})"
+    )
+
+
+def single_calls(
+    goals: np.ndarray, starts: np.ndarray | None, geometry: RobotGeometry
+) -> tuple[list[float], list[float]]:
+    """Per-call times [ms] of ``solve_ik``, split into (reached, unreachable)."""
+    reached: list[float] = []
+    unreachable: list[float] = []
+    for i in range(goals.shape[0]):
+        start = None if starts is None else starts[i]
         t0 = time.perf_counter()
-        fn()  # type: ignore[operator]
-        times.append(time.perf_counter() - t0)
-    return min(times)
+        try:
+            solve_ik(goals[i], geometry, initial_arcs=start)
+        except UnreachableError:
+            unreachable.append((time.perf_counter() - t0) * 1e3)
+        else:
+            reached.append((time.perf_counter() - t0) * 1e3)
+    return reached, unreachable
+
+
+def report_calls(label: str, runs: list[list[float]]) -> None:
+    """Median of the per-run median and p99 of single-call times."""
+    counts = {len(r) for r in runs}
+    if not runs or min(counts) == 0:
+        print(f"  {label}: no targets")
+        return
+    medians = [float(np.median(r)) for r in runs]
+    p99s = [float(np.percentile(r, 99)) for r in runs]
+    worst = max(max(r) for r in runs)
+    print(
+        f"  {label} ({len(runs[0])} targets): median {spread(medians, 'ms')}, "
+        f"p99 {spread(p99s, 'ms', '.2f')}, max {worst:.2f} ms"
+    )
 
 
 def main() -> None:
+    """Run the benchmarks and print the figures."""
     quick = "--quick" in sys.argv
+    repeats = 3 if quick else 5
+    if "--repeats" in sys.argv:
+        repeats = int(sys.argv[sys.argv.index("--repeats") + 1])
+    print(f"load average at start: {load()}  (2-core machine shared with other jobs)")
+    coretype = os.environ.get("OPENBLAS_CORETYPE")
+    print(f"OPENBLAS_CORETYPE={coretype!r}; numpy {np.__version__}; {repeats} runs per figure")
     geometry = RobotGeometry()
-    rng = np.random.default_rng(0)
+
     n_fk = 100_000 if quick else 1_000_000
-    arcs = sample_valid_arcs(n_fk, geometry, rng)
+    arcs = sample_valid_arcs(n_fk, geometry, np.random.default_rng(0))
     lengths = arcs_to_actuator_lengths(arcs, geometry)
-
-    def fk() -> None:
-        tip_transform(actuator_lengths_to_arcs(lengths, geometry))
-
-    t_fk = best_of(3, fk)
-    print(
-        f"forward kinematics, lengths -> arcs -> tip transform, {n_fk} configurations in one batch:"
+    fk = [
+        timed(lambda: tip_transform(actuator_lengths_to_arcs(lengths, geometry)))
+        for _ in range(repeats)
+    ]
+    tip_only = [timed(lambda: tip_transform(arcs)) for _ in range(repeats)]
+    print(f"FK, six lengths -> arcs -> tip transform, {n_fk} configurations in one batch:")
+    print(f"  total {spread(fk, 's')}  (target < 1 s for 1e6)")
+    print(f"  of which arcs -> tip transform: {spread(tip_only, 's')}")
+    single = lengths[0]
+    t_one = statistics.median(
+        timed(lambda: tip_transform(actuator_lengths_to_arcs(single, geometry))) for _ in range(200)
     )
-    print(f"  {t_fk:.3f} s  ({t_fk / n_fk * 1e9:.0f} ns per configuration; target < 1 s for 1e6)")
-    t_arcs = best_of(3, lambda: tip_transform(arcs))
-    print(f"  of which arcs -> tip transform: {t_arcs:.3f} s")
+    print(f"  one configuration (no batch): {t_one * 1e6:.0f} us")
 
-    # IK: single-target calls (what the daemon does), from the straight shape and from a
-    # nearby current configuration
     n_single = 200 if quick else 1000
     cfg = sample_valid_arcs(n_single, geometry, np.random.default_rng(1))
     targets = tip_transform(cfg)[:, :3, 3]
     nearby = targets + np.random.default_rng(2).normal(0.0, 0.002, targets.shape)
-    for label, goal, start in (
-        ("single call, from straight", targets, None),
-        ("single call, 2 mm move from current", nearby, cfg),
-    ):
-        per = []
-        failed = 0
-        for i in range(n_single):
-            t0 = time.perf_counter()
-            try:
-                solve_ik(goal[i], geometry, initial_arcs=None if start is None else start[i])
-            except UnreachableError:  # perturbed targets may leave the workspace
-                failed += 1
-            per.append(time.perf_counter() - t0)
-        ms = np.array(per) * 1e3
-        print(
-            f"IK {label}: median {np.median(ms):.2f} ms, p99 {np.percentile(ms, 99):.2f} ms "
-            f"({n_single} targets, {failed} unreachable)"
-        )
+    box = np.random.default_rng(3).uniform([-0.5, -0.5, -0.1], [0.5, 0.5, 0.6], (4 * n_single, 3))
+    solve_ik(targets[0], geometry)  # warm caches (seed library, scalar model)
+    straight_runs, nearby_ok_runs, nearby_bad_runs, box_bad_runs = [], [], [], []
+    for _ in range(repeats):
+        straight_runs.append(single_calls(targets, None, geometry)[0])
+        ok, bad = single_calls(nearby, cfg, geometry)
+        nearby_ok_runs.append(ok)
+        nearby_bad_runs.append(bad)
+        box_bad_runs.append(single_calls(box[: n_single // 4], None, geometry)[1])
+    print("IK, single solve_ik calls (per call; median/p99 over the targets, median of runs):")
+    report_calls("reachable, from the straight shape", straight_runs)
+    report_calls("reachable, 2 mm move from the current configuration", nearby_ok_runs)
+    report_calls("unreachable, 2 mm move from the current configuration", nearby_bad_runs)
+    report_calls("unreachable, random points in a 1 x 1 x 0.7 m box", box_bad_runs)
 
-    # IK batch-amortised
     n_batch = 2000 if quick else 10_000
     cfg = sample_valid_arcs(n_batch, geometry, np.random.default_rng(3))
     targets = tip_transform(cfg)[:, :3, 3]
-    t0 = time.perf_counter()
-    result = solve_ik_batch(targets, geometry)
-    t_batch = time.perf_counter() - t0
+    times = []
+    for _ in range(max(1, repeats // 2)):
+        t0 = time.perf_counter()
+        result = solve_ik_batch(targets, geometry)
+        times.append((time.perf_counter() - t0) / n_batch * 1e3)
     print(
-        f"IK batch of {n_batch} from straight: {t_batch:.2f} s = {t_batch / n_batch * 1e3:.3f} ms "
-        f"per target amortised; converged {result.converged.mean() * 100:.2f} % "
+        f"IK batch of {n_batch} from straight: {spread(times, 'ms')} per target amortised; "
+        f"converged {result.converged.mean() * 100:.2f} % "
         f"(median {np.median(result.iterations):.0f} iterations, "
         f"max tip error of converged {result.tip_error_m[result.converged].max():.1e} m)"
     )
+    print(f"load average at end: {load()}")
 
 
 if __name__ == "__main__":

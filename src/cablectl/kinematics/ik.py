@@ -7,22 +7,34 @@ freedom is resolved toward the given current configuration (or, with ``target_di
 toward aiming the tip's z axis along that direction, a secondary objective that never
 trades tip position).
 
-Method: a damped Gauss-Newton / Levenberg-Marquardt iteration on the tip position error,
-batched over many targets. The damping is ``lambda^2 = c |b|`` (it fades as the residual
-does, keeping quadratic convergence); the secondary objective acts through a step along the
-null vector of the 3 x 4 position Jacobian, which the damped normal equations pass on
-unchanged, so it never disturbs the primary task. Limits:
+Method, per target:
 
-- bend angle ``kappa_i s_i <= max_bend_i``: exact projection after each step;
-- actuator stroke and no-slack (every position in ``[slack_margin_m, stroke_m]``): stiff
-  one-sided penalty rows on the cable lengths, aiming a small margin inside the bounds.
+- far from the target (tip error >= 2 cm): Levenberg-Marquardt on the tip error plus stiff
+  one-sided penalty rows on the cable lengths (actuator stroke and no-slack: every position
+  in ``[slack_margin_m, stroke_m]``, aimed a small margin inside). The rows that count are
+  those violated at the *end* of the step (a look-ahead of a few solves), so a step does
+  not jump across a limit and bounce back;
+- near the target: the minimum-norm Gauss-Newton step on the position plus a Newton step
+  along the null vector of the 3 x 4 position Jacobian on the secondary objective (pull
+  toward the current configuration or the direction error, plus the same look-ahead
+  penalty). Its curvature includes the bending of the solution curve (the Hessian of the
+  Lagrangian, from a central difference of the tip), which makes that part converge
+  quadratically. The null-vector coefficient is boxed so the step keeps both bend angles
+  ``kappa_i s_i <= max_bend_i``; every iterate is also projected onto those limits.
 
-Targets that do not converge from the given start are retried from stored seed
-configurations whose tips lie nearest the target. A result counts as converged only if the
-tip error is below the tolerance and every limit holds exactly. Otherwise the result is the
-nearest point found inside the limits (a local minimum of the tip distance).
-:func:`solve_ik` raises :class:`~cablectl.errors.UnreachableError` then;
-:func:`solve_ik_batch` never raises and flags such targets with ``converged = False``.
+An attempt ends when it converges, after ``max_iterations``, or when it stops getting
+nearer (a stall). Targets that do not converge from the given start are retried from up to
+four stored seed configurations whose tips lie nearest the target (shorter attempts; the
+search stops after two restarts in a row that find no clearly nearer point). A result
+counts as converged only if the tip error is below the tolerance and every limit holds
+exactly. Otherwise the result is the nearest point within the limits seen (a local minimum
+of the tip distance). :func:`solve_ik` raises :class:`~cablectl.errors.UnreachableError`
+then; :func:`solve_ik_batch` never raises and flags such targets with ``converged = False``.
+
+One target (what :func:`solve_ik` and a batch of one do) runs the same iteration on Python
+floats (:mod:`cablectl.kinematics._ik_scalar`), ~10x cheaper per iteration than numpy on
+3 x 4 arrays; larger batches run it vectorised. Both give the same solutions up to
+rounding.
 """
 
 from __future__ import annotations
@@ -909,6 +921,8 @@ def _solve_one(
     q, converged, iterations = _iterate_one(
         model, target, q_ref, q_ref, direction, tolerance_m, max_iterations
     )
+    if not converged:
+        q = _shrink_to_feasible_one(model, q)  # compare nearest points within the limits
     if restarts and not converged:
         seeds, seed_tips = _seed_library(geometry)
         order = np.argsort(np.linalg.norm(target_a - seed_tips, axis=1))[:_SEEDS_TRIED]
@@ -925,6 +939,8 @@ def _solve_one(
                 min(max_iterations, _SEED_ITERATIONS),
             )
             iterations += it
+            if not ok:
+                q_try = _shrink_to_feasible_one(model, q_try)
             dist = _distance(model.tip(q_try)[0], target)
             fruitless = 0 if dist < (1.0 - _NEARER) * best else fruitless + 1
             if ok or dist < best:
@@ -934,8 +950,6 @@ def _solve_one(
                 break
             if fruitless >= _FRUITLESS_RESTARTS:
                 break  # the same nearest point again: out of reach
-    if not converged:
-        q = _shrink_to_feasible_one(model, q)
     tip, axis = model.tip(q)
     lengths = np.array([model.lengths(q)])
     dir_err = None
@@ -1072,7 +1086,8 @@ def solve_ik_batch(
     max_iterations : int
         Iteration cap per attempt.
     restarts : bool
-        Retry targets that fail from the start with up to four stored seeds.
+        Retry targets that fail from the start with up to four stored seeds (see the
+        module docstring).
 
     Returns
     -------
@@ -1100,6 +1115,10 @@ def solve_ik_batch(
     q, converged, iterations = _iterate(
         targets, q_ref, q_ref, directions, geometry, tolerance_m, max_iterations
     )
+    # compare (and return) nearest points within the limits
+    if not np.all(converged):
+        bad = np.nonzero(~converged)[0]
+        q[bad] = _shrink_to_feasible(q[bad], geometry)
     if restarts and not np.all(converged):
         seeds, seed_tips = _seed_library(geometry)
         failed = np.nonzero(~converged)[0]
@@ -1120,6 +1139,8 @@ def solve_ik_batch(
                 min(max_iterations, _SEED_ITERATIONS),
             )
             iterations[failed] += it
+            if not np.all(ok):
+                q_try[~ok] = _shrink_to_feasible(q_try[~ok], geometry)
             reached = np.linalg.norm(_tip(q_try, ga.rest_length_m)[0] - targets[failed], axis=1)
             fruitless = np.where(reached < (1.0 - _NEARER) * best, 0, fruitless + 1)
             better = ok | (reached < best)
@@ -1133,10 +1154,6 @@ def solve_ik_batch(
                 best[go_on],
                 fruitless[go_on],
             )
-    # the nearest point of a failed target must itself respect the limits
-    if not np.all(converged):
-        bad = np.nonzero(~converged)[0]
-        q[bad] = _shrink_to_feasible(q[bad], geometry)
     return _package(q, targets, directions, converged, iterations, geometry)
 
 

@@ -79,3 +79,17 @@ def test_nearest_point_of_an_unreachable_target_is_no_farther_than_the_start(
     assert 5 <= np.count_nonzero(~ok) < n // 4  # the case under test occurs
     assert np.all(error[~ok] <= step[~ok] + 1e-12)
     assert np.all(error[ok] < 1e-9)
+
+
+def test_reachable_targets_of_a_tight_stroke_geometry_are_found_with_restarts() -> None:
+    # 30 mm of stroke: many first attempts end on a stroke limit and need a seed
+    tight = RobotGeometry(stroke_m=0.03, zero_position_m=0.015)
+    arcs = sample_valid_arcs(300, tight, np.random.default_rng(5))
+    targets = tip_transform(arcs)[:, :3, 3]
+    batch = solve_ik_batch(targets, tight)
+    assert np.all(batch.converged)
+    assert np.all(within_limits(batch.arcs, tight))
+    first = solve_ik_batch(targets, tight, restarts=False)
+    assert not np.all(first.converged)  # the restarts are what this test is about
+    for i in range(targets.shape[0]):
+        assert solve_ik(targets[i], tight).tip_error_m < 1e-9

@@ -94,40 +94,53 @@ def det3(a: Vec3, b: Vec3, d: Vec3) -> float:
 
 
 def solve_spd(a: list[list[float]], b: list[float]) -> list[float]:
-    """Solve ``a x = b`` for a small symmetric positive definite ``a`` (Cholesky).
+    """Solve ``a x = b`` for a 3 x 3 or 4 x 4 symmetric positive definite ``a`` (Cholesky).
 
     Only the lower triangle of ``a`` is read. The callers pass damped normal matrices
-    (``J J^T + eps I``, ``J^T J + lambda I``), which are positive definite.
+    (``J J^T + eps I``, ``J^T J + lambda I``), which are positive definite. Written out
+    for the two sizes: loops over lists cost more than the arithmetic here.
     """
-    n = len(b)
-    low: list[list[float]] = []
-    for i in range(n):
-        row = a[i]
-        li = [0.0] * (i + 1)
-        for j in range(i):
-            lj = low[j]
-            acc = row[j]
-            for k in range(j):
-                acc -= li[k] * lj[k]
-            li[j] = acc / lj[j]
-        acc = row[i]
-        for k in range(i):
-            acc -= li[k] * li[k]
-        li[i] = math.sqrt(acc)
-        low.append(li)
-    y = [0.0] * n
-    for i in range(n):
-        li = low[i]
-        acc = b[i]
-        for k in range(i):
-            acc -= li[k] * y[k]
-        y[i] = acc / li[i]
-    for i in range(n - 1, -1, -1):
-        acc = y[i]
-        for k in range(i + 1, n):
-            acc -= low[k][i] * y[k]
-        y[i] = acc / low[i][i]
-    return y
+    if len(b) == 3:
+        return _solve_spd3(a, b)
+    return _solve_spd4(a, b)
+
+
+def _solve_spd3(a: list[list[float]], b: list[float]) -> list[float]:
+    l00 = math.sqrt(a[0][0])
+    l10 = a[1][0] / l00
+    l20 = a[2][0] / l00
+    l11 = math.sqrt(a[1][1] - l10 * l10)
+    l21 = (a[2][1] - l20 * l10) / l11
+    l22 = math.sqrt(a[2][2] - l20 * l20 - l21 * l21)
+    y0 = b[0] / l00
+    y1 = (b[1] - l10 * y0) / l11
+    y2 = (b[2] - l20 * y0 - l21 * y1) / l22
+    x2 = y2 / l22
+    x1 = (y1 - l21 * x2) / l11
+    x0 = (y0 - l10 * x1 - l20 * x2) / l00
+    return [x0, x1, x2]
+
+
+def _solve_spd4(a: list[list[float]], b: list[float]) -> list[float]:
+    l00 = math.sqrt(a[0][0])
+    l10 = a[1][0] / l00
+    l20 = a[2][0] / l00
+    l30 = a[3][0] / l00
+    l11 = math.sqrt(a[1][1] - l10 * l10)
+    l21 = (a[2][1] - l20 * l10) / l11
+    l31 = (a[3][1] - l30 * l10) / l11
+    l22 = math.sqrt(a[2][2] - l20 * l20 - l21 * l21)
+    l32 = (a[3][2] - l30 * l20 - l31 * l21) / l22
+    l33 = math.sqrt(a[3][3] - l30 * l30 - l31 * l31 - l32 * l32)
+    y0 = b[0] / l00
+    y1 = (b[1] - l10 * y0) / l11
+    y2 = (b[2] - l20 * y0 - l21 * y1) / l22
+    y3 = (b[3] - l30 * y0 - l31 * y1 - l32 * y2) / l33
+    x3 = y3 / l33
+    x2 = (y2 - l32 * x3) / l22
+    x1 = (y1 - l21 * x2 - l31 * x3) / l11
+    x0 = (y0 - l10 * x1 - l20 * x2 - l30 * x3) / l00
+    return [x0, x1, x2, x3]
 
 
 # ---------------------------------------------------------------------------

@@ -80,9 +80,10 @@ _REFERENCE_WEIGHT = 1e-6  # [m^2] pull toward the reference configuration, secon
 _MAX_STEP = 3.0  # [1/m] trust region on the curvature-vector step
 _MAX_NULL_STEP = 1.0  # [1/m] largest secondary step per iteration
 _NULL_TOLERANCE = 1e-6  # [1/m] secondary step size below which the redundancy is resolved
-_SEEDS_TRIED = 4
-_FRUITLESS_RESTARTS = 2  # restarts in a row without a clearly nearer point end the search
-_NEARER = 0.05  # ... "clearly": by this fraction of the distance
+_SEEDS_TRIED = 8
+_FRUITLESS_RESTARTS = 2  # restarts that end at about the same nearest point end the search
+_NEARER = 0.05  # a restart nearer by this fraction of the distance is progress
+_AGREES = 1.5  # a restart no nearer and at most this factor farther: the same nearest point
 _SEED_ITERATIONS = 30  # iteration cap of a restart (a seed near a reachable target needs few)
 _CURVATURE_STEP = 1e-3  # [1/m] central difference along the null vector
 _STALL_ITERATIONS = 8  # an attempt ends after this many steps without getting nearer
@@ -437,9 +438,10 @@ def _iterate(
     geometry: RobotGeometry,
     tolerance_m: float,
     max_iterations: int,
-) -> tuple[FloatArray, BoolArray, IntArray]:
-    """Run the Levenberg-Marquardt iteration on a batch; return q, converged, iterations.
+) -> tuple[FloatArray, BoolArray, IntArray, BoolArray]:
+    """Run the Levenberg-Marquardt iteration on a batch.
 
+    Returns q, converged, iterations and whether the last iterate was within the limits.
     A target that is not reached returns the nearest point within the limits seen during
     the iteration (or the last iterate if none was within them).
     """
@@ -451,6 +453,7 @@ def _iterate(
     q_out = _project_bend(q_start, kmax)
     m_total = q_out.shape[0]
     converged = np.zeros(m_total, dtype=bool)
+    inside = np.zeros(m_total, dtype=bool)
     iterations = np.zeros(m_total, dtype=np.int64)
     active = np.arange(m_total)
     st = _state(q_out.copy(), targets, geometry, want_axis)
@@ -470,6 +473,7 @@ def _iterate(
     def retire(mask: BoolArray, reached: bool) -> None:
         nonlocal active, st
         ids = active[mask]
+        inside[ids] = st.limits_ok[mask]
         if reached:
             converged[ids] = True
             q_out[ids] = st.q[mask]
@@ -557,7 +561,7 @@ def _iterate(
                 break
     if active.size:
         retire(np.ones(active.size, dtype=bool), False)
-    return q_out, converged, iterations
+    return q_out, converged, iterations, inside
 
 
 # ---------------------------------------------------------------------------
@@ -623,8 +627,8 @@ def _iterate_one(
     direction: Vec3 | None,
     tolerance_m: float,
     max_iterations: int,
-) -> tuple[Vec4, bool, int]:
-    """:func:`_iterate` for one target; return q, converged, iterations."""
+) -> tuple[Vec4, bool, int, bool]:
+    """:func:`_iterate` for one target; return q, converged, iterations, ended inside."""
     w2 = _PENALTY_WEIGHT**2
     want_axis = direction is not None
     st = _one_state(model, model.project_bend(q_start), target, want_axis)
@@ -676,7 +680,7 @@ def _iterate_one(
             gauss_newton = [-dot3(jp[i], y) for i in range(4)]
             t = _bend_box_one(model, q, gauss_newton, n, t)
         if err < tolerance_m and st.limits_ok and abs(t) < _NULL_TOLERANCE:
-            return q, True, iterations
+            return q, True, iterations, True
         if it == max_iterations:
             break
         if near:
@@ -725,7 +729,7 @@ def _iterate_one(
             stalled += 1
             if stalled >= _STALL_ITERATIONS:
                 break
-    return (st.q if best_q is None else best_q), False, iterations
+    return (st.q if best_q is None else best_q), False, iterations, st.limits_ok
 
 
 def _manifold_bend(
@@ -841,25 +845,25 @@ def _far_step_one(st: _OneState, model: ScalarModel, lam2: float) -> list[float]
     w2 = _PENALTY_WEIGHT**2
     jp, dl, lengths, r = st.ev.jp, st.ev.dl, st.ev.lengths, st.r
     lo, hi = model.inner_min, model.inner_max
-    base = [[dot3(jp[i], jp[j]) for j in range(4)] for i in range(4)]
+    base = [[dot3(jp[i], jp[j]) for j in range(i + 1)] for i in range(4)]  # lower triangle
+    for i in range(4):
+        base[i][i] += lam2
     base_b = [dot3(jp[i], r) for i in range(4)]
     side = tuple((-1 if ck < 0.0 else (1 if ck > 0.0 else 0)) for ck in st.c)
     for _ in range(_LOOK_AHEAD_SOLVES):
-        jtj = [row[:] for row in base]
-        jtb = base_b[:]
+        damped = [row[:] for row in base]
+        rhs = [-v for v in base_b]
         for k in range(6):
             if side[k]:
                 row = dl[k]
                 e = w2 * (lengths[k] - (lo[k] if side[k] < 0 else hi[k]))
                 for i in range(4):
-                    jtb[i] += e * row[i]
+                    rhs[i] -= e * row[i]
                     wi = w2 * row[i]
-                    for j in range(4):
-                        jtj[i][j] += wi * row[j]
-        damped = [row[:] for row in jtj]
-        for i in range(4):
-            damped[i][i] += lam2
-        dq = solve_spd(damped, [-v for v in jtb])
+                    target_row = damped[i]
+                    for j in range(i + 1):
+                        target_row[j] += wi * row[j]
+        dq = solve_spd(damped, rhs)
         # look ahead along the step actually taken (after the trust-region cut)
         scale = min(1.0, _MAX_STEP / max(math.sqrt(dot4(dq, dq)), 1e-300))
         new_side = []
@@ -918,7 +922,7 @@ def _solve_one(
     direction: Vec3 | None = None
     if direction_a is not None:
         direction = tuple(direction_a[0].tolist())
-    q, converged, iterations = _iterate_one(
+    q, converged, iterations, _ = _iterate_one(
         model, target, q_ref, q_ref, direction, tolerance_m, max_iterations
     )
     if not converged:
@@ -927,9 +931,9 @@ def _solve_one(
         seeds, seed_tips = _seed_library(geometry)
         order = np.argsort(np.linalg.norm(target_a - seed_tips, axis=1))[:_SEEDS_TRIED]
         best = _distance(model.tip(q)[0], target)
-        fruitless = 0  # restarts in a row that found no clearly nearer point
+        fruitless = 0  # restarts that ended at about the same nearest point (since progress)
         for index in order.tolist():
-            q_try, ok, it = _iterate_one(
+            q_try, ok, it, ended_inside = _iterate_one(
                 model,
                 target,
                 tuple(seeds[index].tolist()),
@@ -939,17 +943,22 @@ def _solve_one(
                 min(max_iterations, _SEED_ITERATIONS),
             )
             iterations += it
+            # an attempt that ended outside the limits (it met the position, not the
+            # limits) says nothing about the nearest point: it does not count as fruitless
             if not ok:
                 q_try = _shrink_to_feasible_one(model, q_try)
             dist = _distance(model.tip(q_try)[0], target)
-            fruitless = 0 if dist < (1.0 - _NEARER) * best else fruitless + 1
+            if dist < (1.0 - _NEARER) * best:
+                fruitless = 0
+            elif ended_inside and dist <= _AGREES * best:
+                fruitless += 1  # about the same nearest point as before
             if ok or dist < best:
                 q, best = q_try, dist
             if ok:
                 converged = True
                 break
             if fruitless >= _FRUITLESS_RESTARTS:
-                break  # the same nearest point again: out of reach
+                break  # the same nearest point again and again: out of reach
     tip, axis = model.tip(q)
     lengths = np.array([model.lengths(q)])
     dir_err = None
@@ -1002,8 +1011,10 @@ def _seed_library(geometry: RobotGeometry) -> tuple[FloatArray, FloatArray]:
                         [k1 * np.cos(a1), k1 * np.sin(a1), k2 * np.cos(a2), k2 * np.sin(a2)]
                     )
     q = np.array(seeds)
-    # pull infeasible seeds radially toward the straight shape until they fit the stroke
-    q = _shrink_to_feasible(q, geometry)
+    # pull infeasible seeds radially toward the straight shape until they fit the stroke,
+    # and a little further: strictly inside, an attempt starts from a feasible point
+    fits = _feasible(q, geometry)
+    q = np.where(fits[:, None], q, _shrink_to_feasible(q, geometry) * (1.0 - 1e-6))
     tips, _ = _tip(q, ga.rest_length_m)
     q.setflags(write=False)
     tips.setflags(write=False)
@@ -1112,7 +1123,7 @@ def solve_ik_batch(
         return _solve_one(
             targets, q_ref, directions, geometry, tolerance_m, max_iterations, restarts
         )
-    q, converged, iterations = _iterate(
+    q, converged, iterations, _ = _iterate(
         targets, q_ref, q_ref, directions, geometry, tolerance_m, max_iterations
     )
     # compare (and return) nearest points within the limits
@@ -1129,7 +1140,7 @@ def solve_ik_batch(
         for attempt in range(order.shape[1]):
             if failed.size == 0:
                 break
-            q_try, ok, it = _iterate(
+            q_try, ok, it, ended_inside = _iterate(
                 targets[failed],
                 seeds[order[:, attempt]],
                 q_ref[failed],
@@ -1142,7 +1153,11 @@ def solve_ik_batch(
             if not np.all(ok):
                 q_try[~ok] = _shrink_to_feasible(q_try[~ok], geometry)
             reached = np.linalg.norm(_tip(q_try, ga.rest_length_m)[0] - targets[failed], axis=1)
-            fruitless = np.where(reached < (1.0 - _NEARER) * best, 0, fruitless + 1)
+            fruitless = np.where(
+                reached < (1.0 - _NEARER) * best,
+                0,
+                np.where(ended_inside & (reached <= _AGREES * best), fruitless + 1, fruitless),
+            )
             better = ok | (reached < best)
             q[failed[better]] = q_try[better]
             best = np.where(better, reached, best)

@@ -24,8 +24,9 @@ Method, per target:
 
 An attempt ends when it converges, after ``max_iterations``, or when it stops getting
 nearer (a stall). Targets that do not converge from the given start are retried from up to
-four stored seed configurations whose tips lie nearest the target (shorter attempts; the
-search stops after two restarts in a row that find no clearly nearer point). A result
+eight stored seed configurations whose tips lie nearest the target (shorter attempts; the
+search stops once two restarts that ended within the limits found about the same nearest
+point again, the mark of a target out of reach). A result
 counts as converged only if the tip error is below the tolerance and every limit holds
 exactly. Otherwise the result is the nearest point within the limits seen (a local minimum
 of the tip distance). :func:`solve_ik` raises :class:`~cablectl.errors.UnreachableError`
@@ -1097,7 +1098,7 @@ def solve_ik_batch(
     max_iterations : int
         Iteration cap per attempt.
     restarts : bool
-        Retry targets that fail from the start with up to four stored seeds (see the
+        Retry targets that fail from the start with up to eight stored seeds (see the
         module docstring).
 
     Returns

@@ -65,20 +65,32 @@ def test_solve_spd_matches_numpy() -> None:
             np.testing.assert_allclose(x, np.linalg.solve(a, b), rtol=1e-10, atol=1e-12)
 
 
-@pytest.mark.parametrize("nearby", [False, True], ids=["from-straight", "2mm-from-current"])
-def test_single_target_path_agrees_with_the_batch_path(nearby: bool) -> None:
+@pytest.mark.parametrize("case", ["from-straight", "2mm-from-current", "with-direction"], ids=str)
+def test_single_target_path_agrees_with_the_batch_path(case: str) -> None:
     n = 120
     cfg = sample_valid_arcs(n, GEOMETRY, np.random.default_rng(21))
-    targets = tip_transform(cfg)[:, :3, 3]
-    start = None
-    if nearby:
+    pose = tip_transform(cfg)
+    targets = pose[:, :3, 3]
+    start = directions = None
+    if case == "2mm-from-current":
         targets = targets + np.random.default_rng(22).normal(0.0, 0.002, targets.shape)
         start = cfg
-    batch = solve_ik_batch(targets, GEOMETRY, initial_arcs=start)  # vectorised (B > 1)
+    if case == "with-direction":
+        directions = pose[:, :3, 2]
+    batch = solve_ik_batch(targets, GEOMETRY, initial_arcs=start, target_directions=directions)
     singles = [
-        solve_ik_batch(targets[i], GEOMETRY, initial_arcs=None if start is None else start[i])
+        solve_ik_batch(
+            targets[i],
+            GEOMETRY,
+            initial_arcs=None if start is None else start[i],
+            target_directions=None if directions is None else directions[i],
+        )
         for i in range(n)
     ]
+    if directions is not None:
+        assert batch.direction_error_rad is not None
+        single_dir = np.array([s.direction_error_rad[0] for s in singles])
+        np.testing.assert_allclose(single_dir, batch.direction_error_rad, atol=1e-6)
     converged = np.array([s.converged[0] for s in singles])
     np.testing.assert_array_equal(converged, batch.converged)
     q_single = np.concatenate([_q_from_arcs(s.arcs, 1) for s in singles])

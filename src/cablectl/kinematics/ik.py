@@ -7,26 +7,40 @@ freedom is resolved toward the given current configuration (or, with ``target_di
 toward aiming the tip's z axis along that direction, a secondary objective that never
 trades tip position).
 
-Method: a damped Gauss-Newton / Levenberg-Marquardt iteration on the tip position error,
-batched over many targets. The damping is ``lambda^2 = c |b|`` (it fades as the residual
-does, keeping quadratic convergence); the secondary objective acts through a step along the
-null vector of the 3 x 4 position Jacobian, which the damped normal equations pass on
-unchanged, so it never disturbs the primary task. Limits:
+Method, per target:
 
-- bend angle ``kappa_i s_i <= max_bend_i``: exact projection after each step;
-- actuator stroke and no-slack (every position in ``[slack_margin_m, stroke_m]``): stiff
-  one-sided penalty rows on the cable lengths, aiming a small margin inside the bounds.
+- far from the target (tip error >= 2 cm): Levenberg-Marquardt on the tip error plus stiff
+  one-sided penalty rows on the cable lengths (actuator stroke and no-slack: every position
+  in ``[slack_margin_m, stroke_m]``, aimed a small margin inside). The rows that count are
+  those violated at the *end* of the step (a look-ahead of a few solves), so a step does
+  not jump across a limit and bounce back;
+- near the target: the minimum-norm Gauss-Newton step on the position plus a Newton step
+  along the null vector of the 3 x 4 position Jacobian on the secondary objective (pull
+  toward the current configuration or the direction error, plus the same look-ahead
+  penalty). Its curvature includes the bending of the solution curve (the Hessian of the
+  Lagrangian, from a central difference of the tip), which makes that part converge
+  quadratically. The null-vector coefficient is boxed so the step keeps both bend angles
+  ``kappa_i s_i <= max_bend_i``; every iterate is also projected onto those limits.
 
-Targets that do not converge from the given start are retried from stored seed
-configurations whose tips lie nearest the target. A result counts as converged only if the
-tip error is below the tolerance and every limit holds exactly. Otherwise the result is the
-nearest point found inside the limits (a local minimum of the tip distance).
-:func:`solve_ik` raises :class:`~cablectl.errors.UnreachableError` then;
-:func:`solve_ik_batch` never raises and flags such targets with ``converged = False``.
+An attempt ends when it converges, after ``max_iterations``, or when it stops getting
+nearer (a stall). Targets that do not converge from the given start are retried from up to
+eight stored seed configurations whose tips lie nearest the target (shorter attempts; the
+search stops once two restarts that ended within the limits found about the same nearest
+point again, the mark of a target out of reach). A result
+counts as converged only if the tip error is below the tolerance and every limit holds
+exactly. Otherwise the result is the nearest point within the limits seen (a local minimum
+of the tip distance). :func:`solve_ik` raises :class:`~cablectl.errors.UnreachableError`
+then; :func:`solve_ik_batch` never raises and flags such targets with ``converged = False``.
+
+One target (what :func:`solve_ik` and a batch of one do) runs the same iteration on Python
+floats (:mod:`cablectl.kinematics._ik_scalar`), ~10x cheaper per iteration than numpy on
+3 x 4 arrays; larger batches run it vectorised. Both give the same solutions up to
+rounding.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -34,6 +48,17 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cablectl.errors import UnreachableError, UsageError
+from cablectl.kinematics._ik_scalar import (
+    Evaluation,
+    ScalarModel,
+    Vec3,
+    Vec4,
+    det3,
+    dot3,
+    dot4,
+    scalar_model,
+    solve_spd,
+)
 from cablectl.kinematics._special import cross_columns
 from cablectl.kinematics.arc import segment_jacobian_u, segment_pose_u
 from cablectl.kinematics.geometry import RobotGeometry
@@ -57,6 +82,14 @@ _MAX_STEP = 3.0  # [1/m] trust region on the curvature-vector step
 _MAX_NULL_STEP = 1.0  # [1/m] largest secondary step per iteration
 _NULL_TOLERANCE = 1e-6  # [1/m] secondary step size below which the redundancy is resolved
 _SEEDS_TRIED = 8
+_FRUITLESS_RESTARTS = 2  # restarts that end at about the same nearest point end the search
+_NEARER = 0.05  # a restart nearer by this fraction of the distance is progress
+_AGREES = 1.5  # a restart no nearer and at most this factor farther: the same nearest point
+_SEED_ITERATIONS = 30  # iteration cap of a restart (a seed near a reachable target needs few)
+_CURVATURE_STEP = 1e-3  # [1/m] central difference along the null vector
+_STALL_ITERATIONS = 8  # an attempt ends after this many steps without getting nearer
+_STALL_GAIN = 1e-2  # ... by this fraction of the merit
+_LOOK_AHEAD_SOLVES = 4  # solves per step while the predicted set of limit rows changes
 
 
 @dataclass(frozen=True, slots=True)
@@ -235,22 +268,28 @@ class _State:
     """Model values at the current iterate of the active targets."""
 
     q: FloatArray
+    tip: FloatArray  # (M, 3)
     r: FloatArray  # tip - target (M, 3)
     jp: FloatArray  # (M, 3, 4)
     axis: FloatArray | None
     jaxis: FloatArray | None
+    lengths: FloatArray  # (M, 6)
     c: FloatArray  # penalty residual (M, 6), 0 inside the bounds
     dl: FloatArray  # (M, 6, 4)
     limits_ok: BoolArray
     merit: FloatArray  # |r|^2 + w^2 |c|^2
 
+    _FIELDS = ("q", "tip", "r", "jp", "axis", "jaxis", "lengths", "c", "dl", "limits_ok", "merit")
+
     def take(self, keep: NDArray[np.bool_] | NDArray[np.intp]) -> _State:
         return _State(
             self.q[keep],
+            self.tip[keep],
             self.r[keep],
             self.jp[keep],
             None if self.axis is None else self.axis[keep],
             None if self.jaxis is None else self.jaxis[keep],
+            self.lengths[keep],
             self.c[keep],
             self.dl[keep],
             self.limits_ok[keep],
@@ -258,7 +297,7 @@ class _State:
         )
 
     def update(self, mask: BoolArray, other: _State) -> None:
-        for name in ("q", "r", "jp", "axis", "jaxis", "c", "dl", "limits_ok", "merit"):
+        for name in self._FIELDS:
             mine = getattr(self, name)
             if mine is not None:
                 mine[mask] = getattr(other, name)[mask]
@@ -273,7 +312,123 @@ def _state(q: FloatArray, targets: FloatArray, geometry: RobotGeometry, want_axi
     )
     limits_ok = np.all((lengths >= ga.min_lengths_m) & (lengths <= ga.max_lengths_m), axis=1)
     merit = np.einsum("mk,mk->m", r, r) + _PENALTY_WEIGHT**2 * np.einsum("mk,mk->m", c, c)
-    return _State(q, r, jp, axis, jaxis, c, dl, limits_ok, merit)
+    return _State(q, tip, r, jp, axis, jaxis, lengths, c, dl, limits_ok, merit)
+
+
+def _penalty_rows(
+    side: FloatArray, lengths: FloatArray, lo: FloatArray, hi: FloatArray
+) -> tuple[BoolArray, FloatArray]:
+    """Active rows (side != 0) and their residual ``L - bound`` (0 on inactive rows)."""
+    act = side != 0
+    e: FloatArray = np.where(side < 0, lengths - lo, lengths - hi) * act
+    return act, e
+
+
+def _side_of(lengths: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
+    result: FloatArray = np.where(lengths < lo, -1.0, np.where(lengths > hi, 1.0, 0.0))
+    return result
+
+
+def _far_steps(st: _State, lam2: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
+    """Batched :func:`_far_step_one`: LM steps with look-ahead penalty rows."""
+    w2 = _PENALTY_WEIGHT**2
+    base = np.einsum("mki,mkj->mij", st.jp, st.jp)
+    base_b = np.einsum("mki,mk->mi", st.jp, st.r)
+    damping = lam2[:, None, None] * np.eye(4)
+    side = np.sign(st.c)
+    for _ in range(_LOOK_AHEAD_SOLVES):
+        act, e = _penalty_rows(side, st.lengths, lo, hi)
+        jtj = base + w2 * np.einsum("mk,mki,mkj->mij", act, st.dl, st.dl)
+        jtb = base_b + w2 * np.einsum("mki,mk->mi", st.dl, e)
+        dq = np.linalg.solve(jtj + damping, -jtb[:, :, None])[:, :, 0]
+        scale = np.minimum(1.0, _MAX_STEP / np.maximum(np.linalg.norm(dq, axis=1), 1e-300))
+        predicted = st.lengths + scale[:, None] * np.einsum("mki,mi->mk", st.dl, dq)
+        new_side = _side_of(predicted, lo, hi)
+        if np.array_equal(new_side, side):
+            break
+        side = new_side
+    return dq
+
+
+def _model_merits(st: _State, step: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
+    """Batched :func:`_model_merit_one`."""
+    r = st.r + np.einsum("mki,mi->mk", st.jp, step)
+    lengths = st.lengths + np.einsum("mki,mi->mk", st.dl, step)
+    c = lengths - np.clip(lengths, lo, hi)
+    result: FloatArray = np.einsum("mk,mk->m", r, r) + _PENALTY_WEIGHT**2 * np.einsum(
+        "mk,mk->m", c, c
+    )
+    return result
+
+
+def _secondary_steps(
+    st: _State,
+    n: FloatArray,
+    slope: FloatArray,
+    curv: FloatArray,
+    lo: FloatArray,
+    hi: FloatArray,
+) -> FloatArray:
+    """Batched :func:`_secondary_step_one`."""
+    w2 = _PENALTY_WEIGHT**2
+    along = np.einsum("mki,mi->mk", st.dl, n)
+    side = np.sign(st.c)
+    for _ in range(_LOOK_AHEAD_SOLVES):
+        act, e = _penalty_rows(side, st.lengths, lo, hi)
+        g = slope + w2 * np.einsum("mk,mk->m", along, e)
+        h = curv + w2 * np.einsum("mk,mk,mk->m", act, along, along)
+        t: FloatArray = -g / h
+        new_side = _side_of(st.lengths + along * t[:, None], lo, hi)
+        if np.array_equal(new_side, side):
+            break
+        side = new_side
+    return t
+
+
+def _manifold_bends(
+    st: _State, n: FloatArray, grad: FloatArray, jjt: FloatArray, rest: FloatArray
+) -> FloatArray:
+    """Batched :func:`_manifold_bend` (for every row; the caller keeps the near ones)."""
+    full = grad + _PENALTY_WEIGHT**2 * np.einsum("mki,mk->mi", st.dl, st.c)
+    lam = -np.linalg.solve(jjt, np.einsum("mik,mk->mi", st.jp, full)[:, :, None])[:, :, 0]
+    eps = _CURVATURE_STEP
+    plus = _tip(st.q + eps * n, rest)[0]
+    minus = _tip(st.q - eps * n, rest)[0]
+    result: FloatArray = np.einsum("mk,mk->m", lam, plus + minus - 2.0 * st.tip) / (eps * eps)
+    return result
+
+
+def _bend_boxes(
+    q: FloatArray, dq0: FloatArray, n: FloatArray, t: FloatArray, kmax: FloatArray
+) -> FloatArray:
+    """Batched :func:`_bend_box_one`."""
+    lo = np.full(t.shape, -np.inf)
+    hi = np.full(t.shape, np.inf)
+    active = np.zeros((t.shape[0], 2), dtype=bool)
+    for _ in range(2):
+        grown = np.zeros(t.shape, dtype=bool)
+        for seg in range(2):
+            a, b = 2 * seg, 2 * seg + 1
+            base_x, base_y = q[:, a] + dq0[:, a], q[:, b] + dq0[:, b]
+            px, py = base_x + t * n[:, a], base_y + t * n[:, b]
+            size = np.hypot(px, py)
+            hit = ~active[:, seg] & (size > kmax[seg])
+            inv = np.where(hit, 1.0 / np.where(hit, size, 1.0), 0.0)
+            ux, uy = px * inv, py * inv
+            rate = ux * n[:, a] + uy * n[:, b]
+            hit &= rate != 0.0
+            bound = (kmax[seg] - ux * base_x - uy * base_y) / np.where(hit, rate, 1.0)
+            hi = np.where(hit & (rate > 0.0), np.minimum(hi, bound), hi)
+            lo = np.where(hit & (rate < 0.0), np.maximum(lo, bound), lo)
+            active[:, seg] |= hit
+            grown |= hit
+        if not np.any(grown):
+            break
+        empty = lo > hi  # then both bounds are finite
+        middle = 0.5 * (np.where(empty, lo, 0.0) + np.where(empty, hi, 0.0))
+        boxed = np.where(empty, middle, np.clip(t, lo, hi))
+        t = np.where(grown, boxed, t)
+    return t
 
 
 def _iterate(
@@ -284,85 +439,555 @@ def _iterate(
     geometry: RobotGeometry,
     tolerance_m: float,
     max_iterations: int,
-) -> tuple[FloatArray, BoolArray, IntArray]:
-    """Run the Levenberg-Marquardt iteration on a batch; return q, converged, iterations."""
+) -> tuple[FloatArray, BoolArray, IntArray, BoolArray]:
+    """Run the Levenberg-Marquardt iteration on a batch.
+
+    Returns q, converged, iterations and whether the last iterate was within the limits.
+    A target that is not reached returns the nearest point within the limits seen during
+    the iteration (or the last iterate if none was within them).
+    """
     ga = geometry.arrays
-    w2 = _PENALTY_WEIGHT**2
+    lo = ga.min_lengths_m + _LIMIT_MARGIN_M
+    hi = ga.max_lengths_m - _LIMIT_MARGIN_M
+    kmax = ga.max_curvature_per_m
     want_axis = directions is not None
-    q_out = _project_bend(q_start, ga.max_curvature_per_m)
+    q_out = _project_bend(q_start, kmax)
     m_total = q_out.shape[0]
     converged = np.zeros(m_total, dtype=bool)
+    inside = np.zeros(m_total, dtype=bool)
     iterations = np.zeros(m_total, dtype=np.int64)
     active = np.arange(m_total)
     st = _state(q_out.copy(), targets, geometry, want_axis)
+    # nearest feasible point seen per target, and the stall counters (see _iterate_one)
+    best_q = q_out.copy()
+    best_err2 = np.where(st.limits_ok, np.einsum("mk,mk->m", st.r, st.r), np.inf)
     jtj0 = np.einsum("mki,mkj->mij", st.jp, st.jp)
-    lam2 = _INITIAL_DAMPING * np.max(np.einsum("mii->mi", jtj0), axis=1) + _DAMPING_MIN
-    nu = np.full(m_total, 2.0)
-    eye = np.eye(4)
-    force_far = np.zeros(m_total, dtype=bool)
-    near_steps = np.zeros(m_total, dtype=np.int64)
+    per = {  # per-active-target state besides st
+        "lam2": _INITIAL_DAMPING * np.max(np.einsum("mii->mi", jtj0), axis=1) + _DAMPING_MIN,
+        "nu": np.full(m_total, 2.0),
+        "force_far": np.zeros(m_total, dtype=bool),
+        "near_steps": np.zeros(m_total, dtype=np.int64),
+        "best_merit": st.merit.copy(),
+        "stalled": np.zeros(m_total, dtype=np.int64),
+    }
+
+    def retire(mask: BoolArray, reached: bool) -> None:
+        nonlocal active, st
+        ids = active[mask]
+        inside[ids] = st.limits_ok[mask]
+        if reached:
+            converged[ids] = True
+            q_out[ids] = st.q[mask]
+        else:
+            found = np.isfinite(best_err2[ids])
+            q_out[ids] = np.where(found[:, None], best_q[ids], st.q[mask])
+        keep = ~mask
+        active = active[keep]
+        st = st.take(keep)
+        for key in per:
+            per[key] = per[key][keep]
+
     for _ in range(max_iterations + 1):
         n = _null_vectors(st.jp)
         err = np.sqrt(np.einsum("mk,mk->m", st.r, st.r))
-        # Secondary objective, minimised along n: limit penalty + reference (or direction).
-        mask = st.c != 0
-        dq_ref = q_ref[active] - st.q
-        grad = w2 * np.einsum("mki,mk->mi", st.dl, st.c) - _REFERENCE_WEIGHT * dq_ref
-        dn = np.einsum("mki,mi->mk", st.dl, n)
-        curv = w2 * np.einsum("mk,mk,mk->m", mask, dn, dn) + _REFERENCE_WEIGHT
+        # Secondary objective, minimised along n: reference (or direction) + limit penalty.
+        grad = _REFERENCE_WEIGHT * (st.q - q_ref[active])
+        curv = np.full(active.size, _REFERENCE_WEIGHT)
         if directions is not None and st.axis is not None and st.jaxis is not None:
             grad = grad + np.einsum("mki,mk->mi", st.jaxis, st.axis - directions[active])
             jn = np.einsum("mki,mi->mk", st.jaxis, n)
             curv = curv + np.einsum("mk,mk->m", jn, jn)
-        t = -np.einsum("mi,mi->m", n, grad) / curv
+        near = (err < _NEAR_M) & ~per["force_far"]
+        jjt = np.einsum("mik,mjk->mij", st.jp, st.jp) + _NEAR_DAMPING * np.eye(3)
+        bends = near & np.any(n != 0, axis=1)
+        if np.any(bends):
+            bend = _manifold_bends(st, n, grad, jjt, ga.rest_length_m)
+            curv = np.where(bends, np.maximum(curv + bend, 0.2 * curv), curv)
+        t = _secondary_steps(st, n, np.einsum("mi,mi->m", n, grad), curv, lo, hi)
         # the secondary objective gets a budget of steps, then only the tip is polished
-        t = np.where(near_steps < _SECONDARY_BUDGET, t, 0.0)
+        t = np.where(per["near_steps"] < _SECONDARY_BUDGET, t, 0.0)
+        # near: Gauss-Newton on the tip position alone (minimum-norm, row space of J_p),
+        # plus the secondary step along the null vector, boxed by the bend limits
+        y = np.linalg.solve(jjt, st.r[:, :, None])[:, :, 0]
+        gauss_newton = -np.einsum("mki,mk->mi", st.jp, y)
+        t = np.where(near, _bend_boxes(st.q, gauss_newton, n, t, kmax), t)
         done = (err < tolerance_m) & st.limits_ok & (np.abs(t) < _NULL_TOLERANCE)
         if np.any(done):
-            converged[active[done]] = True
-            q_out[active[done]] = st.q[done]
             keep = ~done
-            active = active[keep]
-            st = st.take(keep)
-            n, t, err, mask = n[keep], t[keep], err[keep], mask[keep]
-            lam2, nu, force_far = lam2[keep], nu[keep], force_far[keep]
-            near_steps = near_steps[keep]
+            n, t, near, gauss_newton = n[keep], t[keep], near[keep], gauss_newton[keep]
+            retire(done, True)
         if active.size == 0 or _ == max_iterations:
             break
-        near = (err < _NEAR_M) & ~force_far
-        # near: Gauss-Newton on the tip position alone (minimum-norm, row space of J_p),
-        # plus the secondary step along the null vector
-        jjt = np.einsum("mik,mjk->mij", st.jp, st.jp)
-        y = np.linalg.solve(jjt + _NEAR_DAMPING * np.eye(3), st.r[:, :, None])[:, :, 0]
         t = np.clip(t, -_MAX_NULL_STEP, _MAX_NULL_STEP)
-        dq_near = -np.einsum("mki,mk->mi", st.jp, y) + t[:, None] * n
+        dq_near = gauss_newton + t[:, None] * n
         # far: Levenberg-Marquardt on tip error + stiff limit penalty rows
-        jtj = np.einsum("mki,mkj->mij", st.jp, st.jp) + w2 * np.einsum(
-            "mk,mki,mkj->mij", mask, st.dl, st.dl
-        )
-        jtb = np.einsum("mki,mk->mi", st.jp, st.r) + w2 * np.einsum("mki,mk->mi", st.dl, st.c)
-        dq_far = np.linalg.solve(jtj + lam2[:, None, None] * eye, -jtb[:, :, None])[:, :, 0]
+        dq_far = _far_steps(st, per["lam2"], lo, hi)
         dq = np.where(near[:, None], dq_near, dq_far)
         size = np.linalg.norm(dq, axis=1)
         dq *= np.minimum(1.0, _MAX_STEP / np.maximum(size, 1e-300))[:, None]
-        pred = -2.0 * np.einsum("mi,mi->m", dq, jtb) - np.einsum("mi,mij,mj->m", dq, jtj, dq)
-        q_trial = _project_bend(st.q + dq, ga.max_curvature_per_m)
+        pred = st.merit - _model_merits(st, dq, lo, hi)
+        q_trial = _project_bend(st.q + dq, kmax)
         trial = _state(q_trial, targets[active], geometry, want_axis)
         trial_err2 = np.einsum("mk,mk->m", trial.r, trial.r)
         accept = np.where(near, trial_err2 < _NEAR_M**2, trial.merit < st.merit)
         rho = (st.merit - trial.merit) / np.maximum(pred, 1e-300)
         st.update(accept, trial)
-        q_out[active] = st.q
+        lam2, nu = per["lam2"], per["nu"]
         far_ok = ~near & accept & (pred > 0)
         shrink = np.maximum(1.0 / 3.0, 1.0 - (2.0 * np.clip(rho, 0.0, 1.0) - 1.0) ** 3)
         lam2 = np.where(far_ok, lam2 * shrink, lam2)
         far_bad = ~near & ~accept
-        lam2 = np.clip(np.where(far_bad, lam2 * nu, lam2), _DAMPING_MIN, 1e6)
-        nu = np.where(far_bad, nu * 2.0, np.where(far_ok, 2.0, nu))
-        force_far = np.where(near, ~accept, force_far & ~far_ok)
-        near_steps += near
+        per["lam2"] = np.clip(np.where(far_bad, lam2 * nu, lam2), _DAMPING_MIN, 1e6)
+        per["nu"] = np.where(far_bad, nu * 2.0, np.where(far_ok, 2.0, nu))
+        per["force_far"] = np.where(near, ~accept, per["force_far"] & ~far_ok)
+        per["near_steps"] += near
         iterations[active] += 1
-    return q_out, converged, iterations
+        err2 = np.einsum("mk,mk->m", st.r, st.r)
+        nearer = st.limits_ok & (err2 < best_err2[active])
+        best_q[active[nearer]] = st.q[nearer]
+        best_err2[active[nearer]] = err2[nearer]
+        progress = (
+            (st.merit < per["best_merit"] * (1.0 - _STALL_GAIN))
+            | (st.limits_ok & (err2 < tolerance_m * tolerance_m))
+            | (near & (np.abs(t) >= _NULL_TOLERANCE))
+        )
+        per["best_merit"] = np.where(
+            progress, np.minimum(per["best_merit"], st.merit), per["best_merit"]
+        )
+        per["stalled"] = np.where(progress, 0, per["stalled"] + 1)
+        stop = per["stalled"] >= _STALL_ITERATIONS
+        if np.any(stop):
+            retire(stop, False)
+            if active.size == 0:
+                break
+    if active.size:
+        retire(np.ones(active.size, dtype=bool), False)
+    return q_out, converged, iterations, inside
+
+
+# ---------------------------------------------------------------------------
+# The same iteration for one target on Python floats (see _ik_scalar.py for why).
+# ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class _OneState:
+    """Model values at the current iterate of a single target."""
+
+    q: Vec4
+    ev: Evaluation
+    r: Vec3
+    c: tuple[float, ...]
+    limits_ok: bool
+    merit: float
+
+
+def _one_state(model: ScalarModel, q: Vec4, target: Vec3, want_axis: bool) -> _OneState:
+    ev = model.evaluate(q, want_axis)
+    tip = ev.tip
+    r = (tip[0] - target[0], tip[1] - target[1], tip[2] - target[2])
+    merit = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
+    limits_ok = True
+    c = _NO_PENALTY
+    lengths = ev.lengths
+    for k in range(6):
+        value = lengths[k]
+        if not model.inner_min[k] <= value <= model.inner_max[k]:
+            c = tuple(
+                v - lo if v < lo else (v - hi if v > hi else 0.0)
+                for v, lo, hi in zip(lengths, model.inner_min, model.inner_max, strict=True)
+            )
+            merit += _PENALTY_WEIGHT**2 * sum(ck * ck for ck in c)
+            limits_ok = all(
+                lo <= v <= hi
+                for v, lo, hi in zip(lengths, model.min_lengths, model.max_lengths, strict=True)
+            )
+            break
+    return _OneState(q, ev, r, c, limits_ok, merit)
+
+
+_NO_PENALTY: tuple[float, ...] = (0.0,) * 6
+
+
+def _null_vector_one(jp: tuple[Vec3, Vec3, Vec3, Vec3]) -> Vec4:
+    """Unit null vector of one 3 x 4 Jacobian given by columns (0 where the rank is below 3)."""
+    c0, c1, c2, c3 = jp
+    n = (det3(c1, c2, c3), -det3(c0, c2, c3), det3(c0, c1, c3), -det3(c0, c1, c2))
+    norm = math.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2] + n[3] * n[3])
+    scale = max(map(abs, (*c0, *c1, *c2, *c3))) ** 3
+    if not norm > 1e-9 * scale:
+        return (0.0, 0.0, 0.0, 0.0)
+    return (n[0] / norm, n[1] / norm, n[2] / norm, n[3] / norm)
+
+
+def _iterate_one(
+    model: ScalarModel,
+    target: Vec3,
+    q_start: Vec4,
+    q_ref: Vec4,
+    direction: Vec3 | None,
+    tolerance_m: float,
+    max_iterations: int,
+) -> tuple[Vec4, bool, int, bool]:
+    """:func:`_iterate` for one target; return q, converged, iterations, ended inside."""
+    w2 = _PENALTY_WEIGHT**2
+    want_axis = direction is not None
+    st = _one_state(model, model.project_bend(q_start), target, want_axis)
+    lam2 = _INITIAL_DAMPING * max(dot3(col, col) for col in st.ev.jp) + _DAMPING_MIN
+    nu = 2.0
+    force_far = False
+    near_steps = 0
+    iterations = 0
+    # the nearest feasible point seen (returned when the target is not reached), and
+    # the stall counter that ends an attempt which no longer gets any nearer
+    best_q, best_err2 = (st.q, dot3(st.r, st.r)) if st.limits_ok else (None, math.inf)
+    best_merit = st.merit
+    stalled = 0
+    for it in range(max_iterations + 1):
+        q, r, c, ev = st.q, st.r, st.c, st.ev
+        jp, dl = ev.jp, ev.dl
+        n = _null_vector_one(jp)
+        err = math.sqrt(dot3(r, r))
+        # secondary objective along n: reference (or direction) + limit penalty
+        grad = [_REFERENCE_WEIGHT * (q[i] - q_ref[i]) for i in range(4)]
+        curv = _REFERENCE_WEIGHT
+        if direction is not None and ev.jaxis is not None:
+            ja = ev.jaxis
+            diff = (ev.axis[0] - direction[0], ev.axis[1] - direction[1], ev.axis[2] - direction[2])
+            for i in range(4):
+                grad[i] += dot3(ja[i], diff)
+            jn = [sum(ja[i][k] * n[i] for i in range(4)) for k in range(3)]
+            curv += jn[0] * jn[0] + jn[1] * jn[1] + jn[2] * jn[2]
+        near = err < _NEAR_M and not force_far
+        if near:
+            rows = [(jp[0][a], jp[1][a], jp[2][a], jp[3][a]) for a in range(3)]
+            jjt = [[dot4(rows[a], rows[b]) for b in range(3)] for a in range(3)]
+            for a in range(3):
+                jjt[a][a] += _NEAR_DAMPING
+            y = solve_spd(jjt, list(r))
+            if n[0] or n[1] or n[2] or n[3]:
+                full = grad[:]
+                if c is not _NO_PENALTY:
+                    for k in range(6):
+                        if c[k] != 0.0:
+                            for i in range(4):
+                                full[i] += w2 * c[k] * dl[k][i]
+                bend = _manifold_bend(model, q, ev.tip, n, jjt, rows, full)
+                curv = max(curv + bend, 0.2 * curv)
+        t = _secondary_step_one(st, model, n, dot4(n, grad), curv)
+        if near_steps >= _SECONDARY_BUDGET:
+            t = 0.0
+        if near:
+            gauss_newton = [-dot3(jp[i], y) for i in range(4)]
+            t = _bend_box_one(model, q, gauss_newton, n, t)
+        if err < tolerance_m and st.limits_ok and abs(t) < _NULL_TOLERANCE:
+            return q, True, iterations, True
+        if it == max_iterations:
+            break
+        if near:
+            t = min(max(t, -_MAX_NULL_STEP), _MAX_NULL_STEP)
+            dq = [gauss_newton[i] + t * n[i] for i in range(4)]
+        else:
+            dq = _far_step_one(st, model, lam2)
+        size = math.sqrt(dot4(dq, dq))
+        scale = min(1.0, _MAX_STEP / max(size, 1e-300))
+        step = (dq[0] * scale, dq[1] * scale, dq[2] * scale, dq[3] * scale)
+        q_trial = model.project_bend(
+            (q[0] + step[0], q[1] + step[1], q[2] + step[2], q[3] + step[3])
+        )
+        trial = _one_state(model, q_trial, target, want_axis)
+        if near:
+            accept = dot3(trial.r, trial.r) < _NEAR_M**2
+            force_far = not accept
+            near_steps += 1
+        else:
+            pred = st.merit - _model_merit_one(st, model, step)
+            accept = trial.merit < st.merit
+            if accept and pred > 0:
+                rho = (st.merit - trial.merit) / max(pred, 1e-300)
+                lam2 *= max(1.0 / 3.0, 1.0 - (2.0 * min(max(rho, 0.0), 1.0) - 1.0) ** 3)
+                nu = 2.0
+                force_far = False
+            elif not accept:
+                lam2 *= nu
+                nu *= 2.0
+        lam2 = min(max(lam2, _DAMPING_MIN), 1e6)
+        if accept:
+            st = trial
+        iterations += 1
+        err2 = dot3(st.r, st.r)
+        if st.limits_ok and err2 < best_err2:
+            best_q, best_err2 = st.q, err2
+        # no stall while the position is reached or the redundancy is still moving
+        if (
+            st.merit < best_merit * (1.0 - _STALL_GAIN)
+            or (st.limits_ok and err2 < tolerance_m * tolerance_m)
+            or (near and abs(t) >= _NULL_TOLERANCE)
+        ):
+            best_merit = min(best_merit, st.merit)
+            stalled = 0
+        else:
+            stalled += 1
+            if stalled >= _STALL_ITERATIONS:
+                break
+    return (st.q if best_q is None else best_q), False, iterations, st.limits_ok
+
+
+def _manifold_bend(
+    model: ScalarModel,
+    q: Vec4,
+    st_tip: Vec3,
+    n: Vec4,
+    jjt: list[list[float]],
+    rows: list[Vec4],
+    grad: list[float],
+) -> float:
+    """Curvature the solution curve adds to the secondary objective along ``n``.
+
+    Moving along the null vector also bends away from the curve of exact solutions, which
+    adds ``lambda . d2tip/dt2`` to ``n^T H n`` with the multipliers ``lambda = -(J J^T)^-1
+    J grad`` (the Hessian of the Lagrangian); without it the secondary iteration converges
+    only linearly. The second derivative of the tip along ``n`` is a central difference.
+    """
+    lam = solve_spd([row[:] for row in jjt], [-dot4(row, grad) for row in rows])
+    eps = _CURVATURE_STEP
+    plus = model.tip((q[0] + eps * n[0], q[1] + eps * n[1], q[2] + eps * n[2], q[3] + eps * n[3]))[
+        0
+    ]
+    minus = model.tip((q[0] - eps * n[0], q[1] - eps * n[1], q[2] - eps * n[2], q[3] - eps * n[3]))[
+        0
+    ]
+    centre = st_tip
+    return sum(lam[a] * (plus[a] + minus[a] - 2.0 * centre[a]) for a in range(3)) / (eps * eps)
+
+
+def _secondary_step_one(
+    st: _OneState, model: ScalarModel, n: Vec4, slope: float, curv: float
+) -> float:
+    """Newton step along the null vector on the secondary objective + one-sided penalty.
+
+    ``slope``/``curv`` are those of the objective without the limit penalty. The penalty
+    rows that count are those violated at the *end* of the step (a few passes of a 1-D
+    semi-smooth Newton): otherwise a step toward the reference jumps over a limit, the next
+    one jumps back, and the iteration alternates until its budget is spent.
+    """
+    w2 = _PENALTY_WEIGHT**2
+    lengths, dl, c = st.ev.lengths, st.ev.dl, st.c
+    lo, hi = model.inner_min, model.inner_max
+    side = tuple((-1 if ck < 0.0 else (1 if ck > 0.0 else 0)) for ck in c)
+    along = [dot4(dl[k], n) for k in range(6)]
+    t = 0.0
+    for _ in range(_LOOK_AHEAD_SOLVES):
+        g, h = slope, curv
+        for k in range(6):
+            if side[k]:
+                e = lengths[k] - (lo[k] if side[k] < 0 else hi[k])
+                g += w2 * along[k] * e
+                h += w2 * along[k] * along[k]
+        t = -g / h
+        new_side = []
+        for k in range(6):
+            predicted = lengths[k] + along[k] * t
+            new_side.append(-1 if predicted < lo[k] else (1 if predicted > hi[k] else 0))
+        if tuple(new_side) == side:
+            break
+        side = tuple(new_side)
+    return t
+
+
+def _bend_box_one(model: ScalarModel, q: Vec4, dq0: list[float], n: Vec4, t: float) -> float:
+    """Clamp the null-vector coefficient so the near step respects the bend limits.
+
+    The near step is ``dq0 + t n``. A segment that this step would bend past its limit gets
+    the linearised constraint ``u . (k + dk) <= kappa_max`` (``u`` the unit direction of
+    the predicted curvature vector), an interval for ``t``; the redundancy then serves the
+    limit instead of the secondary objective. Two passes, as clamping for one segment can
+    push the other one out. Without this, steps along a bend limit are cut back by the
+    projection each time and the iteration only creeps along it.
+    """
+    kmax = (model.kmax1, model.kmax2)
+    lo, hi = -math.inf, math.inf
+    active = [False, False]
+    for _ in range(2):
+        grown = False
+        for seg in range(2):
+            if active[seg]:
+                continue
+            a, b = 2 * seg, 2 * seg + 1
+            base_x, base_y = q[a] + dq0[a], q[b] + dq0[b]
+            px, py = base_x + t * n[a], base_y + t * n[b]
+            size = math.hypot(px, py)
+            if size <= kmax[seg]:
+                continue
+            ux, uy = px / size, py / size
+            rate = ux * n[a] + uy * n[b]
+            if rate == 0.0:
+                continue
+            bound = (kmax[seg] - ux * base_x - uy * base_y) / rate
+            if rate > 0.0:
+                hi = min(hi, bound)
+            else:
+                lo = max(lo, bound)
+            active[seg] = True
+            grown = True
+        if not grown:
+            break
+        t = 0.5 * (lo + hi) if lo > hi else min(max(t, lo), hi)
+    return t
+
+
+def _far_step_one(st: _OneState, model: ScalarModel, lam2: float) -> list[float]:
+    """Levenberg-Marquardt step on tip error + one-sided limit penalty rows.
+
+    The penalty rows that count are those the *step* leaves violated (semi-smooth Newton
+    on the piecewise-quadratic model, a few solves): without that look-ahead a step
+    ignores the limits it is about to cross and the iteration chatters along them.
+    """
+    w2 = _PENALTY_WEIGHT**2
+    jp, dl, lengths, r = st.ev.jp, st.ev.dl, st.ev.lengths, st.r
+    lo, hi = model.inner_min, model.inner_max
+    base = [[dot3(jp[i], jp[j]) for j in range(i + 1)] for i in range(4)]  # lower triangle
+    for i in range(4):
+        base[i][i] += lam2
+    base_b = [dot3(jp[i], r) for i in range(4)]
+    side = tuple((-1 if ck < 0.0 else (1 if ck > 0.0 else 0)) for ck in st.c)
+    for _ in range(_LOOK_AHEAD_SOLVES):
+        damped = [row[:] for row in base]
+        rhs = [-v for v in base_b]
+        for k in range(6):
+            if side[k]:
+                row = dl[k]
+                e = w2 * (lengths[k] - (lo[k] if side[k] < 0 else hi[k]))
+                for i in range(4):
+                    rhs[i] -= e * row[i]
+                    wi = w2 * row[i]
+                    target_row = damped[i]
+                    for j in range(i + 1):
+                        target_row[j] += wi * row[j]
+        dq = solve_spd(damped, rhs)
+        # look ahead along the step actually taken (after the trust-region cut)
+        scale = min(1.0, _MAX_STEP / max(math.sqrt(dot4(dq, dq)), 1e-300))
+        new_side = []
+        for k in range(6):
+            predicted = lengths[k] + scale * dot4(dl[k], dq)
+            new_side.append(-1 if predicted < lo[k] else (1 if predicted > hi[k] else 0))
+        if tuple(new_side) == side:
+            break
+        side = tuple(new_side)
+    return dq
+
+
+def _model_merit_one(st: _OneState, model: ScalarModel, step: Vec4) -> float:
+    """Merit predicted by the linearised model after ``step`` (one-sided penalty rows)."""
+    jp, dl, lengths, r = st.ev.jp, st.ev.dl, st.ev.lengths, st.r
+    total = 0.0
+    for a in range(3):
+        v = r[a] + jp[0][a] * step[0] + jp[1][a] * step[1] + jp[2][a] * step[2] + jp[3][a] * step[3]
+        total += v * v
+    penalty = 0.0
+    for k in range(6):
+        value = lengths[k] + dot4(dl[k], step)
+        lo, hi = model.inner_min[k], model.inner_max[k]
+        ck = value - lo if value < lo else (value - hi if value > hi else 0.0)
+        penalty += ck * ck
+    return total + _PENALTY_WEIGHT**2 * penalty
+
+
+def _shrink_to_feasible_one(model: ScalarModel, q: Vec4) -> Vec4:
+    """:func:`_shrink_to_feasible` for one configuration."""
+    if model.feasible(q):
+        return q
+    lo, hi = 0.0, 1.0
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        if model.feasible((q[0] * mid, q[1] * mid, q[2] * mid, q[3] * mid)):
+            lo = mid
+        else:
+            hi = mid
+    return (q[0] * lo, q[1] * lo, q[2] * lo, q[3] * lo)
+
+
+def _solve_one(
+    target_a: FloatArray,
+    q_ref_a: FloatArray,
+    direction_a: FloatArray | None,
+    geometry: RobotGeometry,
+    tolerance_m: float,
+    max_iterations: int,
+    restarts: bool,
+) -> IkBatchResult:
+    """:func:`solve_ik_batch` for one target (inputs validated, shapes (1, 3) / (1, 4))."""
+    model = scalar_model(geometry, _LIMIT_MARGIN_M)
+    target: Vec3 = tuple(target_a[0].tolist())
+    q_ref: Vec4 = tuple(q_ref_a[0].tolist())
+    direction: Vec3 | None = None
+    if direction_a is not None:
+        direction = tuple(direction_a[0].tolist())
+    q, converged, iterations, _ = _iterate_one(
+        model, target, q_ref, q_ref, direction, tolerance_m, max_iterations
+    )
+    if not converged:
+        q = _shrink_to_feasible_one(model, q)  # compare nearest points within the limits
+    if restarts and not converged:
+        seeds, seed_tips = _seed_library(geometry)
+        order = np.argsort(np.linalg.norm(target_a - seed_tips, axis=1))[:_SEEDS_TRIED]
+        best = _distance(model.tip(q)[0], target)
+        fruitless = 0  # restarts that ended at about the same nearest point (since progress)
+        for index in order.tolist():
+            q_try, ok, it, ended_inside = _iterate_one(
+                model,
+                target,
+                tuple(seeds[index].tolist()),
+                q_ref,
+                direction,
+                tolerance_m,
+                min(max_iterations, _SEED_ITERATIONS),
+            )
+            iterations += it
+            # an attempt that ended outside the limits (it met the position, not the
+            # limits) says nothing about the nearest point: it does not count as fruitless
+            if not ok:
+                q_try = _shrink_to_feasible_one(model, q_try)
+            dist = _distance(model.tip(q_try)[0], target)
+            if dist < (1.0 - _NEARER) * best:
+                fruitless = 0
+            elif ended_inside and dist <= _AGREES * best:
+                fruitless += 1  # about the same nearest point as before
+            if ok or dist < best:
+                q, best = q_try, dist
+            if ok:
+                converged = True
+                break
+            if fruitless >= _FRUITLESS_RESTARTS:
+                break  # the same nearest point again and again: out of reach
+    tip, axis = model.tip(q)
+    lengths = np.array([model.lengths(q)])
+    dir_err = None
+    if direction is not None:
+        cos_angle = min(max(dot3(axis, direction), -1.0), 1.0)
+        dir_err = np.array([math.acos(cos_angle)])
+    arcs = np.array(
+        [
+            [
+                [model.s1, math.hypot(q[0], q[1]), math.atan2(q[1], q[0])],
+                [model.s2, math.hypot(q[2], q[3]), math.atan2(q[3], q[2])],
+            ]
+        ]
+    )
+    return IkBatchResult(
+        arcs=arcs,
+        lengths_m=lengths,
+        positions_m=lengths_to_positions(lengths, geometry),
+        tip_position_m=np.array([tip]),
+        tip_error_m=np.array([_distance(tip, target)]),
+        direction_error_rad=dir_err,
+        converged=np.array([converged and model.feasible(q)]),
+        iterations=np.array([iterations], dtype=np.int64),
+    )
+
+
+def _distance(a: Vec3, b: Vec3) -> float:
+    return math.sqrt((a[0] - b[0]) ** 2 + (a[1] - b[1]) ** 2 + (a[2] - b[2]) ** 2)
 
 
 # ---------------------------------------------------------------------------
@@ -387,8 +1012,10 @@ def _seed_library(geometry: RobotGeometry) -> tuple[FloatArray, FloatArray]:
                         [k1 * np.cos(a1), k1 * np.sin(a1), k2 * np.cos(a2), k2 * np.sin(a2)]
                     )
     q = np.array(seeds)
-    # pull infeasible seeds radially toward the straight shape until they fit the stroke
-    q = _shrink_to_feasible(q, geometry)
+    # pull infeasible seeds radially toward the straight shape until they fit the stroke,
+    # and a little further: strictly inside, an attempt starts from a feasible point
+    fits = _feasible(q, geometry)
+    q = np.where(fits[:, None], q, _shrink_to_feasible(q, geometry) * (1.0 - 1e-6))
     tips, _ = _tip(q, ga.rest_length_m)
     q.setflags(write=False)
     tips.setflags(write=False)
@@ -471,7 +1098,8 @@ def solve_ik_batch(
     max_iterations : int
         Iteration cap per attempt.
     restarts : bool
-        Retry targets that fail from the start with up to four stored seeds.
+        Retry targets that fail from the start with up to eight stored seeds (see the
+        module docstring).
 
     Returns
     -------
@@ -492,39 +1120,56 @@ def solve_ik_batch(
         if np.any(norms == 0):
             raise UsageError("target_directions must be non-zero vectors")
         directions = directions / norms
-    q, converged, iterations = _iterate(
+    if batch == 1:
+        return _solve_one(
+            targets, q_ref, directions, geometry, tolerance_m, max_iterations, restarts
+        )
+    q, converged, iterations, _ = _iterate(
         targets, q_ref, q_ref, directions, geometry, tolerance_m, max_iterations
     )
+    # compare (and return) nearest points within the limits
+    if not np.all(converged):
+        bad = np.nonzero(~converged)[0]
+        q[bad] = _shrink_to_feasible(q[bad], geometry)
     if restarts and not np.all(converged):
         seeds, seed_tips = _seed_library(geometry)
         failed = np.nonzero(~converged)[0]
         dist = np.linalg.norm(targets[failed, None, :] - seed_tips[None, :, :], axis=2)
         order = np.argsort(dist, axis=1)[:, :_SEEDS_TRIED]
+        best = np.linalg.norm(_tip(q[failed], ga.rest_length_m)[0] - targets[failed], axis=1)
+        fruitless = np.zeros(failed.size, dtype=np.int64)
         for attempt in range(order.shape[1]):
             if failed.size == 0:
                 break
-            q_try, ok, it = _iterate(
+            q_try, ok, it, ended_inside = _iterate(
                 targets[failed],
                 seeds[order[:, attempt]],
                 q_ref[failed],
                 None if directions is None else directions[failed],
                 geometry,
                 tolerance_m,
-                max_iterations,
+                min(max_iterations, _SEED_ITERATIONS),
             )
             iterations[failed] += it
-            better = ok | (
-                np.linalg.norm(_tip(q_try, ga.rest_length_m)[0] - targets[failed], axis=1)
-                < np.linalg.norm(_tip(q[failed], ga.rest_length_m)[0] - targets[failed], axis=1)
+            if not np.all(ok):
+                q_try[~ok] = _shrink_to_feasible(q_try[~ok], geometry)
+            reached = np.linalg.norm(_tip(q_try, ga.rest_length_m)[0] - targets[failed], axis=1)
+            fruitless = np.where(
+                reached < (1.0 - _NEARER) * best,
+                0,
+                np.where(ended_inside & (reached <= _AGREES * best), fruitless + 1, fruitless),
             )
+            better = ok | (reached < best)
             q[failed[better]] = q_try[better]
+            best = np.where(better, reached, best)
             converged[failed[ok]] = True
-            order = order[~ok]
-            failed = failed[~ok]
-    # the nearest point of a failed target must itself respect the limits
-    if not np.all(converged):
-        bad = np.nonzero(~converged)[0]
-        q[bad] = _shrink_to_feasible(q[bad], geometry)
+            go_on = ~ok & (fruitless < _FRUITLESS_RESTARTS)
+            order, failed, best, fruitless = (
+                order[go_on],
+                failed[go_on],
+                best[go_on],
+                fruitless[go_on],
+            )
     return _package(q, targets, directions, converged, iterations, geometry)
 
 

@@ -169,7 +169,7 @@ class BoardLink:
             data = make(session, self._clock())
             if data:
                 stream.write(data)
-        except (LinkError, CablectlError) as exc:
+        except CablectlError as exc:
             _log.warning("link_write_failed", error=str(exc))
             return False
         return True

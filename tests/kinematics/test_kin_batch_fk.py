@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+from decimal import localcontext
+
 import numpy as np
 import pytest
+import refmath
 
 from cablectl.errors import KinematicsError
 from cablectl.kinematics import (
@@ -125,3 +128,24 @@ def test_lengths_no_n_section_arc_allows_raise(segment: int) -> None:
     lengths[-1, 3 * segment + 1 : 3 * segment + 3] += 1.3
     with pytest.raises(KinematicsError, match="n-section"):
         actuator_lengths_to_arcs(lengths, GEOMETRY)
+
+
+@pytest.mark.parametrize("kappa", [0.0, 1e-14, 1e-10, 1e-6, 1e-3, 0.5, 8.0])
+def test_tip_transform_matches_high_precision_at_any_curvature(kappa: float) -> None:
+    # 60-digit product of the textbook transforms; naive (1 - cos)/kappa would be off by
+    # ~1e-3 m at kappa = 1e-14
+    cases = [(kappa, 0.3, 0.2, kappa, -2.5, 0.22), (kappa, 2.2, 0.2, 2 * kappa, 2.2 + np.pi, 0.22)]
+    for k1, p1, s1, k2, p2, s2 in cases:
+        with localcontext() as ctx:
+            ctx.prec = 60
+            a = refmath.arc_transform(k1, p1, s1)
+            b = refmath.arc_transform(k2, p2, s2)
+            ref = np.array(
+                [
+                    [float(sum(a[i][j] * b[j][m] for j in range(4))) for m in range(4)]
+                    for i in range(4)
+                ]
+            )
+        got = tip_transform(np.array([[s1, k1, p1], [s2, k2, p2]]))
+        np.testing.assert_allclose(got[:3, :3], ref[:3, :3], rtol=0, atol=2e-15)
+        np.testing.assert_allclose(got[:3, 3], ref[:3, 3], rtol=1e-12, atol=1e-17)

@@ -11,8 +11,10 @@ are noisy. The load average before and after is printed too.
 - IK, single calls of ``solve_ik`` (what the daemon does per ``set_tip``): median and p99 per
   call over all targets of a run, for reachable targets from the straight shape, for 2 mm
   moves from the current configuration (split into reachable and unreachable: a 2 mm step
-  from a boundary configuration can leave the workspace), and for unreachable targets
-  drawn in a box around the robot (those that raise ``UnreachableError``).
+  from a boundary configuration can leave the workspace), for large moves (the tip of
+  another random configuration, from the current one; all reachable, so a failure there
+  is printed as "not found"), and for unreachable targets drawn in a box around the robot
+  (those that raise ``UnreachableError``).
 - IK batch: ``solve_ik_batch`` on 10^4 targets from the straight shape, time per target.
 """
 
@@ -124,16 +126,22 @@ def main() -> None:
     box = np.random.default_rng(3).uniform([-0.5, -0.5, -0.1], [0.5, 0.5, 0.6], (4 * n_single, 3))
     solve_ik(targets[0], geometry)  # warm caches (seed library, scalar model)
     straight_runs, nearby_ok_runs, nearby_bad_runs, box_bad_runs = [], [], [], []
+    large_runs, not_found = [], []
     for _ in range(repeats):
         straight_runs.append(single_calls(targets, None, geometry)[0])
         ok, bad = single_calls(nearby, cfg, geometry)
         nearby_ok_runs.append(ok)
         nearby_bad_runs.append(bad)
+        ok, bad = single_calls(targets[::-1], cfg, geometry)
+        large_runs.append(ok)
+        not_found.append(len(bad))
         box_bad_runs.append(single_calls(box[: n_single // 4], None, geometry)[1])
     print("IK, single solve_ik calls (per call; median/p99 over the targets, median of runs):")
     report_calls("reachable, from the straight shape", straight_runs)
     report_calls("reachable, 2 mm move from the current configuration", nearby_ok_runs)
     report_calls("unreachable, 2 mm move from the current configuration", nearby_bad_runs)
+    report_calls("reachable, large move from the current configuration", large_runs)
+    print(f"    (large moves not found: {max(not_found)} per run at most)")
     report_calls("unreachable, random points in a 1 x 1 x 0.7 m box", box_bad_runs)
 
     n_batch = 2000 if quick else 10_000

@@ -93,3 +93,17 @@ def test_reachable_targets_of_a_tight_stroke_geometry_are_found_with_restarts() 
     assert not np.all(first.converged)  # the restarts are what this test is about
     for i in range(targets.shape[0]):
         assert solve_ik(targets[i], tight).tip_error_m < 1e-9
+
+
+def test_large_moves_from_the_current_configuration_find_every_reachable_target() -> None:
+    # the daemon's case: start (and stay near) the current shape, go anywhere reachable
+    n = 1000
+    current = sample_valid_arcs(n, GEOMETRY, np.random.default_rng(1))
+    targets = tip_transform(current)[::-1, :3, 3]  # the tip of another configuration
+    result = solve_ik_batch(targets, GEOMETRY, initial_arcs=current)
+    assert np.all(result.converged)
+    assert np.all(within_limits(result.arcs, GEOMETRY))
+    first = solve_ik_batch(targets, GEOMETRY, initial_arcs=current, restarts=False)
+    assert np.count_nonzero(~first.converged) >= 5  # restarts are needed here
+    for i in np.nonzero(~first.converged)[0]:
+        assert solve_ik(targets[i], GEOMETRY, initial_arcs=current[i]).tip_error_m < 1e-9

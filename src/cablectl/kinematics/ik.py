@@ -23,8 +23,9 @@ Method, per target:
   ``kappa_i s_i <= max_bend_i``; every iterate is also projected onto those limits.
 
 An attempt ends when it converges, after ``max_iterations``, or when it stops getting
-nearer (a stall). Targets that do not converge from the given start are retried from up to
-eight stored seed configurations whose tips lie nearest the target (shorter attempts; the
+nearer (a stall). Targets that do not converge from the given start are retried from the
+straight shape (from where nearly every reachable target converges) and then stored seed
+configurations whose tips lie nearest the target, eight restarts at most (shorter attempts; the
 search stops once two restarts that ended within the limits found about the same nearest
 point again, the mark of a target out of reach). A result
 counts as converged only if the tip error is below the tolerance and every limit holds
@@ -929,15 +930,14 @@ def _solve_one(
     if not converged:
         q = _shrink_to_feasible_one(model, q)  # compare nearest points within the limits
     if restarts and not converged:
-        seeds, seed_tips = _seed_library(geometry)
-        order = np.argsort(np.linalg.norm(target_a - seed_tips, axis=1))[:_SEEDS_TRIED]
+        starts = _restart_starts(target_a, q_ref_a, geometry)[0]
         best = _distance(model.tip(q)[0], target)
         fruitless = 0  # restarts that ended at about the same nearest point (since progress)
-        for index in order.tolist():
+        for start in starts.tolist():
             q_try, ok, it, ended_inside = _iterate_one(
                 model,
                 target,
-                tuple(seeds[index].tolist()),
+                tuple(start),
                 q_ref,
                 direction,
                 tolerance_m,
@@ -1043,6 +1043,23 @@ def _shrink_to_feasible(q: FloatArray, geometry: RobotGeometry) -> FloatArray:
 # ---------------------------------------------------------------------------
 
 
+def _restart_starts(targets: FloatArray, q_ref: FloatArray, geometry: RobotGeometry) -> FloatArray:
+    """Start configurations (B, _SEEDS_TRIED, 4) of the restarts of ``B`` targets.
+
+    The straight shape first (unless the first attempt started there: from straight the
+    iteration reaches nearly every reachable target), then the stored seeds whose tips lie
+    nearest the target.
+    """
+    seeds, seed_tips = _seed_library(geometry)
+    dist = np.linalg.norm(targets[:, None, :] - seed_tips[None, :, :], axis=2)
+    order = np.argsort(dist, axis=1)[:, :_SEEDS_TRIED]
+    nearest = seeds[order]  # (B, S, 4)
+    with_straight = np.concatenate([np.zeros_like(nearest[:, :1]), nearest[:, :-1]], axis=1)
+    from_straight = np.all(q_ref == 0.0, axis=1)
+    result: FloatArray = np.where(from_straight[:, None, None], nearest, with_straight)
+    return result
+
+
 def _as_batch(name: str, value: ArrayLike, width: int) -> FloatArray:
     a = np.asarray(value, dtype=np.float64)
     if a.ndim == 1:
@@ -1098,8 +1115,8 @@ def solve_ik_batch(
     max_iterations : int
         Iteration cap per attempt.
     restarts : bool
-        Retry targets that fail from the start with up to eight stored seeds (see the
-        module docstring).
+        Retry targets that fail from the start from the straight shape and stored seeds,
+        eight restarts at most (see the module docstring).
 
     Returns
     -------
@@ -1132,18 +1149,16 @@ def solve_ik_batch(
         bad = np.nonzero(~converged)[0]
         q[bad] = _shrink_to_feasible(q[bad], geometry)
     if restarts and not np.all(converged):
-        seeds, seed_tips = _seed_library(geometry)
         failed = np.nonzero(~converged)[0]
-        dist = np.linalg.norm(targets[failed, None, :] - seed_tips[None, :, :], axis=2)
-        order = np.argsort(dist, axis=1)[:, :_SEEDS_TRIED]
+        starts = _restart_starts(targets[failed], q_ref[failed], geometry)
         best = np.linalg.norm(_tip(q[failed], ga.rest_length_m)[0] - targets[failed], axis=1)
         fruitless = np.zeros(failed.size, dtype=np.int64)
-        for attempt in range(order.shape[1]):
+        for attempt in range(starts.shape[1]):
             if failed.size == 0:
                 break
             q_try, ok, it, ended_inside = _iterate(
                 targets[failed],
-                seeds[order[:, attempt]],
+                starts[:, attempt],
                 q_ref[failed],
                 None if directions is None else directions[failed],
                 geometry,
@@ -1164,8 +1179,8 @@ def solve_ik_batch(
             best = np.where(better, reached, best)
             converged[failed[ok]] = True
             go_on = ~ok & (fruitless < _FRUITLESS_RESTARTS)
-            order, failed, best, fruitless = (
-                order[go_on],
+            starts, failed, best, fruitless = (
+                starts[go_on],
                 failed[go_on],
                 best[go_on],
                 fruitless[go_on],

@@ -50,6 +50,7 @@ def test_scalar_model_matches_the_vectorised_model(geometry: RobotGeometry) -> N
         np.testing.assert_allclose(np.array(ev.dl), dl[m], rtol=0, atol=1e-15)
         tip_only, axis_only = model.tip(tuple(q[m].tolist()))
         assert tip_only == ev.tip
+        assert model.tip_position(tuple(q[m].tolist())) == ev.tip
         assert axis_only == ev.axis
         assert model.lengths(tuple(q[m].tolist())) == ev.lengths
 

@@ -250,6 +250,22 @@ class ScalarModel:
         tip = (a.pos[0] + arm[0], a.pos[1] + arm[1], a.pos[2] + arm[2])
         return tip, _rotate(a.rot, (b.rot[2], b.rot[5], b.rot[8]))
 
+    def tip_position(self, q: Vec4) -> Vec3:
+        """Tip position alone (the same arithmetic as :meth:`tip`, fewer objects)."""
+        s1, s2 = self.s1, self.s2
+        kx1, ky1, kx2, ky2 = q
+        theta1 = s1 * math.sqrt(kx1 * kx1 + ky1 * ky1)
+        theta2 = s2 * math.sqrt(kx2 * kx2 + ky2 * ky2)
+        f1 = s1 * s1 * _f(theta1)
+        g1 = s1 * _sinc(theta1)
+        f2 = s2 * s2 * _f(theta2)
+        v0, v1, v2 = f2 * kx2, f2 * ky2, s2 * _sinc(theta2)
+        return (
+            f1 * kx1 + ((1.0 - f1 * kx1 * kx1) * v0 + (-f1 * kx1 * ky1) * v1 + (g1 * kx1) * v2),
+            f1 * ky1 + ((-f1 * kx1 * ky1) * v0 + (1.0 - f1 * ky1 * ky1) * v1 + (g1 * ky1) * v2),
+            g1 + ((-g1 * kx1) * v0 + (-g1 * ky1) * v1 + math.cos(theta1) * v2),
+        )
+
     def lengths(self, q: Vec4) -> tuple[float, ...]:
         """Six actuator-side cable lengths."""
         return self._cables(q, _segment_theta(self.s1, q), _segment_theta(self.s2, q[2:]), False)[0]

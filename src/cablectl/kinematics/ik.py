@@ -752,12 +752,12 @@ def _manifold_bend(
     """
     lam = solve_spd([row[:] for row in jjt], [-dot4(row, grad) for row in rows])
     eps = _CURVATURE_STEP
-    plus = model.tip((q[0] + eps * n[0], q[1] + eps * n[1], q[2] + eps * n[2], q[3] + eps * n[3]))[
-        0
-    ]
-    minus = model.tip((q[0] - eps * n[0], q[1] - eps * n[1], q[2] - eps * n[2], q[3] - eps * n[3]))[
-        0
-    ]
+    plus = model.tip_position(
+        (q[0] + eps * n[0], q[1] + eps * n[1], q[2] + eps * n[2], q[3] + eps * n[3])
+    )
+    minus = model.tip_position(
+        (q[0] - eps * n[0], q[1] - eps * n[1], q[2] - eps * n[2], q[3] - eps * n[3])
+    )
     centre = st_tip
     return sum(lam[a] * (plus[a] + minus[a] - 2.0 * centre[a]) for a in range(3)) / (eps * eps)
 

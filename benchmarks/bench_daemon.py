@@ -91,7 +91,7 @@ async def run_rate(rate_hz: int, duration_s: float, workdir: str) -> dict[str, o
                 continue
             i += 1
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(controller.arrived.wait(), 30)
+                await asyncio.wait_for(controller.idle.wait(), 30)
         wall = time.monotonic() - wall0
         cpu = _self_cpu_s() - cpu0
         emu_cpu = _proc_cpu_s(emulator.pid) - emu_cpu0

@@ -26,21 +26,22 @@ async def rig() -> AsyncIterator[Rig]:
 
 @pytest.fixture
 async def fast_rig() -> AsyncIterator[Rig]:
-    """Deterministic: emulated time advances 1 ms per event-loop pass, whatever the host does.
+    """Deterministic: emulated time advances 1 ms per event-loop pass, in lockstep with the host.
 
-    A stall of the host (a VM preempted for 100 ms) then stalls the robot as well, so timing
-    figures measured on the board's clock do not depend on the machine's load.
+    After each telemetry frame the emulator waits for the daemon's answer before time goes on,
+    so a stall of the host (a VM preempted for 100 ms, a pty delivering late) stalls the robot
+    as well: timing figures on the board's clock do not depend on the machine's load.
     """
-    async for r in _rig(ClockMode.FAST):
+    async for r in _rig(ClockMode.FAST, lockstep_timeout_s=0.05):
         yield r
 
 
-async def _rig(clock: ClockMode) -> AsyncIterator[Rig]:
+async def _rig(clock: ClockMode, lockstep_timeout_s: float | None = None) -> AsyncIterator[Rig]:
     # AF_UNIX paths are limited to 107 bytes: keep the directory short.
     workdir = tempfile.mkdtemp(prefix="cbl-", dir="/tmp")
     link = os.path.join(workdir, "board")
     params = EmulatorParams(seed=11, board=BoardParams(boot_delay_s=0.3))
-    emulator = Emulator.pty(params, link=link, clock=clock)
+    emulator = Emulator.pty(params, link=link, clock=clock, lockstep_timeout_s=lockstep_timeout_s)
     await emulator.start()
     config = DaemonConfig(
         link=LinkConfig(port=link, backoff_min_s=0.1, backoff_max_s=0.5),

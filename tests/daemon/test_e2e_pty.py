@@ -66,9 +66,9 @@ def true_overshoot_mm(track: list[tuple[float, ...]], start: tuple[float, ...]) 
 async def test_moves_reach_targets_fast_and_without_overshoot(fast_rig: Rig) -> None:
     """Measured on the board's clock, with the emulator in deterministic mode over the pty."""
     rig = fast_rig
-    # Long moves (~25-43 mm on the longest cable, 4.5-8 s): the fixed costs of a move
+    # Long moves (~40 mm on the longest cable, 7-8 s): the fixed costs of a move
     # (acceleration, settling) are ~0.2 s, so the 10 % bound means something only past ~20 mm.
-    for kappa_phi in ([(4.5, 0.0), (0.0, 0.0)], [(0.0, 0.0), (0.0, 0.0)], [(2.5, 2.0), (5.0, -1)]):
+    for kappa_phi in ([(4.5, 0.0), (0.0, 0.0)], [(0.0, 0.0), (0.0, 0.0)], [(4.0, 2.0), (6.0, -1)]):
         start = [a["measured_mm"] for a in (await rig.client.get_status())["axes"]]
         true_start = rig.emulator.truth().positions_mm
         track: list[tuple[float, ...]] = []
@@ -101,7 +101,7 @@ async def test_moves_reach_targets_fast_and_without_overshoot(fast_rig: Rig) -> 
             f"(measured, incl. sensor noise), {len(track)} truth samples"
         )
         assert max(errors) <= TOLERANCE_MM, errors
-        assert t_min > 4.0  # long enough for the 10 % bound to mean something
+        assert t_min > 6.0  # long enough for the 10 % bound to mean something
         assert move["duration_s"] <= 1.10 * t_min, (move["duration_s"], t_min)
         assert over <= TOLERANCE_MM, over
         # Task space: the emulator's true cable lengths agree to the sensors' accuracy.
@@ -178,8 +178,10 @@ async def assert_actuators_at_rest(rig: Rig, coast_s: float, tolerance_mm: float
 
 async def test_estop_latches_until_reset(rig: Rig) -> None:
     await rig.client.set_arcs([(1.5, 0.0), (0.0, 0.0)])
+    waiting = asyncio.create_task(rig.client.wait_until_arrived(30))
     await asyncio.sleep(0.5)
     await rig.client.estop()
+    assert (await asyncio.wait_for(waiting, 5))["arrived"] is False
     await assert_actuators_at_rest(rig, coast_s=0.2)
     status = await rig.client.get_status()
     assert status["estopped"] is True
@@ -195,8 +197,11 @@ async def test_estop_latches_until_reset(rig: Rig) -> None:
 
 async def test_unplug_mid_move_stops_motors_and_daemon_reconnects(rig: Rig) -> None:
     await rig.client.set_arcs([(2.0, 1.0), (0.0, 0.0)])
+    waiting = asyncio.create_task(rig.client.wait_until_arrived(30))
     await asyncio.sleep(1.0)
     await rig.emulator.unplug()
+    # A client waiting for the move hears that it ended without arriving.
+    assert (await asyncio.wait_for(waiting, 5))["arrived"] is False
     await assert_actuators_at_rest(rig, coast_s=0.5)
     status = await rig.client.get_status()
     assert status["link"]["state"] != "ready"
@@ -229,3 +234,24 @@ async def test_silent_host_trips_the_board_watchdog(rig: Rig) -> None:
     await assert_actuators_at_rest(rig, coast_s=0.3, tolerance_mm=0.005)
     status = await rig.client.get_status()
     assert any("WATCHDOG" in e["message"] for e in status["errors"])
+
+
+async def test_stop_decelerates_and_holds_and_is_not_an_arrival(fast_rig: Rig) -> None:
+    rig = fast_rig
+    reply = await rig.client.set_arcs([(4.0, 0.0), (0.0, 0.0)])
+    waiting = asyncio.create_task(rig.client.wait_until_arrived(60))
+    await advance_emulated(rig, 2_000_000)  # 2 s into a ~7 s move
+    await rig.client.stop()
+    done = await asyncio.wait_for(waiting, 30)
+    assert done["arrived"] is False
+    status = done["status"]
+    assert status["moving"] is False
+    assert status["last_move"]["cancelled"] is True
+    # it stopped part-way, and holds there
+    held = [a["measured_mm"] for a in status["axes"]]
+    goal = reply["lengths_mm"]
+    assert max(abs(h - g) for h, g in zip(held, goal, strict=True)) > 10.0
+    track: list[tuple[float, ...]] = []
+    await advance_emulated(rig, 1_000_000, track)
+    drift = max(abs(a - b) for a, b in zip(track[0], track[-1], strict=True))
+    assert drift < 0.2

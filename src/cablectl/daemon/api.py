@@ -76,6 +76,7 @@ class Subscriptions:
         self._controller = controller
         self._max_rate_hz = max_rate_hz
         self._tasks: dict[ClientContext, asyncio.Task[None]] = {}
+        self._watched: set[ClientContext] = set()
 
     def __len__(self) -> int:
         return len(self._tasks)
@@ -89,8 +90,10 @@ class Subscriptions:
                 {"max_rate_hz": self._max_rate_hz},
             )
         self.stop(ctx)
+        if ctx not in self._watched:  # end the stream when the client leaves (register once)
+            self._watched.add(ctx)
+            ctx.on_disconnect(self._on_disconnect)
         self._tasks[ctx] = asyncio.create_task(self._stream(ctx, rate_hz))
-        ctx.on_disconnect(self._on_disconnect)
         return rate_hz
 
     def stop(self, ctx: ClientContext) -> bool:
@@ -102,6 +105,7 @@ class Subscriptions:
         return True
 
     async def _on_disconnect(self, ctx: ClientContext) -> None:
+        self._watched.discard(ctx)
         self.stop(ctx)
 
     async def close(self) -> None:
@@ -197,10 +201,13 @@ def build_dispatcher(
 
     @rpc.method("wait_until_arrived", timeout_s=None)
     async def wait_until_arrived(params: WaitParams, ctx: ClientContext) -> dict[str, Any]:
-        """Return once no move is in progress (or after ``timeout_s`` with arrived false)."""
+        """Return once no move is in progress; ``arrived`` says whether it reached its target.
+
+        ``arrived`` is false after ``timeout_s``, and for a move that was cancelled (link lost,
+        emergency stop) rather than completed.
+        """
         with contextlib.suppress(TimeoutError):
-            await asyncio.wait_for(controller.arrived.wait(), params.timeout_s)
-        status = controller.status()
-        return {"arrived": not status["moving"], "status": status}
+            await asyncio.wait_for(controller.idle.wait(), params.timeout_s)
+        return {"arrived": controller.move_arrived(), "status": controller.status()}
 
     return rpc, subs

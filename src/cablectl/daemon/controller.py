@@ -62,6 +62,8 @@ class MoveRecord:
     goal_mm: tuple[float, ...]
     arrived_board_time_us: int | None = None
     overshoot_mm: list[float] = field(default_factory=lambda: [0.0] * 6)
+    cancelled: bool = False
+    """Ended by stop, estop or a link loss before it arrived."""
 
     def observe(self, board_time_us: int, positions_mm: Sequence[float], moving: bool) -> None:
         """Update with one sample (overshoot: excursion past the goal in the travel direction)."""
@@ -72,7 +74,7 @@ class MoveRecord:
             over = (positions_mm[i] - self.goal_mm[i]) * (1.0 if travel > 0 else -1.0)
             if over > self.overshoot_mm[i]:
                 self.overshoot_mm[i] = over
-        if not moving and self.arrived_board_time_us is None:
+        if not moving and self.arrived_board_time_us is None and not self.cancelled:
             self.arrived_board_time_us = board_time_us
 
     def as_dict(self) -> dict[str, Any]:
@@ -83,6 +85,7 @@ class MoveRecord:
             "arrived_board_time_us": end,
             "duration_s": None if end is None else (end - self.start_board_time_us) * 1e-6,
             "overshoot_mm": list(self.overshoot_mm),
+            "cancelled": self.cancelled,
         }
 
 
@@ -106,9 +109,10 @@ class Controller:
         self.compute_time_max_s = 0.0
         self.samples_while_estopped = 0
         self.last_move: MoveRecord | None = None
-        #: Set whenever no move is in progress (wait_until_arrived waits on it).
-        self.arrived = asyncio.Event()
-        self.arrived.set()
+        #: Set whenever no move is in progress: arrived, stopped, cancelled or never started
+        #: (wait_until_arrived waits on it, then asks :meth:`move_arrived`).
+        self.idle = asyncio.Event()
+        self.idle.set()
         #: Set once telemetry flows on a ready link (cleared when the link goes down).
         self.sampling = asyncio.Event()
 
@@ -123,6 +127,17 @@ class Controller:
     def board_time_s(self) -> float | None:
         """Board time of the last sample, s."""
         return None if self.last_sample is None else self.last_sample.board_time_us * 1e-6
+
+    def move_arrived(self) -> bool:
+        """Whether the latest move reached its target and settled (not cancelled, not running)."""
+        move = self.last_move
+        return (
+            move is not None
+            and not move.cancelled
+            and move.arrived_board_time_us is not None
+            and not self.loop.moving
+            and self.loop.mode == "holding"
+        )
 
     @property
     def link_ready(self) -> bool:
@@ -160,7 +175,7 @@ class Controller:
         if self.last_move is not None:
             self.last_move.observe(sample.board_time_us, positions, moving)
         if not moving:
-            self.arrived.set()
+            self.idle.set()
         elapsed = time.perf_counter() - started
         if elapsed > self.compute_time_max_s:
             self.compute_time_max_s = elapsed
@@ -189,9 +204,15 @@ class Controller:
         self.last_sample = None
         self.sampling.clear()
 
+    def _cancel_move(self) -> None:
+        move = self.last_move
+        if move is not None and move.arrived_board_time_us is None:
+            move.cancelled = True
+
     def _idle(self) -> None:
+        self._cancel_move()
         self.loop.disable()
-        self.arrived.set()
+        self.idle.set()
 
     # -- targets ---------------------------------------------------------------------------
 
@@ -264,7 +285,7 @@ class Controller:
             raise RpcError(OUT_OF_RANGE, str(exc)) from None
         except UsageError as exc:
             raise RpcError(NOT_READY, str(exc)) from None
-        self.arrived.clear()
+        self.idle.clear()
         sample, measured = self.last_sample, self.positions_mm
         if sample is None or measured is None:  # guarded by _require_motion_allowed
             raise RpcError(NOT_READY, "no telemetry yet")
@@ -353,8 +374,9 @@ class Controller:
         """Controlled stop: decelerate together and hold where it ends."""
         if self.board_time_s is None:
             raise RpcError(NOT_READY, "no telemetry yet")
+        self._cancel_move()
         self.loop.stop(self.board_time_s)
-        self.arrived.clear()
+        self.idle.clear()
         return {"stopping": True}
 
     def estop(self) -> dict[str, Any]:

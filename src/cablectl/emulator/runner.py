@@ -152,6 +152,7 @@ class Emulator(Generic[HostT]):
         speed: float = 1.0,
         tick_s: float = 0.001,
         yields_per_tick: int = 1,
+        lockstep_timeout_s: float | None = None,
     ) -> None:
         self.params = params or EmulatorParams()
         self.clock = ClockMode(clock)
@@ -160,6 +161,11 @@ class Emulator(Generic[HostT]):
         self.speed = speed if self.clock is ClockMode.PACED else 1.0
         self.tick_s = tick_s
         self.yields_per_tick = yields_per_tick
+        #: FAST clock only: after each telemetry frame, wait (wall time, at most this long) for
+        #: the host's next bytes before time goes on, so the host's answer lands in the same
+        #: emulated instant however late the OS delivers it (host-in-the-loop lockstep).
+        self.lockstep_timeout_s = lockstep_timeout_s
+        self._rx = asyncio.Event()
         self.board = BoardModel(self.params, 0.0, powered=False)
         self._ports = ports
         self._stream: ByteStream | None = None
@@ -315,12 +321,26 @@ class Emulator(Generic[HostT]):
             except LinkError:
                 return  # the host closed its end; the board runs on, unheard
             self._send(self.board.receive(data, self.now()))
+            self._rx.set()
+
+    def _telemetry_sent(self) -> int:
+        fw = self.board.firmware
+        return fw.counters.telemetry if fw is not None else 0
 
     async def _run(self) -> None:
         while True:
             now = self.now()
+            sent_before = self._telemetry_sent()
             self._send(self.board.advance(now))
             if self.clock is ClockMode.FAST:
+                if (
+                    self.lockstep_timeout_s is not None
+                    and self._stream is not None
+                    and self._telemetry_sent() > sent_before
+                ):
+                    self._rx.clear()
+                    with contextlib.suppress(TimeoutError):
+                        await asyncio.wait_for(self._rx.wait(), self.lockstep_timeout_s)
                 for _ in range(self.yields_per_tick):
                     await asyncio.sleep(0)
                 self._fast_now = now + self.tick_s

@@ -107,7 +107,6 @@ class Controller:
         self._period_s = 1.0 / config.board.sample_rate_hz
         self._rest_m = np.asarray(self.geometry.arrays.rest_length_m)
         self.compute_time_max_s = 0.0
-        self.samples_while_estopped = 0
         self.last_move: MoveRecord | None = None
         #: Set whenever no move is in progress: arrived, stopped, cancelled or never started
         #: (wait_until_arrived waits on it, then asks :meth:`move_arrived`).
@@ -182,8 +181,7 @@ class Controller:
         if elapsed > self._period_s:
             self.loop.note_overrun()
         if self.estopped:
-            self.samples_while_estopped += 1
-            return None
+            return None  # the board's latch holds the outputs at 0; nothing to command
         return duty
 
     def on_link_event(self, event: LinkEvent) -> None:

@@ -17,13 +17,14 @@ import time
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import structlog
 
 from cablectl.control import ControlLoop, StrokeLimitError, TargetOutOfRangeError
 from cablectl.daemon.config import DaemonConfig
+from cablectl.daemon.link import BoardLink, LinkState
 from cablectl.daemon.session import BoardFault, LinkEvent, TelemetrySample
 from cablectl.errors import RpcError, UnreachableError, UsageError
 from cablectl.kinematics import (
@@ -34,9 +35,6 @@ from cablectl.kinematics import (
 from cablectl.kinematics.ik import solve_ik
 from cablectl.protocol import FaultCode, Identify, StateFlag
 from cablectl.rpc import NOT_READY, OUT_OF_RANGE, REJECTED, UNREACHABLE
-
-if TYPE_CHECKING:
-    from cablectl.daemon.link import BoardLink
 
 _log = structlog.get_logger("cablectl.controller")
 
@@ -141,17 +139,15 @@ class Controller:
     @property
     def link_ready(self) -> bool:
         """Whether motor commands can flow."""
-        return self.link is not None and self.link.state.value == "ready"
+        return self.link is not None and self.link.state is LinkState.READY
 
     # -- LinkHandler ---------------------------------------------------------------------------
 
     def on_link_ready(self, identify: Identify) -> None:
         """A (re)connected, configured board: start idle, measuring but not driving."""
         self.identify = identify
-        self._idle()
+        self._forget_link()
         self.loop.restart_clock()
-        self.last_sample = None
-        self.sampling.clear()
         _log.info("controller_ready", estopped=self.estopped)
 
     def on_sample(self, sample: TelemetrySample) -> Sequence[int] | None:
@@ -198,6 +194,10 @@ class Controller:
             self.note_error("link", f"link lost during a move ({reason}); the move is cancelled")
         else:
             self.note_error("link", f"link lost: {reason}")
+        self._forget_link()
+
+    def _forget_link(self) -> None:
+        """A connection began or ended: no move survives it, no sample from before counts."""
         self._idle()
         self.last_sample = None
         self.sampling.clear()

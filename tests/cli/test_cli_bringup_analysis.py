@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from cablectl.cli import main
-from cablectl.cli.bringup import analyse_pulses, corrected_config, jog_lengths
+from cablectl.cli.bringup import analyse_pulses, corrected_config, jog_lengths, jog_trajectory
 from cablectl.daemon.config import DaemonConfig
 from cablectl.errors import CablectlError
+from cablectl.motion.trajectory import FollowTrajectoryParams, build_trajectory
 
 SIGNS = [1] * 6
 
@@ -91,3 +93,30 @@ def test_jog_axis_range(capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit):
         main(["jog", "--axis", "7", "--mm", "1"])
     assert "axis must be 1…6" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("speed", [0.25, 1.0, 4.0])
+def test_jog_trajectory_peaks_at_the_speed_and_starts_and_ends_at_rest(speed: float) -> None:
+    start = [200.0, 201.0, 202.0, 420.0, 421.0, 422.0]
+    goal = list(start)
+    goal[1] -= 1.8
+    params = FollowTrajectoryParams.model_validate(jog_trajectory(start, goal, speed))
+    traj = build_trajectory(params)
+    t = np.linspace(0.0, traj.duration_s, 2001)
+    rate = np.abs(np.array([traj.sample(float(tk))[1] for tk in t]))  # actuator mm/s
+    assert traj.duration_s == pytest.approx(1.5 * 1.8 / speed)
+    assert rate[:, 1].max() == pytest.approx(speed, rel=0.03)
+    assert np.delete(rate, 1, axis=1).max() < 1e-9  # the other five held
+    assert rate[0, 1] < 0.05 * speed
+    assert rate[-1, 1] < 0.05 * speed
+    moved = np.subtract(traj.sample(traj.duration_s)[0], traj.sample(0.0)[0])
+    assert moved[1] == pytest.approx(
+        1.8, abs=1e-3
+    )  # a shorter cable: its actuator 1.8 mm further out
+
+
+@pytest.mark.parametrize("speed", ["0", "-1", "5.5", "nan"])
+def test_jog_speed_is_validated(speed: str, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        main(["jog", "--axis", "1", "--mm", "1", f"--speed-mm-s={speed}"])
+    assert "--speed-mm-s" in capsys.readouterr().err

@@ -79,6 +79,7 @@ async def _rig(
     backend: str = "model",
     *,
     ideal: bool = False,
+    tick_s: float = 0.001,
 ) -> AsyncIterator[Rig]:
     # AF_UNIX paths are limited to 107 bytes: keep the directory short.
     workdir = tempfile.mkdtemp(prefix="cbl-", dir="/tmp")
@@ -87,7 +88,12 @@ async def _rig(
     params = make(seed=11, board=BoardParams(boot_delay_s=0.3))
     board = make_board(backend, params)
     emulator = Emulator.pty(
-        params, link=link, clock=clock, lockstep_timeout_s=lockstep_timeout_s, board=board
+        params,
+        link=link,
+        clock=clock,
+        lockstep_timeout_s=lockstep_timeout_s,
+        board=board,
+        tick_s=tick_s,
     )
     await emulator.start()
     config = DaemonConfig(

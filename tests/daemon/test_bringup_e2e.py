@@ -89,11 +89,24 @@ async def test_pulse_axis_moves_one_channel_or_is_refused(fast_rig: Rig) -> None
 async def test_jog_moves_one_cable(fast_rig: Rig, capsys: pytest.CaptureFixture[str]) -> None:
     before = await fast_rig.client.get_status()
     code, out, err = await run_cli(
-        capsys, "jog", "--axis", "2", "--mm", "1.5", "--socket", fast_rig.daemon.socket_path
+        capsys,
+        "jog",
+        "--axis",
+        "2",
+        "--mm",
+        "1.5",
+        "--speed-mm-s",
+        "0.75",
+        "--socket",
+        fast_rig.daemon.socket_path,
     )
     assert code == 0, out + err
     assert "jog: arrived" in out
+    assert "at up to 0.75 mm/s in 3.0 s" in out  # 1.5 x 1.5 mm / 0.75 mm/s
     after = await fast_rig.client.get_status()
+    # slow: it took the trajectory's 3 s on the board's clock (a full-drive move takes 0.3 s)
+    elapsed_s = (after["board"]["board_time_us"] - before["board"]["board_time_us"]) * 1e-6
+    assert elapsed_s >= 3.0
     # the target: axis 2 changed by 1.5 mm, the others held where they were (jog read them a
     # moment after this test did: the same up to the sensors' noise, which is 0.1 mm rms per
     # reading in the emulator, 0.05 mm after 4x oversampling, 0.07 mm between two readings)

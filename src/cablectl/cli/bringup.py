@@ -34,6 +34,11 @@ AXES = 6
 JOG_MAX_MM = 2.0
 #: Largest ``jog --mm`` even with ``--force``, mm (the backbone check refuses more anyway).
 JOG_FORCE_MAX_MM = 10.0
+#: Default and largest ``jog --speed-mm-s``: the cable's peak speed, mm/s (full drive is 5.7).
+JOG_SPEED_MM_S = 1.0
+JOG_MAX_SPEED_MM_S = 5.0
+#: Knots of a jog's trajectory (a smoothstep in time through them, cubic in between).
+JOG_KNOTS = 40
 #: A pulse must move its sensor at least this far to count, mm: well above the difference of
 #: two noisy readings (0.07 mm rms for the emulator's SoftPots; the default pulse moves 0.6 mm+).
 MIN_TRAVEL_MM = 0.3
@@ -47,8 +52,10 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     p = subparsers.add_parser(
         "jog",
         help="move one actuator a little (its cable length by --mm)",
-        description="Change one cable's length by a few mm, the other five held at their "
-        "current targets (or measured lengths). Exit status as for move.",
+        description="Change one cable's length by a few mm, slowly (a timed trajectory whose "
+        "peak speed is --speed-mm-s, starting and ending at rest), the other five held at "
+        "their current targets (or measured lengths). The daemon checks every point of it "
+        "(stroke, backbone, bend) before anything moves. Exit status as for move.",
     )
     add_client_args(p)
     p.add_argument("--axis", type=_axis, required=True, help="axis (cable) 1…6")
@@ -57,6 +64,13 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         type=finite("mm"),
         required=True,
         help=f"change of its cable length, mm (|D| <= {JOG_MAX_MM:g} unless --force)",
+    )
+    p.add_argument(
+        "--speed-mm-s",
+        type=positive_finite("mm/s", upper=JOG_MAX_SPEED_MM_S),
+        default=JOG_SPEED_MM_S,
+        help=f"peak cable speed, mm/s (default {JOG_SPEED_MM_S:g}, at most "
+        f"{JOG_MAX_SPEED_MM_S:g}; full drive is 5.7)",
     )
     p.add_argument(
         "--force",
@@ -123,6 +137,27 @@ def jog_lengths(status: dict[str, Any], axis: int, delta_mm: float) -> list[floa
     return lengths
 
 
+def jog_trajectory(
+    start_mm: Sequence[float], goal_mm: Sequence[float], speed_mm_s: float
+) -> dict[str, Any]:
+    """``follow_trajectory`` params from ``start_mm`` to ``goal_mm`` at a peak speed, mm/s.
+
+    A smoothstep ``3u² − 2u³`` in time (at rest at both ends, peak speed 1.5 × mean), so its
+    duration is ``1.5 · max|goal − start| / speed_mm_s``.
+    """
+    travel = max(abs(g - s) for s, g in zip(start_mm, goal_mm, strict=True))
+    if not travel > 0.0:
+        raise UsageError("a jog needs a non-zero change")
+    duration_s = 1.5 * travel / speed_mm_s
+    points = []
+    for k in range(JOG_KNOTS + 1):
+        u = k / JOG_KNOTS
+        blend = u * u * (3.0 - 2.0 * u)
+        lengths = [s + (g - s) * blend for s, g in zip(start_mm, goal_mm, strict=True)]
+        points.append({"t_s": duration_s * u, "lengths_mm": lengths})
+    return {"points": points, "interpolation": "cubic"}
+
+
 def _jog(args: argparse.Namespace) -> int:
     limit = JOG_FORCE_MAX_MM if args.force else JOG_MAX_MM
     if args.mm == 0 or abs(args.mm) > limit:
@@ -131,9 +166,12 @@ def _jog(args: argparse.Namespace) -> int:
 
     async def body(client: CablectlClient) -> int:
         lengths = jog_lengths(await client.get_status(), args.axis, args.mm)
-        await client.set_cable_lengths(lengths)
+        start = list(lengths)
+        start[args.axis - 1] -= args.mm
+        reply = await client.follow_trajectory(jog_trajectory(start, lengths, args.speed_mm_s))
         print(
             f"jog: axis {args.axis} cable {args.mm:+.3f} mm to {lengths[args.axis - 1]:.3f} mm "
+            f"at up to {args.speed_mm_s:g} mm/s in {reply.get('duration_s', 0.0):.1f} s "
             "(the other five held)"
         )
         done = await client.wait_until_arrived(args.timeout)

@@ -51,10 +51,17 @@ from cablectl.daemon.status import (
     TelemetrySnapshot,
     TimingStatus,
 )
-from cablectl.errors import ConfigError, RpcError, UnreachableError, UsageError
+from cablectl.errors import (
+    ConfigError,
+    InvalidLengthsError,
+    RpcError,
+    UnreachableError,
+    UsageError,
+)
 from cablectl.kinematics import (
     actuator_lengths_to_arcs,
     arcs_to_actuator_lengths,
+    check_lengths,
     tip_transform,
 )
 from cablectl.kinematics.ik import solve_ik
@@ -213,7 +220,13 @@ class Controller:
             )
 
     def check_lengths(self, lengths_mm: Sequence[float]) -> tuple[float, ...]:
-        """Validate six cable lengths; return the actuator positions (mm) they need."""
+        """Validate six cable lengths; return the actuator positions (mm) they need.
+
+        The stroke is checked through the daemon's actuator map (OUT_OF_RANGE), then the
+        shape by :func:`cablectl.kinematics.check_lengths`, the one definition of a valid
+        configuration that ``within_limits`` and the IK use too: lengths no n-section arc
+        fits and a stretched backbone are UNREACHABLE, the bend limit is OUT_OF_RANGE.
+        """
         try:
             positions = self.axis_map.lengths_to_positions(lengths_mm)
         except StrokeLimitError as exc:
@@ -226,35 +239,17 @@ class Controller:
                     "stroke_mm": [exc.stroke_min_mm, exc.stroke_max_mm],
                 },
             ) from None
-        arcs = actuator_lengths_to_arcs(np.asarray(lengths_mm, dtype=float) * 1e-3, self.geometry)
-        tol_m = self.config.limits.arc_length_tolerance_mm * 1e-3
-        for seg in range(2):
-            s, kappa = float(arcs[seg, 0]), float(arcs[seg, 1])
-            rest = float(self._rest_m[seg])
-            if abs(s - rest) > tol_m:
-                nearest = arcs.copy()
-                nearest[:, 0] = self._rest_m
-                nearest_mm = (arcs_to_actuator_lengths(nearest, self.geometry) * 1e3).tolist()
-                raise RpcError(
-                    UNREACHABLE,
-                    f"segment {seg + 1}: these lengths need a backbone of {s * 1e3:.2f} mm but "
-                    f"it is {rest * 1e3:.2f} mm and inextensible (tolerance "
-                    f"{tol_m * 1e3:g} mm); no constant-curvature shape takes them",
-                    {
-                        "segment": seg + 1,
-                        "arc_length_mm": s * 1e3,
-                        "rest_length_mm": rest * 1e3,
-                        "nearest_lengths_mm": nearest_mm,
-                    },
-                )
-            max_bend = self.geometry.segments[seg].max_bend_rad
-            if abs(kappa * s) > max_bend + 1e-9:
-                raise RpcError(
-                    OUT_OF_RANGE,
-                    f"segment {seg + 1}: bend angle {math.degrees(kappa * s):.1f}° exceeds the "
-                    f"limit {math.degrees(max_bend):.1f}°",
-                    {"segment": seg + 1, "bend_deg": math.degrees(kappa * s)},
-                )
+        try:
+            check_lengths(
+                np.asarray(lengths_mm, dtype=float) * 1e-3,
+                self.geometry,
+                self.config.limits.arc_length_tolerance_mm * 1e-3,
+                stroke=False,
+                tol=1e-9,
+            )
+        except InvalidLengthsError as exc:
+            code = OUT_OF_RANGE if exc.kind == "bend" else UNREACHABLE
+            raise RpcError(code, str(exc), _invalid_lengths_data(exc)) from None
         return positions
 
     async def _command_move(self, command: MoveTo | MoveAlong | Follow) -> dict[str, Any]:
@@ -685,3 +680,30 @@ def _finite(value: float) -> float | None:
 
 def _arcs_json(arcs: np.ndarray) -> list[dict[str, float]]:
     return [{"s_m": float(a[0]), "kappa_per_m": float(a[1]), "phi_rad": float(a[2])} for a in arcs]
+
+
+#: ``InvalidLengthsError.details`` (SI) → JSON-RPC error data (mm, degrees).
+_DETAIL_UNITS: dict[str, tuple[str, float]] = {
+    "arc_length_m": ("arc_length_mm", 1e3),
+    "rest_length_m": ("rest_length_mm", 1e3),
+    "tolerance_m": ("tolerance_mm", 1e3),
+    "nearest_lengths_m": ("nearest_lengths_mm", 1e3),
+    "bend_rad": ("bend_deg", 180.0 / math.pi),
+    "max_bend_rad": ("max_bend_deg", 180.0 / math.pi),
+}
+
+
+def _invalid_lengths_data(exc: InvalidLengthsError) -> dict[str, Any]:
+    """The error data of refused lengths: the rule broken, where, and its figures in mm/deg."""
+    data: dict[str, Any] = {"rule": exc.kind}
+    if exc.segment is not None:
+        data["segment"] = exc.segment
+    for key, value in exc.details.items():
+        name, scale = _DETAIL_UNITS.get(key, (key, 1.0))
+        if isinstance(value, list):
+            data[name] = [float(v) * scale for v in value]
+        elif isinstance(value, int | float):
+            data[name] = float(value) * scale
+        else:
+            data[name] = value
+    return data

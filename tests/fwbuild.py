@@ -7,7 +7,11 @@ skips locally with the reason when a tool is missing, fails in CI where they are
 
 from __future__ import annotations
 
+import fcntl
 import functools
+import hashlib
+import os
+import shutil
 import subprocess
 import tempfile
 from pathlib import Path
@@ -20,19 +24,59 @@ from toolcheck import IN_CI, require_tool
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
-@functools.cache
-def _build() -> tuple[Path, Path]:
-    build = Path(tempfile.mkdtemp(prefix="cablectl-fw-"))
-    proc = subprocess.run(
-        ["make", "-C", str(REPO_ROOT / "firmware"), f"BUILD={build}", "-j2", "all"],
+def _source_key() -> str:
+    """A hash of what the ELF is built from: the sketch, the Makefile and the build id."""
+    digest = hashlib.sha256()
+    fw = REPO_ROOT / "firmware"
+    for path in sorted([fw / "Makefile", *(fw / "arduino").rglob("*")]):
+        if path.is_file():
+            digest.update(str(path.relative_to(fw)).encode() + b"\0" + path.read_bytes())
+    head = subprocess.run(
+        ["git", "-C", str(REPO_ROOT), "rev-parse", "--short=8", "HEAD"],
         capture_output=True,
         text=True,
-        timeout=300,
         check=False,
     )
-    if proc.returncode != 0:
-        raise AssertionError(f"make -C firmware failed:\n{proc.stdout}\n{proc.stderr}")
-    return build / "cablectl.elf", build_simrun(build)
+    digest.update(head.stdout.strip().encode())
+    return digest.hexdigest()[:16]
+
+
+def shared_build(target: str, product: str) -> Path:
+    """``make -C firmware <target>`` once per source state on this machine; the product's path.
+
+    The build directory is keyed by :func:`_source_key` under the temporary directory, and a
+    lock makes pytest-xdist's workers (and later runs) wait for one build and reuse it.
+    """
+    build = Path(tempfile.gettempdir()) / f"cablectl-fw-{_source_key()}-{target}"
+    out = build / product
+    with open(f"{build}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not out.is_file():
+            staging = Path(tempfile.mkdtemp(prefix="cablectl-fw-build-"))
+            proc = subprocess.run(
+                ["make", "-C", str(REPO_ROOT / "firmware"), f"BUILD={staging}", "-j2", target],
+                capture_output=True,
+                text=True,
+                timeout=300,
+                check=False,
+            )
+            if proc.returncode != 0:
+                shutil.rmtree(staging, ignore_errors=True)
+                raise AssertionError(
+                    f"make -C firmware {target} failed:\n{proc.stdout}\n{proc.stderr}"
+                )
+            shutil.rmtree(build, ignore_errors=True)
+            os.replace(staging, build)
+    return out
+
+
+@functools.cache
+def _build() -> tuple[Path, Path]:
+    elf = shared_build("all", "cablectl.elf")
+    with open(f"{elf.parent}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # simrun is compiled (once) into the same directory
+        simrun = build_simrun(elf.parent)
+    return elf, simrun
 
 
 def firmware_backend() -> tuple[Path, Path]:

@@ -17,8 +17,9 @@ from cablectl.daemon.config import ApiConfig, DaemonConfig, LinkConfig
 from cablectl.emulator import BoardModel, BoardParams, ClockMode, Emulator, EmulatorParams
 
 #: The board behind the pty: the Python model of the firmware, or the compiled firmware in
-#: simavr (tests/fwbuild.py: skipped locally without avr-gcc/libsimavr, required in CI).
-BACKENDS = ("model", "firmware")
+#: simavr (tests/fwbuild.py: skipped locally without avr-gcc/libsimavr, required in CI). The
+#: firmware runs at about real time in simavr, so its variants are in the slow tier (--full).
+BACKENDS = ("model", pytest.param("firmware", marks=pytest.mark.slow))
 
 
 @pytest.fixture(params=BACKENDS)

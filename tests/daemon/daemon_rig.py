@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import asyncio
+import itertools
 from dataclasses import dataclass
 
 from cablectl.client import CablectlClient
@@ -17,3 +19,17 @@ class Rig:
     daemon: Daemon
     client: CablectlClient
     workdir: str
+
+    async def sleep_emulated(self, seconds: float) -> None:
+        """Wait until ``seconds`` of emulated time have passed (not wall time).
+
+        The emulator lets its time slip behind the wall clock when the machine cannot keep up
+        (the firmware under simavr on a loaded machine): a wall-clock sleep would then cover
+        less of the robot's time than the test means.
+        """
+        end = self.emulator.now() + seconds
+        for _ in itertools.count():
+            left = end - self.emulator.now()
+            if left <= 0.0:
+                return
+            await asyncio.sleep(min(left, 0.01))  # about real time: seldom more than one wait

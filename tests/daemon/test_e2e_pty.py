@@ -13,8 +13,6 @@ from daemon_rig import Rig
 from cablectl.errors import ApiError
 from cablectl.rpc import ErrorCode
 
-pytestmark = pytest.mark.slow
-
 TOLERANCE_MM = 0.2
 
 
@@ -62,6 +60,7 @@ def true_overshoot_mm(track: list[tuple[float, ...]], start: tuple[float, ...]) 
     return worst
 
 
+@pytest.mark.slow
 async def test_moves_reach_targets_fast_and_without_overshoot(fast_rig: Rig) -> None:
     """Measured on the board's clock, with the emulator in deterministic mode over the pty."""
     rig = fast_rig
@@ -183,16 +182,16 @@ async def test_raw_garbage_and_oversized_lines_on_the_socket(rig: Rig) -> None:
 
 async def assert_actuators_at_rest(rig: Rig, coast_s: float, tolerance_mm: float = 0.01) -> None:
     """After ``coast_s`` (the actuators' run-down), the true positions stay put for 0.5 s."""
-    await asyncio.sleep(coast_s)
+    await rig.sleep_emulated(coast_s)
     frozen = rig.emulator.truth().positions_mm
-    await asyncio.sleep(0.5)
+    await rig.sleep_emulated(0.5)
     assert rig.emulator.truth().positions_mm == pytest.approx(frozen, abs=tolerance_mm)
 
 
 async def test_estop_latches_until_reset(rig: Rig) -> None:
     await rig.client.set_arcs([(1.5, 0.0), (0.0, 0.0)])
     waiting = asyncio.create_task(rig.client.wait_until_arrived(30))
-    await asyncio.sleep(0.5)
+    await rig.sleep_emulated(0.5)
     await rig.client.estop()
     assert (await asyncio.wait_for(waiting, 5))["arrived"] is False
     await assert_actuators_at_rest(rig, coast_s=0.2)
@@ -203,7 +202,7 @@ async def test_estop_latches_until_reset(rig: Rig) -> None:
         await rig.client.set_arcs([(0.0, 0.0), (0.0, 0.0)])
     assert info.value.code == ErrorCode.REJECTED
     await rig.client.reset()
-    await asyncio.sleep(0.1)
+    await rig.sleep_emulated(0.1)
     await rig.client.set_arcs([(0.0, 0.0), (0.0, 0.0)])
     assert (await rig.client.wait_until_arrived(30))["arrived"] is True
 
@@ -211,7 +210,7 @@ async def test_estop_latches_until_reset(rig: Rig) -> None:
 async def test_unplug_mid_move_stops_motors_and_daemon_reconnects(rig: Rig) -> None:
     await rig.client.set_arcs([(2.0, 1.0), (0.0, 0.0)])
     waiting = asyncio.create_task(rig.client.wait_until_arrived(30))
-    await asyncio.sleep(1.0)
+    await rig.sleep_emulated(1.0)
     await rig.emulator.unplug()
     # A client waiting for the move hears that it ended without arriving.
     assert (await asyncio.wait_for(waiting, 5))["arrived"] is False
@@ -242,9 +241,9 @@ async def test_unplug_mid_move_stops_motors_and_daemon_reconnects(rig: Rig) -> N
 async def test_silent_host_trips_the_board_watchdog(rig: Rig) -> None:
     """The host stops commanding mid-move (its writes are lost): the board stops by itself."""
     await rig.client.set_arcs([(2.0, -1.0), (0.0, 0.0)])
-    await asyncio.sleep(1.0)
+    await rig.sleep_emulated(1.0)
     await rig.emulator.inject_fault("drop", rate=1.0, direction="to_board")
-    await asyncio.sleep(0.15)  # watchdog_ms = 100, plus a telemetry period and margin
+    await rig.sleep_emulated(0.15)  # watchdog_ms = 100, plus a telemetry period and margin
     assert rig.emulator.stats()["applied_duty"] == [0] * 6
     # the actuators coast to rest (time constant 50 ms)
     await assert_actuators_at_rest(rig, coast_s=0.3, tolerance_mm=0.005)

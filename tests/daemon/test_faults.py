@@ -17,8 +17,6 @@ from daemon_rig import Rig
 from cablectl.errors import ApiError
 from cablectl.rpc import ErrorCode
 
-pytestmark = pytest.mark.slow
-
 REST_MM = (200.0, 220.0)
 
 
@@ -92,9 +90,14 @@ async def assert_recovers(rig: Rig) -> None:
     ("kind", "fields", "cause"),
     [
         ("sensor_open", {"channel": 1}, "sensor_rail"),
-        ("sensor_short", {"channel": 4}, "sensor_rail"),
-        ("stall", {"channel": 0}, "stall"),
-        ("slip", {"channel": 2, "loss_fraction": 1.0, "drift_mm_s": -0.5}, None),
+        pytest.param("sensor_short", {"channel": 4}, "sensor_rail", marks=pytest.mark.slow),
+        pytest.param("stall", {"channel": 0}, "stall", marks=pytest.mark.slow),
+        pytest.param(
+            "slip",
+            {"channel": 2, "loss_fraction": 1.0, "drift_mm_s": -0.5},
+            None,
+            marks=pytest.mark.slow,
+        ),
     ],
     ids=["sensor_open", "sensor_short", "stall", "slip"],
 )
@@ -131,6 +134,7 @@ async def test_a_target_within_the_end_stop_margin_is_refused(fast_rig: Rig) -> 
     assert config["board"]["soft_limit_margin_mm"] > 0  # the board's limits sit inside
 
 
+@pytest.mark.slow
 async def test_a_hang_ended_by_the_board_watchdog_counts_a_reboot(fast_rig: Rig) -> None:
     rig = fast_rig
     before = (await rig.client.get_status())["link"]
@@ -142,6 +146,7 @@ async def test_a_hang_ended_by_the_board_watchdog_counts_a_reboot(fast_rig: Rig)
     assert status["link"]["last_reset_cause"] is not None
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["corrupt", "drop"])
 async def test_a_lossy_link_rides_through_a_move(rig: Rig, kind: str) -> None:
     # Real time: riding through losses is about host timing (command repetition), which the

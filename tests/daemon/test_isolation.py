@@ -19,9 +19,8 @@ from cablectl.errors import ApiError
 from cablectl.rpc import ErrorCode, Notification, RpcClient
 from cablectl.rpc.client import NotificationCallback
 
-pytestmark = pytest.mark.slow
 
-
+@pytest.mark.slow
 async def test_a_300_ms_host_stall_mid_move_gets_one_motor_and_the_move_completes(
     rig: Rig,
 ) -> None:

@@ -13,8 +13,6 @@ from daemon_rig import Rig
 from cablectl.errors import ApiError
 from cablectl.rpc import ErrorCode
 
-pytestmark = pytest.mark.slow
-
 
 @pytest.fixture
 def backend() -> str:
@@ -33,6 +31,7 @@ def rotating_bend(period_s: float, n: int = 41, kappa: float = 2.0) -> list[dict
     ]
 
 
+@pytest.mark.slow
 async def test_a_trajectory_runs_on_the_board_clock_and_tracks(ideal_fast_rig: Rig) -> None:
     rig = ideal_fast_rig
     reply = await rig.client.follow_trajectory({"points": rotating_bend(30.0)})

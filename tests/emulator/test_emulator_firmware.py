@@ -32,6 +32,7 @@ async def test_handshake_and_200hz_telemetry_from_the_real_sketch() -> None:
         await host.stop()
 
 
+@pytest.mark.slow
 async def test_full_stroke_through_the_firmware_takes_150_over_5_7_s() -> None:
     board = firmware_board(seed=5)
     emu = Emulator.memory(board=board, clock=ClockMode.FAST)

@@ -65,6 +65,7 @@ def stroke_time_s(seen: list[Telemetry], duty: int) -> float:
     return (arrived.board_time_us - start_us) / 1e6
 
 
+@pytest.mark.slow
 async def test_full_stroke_takes_150_over_5_7_seconds_of_board_time() -> None:
     params = fast_params(seed=5)
     emu = Emulator.memory(params, clock=ClockMode.FAST)

@@ -11,6 +11,7 @@ from typing import Any
 
 import pytest
 
+from fwbuild import shared_build
 from toolcheck import IN_CI
 from toolcheck import require_tool as require_tool  # re-exported for the tests
 from vector_reference import crc16_reference
@@ -47,8 +48,13 @@ def make(build_dir: Path, *targets: str) -> subprocess.CompletedProcess[str]:
 
 
 @functools.cache
-def build_harness(build_dir: Path) -> Path:
-    """Build the host harness once per build_dir and return the executable."""
+def build_harness(build_dir: Path | None = None) -> Path:
+    """Build the host harness (once per source state, shared by workers) and return it.
+
+    ``build_dir``: build there instead (a fresh build every time).
+    """
+    if build_dir is None:
+        return shared_build("host", "host/fw_harness")
     make(build_dir, "host")
     return build_dir / "host" / "fw_harness"
 

@@ -94,9 +94,9 @@ def fields(events: list[dict[str, Any]], type_name: str) -> list[dict[str, Any]]
 
 
 @pytest.fixture(scope="module")
-def harness_exe(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def harness_exe() -> Path:
     fw.require_tool("make", "g++")
-    return fw.build_harness(tmp_path_factory.getbasetemp() / "fw-build")
+    return fw.build_harness()
 
 
 @pytest.fixture

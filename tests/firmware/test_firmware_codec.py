@@ -22,9 +22,9 @@ STREAMS = fw.load_vectors("streams")["streams"]
 
 
 @pytest.fixture(scope="module")
-def harness(tmp_path_factory: pytest.TempPathFactory) -> Iterator[fw.Harness]:
+def harness() -> Iterator[fw.Harness]:
     fw.require_tool("make", "g++")
-    exe = fw.build_harness(tmp_path_factory.getbasetemp() / "fw-build")
+    exe = fw.build_harness()
     h = fw.Harness(exe)
     yield h
     h.close()

@@ -27,9 +27,9 @@ from test_firmware_board import (
 
 
 @pytest.fixture(scope="module")
-def harness_exe(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def harness_exe() -> Path:
     fw.require_tool("make", "g++")
-    return fw.build_harness(tmp_path_factory.getbasetemp() / "fw-build")
+    return fw.build_harness()
 
 
 @pytest.fixture

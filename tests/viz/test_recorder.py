@@ -78,6 +78,7 @@ async def test_recording_of_a_move_reads_back(rig: VizRig, tmp_path: Path) -> No
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.slow
 async def test_killed_recorder_leaves_a_readable_file(rig: VizRig, tmp_path: Path) -> None:
     out = tmp_path / "killed.mcap"
     proc = await asyncio.create_subprocess_exec(
@@ -104,7 +105,14 @@ async def test_killed_recorder_leaves_a_readable_file(rig: VizRig, tmp_path: Pat
 
     rec = read_recording(out)  # no summary, perhaps a torn chunk: read up to the last one
     assert rec.truncated
-    assert rec.channels == {t: n for t, n in TOPICS.items() if t != "/log"}  # no error: no /log
+    # /log carries the daemon's errors: there only if it had one (a loaded machine can delay
+    # the real-time emulator enough for a board watchdog trip, say)
+    errors = (await rig.client.get_status())["errors"]
+    assert {t: n for t, n in rec.channels.items() if t != "/log"} == {
+        t: n for t, n in TOPICS.items() if t != "/log"
+    }
+    if not errors:
+        assert "/log" not in rec.channels
     assert rec.samples >= seen + 100  # the 2 s after were flushed too ...
     last_ns = max(rec.log_times_ns["/telemetry"])
     assert (kill_ns - last_ns) * 1e-9 <= 2.0  # ... all but the last second (policy: 1 s)

@@ -34,9 +34,11 @@ consecutive samples; it then stays false (holding) until the next target.
 
 Timing: a board-time gap larger than 1.5 nominal periods counts the missing
 samples (``round(gap/period) − 1``, or ``lost_samples`` if larger). A gap longer
-than ``replan_gap_s`` (the board's watchdog will have stopped the motors) resets
-the PIDs and re-plans a move from the measured positions along the rest of its
-path. A sample whose time does not advance is refused (duties of the previous
+than ``replan_gap_s`` resets the PIDs and re-plans a move from the measured
+positions along the rest of its path: the plan's timing no longer matches the
+motion (the loop sent nothing the board could act on for that long, and the
+board stops its outputs after ``watchdog_ms`` without a valid MOTOR, protocol.md
+R-WATCHDOG). A sample whose time does not advance is refused (duties of the previous
 sample, counted). The caller reports compute-deadline misses with
 :meth:`ControlLoop.note_overrun`.
 """
@@ -207,7 +209,8 @@ class ControlConfig(BaseModel):
         gt=0.0,
         description=(
             "A gap in board time longer than this (s) resets the PIDs and re-plans the move"
-            " from the measured positions (the board's watchdog has stopped the motors)."
+            " from the measured positions (the axes may have been stopped by the board's"
+            " watchdog meanwhile: the plan's timing no longer holds)."
         ),
     )
 

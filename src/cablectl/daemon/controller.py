@@ -107,7 +107,6 @@ class Controller:
         #: Set once telemetry flows on a ready link (cleared when the link goes down).
         self.sampling = asyncio.Event()
         self._snapshot_cache: tuple[int, TelemetrySnapshot] | None = None
-        self._trajectory_waiters: list[asyncio.Future[tuple[int, int]]] = []
         self._event_waiters: dict[str, list[asyncio.Future[Event]]] = {}
 
     # -- the real-time side's reports -------------------------------------------------------
@@ -131,20 +130,6 @@ class Controller:
                 waiter.set_result(event)
         if event.kind == "error":
             self.note_error(event.source, event.message, event.time_unix_s)
-        elif event.kind == "trajectory_started":
-            waiters, self._trajectory_waiters = self._trajectory_waiters, []
-            for future in waiters:
-                if not future.done():
-                    future.set_result(
-                        (int(event.fields["move_id"]), int(event.fields["start_board_time_us"]))
-                    )
-        elif event.kind == "move_ended" and not event.fields.get("arrived", True):
-            waiters, self._trajectory_waiters = self._trajectory_waiters, []
-            for future in waiters:
-                if not future.done():
-                    future.set_exception(
-                        RpcError(REJECTED, "the trajectory was cancelled before it started")
-                    )
 
     def note_error(self, source: str, message: str, when: float | None = None) -> None:
         """Remember an error for get_status and log it."""
@@ -475,22 +460,32 @@ class Controller:
                 OUT_OF_RANGE, str(exc), {"point_index": exc.point_index, "reason": exc.reason}
             ) from None
         self._require_link()
-        started = asyncio.get_running_loop().create_future()
-        self._trajectory_waiters.append(started)  # registered before the command goes out
+        # registered before the command goes out: the events may come before its reply
+        started = self.expect_event("trajectory_started")
+        ended = self.expect_event("move_ended")
         try:
             result = await self._command_move(Follow(trajectory))
             move_id = self._awaited_move
             timeout = float(result.get("lead_in_s", 0.0)) + 30.0
             async with asyncio.timeout(timeout):
                 while True:
-                    event_move, start_us = await started
-                    if event_move == move_id:
-                        break
-                    started = asyncio.get_running_loop().create_future()
-                    self._trajectory_waiters.append(started)
+                    await asyncio.wait((started, ended), return_when=asyncio.FIRST_COMPLETED)
+                    if started.done():
+                        event = started.result()
+                        if event.fields["move_id"] == move_id:
+                            start_us = int(event.fields["start_board_time_us"])
+                            break
+                        started = self.expect_event("trajectory_started")
+                    if ended.done():
+                        event = ended.result()
+                        if event.fields["move_id"] == move_id and not event.fields["arrived"]:
+                            raise RpcError(
+                                REJECTED, "the trajectory was cancelled before it started"
+                            )
+                        ended = self.expect_event("move_ended")
         finally:
-            if started in self._trajectory_waiters:
-                self._trajectory_waiters.remove(started)
+            self.forget_event(started)
+            self.forget_event(ended)
         return {
             "start_board_time_us": start_us,
             "duration_s": trajectory.duration_s,

@@ -311,16 +311,3 @@ def test_config_loads_from_the_daemon_toml_section() -> None:
 def test_every_config_field_is_documented(model: type[BaseModel]) -> None:
     for name, info in model.model_fields.items():
         assert info.description, f"{model.__name__}.{name} has no description"
-
-
-def test_reconfigure_is_bumpless_at_loop_level() -> None:
-    loop = ControlLoop()
-    loop.step(0.0, [50.0] * 6)
-    loop.set_target([50.2] * 6, 0.0)
-    t = P
-    for _ in range(400):
-        before = loop.step(t, [50.0] * 6)
-        t += P
-    loop.reconfigure(ControlConfig(gains=PidGains(kp=2000.0, ki=500.0)))
-    after = loop.step(t, [50.0] * 6)
-    assert max(abs(a - b) for a, b in zip(after, before, strict=True)) <= 2

@@ -19,7 +19,7 @@ from cablectl.control.loop import (
 )
 from cablectl.control.path import MovePlan, PathMove, SampledPath
 from cablectl.control.pid import PidController, PidGains
-from cablectl.control.profile import MotionProfile, ProfileLimits
+from cablectl.control.profile import ProfileLimits
 
 __all__ = [
     "AxisCalibration",
@@ -31,7 +31,6 @@ __all__ = [
     "ControlLoop",
     "ControlStatus",
     "LoopStats",
-    "MotionProfile",
     "MovePlan",
     "PathMove",
     "PidController",

@@ -469,14 +469,6 @@ class ControlLoop:
         """Plug in a per-axis monitor (called every accepted sample while not idle)."""
         self._monitors.append(monitor)
 
-    def reconfigure(self, config: ControlConfig) -> None:
-        """Adopt a new configuration: gains change bumplessly, limits apply from the next move."""
-        self._config = config
-        for i, pid in enumerate(self._pids):
-            pid.set_gains(config.gains_for(i))
-        self._signs = tuple(float(s) for s in config.duty_sign)
-        self._period = 1.0 / config.sample_rate_hz
-
     def note_overrun(self, count: int = 1) -> None:
         """Count compute-deadline misses measured by the caller (host time)."""
         self._overruns += count

@@ -97,7 +97,7 @@ def test_jog_axis_range(capsys: pytest.CaptureFixture[str]) -> None:
 
 @pytest.mark.parametrize("speed", [0.25, 1.0, 4.0])
 def test_jog_trajectory_peaks_at_the_speed_and_starts_and_ends_at_rest(speed: float) -> None:
-    start = [200.0, 201.0, 202.0, 420.0, 421.0, 422.0]
+    start = [200.0, 200.5, 199.5, 420.0, 420.5, 419.5]  # a slight bend of both segments
     goal = list(start)
     goal[1] -= 1.8
     params = FollowTrajectoryParams.model_validate(jog_trajectory(start, goal, speed))

@@ -89,7 +89,7 @@ def test_bad_files_are_refused_with_a_clear_message(
 def test_too_fast_file_names_the_first_bad_point(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    path = lengths_csv(tmp_path, step_mm=20.0, dt=2.0)
+    path = lengths_csv(tmp_path, step_mm=2.0, dt=0.2)  # 10 mm/s
     assert main(["run", str(path), "--dry-run"]) == 1
     err = capsys.readouterr().err
     assert "trajectory point 0: faster than the actuators" in err

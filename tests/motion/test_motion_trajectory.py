@@ -60,7 +60,7 @@ def test_every_intermediate_shape_of_a_tip_circle_is_on_the_manifold() -> None:
 
 def test_a_trajectory_faster_than_the_actuators_is_refused_naming_the_first_bad_point() -> None:
     rest = [200.0, 200.0, 200.0, 420.0, 420.0, 420.0]
-    quick = [*rest[:2], 190.0, *rest[3:]]
+    quick = [rest[0], 210.0, 190.0, *rest[3:]]  # a bend of segment 1 (a valid shape)
     pts = [
         {"t_s": 0.0, "lengths_mm": rest},
         {"t_s": 4.0, "lengths_mm": rest},
@@ -73,7 +73,7 @@ def test_a_trajectory_faster_than_the_actuators_is_refused_naming_the_first_bad_
         )
     assert info.value.point_index == 1
     # Within the limit at the points but not between them: the cubic spline overshoots.
-    slow = [*rest[:2], 195.5, *rest[3:]]
+    slow = [rest[0], 204.5, 195.5, *rest[3:]]
     pts2 = [
         {"t_s": 0.0, "lengths_mm": rest},
         {"t_s": 1.0, "lengths_mm": slow},
@@ -265,3 +265,25 @@ def test_a_new_move_cancels_a_running_trajectory() -> None:
     assert prog.cancelled
     assert not prog.done
     assert loop.status().trajectory is None  # the move, not the trajectory, is running now
+
+
+def test_lengths_no_shape_takes_are_refused_at_their_point() -> None:
+    """The same rule as set_cable_lengths (kinematics.check_lengths), named by its point."""
+    rest = [200.0, 200.0, 200.0, 420.0, 420.0, 420.0]
+    slack = [203.0, 203.0, 203.0, 423.0, 423.0, 423.0]  # every cable paid out 3 mm
+    pts = [
+        {"t_s": 0.0, "lengths_mm": rest},
+        {"t_s": 5.0, "lengths_mm": rest},
+        {"t_s": 10.0, "lengths_mm": slack},
+    ]
+    with pytest.raises(TrajectoryError, match="inextensible") as info:
+        build_trajectory(FollowTrajectoryParams.model_validate({"points": pts}))
+    assert info.value.point_index == 2
+    # within the backbone's tolerance (1 mm by default) the same point is accepted
+    with pytest.raises(TrajectoryError):
+        build_trajectory(
+            FollowTrajectoryParams.model_validate({"points": pts}), arc_length_tolerance_m=2e-3
+        )
+    build_trajectory(
+        FollowTrajectoryParams.model_validate({"points": pts}), arc_length_tolerance_m=4e-3
+    )

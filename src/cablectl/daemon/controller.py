@@ -454,6 +454,7 @@ class Controller:
                 axis_map=self.axis_map,
                 max_speed_mm_s=self.config.control.profile.max_speed_mm_s,
                 initial_arcs=current,
+                arc_length_tolerance_m=self.config.limits.arc_length_tolerance_mm * 1e-3,
             )
         except TrajectoryError as exc:
             raise RpcError(

@@ -35,8 +35,8 @@ import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from cablectl.control.axes import AxisGeometry, AxisMap, StrokeLimitError
-from cablectl.errors import UnreachableError, UsageError
-from cablectl.kinematics import RobotGeometry
+from cablectl.errors import InvalidLengthsError, UnreachableError, UsageError
+from cablectl.kinematics import DEFAULT_ARC_LENGTH_TOLERANCE_M, RobotGeometry, check_lengths
 from cablectl.kinematics.ik import solve_ik
 from cablectl.motion.paths import (
     arcs_from_kappa_phi,
@@ -220,6 +220,7 @@ def _point_positions(
     geometry: RobotGeometry,
     axis_map: AxisMap,
     initial_arcs: npt.ArrayLike | None,
+    arc_length_tolerance_m: float,
 ) -> tuple[FloatArray, FloatArray | None]:
     """Positions (P, 6) mm of the points, and their curvature vectors (P, 4) if all have one."""
     positions = []
@@ -230,6 +231,16 @@ def _point_positions(
         try:
             if pt.lengths_mm is not None:
                 positions.append(axis_map.lengths_to_positions(pt.lengths_mm))
+                try:
+                    check_lengths(
+                        np.asarray(pt.lengths_mm) * 1e-3,
+                        geometry,
+                        arc_length_tolerance_m,
+                        stroke=False,
+                        tol=1e-9,
+                    )
+                except InvalidLengthsError as exc:
+                    raise TrajectoryError(k, str(exc)) from None
                 continue
             if pt.arcs is not None:
                 arcs = arcs_from_kappa_phi(pt.arcs, geometry)
@@ -268,17 +279,23 @@ def build_trajectory(
     max_speed_mm_s: float = 5.4,
     grid_s: float = 0.01,
     initial_arcs: npt.ArrayLike | None = None,
+    arc_length_tolerance_m: float = DEFAULT_ARC_LENGTH_TOLERANCE_M,
 ) -> Trajectory:
     """Convert, interpolate and validate (see the module doc); raise :class:`TrajectoryError`.
 
     ``max_speed_mm_s``: the fastest any axis may be asked to move (keep it below the
     actuators' top speed so the PID has headroom); ``initial_arcs``: the present shape,
-    where the IK of the first tip point starts.
+    where the IK of the first tip point starts. A ``lengths_mm`` point must be a shape
+    :func:`cablectl.kinematics.check_lengths` accepts (the backbone within
+    ``arc_length_tolerance_m`` of its rest length, the bend limits), as for
+    ``set_cable_lengths``. Between such points the curve stays on those shapes: a segment's
+    backbone length is (for constant curvature exactly) the mean of its cables' lengths, and
+    the spline's weights sum to one.
     """
     geom = geometry or RobotGeometry()
     amap = axis_map or AxisMap()
     times = np.array([p.t_s for p in params.points])
-    point_pos, q = _point_positions(params, geom, amap, initial_arcs)
+    point_pos, q = _point_positions(params, geom, amap, initial_arcs, arc_length_tolerance_m)
     n_grid = math.ceil(times[-1] / grid_s - 1e-9) + 1
     tq = np.minimum(np.arange(n_grid) * grid_s, times[-1])
     interp = natural_cubic if params.interpolation == "cubic" else _linear

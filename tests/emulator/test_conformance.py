@@ -14,7 +14,7 @@ from collections.abc import Iterator
 import pytest
 from emulator_harness import Host, fast_params
 
-from cablectl.emulator import BoardModel, SensorMode, SensorParams
+from cablectl.emulator import BoardModel, EmulatorParams, SensorMode, SensorParams
 from cablectl.protocol import (
     Ack,
     BoardConfig,
@@ -37,10 +37,9 @@ from cablectl.protocol import (
 BACKENDS = ("model", "firmware")
 
 
-@pytest.fixture(params=BACKENDS)
-def board(request: pytest.FixtureRequest) -> Iterator[BoardModel]:
-    params = fast_params(seed=4)
-    if request.param == "model":
+def _board_of(backend: str, params: EmulatorParams) -> Iterator[BoardModel]:
+    """The model board, or the firmware in simavr (closed after the test)."""
+    if backend == "model":
         yield BoardModel(params, 0.0)
         return
     from cablectl.emulator.simavr import SimavrBoard
@@ -52,6 +51,11 @@ def board(request: pytest.FixtureRequest) -> Iterator[BoardModel]:
         yield sim
     finally:
         sim.close()
+
+
+@pytest.fixture(params=BACKENDS)
+def board(request: pytest.FixtureRequest) -> Iterator[BoardModel]:
+    yield from _board_of(request.param, fast_params(seed=4))
 
 
 def booted(board: BoardModel) -> Host:
@@ -321,18 +325,7 @@ def exact_board(request: pytest.FixtureRequest) -> Iterator[BoardModel]:
     params = dataclasses.replace(
         fast_params(seed=4, ideal=True), sensor=SensorParams(noise_counts=0.0, nonlinearity_mm=0.0)
     )
-    if request.param == "model":
-        yield BoardModel(params, 0.0)
-        return
-    from cablectl.emulator.simavr import SimavrBoard
-    from fwbuild import firmware_backend
-
-    elf, simrun = firmware_backend()
-    sim = SimavrBoard(elf, params, 0.0, simrun=simrun)
-    try:
-        yield sim
-    finally:
-        sim.close()
+    yield from _board_of(request.param, params)
 
 
 def _position_for_counts(counts: int) -> float:

@@ -787,8 +787,7 @@ class ControlLoop:
             _, vel = ref.sample(min(t + lead_s, ref.duration_s))
             nominal = self._config.nominal_speed_mm_s
             ff = tuple(
-                v * nominal / self._speeds[i].speed(v) if v != 0.0 else 0.0
-                for i, v in enumerate(vel)
+                est.feed_forward(v, nominal) for est, v in zip(self._speeds, vel, strict=True)
             )
             return tuple(pos), ff
         targets = self._targets if self._targets is not None else measured

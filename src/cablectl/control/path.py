@@ -237,6 +237,16 @@ class TopSpeedEstimator:
         """The estimate for motion in the sign of ``direction``."""
         return self.speed_mm_s[0] if direction >= 0.0 else self.speed_mm_s[1]
 
+    def feed_forward(self, velocity_mm_s: float, nominal_mm_s: float) -> float:
+        """The speed (mm/s) to feed forward for ``velocity_mm_s`` on this actuator.
+
+        Scaled by ``nominal / estimated top speed``, so that a PID whose feed-forward
+        inverts a ``nominal_mm_s`` actuator commands the duty this one needs.
+        """
+        if velocity_mm_s == 0.0:
+            return 0.0
+        return velocity_mm_s * nominal_mm_s / self.speed(velocity_mm_s)
+
     def observe(self, now: float, position_mm: float, duty: float, dt: float) -> None:
         """One sample: the position measured at ``now`` under the duty commanded before it."""
         direction = 1 if duty >= 1000.0 else (-1 if duty <= -1000.0 else 0)
@@ -564,8 +574,7 @@ class PathMove:
         self.w = wc + (self.w - wc) * math.exp(-dt / tau) if dt > 0.0 else self.w
         setpoints, slope = path.at(u)
         nominal = self._nominal
-        ff = []
-        for i, s in enumerate(slope):
-            v = s * wc
-            ff.append(v * nominal / self._speeds[i].speed(v) if v != 0.0 else 0.0)
-        return setpoints, tuple(ff)
+        ff = tuple(
+            est.feed_forward(s * wc, nominal) for est, s in zip(self._speeds, slope, strict=True)
+        )
+        return setpoints, ff

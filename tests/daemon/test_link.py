@@ -354,6 +354,20 @@ async def test_a_board_reboot_while_ready_is_counted_and_handshaken_again(rig: R
     assert rig.handler.samples[-1].board_time_us == rig.board.board_us
 
 
+async def test_a_rebooted_board_gets_no_command_from_before_its_reboot(rig: Rig) -> None:
+    """Nothing moves without a command: a new READY does not inherit the last session's."""
+    await _stream_fresh(rig, 5)
+    assert rig.board.motors()[-1].duty == rig.handler.duty
+    rig.board.armed.clear()
+    rig.board.origin_s = rig.clock.t
+    rig.board.send(rig.board.identify())  # it reset
+    await asyncio.wait_for(rig.board.armed.wait(), T)
+    await asyncio.wait_for(rig.handler.ready.wait(), T)
+    before = len(rig.board.motors())
+    await rig.clock.run_for(0.03, step_s=0.002)  # repeat time passes, no sample yet
+    assert rig.board.motors()[before:] == []
+
+
 async def test_a_refused_board_stays_refused_with_its_reason_until_another_answers() -> None:
     r = await _make_rig(_timing(), versions=[PROTOCOL_VERSION + 1] * 3)
     try:

@@ -417,6 +417,7 @@ class BoardLink:
             self.state = LinkState.READY
             self.last_error = None
             self._reached_ready = True
+            self._last_cmd = None  # a command of an earlier session (a reboot) is never repeated
             if self._estop_wanted:
                 stream.write(session.estop(now))
             handler.on_link_ready(event.identify)
@@ -487,7 +488,6 @@ class BoardLink:
         self.board_silences += 1
         with contextlib.suppress(CablectlError, OSError):
             stream.write(session.motor(_ZERO))
-        self._last_cmd = None
         message = f"no telemetry from the board for {self._timing.telemetry_timeout_s} s"
         self._note_error(message)
         self.state = LinkState.HANDSHAKING

@@ -280,11 +280,11 @@ class Channel:
         """Send or queue one message; return False if it was dropped."""
         if self._closed:
             return False
+        if self._queue and droppable:  # behind already: not even worth pickling
+            self.dropped += 1
+            return False
         data = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
         if self._queue:
-            if droppable:
-                self.dropped += 1
-                return False
             self._enqueue(data)
             return True
         try:

@@ -15,15 +15,6 @@ The window keeps the estimate fresh against the drift of the board's crystal (±
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass
-
-
-@dataclass(frozen=True, slots=True)
-class ClockEstimate:
-    """The current board → host mapping: ``host_s = board_us * 1e-6 + offset_s``."""
-
-    offset_s: float
-    samples: int
 
 
 class BoardClock:
@@ -69,7 +60,6 @@ class BoardClock:
         self._line: tuple[float, float, float] | None = None  # (t0, offset at t0, slope)
         self._recent: deque[tuple[float, float]] = deque()
         self._recent_s = recent_s
-        self._samples = 0
 
     @property
     def wire_s(self) -> float:
@@ -84,7 +74,6 @@ class BoardClock:
         self._bucket_start = None
         self._bucket_min = None
         self._line = None
-        self._samples = 0
 
     def observe(self, board_time_us: int, received_s: float) -> None:
         """Add one frame: its board stamp and the host time it was read."""
@@ -96,7 +85,6 @@ class BoardClock:
         horizon = received_s - self._window_s
         while len(q) > 1 and q[0][0] < horizon:
             q.popleft()
-        self._samples += 1
         r = self._recent
         r.append((received_s, offset))
         while len(r) > 1 and r[0][0] < received_s - self._recent_s:
@@ -134,9 +122,7 @@ class BoardClock:
             points = kept
         return (t0, base, slope)
 
-    def _offset(self, at_s: float) -> float | None:
-        if not self._queue:
-            return None
+    def _offset(self, at_s: float) -> float:
         line = self._line
         if line is None:
             return self._queue[0][1]
@@ -148,21 +134,16 @@ class BoardClock:
         return min(predicted, recent)
 
     @property
-    def estimate(self) -> ClockEstimate | None:
-        """The offset in force, or None before the first frame."""
+    def offset_s(self) -> float | None:
+        """The mapping in force, ``host_s = board_us * 1e-6 + offset_s`` (None before a frame)."""
         if not self._queue:
             return None
-        offset = self._offset(self._queue[-1][0])
-        assert offset is not None
-        return ClockEstimate(offset - self._wire_s, self._samples)
+        return self._offset(self._queue[-1][0]) - self._wire_s
 
     def host_time_of(self, board_time_us: int) -> float | None:
         """The host time of a board instant (None before the first frame)."""
-        if not self._queue:
-            return None
-        offset = self._offset(self._queue[-1][0])
-        assert offset is not None
-        return board_time_us * 1e-6 + offset - self._wire_s
+        offset = self.offset_s
+        return None if offset is None else board_time_us * 1e-6 + offset
 
     def age_s(self, board_time_us: int, now: float) -> float:
         """How long ago, at host time ``now``, the board took this sample (0 if unknown)."""

@@ -589,7 +589,6 @@ class Controller:
         link_stats["state"] = (
             state.link_state if state else ("starting" if self.rt.pid is not None else "none")
         )
-        link_stats.pop("cycle_latency", None)
         timing: dict[str, Any] = dict(slow.timing) if slow else {}
         for key in ("command_age", "cycle_latency"):
             if timing.get(key) is not None:

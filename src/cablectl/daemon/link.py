@@ -222,7 +222,7 @@ class BoardLink:
     def timing_summary(self) -> dict[str, object]:
         """Cycle timing: late cycles, stale samples, host stalls, sample-to-command age."""
         t = self.timing
-        est = self.board_clock.estimate
+        offset_s = self.board_clock.offset_s
         return {
             "cycles": t.cycles,
             "late_cycles": t.late_cycles,
@@ -235,7 +235,7 @@ class BoardLink:
             else t.last_host_stall_s * 1e3,
             "period_ms": self._period_s * 1e3,
             "max_sample_age_ms": self._timing.max_sample_age_s * 1e3,
-            "clock_offset_s": None if est is None else est.offset_s,
+            "clock_offset_s": offset_s,
             "command_age": self.command_age.summary_us(),
             "cycle_latency": self.cycle_latency.summary_us(),
         }

@@ -42,7 +42,7 @@ from cablectl.daemon.ipc import (
 from cablectl.daemon.link import BoardLink, LinkState
 from cablectl.daemon.session import BoardFault, LinkEvent, TelemetrySample
 from cablectl.errors import UsageError
-from cablectl.protocol import FaultCode, Identify, StateFlag
+from cablectl.protocol import FaultCode, Identify
 from cablectl.rpc import NOT_READY, OUT_OF_RANGE, REJECTED
 
 _log = structlog.get_logger("cablectl.rt")
@@ -666,12 +666,6 @@ class LoopDriver:
             return True
         sample = self.last_sample
         return sample is not None and not any(sample.telemetry.duty)
-
-    def flags(self) -> list[str]:
-        """Names of the board's state flags in the last sample."""
-        sample = self.last_sample
-        flags = StateFlag(sample.telemetry.state_flags) if sample else StateFlag(0)
-        return [f.name or "" for f in StateFlag if f in flags]
 
 
 def _progress_json(progress: Any) -> dict[str, Any]:

@@ -156,12 +156,13 @@ class Subscriptions:
                 await task
 
     def _encoded(self) -> bytes:
-        snap = self._controller.snapshot()
+        """The telemetry line of the state in force: built and encoded once per state."""
         state = self._controller.state
         seq = state.seq if state is not None else -1
         cached = self._line
         if cached is not None and cached[0] == seq:
             return cached[1]
+        snap = self._controller.snapshot()
         line = encode_notification("telemetry", snap.model_dump(mode="json"))
         self.encoded += 1
         self._line = (seq, line)

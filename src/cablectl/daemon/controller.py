@@ -106,7 +106,6 @@ class Controller:
         self.idle.set()
         #: Set once telemetry flows on a ready link (cleared when the link goes down).
         self.sampling = asyncio.Event()
-        self._snapshot_cache: tuple[int, TelemetrySnapshot] | None = None
         self._event_waiters: dict[str, list[asyncio.Future[Event]]] = {}
 
     # -- the real-time side's reports -------------------------------------------------------
@@ -431,7 +430,6 @@ class Controller:
         config = self.config.model_copy(update={"geometry": geometry})
         self.config, self.geometry, self.axis_map = config, geometry, config.axis_map()
         self._rest_m = np.asarray(geometry.arrays.rest_length_m)
-        self._snapshot_cache = None
         _log.info("geometry_loaded", path=path)
         return {
             "loaded": True,
@@ -517,12 +515,8 @@ class Controller:
     # -- views ------------------------------------------------------------------------------
 
     def snapshot(self) -> TelemetrySnapshot:
-        """The compact view streamed to subscribers (computed once per state)."""
+        """The compact view streamed to subscribers (the broadcaster builds it once per state)."""
         state = self.rt.state
-        seq = state.seq if state is not None else -1
-        cached = self._snapshot_cache
-        if cached is not None and cached[0] == seq:
-            return cached[1]
         positions = state.positions_mm if state else None
         lengths = self.axis_map.positions_to_lengths(positions) if positions else None
         targets = (
@@ -531,7 +525,7 @@ class Controller:
             else None
         )
         arcs = self.measured_arcs()
-        snap = TelemetrySnapshot(
+        return TelemetrySnapshot(
             board_time_us=state.board_time_us if state else None,
             moving=bool(state and state.moving),
             estopped=bool(state and state.estopped),
@@ -546,8 +540,6 @@ class Controller:
             fault_axis=None if state is None or state.fault is None else state.fault.axis,
             trajectory=state.trajectory if state is not None else None,
         )
-        self._snapshot_cache = (seq, snap)
-        return snap
 
     def status(self, *, subscribers: int = 0) -> Status:
         """Everything get_status reports."""

@@ -165,9 +165,9 @@ def _jog(args: argparse.Namespace) -> int:
         raise UsageError(f"--mm must be non-zero and at most {limit:g} mm in size{hint}")
 
     async def body(client: CablectlClient) -> int:
-        status = await client.get_status()
-        start = jog_lengths(status, args.axis, 0.0)
-        lengths = jog_lengths(status, args.axis, args.mm)
+        start = jog_lengths(await client.get_status(), args.axis, 0.0)
+        lengths = list(start)
+        lengths[args.axis - 1] += args.mm
         reply = await client.follow_trajectory(jog_trajectory(start, lengths, args.speed_mm_s))
         print(
             f"jog: axis {args.axis} cable {args.mm:+.3f} mm to {lengths[args.axis - 1]:.3f} mm "

@@ -19,7 +19,7 @@ from typing import Any
 
 import structlog
 
-from cablectl.control import ControlLoop, ControlStatus, TargetOutOfRangeError
+from cablectl.control import Calibration, ControlLoop, ControlStatus, TargetOutOfRangeError
 from cablectl.control.monitor import AxisFinding, FaultMonitor
 from cablectl.daemon.config import DaemonConfig
 from cablectl.daemon.ipc import (
@@ -42,7 +42,7 @@ from cablectl.daemon.ipc import (
 from cablectl.daemon.link import BoardLink, LinkState
 from cablectl.daemon.session import BoardFault, LinkEvent, TelemetrySample
 from cablectl.errors import UsageError
-from cablectl.protocol import FaultCode, Identify
+from cablectl.protocol import FaultCode, Identify, Telemetry
 from cablectl.rpc import NOT_READY, OUT_OF_RANGE, REJECTED
 
 _log = structlog.get_logger("cablectl.rt")
@@ -201,13 +201,8 @@ class LoopDriver:
         """One control cycle: calibrate, step the loop, return the duties (None: send none)."""
         started = time.perf_counter()
         tel = sample.telemetry
-        positions = list(self.calibration.raw_to_mm(tel.raw))
         rail = tel.rail_mask
-        if rail:
-            for i in range(AXIS_COUNT):
-                if rail & (1 << i):
-                    positions[i] = math.nan  # no drive on a channel whose sensor is lost
-        self.positions_mm = tuple(positions)
+        self.positions_mm = positions = _measured_mm(self.calibration, tel)
         self.last_sample = sample
         if rail and self.fault is None and sample.board_time_us >= self._rail_grace_until_us:
             bad = [i for i in range(AXIS_COUNT) if rail & (1 << i)]
@@ -570,11 +565,7 @@ class LoopDriver:
         self.calibration = calibration
         sample = self.last_sample
         if sample is not None:
-            positions = list(calibration.raw_to_mm(sample.telemetry.raw))
-            for i in range(AXIS_COUNT):
-                if sample.telemetry.rail_mask & (1 << i):
-                    positions[i] = math.nan
-            self.positions_mm = tuple(positions)
+            self.positions_mm = _measured_mm(calibration, sample.telemetry)
         self.loop.restart_clock()  # the next sample is a new measurement in the new mapping
         if self.link is not None:
             self.link.set_board_config(self.config.board_config(calibration))
@@ -682,3 +673,17 @@ def _progress_json(progress: Any) -> dict[str, Any]:
         "done": progress.done,
         "cancelled": progress.cancelled,
     }
+
+
+def _measured_mm(calibration: Calibration, telemetry: Telemetry) -> tuple[float, ...]:
+    """Calibrated positions (mm) of a sample; NaN on a channel whose sensor is at its rail.
+
+    NaN: the loop does not drive a channel whose sensor is lost.
+    """
+    positions = list(calibration.raw_to_mm(telemetry.raw))
+    rail = telemetry.rail_mask
+    if rail:
+        for i in range(AXIS_COUNT):
+            if rail & (1 << i):
+                positions[i] = math.nan
+    return tuple(positions)

@@ -229,6 +229,10 @@ class HostSession:
         """
         if self._last_time_raw is not None:
             self._time_before_silence = self._last_time_raw
+        return self._start_over(now)
+
+    def _start_over(self, now: float) -> bytes:
+        """Handshake again from HELLO: new sequence and time base, no CONFIG pending."""
         self.state = SessionState.HANDSHAKING
         self._rx_seq.reset()
         self._last_time_raw = None
@@ -344,12 +348,7 @@ class HostSession:
         if self.state is SessionState.READY:
             # We send no HELLO once READY: an IDENTIFY now is a board that reset. Start over.
             self.stats.reboots += 1
-            self._rx_seq.reset()
-            self._last_time_raw = None
-            self._time_offset_us = 0
-            self.state = SessionState.HANDSHAKING
-            self._next_hello = float("-inf")
-            reply += self.poll(now)
+            reply += self._start_over(now)
             self.identify = msg
             return [BoardIdentified(msg, rebooted=True)]
         self.identify = msg

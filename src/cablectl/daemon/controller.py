@@ -25,6 +25,7 @@ from cablectl.calibration.files import load_calibration_file, load_geometry_file
 from cablectl.control import StrokeLimitError
 from cablectl.daemon.config import DaemonConfig
 from cablectl.daemon.ipc import (
+    Command,
     EStop,
     Event,
     Follow,
@@ -236,18 +237,23 @@ class Controller:
             raise RpcError(code, str(exc), _invalid_lengths_data(exc)) from None
         return positions
 
+    async def _request(self, command: Command) -> dict[str, Any]:
+        """Run a command in the real-time process; later states count from its reply on."""
+        result = await self.rt.request(command)
+        self._awaited_command = int(result.pop("command_id"))
+        return result
+
     async def _command_move(self, command: MoveTo | MoveAlong | Follow) -> dict[str, Any]:
         self.idle.clear()
         previous = self._awaited_command
         # Until the reply names the command, no state may count as "its move has ended".
         self._awaited_command = _IN_FLIGHT
         try:
-            result = await self.rt.request(command)
+            result = await self._request(command)
         except BaseException:
             self._awaited_command = previous
             self._idle_unless_moving()
             raise
-        self._awaited_command = int(result.pop("command_id"))
         self._awaited_move = int(result.pop("move_id"))
         return result
 
@@ -402,8 +408,7 @@ class Controller:
                     f"({[round(positions[i], 1) for i in bad]} mm); not this robot's",
                     {"path": path},
                 )
-        result = await self.rt.request(LoadCalibration(calibration))
-        self._awaited_command = int(result.pop("command_id"))
+        await self._request(LoadCalibration(calibration))
         self.idle.set()
         _log.info("calibration_loaded", path=path)
         meta = calibration.metadata
@@ -493,21 +498,17 @@ class Controller:
 
     async def stop(self) -> dict[str, Any]:
         """Controlled stop: decelerate together and hold where it ends."""
-        result = await self.rt.request(Stop())
-        self._awaited_command = int(result.pop("command_id"))
-        return result
+        return await self._request(Stop())
 
     async def estop(self) -> dict[str, Any]:
         """Emergency stop: the board zeroes every output at once and latches."""
-        result = await self.rt.request(EStop())
-        self._awaited_command = int(result.pop("command_id"))
+        result = await self._request(EStop())
         self.idle.set()
         return result
 
     async def reset(self) -> dict[str, Any]:
         """Release the emergency stop and the board's latched sensor faults; stay idle."""
-        result = await self.rt.request(Reset())
-        self._awaited_command = int(result.pop("command_id"))
+        result = await self._request(Reset())
         self._last_reset_unix_s = time.time()
         self.idle.set()
         return result

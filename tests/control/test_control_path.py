@@ -99,7 +99,7 @@ def test_a_path_with_a_pause_in_it_runs_to_its_end() -> None:
     assert pos == pytest.approx([60.0] * 6, abs=0.1)
 
 
-def test_move_along_refuses_samples_out_of_range_and_prefixes_the_present_position() -> None:
+def test_move_along_refuses_samples_out_of_range_and_starts_at_the_present_position() -> None:
     loop = ControlLoop()
     loop.step(0.0, [50.0] * 6)
     with pytest.raises(UsageError, match="path sample 1"):
@@ -107,8 +107,9 @@ def test_move_along_refuses_samples_out_of_range_and_prefixes_the_present_positi
     plan = loop.move_along([[60.0] * 6, [70.0] * 6], 0.0)
     move = loop.path_move
     assert move is not None
-    assert move.path.segments == 2  # measured → first sample → second
+    assert move.path.segments == 1  # the offset to the first sample is faded out, no new piece
     assert plan.start_mm == (50.0,) * 6
+    assert plan.goal_mm == (70.0,) * 6
 
 
 class Recorder:
@@ -137,3 +138,24 @@ def test_a_monitor_sees_every_axis_every_step() -> None:
     assert last.velocity_ff_mm_s[5] == pytest.approx(-0.5 * last.velocity_ff_mm_s[0])
     assert last.velocities_mm_s[0] > 4.0  # measured, filtered
     assert last.errors_mm[5] == pytest.approx(last.setpoints_mm[5] - last.measured_mm[5])
+
+
+def test_a_path_moved_to_its_start_fades_the_offset_out_and_folds_no_axis_back() -> None:
+    # A 3-axis path whose axes all rise; the axes are measured a little off its start, the
+    # first one *above* it: a piece from there to P(0) would drive it down and then up.
+    points = np.linspace([10.0, 20.0, 30.0], [40.0, 35.0, 31.0], 9)
+    start = [11.5, 19.0, 30.0]
+    path = SampledPath.from_start(start, points)
+    moved = path.points()
+    assert moved[0] == pytest.approx(start)
+    assert moved[-1] == pytest.approx(points[-1])
+    assert path.segments == 8  # no piece in front: the same u grid
+    # Each axis still runs one way only (its slope keeps its sign on every piece).
+    slopes = np.diff(moved, axis=0)
+    assert np.all(slopes[:, 0] > 0.0)
+    assert np.all(slopes[:, 1] > 0.0)
+    # The offset shrinks linearly with u: half-way, half of it remains.
+    mid = path.at(0.5)[0]
+    assert mid == pytest.approx(points[4] + 0.5 * (np.asarray(start) - points[0]))
+    with pytest.raises(UsageError):
+        SampledPath.from_start(start, points[:1])

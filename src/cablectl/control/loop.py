@@ -568,8 +568,10 @@ class ControlLoop:
         """Move along a geometric path, positions (N, 6) mm sampled at even ``u`` ∈ [0, 1].
 
         Time-optimal like :meth:`set_target`. The path should start where the axes
-        are: it is prefixed with the measured positions if it starts more than
-        ``settle_tolerance_mm`` away. Every sample must be within the position range.
+        are; if it starts more than ``settle_tolerance_mm`` away, the difference is faded
+        out along it (:meth:`SampledPath.from_start`, so no axis strays further from the
+        given samples than it is from the first one now). Every given sample must be
+        within the position range.
         """
         path = SampledPath(path_mm)
         if path.axes != AXIS_COUNT:
@@ -580,7 +582,7 @@ class ControlLoop:
         start = self._require_measurement()
         gap = max(abs(a - b) for a, b in zip(start, path.start_mm, strict=True))
         if gap > self._config.settle_tolerance_mm:
-            path = SampledPath([list(start), *pts.tolist()])
+            path = SampledPath.from_start(start, pts)
         return self._begin_move(path, now)
 
     def follow(
@@ -972,8 +974,8 @@ class ControlLoop:
             return
         rest = path.points()
         k = path.segment_of(u) + 1
-        new = SampledPath([list(measured), *rest[k:].tolist()])
-        self._begin_move(new, now, replan=True)
+        ahead = rest[k:] if rest.shape[0] - k >= 2 else rest[-2:]
+        self._begin_move(SampledPath.from_start(measured, ahead), now, replan=True)
 
     def last_step(self) -> StepSample:
         """The per-axis values of the last accepted step (for monitors and tests)."""

@@ -131,6 +131,27 @@ class SampledPath:
         """The straight line from ``start_mm`` to ``goal_mm``."""
         return cls([list(start_mm), list(goal_mm)])
 
+    @classmethod
+    def from_start(
+        cls, start_mm: Sequence[float], points_mm: Sequence[Sequence[float]] | npt.ArrayLike
+    ) -> SampledPath:
+        """The path ``points_mm`` moved to begin at ``start_mm``, the offset fading out by the end.
+
+        ``P'(u) = P(u) + (1 − u) (start − P(0))``: where the axes are is not quite where the
+        path begins (sensor noise, a shape measured off the constant-curvature manifold, a
+        re-plan after a gap), and the difference is taken out along the whole move. A piece
+        from ``start`` to ``P(0)`` in front of the path would instead fold the path back on
+        itself whenever that piece and the next drive an axis in opposite directions: the
+        lead's position then maps to two places on the path, and progress measured from it
+        can chatter at the fold for ever.
+        """
+        arr = np.asarray(points_mm, dtype=np.float64)
+        if arr.ndim != 2 or arr.shape[0] < 2:
+            raise UsageError(f"a path needs shape (N >= 2, axes), got {arr.shape}")
+        offset = np.asarray(start_mm, dtype=np.float64) - arr[0]
+        u = np.linspace(1.0, 0.0, arr.shape[0])[:, None]
+        return cls(arr + u * offset)
+
     @property
     def axes(self) -> int:
         """Number of axes."""

@@ -107,7 +107,7 @@ def test_move_along_refuses_samples_out_of_range_and_starts_at_the_present_posit
     plan = loop.move_along([[60.0] * 6, [70.0] * 6], 0.0)
     move = loop.path_move
     assert move is not None
-    assert move.path.segments == 1  # the offset to the first sample is faded out, no new piece
+    assert move.path.segments >= 32  # a finer grid for the offset's fade, no piece in front
     assert plan.start_mm == (50.0,) * 6
     assert plan.goal_mm == (70.0,) * 6
 
@@ -141,21 +141,28 @@ def test_a_monitor_sees_every_axis_every_step() -> None:
 
 
 def test_a_path_moved_to_its_start_fades_the_offset_out_and_folds_no_axis_back() -> None:
-    # A 3-axis path whose axes all rise; the axes are measured a little off its start, the
-    # first one *above* it: a piece from there to P(0) would drive it down and then up.
-    points = np.linspace([10.0, 20.0, 30.0], [40.0, 35.0, 31.0], 9)
-    start = [11.5, 19.0, 30.0]
+    # A 3-axis path whose axes all rise (axis 0 the fastest: 30 mm); the axes are measured
+    # a little off its start, axis 0 and 1 *above* it: a piece from there to P(0) would
+    # drive them down and then up.
+    points = np.linspace([10.0, 20.0, 30.0], [40.0, 35.0, 31.0], 65)
+    start = [11.5, 21.0, 30.2]
     path = SampledPath.from_start(start, points)
     moved = path.points()
+    assert path.segments == 64  # no piece in front: the same u grid
     assert moved[0] == pytest.approx(start)
-    assert moved[-1] == pytest.approx(points[-1])
-    assert path.segments == 8  # no piece in front: the same u grid
-    # Each axis still runs one way only (its slope keeps its sign on every piece).
-    slopes = np.diff(moved, axis=0)
-    assert np.all(slopes[:, 0] > 0.0)
-    assert np.all(slopes[:, 1] > 0.0)
-    # The offset shrinks linearly with u: half-way, half of it remains.
-    mid = path.at(0.5)[0]
-    assert mid == pytest.approx(points[4] + 0.5 * (np.asarray(start) - points[0]))
+    # Faded out by u_f = 2 × 1.5 mm / 30 mm per unit of u = 0.1 (on the grid: 7/64).
+    k_f = 7
+    assert moved[k_f:] == pytest.approx(points[k_f:])
+    assert not np.allclose(moved[k_f - 1], points[k_f - 1])
+    # The fastest axis keeps its direction (at least half its slope) on every piece.
+    slopes = np.diff(moved, axis=0) * 64
+    assert np.all(slopes[:, 0] >= 0.5 * 30.0 - 1e-9)
+    # An axis the fade turns round moves slower than the fastest one while it does.
+    assert np.all(np.abs(slopes[:, 1]) <= np.abs(slopes[:, 0]))
+    # A coarse path (a straight line) gets a finer grid, its ends unchanged.
+    line = SampledPath.from_start([50.5] * 3, [[50.0] * 3, [70.0] * 3])
+    assert line.segments >= 32
+    assert line.start_mm == pytest.approx((50.5,) * 3)
+    assert line.goal_mm == pytest.approx((70.0,) * 3)
     with pytest.raises(UsageError):
         SampledPath.from_start(start, points[:1])

@@ -130,3 +130,30 @@ async def test_link_loss_cancels_the_move_and_reports_it(rig: Rig) -> None:
     assert "during a move" in [e for e in rig.events if e.source == "link"][-1].message
     assert rig.states[-1].move is not None
     assert rig.states[-1].move.cancelled
+
+
+async def test_a_move_that_chatters_in_place_ends_in_a_no_progress_fault(rig: Rig) -> None:
+    # A sensor that reads ±0.6 mm about a rod that never moves: the loop's duty flips sign
+    # every sample, below the stall detector's steady 400 ‰; the move cannot arrive.
+    result = rig.driver.execute(MoveTo((75.3,) * 6))
+    planned_s = float(result["duration_s"])
+    samples = 0
+    while rig.driver.fault is None and samples < 2000:
+        await rig.sample(raw=(MID_RAW + (65 if samples % 2 else -65),) * 6)
+        samples += 1
+    fault = rig.driver.fault
+    assert fault is not None, "the move never ended"
+    assert fault.cause == "no_progress"
+    assert "axes 0, 1, 2, 3, 4, 5" in fault.message
+    elapsed_s = samples * 0.005
+    assert elapsed_s <= planned_s + 2.5, (elapsed_s, planned_s)
+    await rig.sample()
+    assert rig.board.motors()[-1].duty == (0,) * 6  # all axes stopped together
+    assert rig.states[-1].mode == "idle"
+    ended = [e for e in rig.events if e.kind == "move_ended"]
+    assert ended[-1].fields["arrived"] is False
+    chatter = rig.driver.motion_summary()["chatter"]
+    assert min(chatter["events"]) > 0
+    with pytest.raises(CommandRefusedError) as info:
+        rig.driver.execute(MoveTo((77.0,) * 6))
+    assert info.value.info.code == ErrorCode.REJECTED

@@ -19,6 +19,16 @@ Detections, per axis (defaults in :class:`MonitorConfig`):
 - **effort** — while holding, the low-pass filtered duty exceeds ``hold_effort_warn_permille``
   (warning) or ``hold_effort_fault_permille`` (fault): holding still should take almost none.
 
+Two watchers of the whole move beside them:
+
+- :class:`MoveSupervisor` — **no_progress**: every move ends. Once a move has run past its
+  planned end by ``no_progress_grace_s``, it must keep getting closer to its target: an axis
+  outside the settle tolerance that has not come ``no_progress_mm`` closer for
+  ``no_progress_window_s`` is a fault. Judged against the plan made at the start, never
+  against a profile that slows down or waits.
+- :class:`ChatterDetector` — sign flips of each axis's commanded duty at the loop rate; a burst
+  of ``chatter_flips`` within ``chatter_window_s`` is a chatter event (reported, counted).
+
 Pure code: time is the board's, passed in as ``now`` (s).
 """
 
@@ -32,7 +42,9 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-Cause = Literal["stall", "slip", "soft_limit", "tracking", "effort", "sensor_rail"]
+Cause = Literal[
+    "stall", "slip", "soft_limit", "tracking", "effort", "sensor_rail", "no_progress", "chatter"
+]
 Severity = Literal["warning", "fault"]
 
 
@@ -66,6 +78,40 @@ class MonitorConfig(BaseModel):
     )
     warning_interval_s: float = Field(
         default=10.0, gt=0, description="Repeat a standing warning at most this often, s."
+    )
+    no_progress_grace_s: float = Field(
+        default=1.0,
+        gt=0,
+        description="How long a move may run past its planned end before it must show "
+        "progress, s (the plan is within a few % of the truth; a loaded actuator is slower).",
+    )
+    no_progress_window_s: float = Field(
+        default=1.0,
+        gt=0,
+        description="Past the grace, this long without getting closer to the target is a "
+        "no_progress fault, s (at full speed an actuator covers 5.7 mm in it).",
+    )
+    no_progress_mm: float = Field(
+        default=0.05,
+        gt=0,
+        description="How much closer (filtered distance, mm) counts as progress: about the "
+        "SoftPot's noise, far less than an actuator covers in the window.",
+    )
+    chatter_flips: int = Field(
+        default=4,
+        ge=2,
+        description="Sign flips of one axis's duty within chatter_window_s that make a "
+        "chatter event.",
+    )
+    chatter_window_s: float = Field(
+        default=0.25, gt=0, description="Window of the chatter count, s."
+    )
+    chatter_duty_permille: float = Field(
+        default=100.0,
+        ge=0,
+        le=1000,
+        description="A flip counts only between duties at least this large (‰) on both "
+        "sides: smaller ones are inside the actuator's deadband and move nothing.",
     )
 
 
@@ -255,3 +301,144 @@ class FaultMonitor:
         if last is None or now - last >= self.config.warning_interval_s:
             axis.last_warning[cause] = now
             out.append(AxisFinding(i, cause, "warning", text))
+
+
+class MoveSupervisor:
+    """Ends every move: past its plan and its grace, no progress for a window is a fault.
+
+    Fed once per cycle with the loop's state. ``move_start_s`` tells one move from the next
+    (a new move starts the watch afresh); ``move_end_s`` is the planned arrival, board time.
+    From the planned arrival on, each axis's distance to its target (low-pass filtered over
+    0.1 s, so sensor noise alone does not look like progress) must keep shrinking: a move
+    that is still ``moving`` at ``move_end_s + no_progress_grace_s`` and has come no
+    ``no_progress_mm`` closer on any axis outside the tolerance for ``no_progress_window_s``
+    is a fault. What happened before the planned end (a trajectory that passes near its
+    last point early) does not count.
+    """
+
+    _FILTER_S = 0.1
+
+    def __init__(self, config: MonitorConfig | None = None, axes: int = 6) -> None:
+        self.config = config or MonitorConfig()
+        self._axes = axes
+        self._start: float | None = None
+        self._dist: list[float] = []
+        self._best: list[float] = []
+        self._last_progress = math.nan
+        self._last_now = math.nan
+
+    def reset(self) -> None:
+        """Forget the present move (a new connection, a cleared fault)."""
+        self._start = None
+
+    def step(
+        self,
+        now: float,
+        *,
+        moving: bool,
+        move_start_s: float | None,
+        move_end_s: float | None,
+        positions_mm: Sequence[float],
+        targets_mm: Sequence[float] | None,
+        tolerance_mm: float,
+    ) -> AxisFinding | None:
+        """One cycle; a ``no_progress`` fault when the move has stopped getting closer."""
+        if not moving or move_start_s is None or move_end_s is None or targets_mm is None:
+            self._start = None
+            return None
+        dist = [abs(t - p) for t, p in zip(targets_mm, positions_mm, strict=True)]
+        if self._start != move_start_s:
+            self._start = move_start_s
+            self._dist = [d if math.isfinite(d) else math.inf for d in dist]
+            self._best = []  # the watch starts at the planned end
+            self._last_now = now
+            return None
+        dt = max(now - self._last_now, 0.0)
+        self._last_now = now
+        alpha = dt / (self._FILTER_S + dt) if dt > 0.0 else 0.0
+        for i, d in enumerate(dist):
+            if math.isfinite(d):  # an axis without a reading: the sensor checks deal with it
+                f = self._dist[i]
+                self._dist[i] = d if not math.isfinite(f) else f + alpha * (d - f)
+        if now < move_end_s:
+            return None
+        cfg = self.config
+        if not self._best:
+            self._best = list(self._dist)
+            self._last_progress = now
+        for i, f in enumerate(self._dist):
+            if f < self._best[i] - cfg.no_progress_mm:
+                self._best[i] = f
+                if f > tolerance_mm:
+                    self._last_progress = now
+        if now < move_end_s + cfg.no_progress_grace_s:
+            return None
+        if now - self._last_progress < cfg.no_progress_window_s:
+            return None
+        out = [i for i, f in enumerate(self._dist) if f > tolerance_mm]
+        if not out:  # every axis in tolerance, yet the move never settles: name the worst
+            out = [max(range(len(self._dist)), key=self._dist.__getitem__)]
+        late = now - move_end_s
+        names = ", ".join(str(i) for i in out)
+        worst = max(self._dist[i] for i in out)
+        self._start = None
+        return AxisFinding(
+            out[0],
+            "no_progress",
+            "fault",
+            f"axes {names}: the move is {late:.2f} s past its plan and has come no closer to "
+            f"its target for {cfg.no_progress_window_s:g} s (up to {worst:.2f} mm away)",
+        )
+
+
+class ChatterDetector:
+    """Counts sign flips of each axis's duty; a burst of them is a chatter event."""
+
+    def __init__(self, config: MonitorConfig | None = None, axes: int = 6) -> None:
+        self.config = config or MonitorConfig()
+        self.sign_flips = [0] * axes
+        """Flips counted per axis since start (duties past the deadband on both sides)."""
+        self.events = [0] * axes
+        """Chatter events per axis since start."""
+        self.last_event_s: float | None = None
+        self.last_event_axis: int | None = None
+        self._sign = [0] * axes
+        self._recent: list[deque[float]] = [deque() for _ in range(axes)]
+
+    def step(self, now: float, duties: Sequence[int]) -> list[int]:
+        """One cycle's commanded duties; return the axes whose chatter event this is."""
+        cfg = self.config
+        floor = cfg.chatter_duty_permille
+        horizon = now - cfg.chatter_window_s
+        hits: list[int] = []
+        for i, d in enumerate(duties):
+            sign = 1 if d >= floor else (-1 if d <= -floor else 0)
+            if sign == 0:
+                continue  # inside the deadband: keep the last real direction
+            last = self._sign[i]
+            self._sign[i] = sign
+            if last == 0 or last == sign:
+                continue
+            self.sign_flips[i] += 1
+            recent = self._recent[i]
+            recent.append(now)
+            while recent and recent[0] < horizon:
+                recent.popleft()
+            if len(recent) >= cfg.chatter_flips:
+                recent.clear()
+                self.events[i] += 1
+                self.last_event_s = now
+                self.last_event_axis = i
+                hits.append(i)
+        return hits
+
+    def summary(self) -> dict[str, object]:
+        """The counters as JSON-ready values."""
+        return {
+            "sign_flips": list(self.sign_flips),
+            "events": list(self.events),
+            "last_event_board_time_us": None
+            if self.last_event_s is None
+            else round(self.last_event_s * 1e6),
+            "last_event_axis": self.last_event_axis,
+        }

@@ -67,6 +67,7 @@ _SWITCH_MM = 0.06
 _BEHIND_FILTER_S = 0.2
 _RATE_REFRESH = 10
 _TIE = 0.03  # axes this close (relative) to the bottleneck's need are tied for the lead
+_MIN_FADE_PIECES = 32  # grid of a start offset's fade on a coarse path
 
 
 def stop_distance(w: float, w_reverse: float, tau_s: float) -> float:
@@ -135,22 +136,36 @@ class SampledPath:
     def from_start(
         cls, start_mm: Sequence[float], points_mm: Sequence[Sequence[float]] | npt.ArrayLike
     ) -> SampledPath:
-        """The path ``points_mm`` moved to begin at ``start_mm``, the offset fading out by the end.
+        """The path ``points_mm`` moved to begin at ``start_mm``, the offset faded out early on.
 
-        ``P'(u) = P(u) + (1 − u) (start − P(0))``: where the axes are is not quite where the
-        path begins (sensor noise, a shape measured off the constant-curvature manifold, a
-        re-plan after a gap), and the difference is taken out along the whole move. A piece
-        from ``start`` to ``P(0)`` in front of the path would instead fold the path back on
-        itself whenever that piece and the next drive an axis in opposite directions: the
-        lead's position then maps to two places on the path, and progress measured from it
-        can chatter at the fold for ever.
+        ``P'(u) = P(u) + w(u) (start − P(0))`` with ``w`` falling linearly from 1 at ``u = 0``
+        to 0 at ``u_f`` (on the path's grid, refined if it is coarse). Where the axes are is
+        not quite where the path begins (sensor noise, a shape measured off the
+        constant-curvature manifold, a re-plan after a gap); a piece from ``start`` to
+        ``P(0)`` in front of the path would fold it back on itself whenever that piece and the
+        next drive an axis in opposite directions: the lead's position then maps to two
+        places on the path, and progress measured from it chatters at the fold for ever.
+        ``u_f`` is the least at which the fade adds at most half the fastest axis's slope to
+        any axis, so an axis the fade turns round is never the lead (and where the offset
+        is small, the path is back on ``P`` within a few per cent of the move).
         """
         arr = np.asarray(points_mm, dtype=np.float64)
         if arr.ndim != 2 or arr.shape[0] < 2:
             raise UsageError(f"a path needs shape (N >= 2, axes), got {arr.shape}")
         offset = np.asarray(start_mm, dtype=np.float64) - arr[0]
-        u = np.linspace(1.0, 0.0, arr.shape[0])[:, None]
-        return cls(arr + u * offset)
+        pieces = arr.shape[0] - 1
+        if pieces < _MIN_FADE_PIECES:  # refine the grid (the old samples stay on it)
+            r = -(-_MIN_FADE_PIECES // pieces)
+            u_old = np.linspace(0.0, 1.0, pieces + 1)
+            u_new = np.linspace(0.0, 1.0, pieces * r + 1)
+            arr = np.stack([np.interp(u_new, u_old, arr[:, i]) for i in range(arr.shape[1])], 1)
+            pieces *= r
+        fastest = float(np.abs(np.diff(arr, axis=0)).max()) * pieces
+        reach = float(np.abs(offset).max())
+        u_f = 1.0 if fastest <= 0.0 else min(1.0, 2.0 * reach / fastest)
+        k_f = max(1, math.ceil(u_f * pieces - 1e-9))
+        w = np.clip(1.0 - np.arange(pieces + 1) / k_f, 0.0, 1.0)[:, None]
+        return cls(arr + w * offset)
 
     @property
     def axes(self) -> int:

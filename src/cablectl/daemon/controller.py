@@ -46,6 +46,7 @@ from cablectl.daemon.status import (
     LatencySummary,
     LinkStatus,
     LoopStatus,
+    MotionStatus,
     MoveStatus,
     RealtimeStatus,
     Status,
@@ -650,6 +651,7 @@ class Controller:
                 else (move.arrived_board_time_us - move.start_board_time_us) * 1e-6,
                 overshoot_mm=list(move.overshoot_mm),
                 cancelled=move.cancelled,
+                planned_duration_s=move.planned_duration_s,
             ),
             realtime=RealtimeStatus(
                 pid=self.rt.pid,
@@ -658,6 +660,7 @@ class Controller:
                 alive=self.rt.alive,
             ),
             subscribers=subscribers,
+            motion=MotionStatus(**slow.motion) if slow is not None and slow.motion else None,
             trajectory=state.trajectory if state is not None else None,
         )
 

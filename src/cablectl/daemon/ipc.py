@@ -181,6 +181,7 @@ class MoveInfo:
     arrived_board_time_us: int | None
     overshoot_mm: tuple[float, ...]
     cancelled: bool
+    planned_duration_s: float | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -227,6 +228,8 @@ class SlowState:
 
     link: dict[str, Any]
     timing: dict[str, Any]
+    motion: dict[str, Any] = field(default_factory=dict)
+    """Chatter counters of the loops (get_status ``motion``)."""
 
 
 Outgoing = Reply | Started | Event | LoopState | SlowState

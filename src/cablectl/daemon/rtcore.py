@@ -20,7 +20,7 @@ from typing import Any
 import structlog
 
 from cablectl.control import Calibration, ControlLoop, ControlStatus, TargetOutOfRangeError
-from cablectl.control.monitor import AxisFinding, FaultMonitor
+from cablectl.control.monitor import AxisFinding, ChatterDetector, FaultMonitor, MoveSupervisor
 from cablectl.daemon.config import DaemonConfig
 from cablectl.daemon.ipc import (
     Command,
@@ -73,7 +73,9 @@ class MoveRecord:
     arrived_board_time_us: int | None = None
     overshoot_mm: list[float] = field(default_factory=lambda: [0.0] * AXIS_COUNT)
     cancelled: bool = False
-    """Ended by stop, estop or a link loss before it arrived."""
+    """Ended by stop, estop, a fault or a link loss before it arrived."""
+    planned_duration_s: float | None = None
+    """What the plan predicted at the start (command to arrival), s."""
 
     def observe(self, board_time_us: int, positions_mm: Sequence[float], moving: bool) -> bool:
         """Update with one sample; return True when this sample completes the move."""
@@ -99,6 +101,7 @@ class MoveRecord:
             arrived_board_time_us=self.arrived_board_time_us,
             overshoot_mm=tuple(self.overshoot_mm),
             cancelled=self.cancelled,
+            planned_duration_s=self.planned_duration_s,
         )
 
 
@@ -131,6 +134,9 @@ class LoopDriver:
         #: Set when the process is shutting down: closing the link then is no error.
         self.stopping = False
         self.monitor = FaultMonitor(config.safety.monitor)
+        self.supervisor = MoveSupervisor(config.safety.monitor)
+        self.chatter = ChatterDetector(config.safety.monitor)
+        self._chatter_reported_s = -math.inf
         #: The latched safety fault: every axis stays at zero duty until ``reset``.
         self.fault: FaultInfo | None = None
         self._last_duty: Sequence[int] = (0,) * AXIS_COUNT
@@ -222,7 +228,9 @@ class LoopDriver:
         if self._pulse is not None:
             duty = self._pulse_duty(sample)
         elif self._tune is not None:
-            duty = self._tune_duty(sample)
+            duty = self._tune_duty(sample)  # a relay experiment flips its duty on purpose
+        elif self.loop.mode != "idle":
+            self._watch_chatter(sample.board_time_us * 1e-6, duty)
         self._last_duty = duty
         move = self.last_move
         waiting = self._pending_trajectory is not None
@@ -266,7 +274,36 @@ class LoopDriver:
                     self._latch(finding, sample.board_time_us)
                     break
                 self.note_error("monitor", f"warning: {finding.message}", axis=finding.axis)
+            if self.fault is None:
+                ended = self.supervisor.step(
+                    sample.board_time_us * 1e-6,
+                    moving=st.moving and self._pulse is None and self._tune is None,
+                    move_start_s=st.move_start_s,
+                    move_end_s=st.move_end_s,
+                    positions_mm=positions,
+                    targets_mm=st.targets_mm,
+                    tolerance_mm=self.config.control.settle_tolerance_mm,
+                )
+                if ended is not None:
+                    self._latch(ended, sample.board_time_us)
         self._published(None if self.fault is not None else st)
+
+    def _watch_chatter(self, now: float, duty: Sequence[int]) -> None:
+        """Count duty sign flips; say so (at most every warning interval) when they burst."""
+        hits = self.chatter.step(now, duty)
+        if hits and now - self._chatter_reported_s >= self.config.safety.monitor.warning_interval_s:
+            self._chatter_reported_s = now
+            axes = ", ".join(str(i) for i in hits)
+            self.note_error(
+                "monitor",
+                f"warning: axis {axes}: duty chatter ({self.config.safety.monitor.chatter_flips}"
+                f" sign flips within {self.config.safety.monitor.chatter_window_s:g} s)",
+                axis=hits[0],
+            )
+
+    def motion_summary(self) -> dict[str, Any]:
+        """Chatter counters for the slow state (get_status ``motion``)."""
+        return {"chatter": self.chatter.summary()}
 
     def _latch(self, finding: AxisFinding, board_time_us: int | None) -> None:
         """Stop every axis together, now, and hold the fault until ``reset``."""
@@ -311,6 +348,7 @@ class LoopDriver:
         """A connection began or ended: no move survives it, no sample from before counts."""
         self._idle()
         self.monitor.reset()
+        self.supervisor.reset()
         self.last_sample = None
         self.positions_mm = None
 
@@ -421,7 +459,11 @@ class LoopDriver:
         self._cancel_move()
         self._move_id += 1
         self.last_move = MoveRecord(
-            self._move_id, sample.board_time_us, measured, tuple(float(g) for g in goal_mm)
+            self._move_id,
+            sample.board_time_us,
+            measured,
+            tuple(float(g) for g in goal_mm),
+            planned_duration_s=plan_duration_s,
         )
         return {
             "move_id": self._move_id,
@@ -449,6 +491,8 @@ class LoopDriver:
         except (TargetOutOfRangeError, UsageError) as exc:
             raise CommandRefusedError(OUT_OF_RANGE, str(exc)) from None
         result = self._start_move(trajectory.positions_mm[-1], plan.duration)
+        assert self.last_move is not None
+        self.last_move.planned_duration_s = plan.duration + trajectory.duration_s
         self._pending_trajectory = (self._move_id, trajectory)
         result["lead_in_s"] = plan.duration
         result["duration_s"] = plan.duration + trajectory.duration_s
@@ -636,6 +680,7 @@ class LoopDriver:
         cleared = self.fault
         self.fault = None
         self.monitor.reset()
+        self.supervisor.reset()
         if self.last_sample is not None:
             self._rail_grace_until_us = self.last_sample.board_time_us + RAIL_CLEAR_GRACE_US
         self._idle()

@@ -165,7 +165,9 @@ class RealtimeService:
             timing = link.timing_summary()
             timing["compute_time_max_us"] = driver.compute_time_max_s * 1e6
             timing["ipc_states_dropped"] = self.channel.dropped
-            self.channel.send(SlowState(link.stats(), timing), droppable=True)
+            self.channel.send(
+                SlowState(link.stats(), timing, driver.motion_summary()), droppable=True
+            )
             await asyncio.sleep(SLOW_STATE_INTERVAL_S)
 
     async def _stop_motors(self) -> None:

@@ -154,6 +154,25 @@ class MoveStatus(BaseModel):
     duration_s: float | None
     overshoot_mm: list[float]
     cancelled: bool
+    planned_duration_s: float | None = None
+    """The plan's duration at the start of the move, s (``duration_s`` over it: how late)."""
+
+
+class ChatterStatus(BaseModel):
+    """Sign flips of each axis's commanded duty at the loop rate (protocol.md §2.4)."""
+
+    model_config = _MODEL
+    sign_flips: list[int]
+    events: list[int]
+    last_event_board_time_us: int | None
+    last_event_axis: int | None
+
+
+class MotionStatus(BaseModel):
+    """How the loops drive: chatter."""
+
+    model_config = _MODEL
+    chatter: ChatterStatus
 
 
 class FaultStatus(BaseModel):
@@ -197,6 +216,8 @@ class Status(BaseModel):
     subscribers: int
     trajectory: dict[str, Any] | None = None
     """Progress of the running (or last) trajectory: point index, tracking error per axis."""
+    motion: MotionStatus | None = None
+    """Chatter counters of the loops."""
 
 
 class TelemetrySnapshot(BaseModel):

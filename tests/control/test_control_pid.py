@@ -20,6 +20,7 @@ BARE = PidGains(
     slew_limit_per_s=math.inf,
     integral_limit=1000.0,
     integrate_in_motion=True,
+    measurement_gain=1.0,
 )
 
 
@@ -110,6 +111,29 @@ def test_derivative_filter_attenuates_noise_but_passes_slow_rates() -> None:
     for k in range(2000):
         out = pid.step(0.0, 0.5 * k * DT, k * DT)
     assert out == pytest.approx(-0.5, rel=1e-3)
+
+
+def test_measurement_observer_cuts_noise_and_tracks_a_ramp_without_lag() -> None:
+    rng = np.random.default_rng(11)
+    noise = 0.05 * rng.standard_normal(4000)
+
+    def p_term_std(gain: float) -> float:
+        pid = PidController(bare(kp=1.0, measurement_gain=gain))
+        outs = [pid.step(50.0, 50.0 + n, k * DT) for k, n in enumerate(noise)]
+        return float(np.std(outs[100:]))
+
+    raw = p_term_std(1.0)
+    assert raw == pytest.approx(0.05, rel=0.1)
+    # α = 0.3 with β = α²/(2 − α): the position the P term sees is ~0.45 σ.
+    assert p_term_std(0.3) < 0.5 * raw
+    # A steady motion (5 mm/s, the actuator's speed) is tracked with no lag at all: the P
+    # term sees the true error, and the D term the true rate.
+    pid = PidController(bare(kp=1.0, kd=1.0, measurement_gain=0.3))
+    out = 0.0
+    for k in range(400):
+        t = k * DT
+        out = pid.step(5.0 * t + 0.2, 5.0 * t, t, velocity_ff=5.0)
+    assert out == pytest.approx(0.2, abs=1e-3)
 
 
 def test_feed_forward_is_gain_times_velocity() -> None:

@@ -133,13 +133,14 @@ async def test_link_loss_cancels_the_move_and_reports_it(rig: Rig) -> None:
 
 
 async def test_a_move_that_chatters_in_place_ends_in_a_no_progress_fault(rig: Rig) -> None:
-    # A sensor that reads ±0.6 mm about a rod that never moves: the loop's duty flips sign
-    # every sample, below the stall detector's steady 400 ‰; the move cannot arrive.
+    # A sensor that reads ±1 mm about a rod that never moves, a square wave of 20 ms: the
+    # loop's duty flips sign every 10 ms, never the stall detector's steady 400 ‰ for 0.4 s;
+    # the move cannot arrive.
     result = rig.driver.execute(MoveTo((75.3,) * 6))
     planned_s = float(result["duration_s"])
     samples = 0
     while rig.driver.fault is None and samples < 2000:
-        await rig.sample(raw=(MID_RAW + (65 if samples % 2 else -65),) * 6)
+        await rig.sample(raw=(MID_RAW + (109 if samples % 4 < 2 else -109),) * 6)
         samples += 1
     fault = rig.driver.fault
     assert fault is not None, "the move never ended"

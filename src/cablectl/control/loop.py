@@ -187,6 +187,28 @@ class ControlConfig(BaseModel):
             " so sensor noise alone does not keep an axis 'moving' (0: unfiltered)."
         ),
     )
+    park_band_mm: float = Field(
+        default=0.05,
+        ge=0.0,
+        description=(
+            "After a move has arrived, an axis whose filtered error (park_filter_s) is within"
+            " this, mm, is parked: duty 0, its PID paused (the actuators are self-locking, so"
+            " it stays put; 0: never park, hold with the PID)."
+        ),
+    )
+    unpark_band_mm: float = Field(
+        default=0.1,
+        gt=0.0,
+        description="A parked axis whose filtered error exceeds this, mm, is driven again.",
+    )
+    park_filter_s: float = Field(
+        default=0.05,
+        gt=0.0,
+        description=(
+            "Time constant of the low-pass on the error used to park and unpark, s (sensor"
+            " noise alone must neither unpark an axis nor keep one from parking)."
+        ),
+    )
     slowdown_error_mm: float = Field(
         default=0.5,
         gt=0.0,
@@ -233,6 +255,8 @@ class ControlConfig(BaseModel):
     def _check_range(self) -> ControlConfig:
         if not self.position_min_mm < self.position_max_mm:
             raise ValueError("position_min_mm must be below position_max_mm")
+        if self.park_band_mm >= self.unpark_band_mm:
+            raise ValueError("park_band_mm must be below unpark_band_mm")
         if not (self.slowdown_error_mm < self.stall_error_mm or math.isinf(self.slowdown_error_mm)):
             raise ValueError("slowdown_error_mm must be below stall_error_mm")
         return self
@@ -420,6 +444,9 @@ class ControlLoop:
         self._settle_count = 0
         self._settle_err: list[float] | None = None
         self._in_position = False
+        self._parked = [False] * AXIS_COUNT
+        self._park_blocked = [False] * AXIS_COUNT  # drifted while parked: a load back-drives it
+        self._park_err = [0.0] * AXIS_COUNT
         self._samples = 0
         self._missed = 0
         self._overruns = 0
@@ -865,6 +892,13 @@ class ControlLoop:
             settle = self._settle_err = [math.inf] * AXIS_COUNT
         tau = self._config.settle_filter_s
         alpha = gap / (tau + gap) if gap < math.inf else 1.0
+        # Parking: only once the move has arrived, never while a move or trajectory runs.
+        park = self._mode == "holding" and not self._moving and self._config.park_band_mm > 0.0
+        if not park and (any(self._parked) or any(self._park_blocked)):
+            self._unpark_all()
+        ptau = self._config.park_filter_s
+        park_alpha = gap / (ptau + gap) if gap < math.inf else 1.0
+        park_err = self._park_err
         for i in range(AXIS_COUNT):
             m = measured[i]
             if m - m != 0.0:  # NaN or inf: no drive on this axis
@@ -875,7 +909,8 @@ class ControlLoop:
                 in_position = False
                 continue
             sp = setpoints[i]
-            out = self._pids[i].step(sp, m, now, vff[i])
+            pe = park_err[i] = park_err[i] + park_alpha * ((sp - m) - park_err[i])
+            out = 0.0 if park and self._park(i, pe) else self._pids[i].step(sp, m, now, vff[i])
             if i == bang_axis:
                 # The lead runs (and brakes) at full duty: bang-bang, not the PID's estimate.
                 out = 1000.0 if vff[i] > 0.0 else -1000.0
@@ -916,6 +951,33 @@ class ControlLoop:
             for mon in self._monitors:
                 mon.observe(sample)
         return self._duties
+
+    def _park(self, i: int, filtered_error: float) -> bool:
+        """Whether axis ``i`` is parked (duty 0) this sample, from its filtered error."""
+        af = filtered_error if filtered_error >= 0.0 else -filtered_error
+        if self._parked[i]:
+            if af <= self._config.unpark_band_mm:
+                return True
+            # It drifted with no duty on: something back-drives it. Hold it with the PID
+            # until the next move (parking again would only make a slow limit cycle).
+            self._parked[i] = False
+            self._park_blocked[i] = True
+            pid = self._pids[i]
+            pid.reset(integral=pid.integral)  # restart the derivative, keep the static load
+            return False
+        if not self._park_blocked[i] and af <= self._config.park_band_mm:
+            self._parked[i] = True
+            return True
+        return False
+
+    def _unpark_all(self) -> None:
+        """A move or trajectory runs: every axis is driven, and may park again after it."""
+        self._park_blocked = [False] * AXIS_COUNT
+        for i, parked in enumerate(self._parked):
+            if parked:
+                self._parked[i] = False
+                pid = self._pids[i]
+                pid.reset(integral=pid.integral)
 
     def _update_rate(self, now: float, gap: float) -> None:
         """Slow-down factor from the worst tracking error; stall detection of the lead."""

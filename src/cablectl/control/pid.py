@@ -129,6 +129,17 @@ class PidGains(BaseModel):
             " profile moves), so it does not chatter on sensor noise at rest."
         ),
     )
+    measurement_gain: float = Field(
+        default=0.3,
+        gt=0.0,
+        le=1.0,
+        description=(
+            "Gain of the α–β observer that filters the measurement the P and D terms see (1:"
+            " the raw reading). Below 1 the position is predicted with the filtered rate and"
+            " corrected by this fraction of the innovation: sensor noise shrinks, a steady"
+            " motion is tracked without lag."
+        ),
+    )
     ff_gain: float = Field(
         default=1000.0 / 5.7,
         ge=0.0,
@@ -177,6 +188,7 @@ class PidController:
         "_last_meas",
         "_last_now",
         "_last_vff",
+        "_mgain",
         "_olim",
         "_output",
         "_rate",
@@ -205,6 +217,7 @@ class PidController:
         self._db_duty = g.deadband_duty
         self._db_err = g.deadband_error_mm
         self._ff = g.ff_gain
+        self._mgain = g.measurement_gain
 
     @property
     def gains(self) -> PidGains:
@@ -287,8 +300,15 @@ class PidController:
             if not dt > 0.0:
                 self._guarded += 1
                 return self._output
-            raw_rate = (measurement - self._last_meas) / dt
-            self._rate += (dt / (self._d_alpha_tf + dt)) * (raw_rate - self._rate)
+            if self._mgain < 1.0:
+                predicted = self._last_meas + self._rate * dt
+                innovation = measurement - predicted
+                measurement = predicted + self._mgain * innovation
+                error = setpoint - measurement
+                self._rate += (self._mgain * self._mgain / (2.0 - self._mgain)) * innovation / dt
+            else:
+                raw_rate = (measurement - self._last_meas) / dt
+                self._rate += (dt / (self._d_alpha_tf + dt)) * (raw_rate - self._rate)
         self._last_now = now
         self._last_meas = measurement
         self._last_error = error

@@ -114,13 +114,19 @@ class CablectlClient:
         result: dict[str, Any] = await self.rpc.call("set_tip", params)
         return result
 
-    async def follow_trajectory(self, params: Mapping[str, Any]) -> dict[str, Any]:
+    async def follow_trajectory(
+        self, params: Mapping[str, Any], *, timeout_s: float = 90.0
+    ) -> dict[str, Any]:
         """Run a trajectory (``follow_trajectory`` params, see :mod:`cablectl.motion.trajectory`).
 
         The daemon first moves to the first point, then runs ``t_s = 0`` at the returned
-        ``start_board_time_us``; ``{"start_board_time_us", "duration_s", "points"}``.
+        ``start_board_time_us``; ``{"start_board_time_us", "duration_s", "points"}``. The
+        answer comes once the lead-in has arrived (a full stroke takes 26 s, and the daemon
+        gives the lead-in its plan + 30 s), so the wait is longer than a plain call's.
         """
-        result: dict[str, Any] = await self.rpc.call("follow_trajectory", dict(params))
+        result: dict[str, Any] = await self.rpc.call(
+            "follow_trajectory", dict(params), timeout=timeout_s
+        )
         return result
 
     async def tune_axis(

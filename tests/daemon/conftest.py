@@ -21,6 +21,11 @@ from cablectl.emulator import BoardModel, BoardParams, ClockMode, Emulator, Emul
 #: firmware runs at about real time in simavr, so its variants are in the slow tier (--full).
 BACKENDS = ("model", pytest.param("firmware", marks=pytest.mark.slow))
 
+#: How long (wall) the FAST clock waits for the daemon's answer to each telemetry frame. A
+#: busy machine can keep the daemon's real-time process off the CPU for a few hundred ms;
+#: a host that stays silent costs this once (the emulator then stops waiting for it).
+LOCKSTEP_PATIENCE_S = 1.0
+
 
 @pytest.fixture(params=BACKENDS)
 def backend(request: pytest.FixtureRequest) -> str:
@@ -55,7 +60,7 @@ async def fast_rig(backend: str) -> AsyncIterator[Rig]:
     so a stall of the host (a VM preempted for 100 ms, a pty delivering late) stalls the robot
     as well: timing figures on the board's clock do not depend on the machine's load.
     """
-    async for r in _rig(ClockMode.FAST, lockstep_timeout_s=0.05, backend=backend):
+    async for r in _rig(ClockMode.FAST, lockstep_timeout_s=LOCKSTEP_PATIENCE_S, backend=backend):
         yield r
 
 
@@ -70,7 +75,7 @@ _FAST_MAX_AGE_MS = 1e9
 @pytest.fixture
 async def ideal_fast_rig() -> AsyncIterator[Rig]:
     """As ``fast_rig``, on the robot as drawn (``EmulatorParams.ideal``: linear SoftPots)."""
-    async for r in _rig(ClockMode.FAST, lockstep_timeout_s=0.05, ideal=True):
+    async for r in _rig(ClockMode.FAST, lockstep_timeout_s=LOCKSTEP_PATIENCE_S, ideal=True):
         yield r
 
 

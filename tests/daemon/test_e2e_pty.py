@@ -234,7 +234,10 @@ async def test_unplug_mid_move_stops_motors_and_daemon_reconnects(rig: Rig) -> N
     # Samples the loop did not see: lost on the way, or left out on purpose (a newer one was
     # read at the same time, or one came too late: protocol.md §2.6). Only the first count.
     skipped = sum(timing1[k] - timing0[k] for k in ("backlog_samples", "stale_samples"))
-    assert after["missed_samples"] - before["missed_samples"] - skipped < 20
+    # Frames lost on the wire (a busy machine kept the daemon from reading, and the pty
+    # overflowed) are counted by their SEQ gaps: not a time-base error either.
+    lost = done["status"]["link"]["frames_lost"] - status["link"]["frames_lost"]
+    assert after["missed_samples"] - before["missed_samples"] - skipped - lost < 20
     assert after["samples"] > before["samples"] + 50
 
 

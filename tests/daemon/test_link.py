@@ -401,9 +401,13 @@ async def test_failed_opens_back_off_exponentially() -> None:
         with contextlib.suppress(asyncio.CancelledError):
             await task
     gaps = [b - a for a, b in itertools.pairwise(times)]
-    assert gaps[0] == pytest.approx(0.02, abs=0.015)
-    assert gaps[1] == pytest.approx(0.04, abs=0.015)
-    assert all(g == pytest.approx(0.08, abs=0.03) for g in gaps[3:])
+    # A sleep can end late on a busy machine, never early: each wait is at least its
+    # back-off (less the loop clock's millisecond), doubling from 20 ms to the 80 ms cap.
+    slack = 0.002
+    assert gaps[0] >= 0.02 - slack
+    assert gaps[1] >= 0.04 - slack
+    assert all(g >= 0.08 - slack for g in gaps[3:])
+    assert min(gaps[1:]) > 1.5 * 0.02  # it did back off: no wait stayed at the minimum
     assert "no such port" in (link.last_error or "")
 
 

@@ -94,11 +94,9 @@ async def test_a_trajectory_replaces_a_running_move(ideal_fast_rig: Rig) -> None
     await rig.client.set_arcs([(3.0, 1.0), (0.0, 0.0)])  # several seconds of motion
     reply = await rig.client.follow_trajectory({"points": rotating_bend(30.0)})
     assert reply["start_board_time_us"] > 0
-    for _ in range(100):  # the published state follows the trajectory_started event shortly
-        status = await rig.client.get_status()
-        if status["trajectory"] is not None:
-            break
-        await asyncio.sleep(0.01)
+    async with asyncio.timeout(30.0):  # the published state follows the event shortly
+        while (status := await rig.client.get_status())["trajectory"] is None:  # noqa: ASYNC110
+            await asyncio.sleep(0.01)
     assert status["trajectory"] is not None
     assert status["trajectory"]["cancelled"] is False
     await rig.client.stop()
@@ -108,10 +106,9 @@ async def test_a_trajectory_stopped_during_its_lead_in_is_refused(ideal_fast_rig
     rig = ideal_fast_rig
     points = [{**p, "arcs": [[2.0, p["arcs"][0][1]], [3.0, 0.0]]} for p in rotating_bend(40.0)]
     request = asyncio.create_task(rig.client.follow_trajectory({"points": points}))
-    for _ in range(200):  # until the lead-in move (to its far first point) runs
-        if (await rig.client.get_status())["moving"]:
-            break
-        await asyncio.sleep(0.005)
+    async with asyncio.timeout(30.0):  # until the lead-in move (to its far first point) runs
+        while not (await rig.client.get_status())["moving"]:  # noqa: ASYNC110
+            await asyncio.sleep(0.005)
     await rig.client.stop()
     with pytest.raises(ApiError) as info:
         await request

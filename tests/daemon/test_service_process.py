@@ -84,11 +84,13 @@ async def test_sigterm_stops_the_motors_first_and_notifies_systemd() -> None:
         await wait_for_message("WATCHDOG=1", 5)
         # READY means the socket listens; the board link follows.
         client = await CablectlClient.connect(api)
-        for _ in range(100):
-            status = await client.get_status()
-            if status["link"]["state"] == "ready" and (status["board"] or {}).get("board_time_us"):
-                break
-            await asyncio.sleep(0.1)
+        async with asyncio.timeout(30.0):  # a deadline, not a count of polls: load slows it
+            while True:
+                status = await client.get_status()
+                link_ready = status["link"]["state"] == "ready"
+                if link_ready and (status["board"] or {}).get("board_time_us"):
+                    break
+                await asyncio.sleep(0.1)
         assert status["link"]["state"] == "ready"
         await client.set_arcs([(3.0, 0.5), (0.0, 0.0)])
         await asyncio.sleep(1.0)
@@ -123,16 +125,16 @@ async def test_sigint_also_exits_cleanly(sig: signal.Signals) -> None:
         stderr=asyncio.subprocess.DEVNULL,
     )
     try:
-        for _ in range(100):
-            if _exists(api):
-                break
-            await asyncio.sleep(0.05)
+        async with asyncio.timeout(30.0):  # start-up is slower on a busy machine
+            while not _exists(api):  # noqa: ASYNC110
+                await asyncio.sleep(0.05)
         client = await CablectlClient.connect(api)
-        for _ in range(40):  # the link's counters reach the API process a few times a second
-            status = await client.get_status()
-            if status["link"]["last_error"]:
-                break
-            await asyncio.sleep(0.05)
+        async with asyncio.timeout(30.0):  # the link's counters come a few times a second
+            while True:
+                status = await client.get_status()
+                if status["link"]["last_error"]:
+                    break
+                await asyncio.sleep(0.05)
         await client.close()
         assert status["link"]["state"] != "ready"  # no board: the daemon serves anyway
         assert "cannot open" in (status["link"]["last_error"] or "")

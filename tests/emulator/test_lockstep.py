@@ -62,5 +62,8 @@ async def test_lockstep_waits_only_so_long_for_a_silent_host(timeout_s: float) -
     emulator = Emulator.memory(params, clock=ClockMode.FAST, lockstep_timeout_s=timeout_s)
     async with emulator:
         emulator.host.write(FrameEncoder().encode(Hello()))
-        await asyncio.sleep(0.5)  # the host never answers telemetry
-        assert emulator.now() > 0.2  # time went on regardless (≤ timeout per frame)
+        # The host never answers telemetry; time goes on regardless (≤ timeout per frame).
+        # Judged by emulated time reached, not by wall time spent: a busy machine is slower.
+        async with asyncio.timeout(30.0):
+            while emulator.now() <= 0.2:  # noqa: ASYNC110
+                await asyncio.sleep(0.01)

@@ -54,6 +54,9 @@ async def test_channels_messages_and_estop_service(rig: VizRig, bridge: Bridge) 
         assert result.ok, result.message
         assert "duration_s" in json.loads(result.payload)
         await fg.wait_for(lambda: len(fg.messages["/scene"]) >= 10, 10.0)
+        # A busy machine slows the (niced) API process's fan-out, not what it sends: wait for
+        # the messages rather than for a time.
+        await fg.wait_for(lambda: len(fg.messages["/telemetry"]) >= 40, 30.0)
 
         tel = [json.loads(p) for _, p in fg.messages["/telemetry"]]
         assert len(tel) >= 40
@@ -200,7 +203,9 @@ async def test_bridge_records_on_the_same_subscription(rig: VizRig, tmp_path: Pa
     try:
         await asyncio.wait_for(b.feed.connected.wait(), 10.0)
         await rig.client.set_arcs([(2.0, 1.0), (1.0, 0.0)])
-        await asyncio.sleep(1.5)
+        async with asyncio.timeout(30.0):  # samples, not seconds: a busy machine is slower
+            while b.feed.stats.samples <= 120 or b.feed.stats.status_polls < 1:  # noqa: ASYNC110
+                await asyncio.sleep(0.05)
         assert (await rig.client.get_status())["subscribers"] == 1
     finally:
         task.cancel()

@@ -56,7 +56,7 @@ async def emulated_rig(
     workdir = tempfile.mkdtemp(prefix="cbl-", dir="/tmp")  # AF_UNIX paths are short
     link = os.path.join(workdir, "board")
     control = os.path.join(workdir, "ctl")
-    lockstep = 0.05 if clock is ClockMode.FAST else None
+    lockstep = 1.0 if clock is ClockMode.FAST else None
     emulator = Emulator.pty(params, link=link, clock=clock, lockstep_timeout_s=lockstep)
     await emulator.start()
     server = await serve_control(control, emulator)

@@ -49,6 +49,9 @@ __all__ = [
     "PtyPortFactory",
 ]
 
+_SILENT_WAIT_S = 0.002
+"""Lockstep wait for a host that left the last frame unanswered, s."""
+
 HostT = TypeVar("HostT")
 
 
@@ -164,8 +167,12 @@ class Emulator(Generic[HostT]):
         self.yields_per_tick = yields_per_tick
         #: FAST clock only: after each telemetry frame, wait (wall time, at most this long) for
         #: the host's next bytes before time goes on, so the host's answer lands in the same
-        #: emulated instant however late the OS delivers it (host-in-the-loop lockstep).
+        #: emulated instant however late the OS delivers it (host-in-the-loop lockstep). A host
+        #: that let one frame pass unanswered is taken to be silent (a test of the board's
+        #: watchdog, an estop): until it speaks again the wait is only ``_SILENT_WAIT_S``, so a
+        #: patient lockstep costs a silent host one timeout, not one per frame.
         self.lockstep_timeout_s = lockstep_timeout_s
+        self._host_answering = True
         self._rx = asyncio.Event()
         #: The device: the model board, or another backend (e.g. the firmware in simavr,
         #: :class:`~cablectl.emulator.simavr.SimavrBoard`), created unpowered.
@@ -361,8 +368,14 @@ class Emulator(Generic[HostT]):
                     and self._telemetry_sent() > sent_before
                 ):
                     self._rx.clear()
-                    with contextlib.suppress(TimeoutError):
-                        await asyncio.wait_for(self._rx.wait(), self.lockstep_timeout_s)
+                    patience = self.lockstep_timeout_s
+                    if not self._host_answering:
+                        patience = min(patience, _SILENT_WAIT_S)
+                    try:
+                        await asyncio.wait_for(self._rx.wait(), patience)
+                        self._host_answering = True
+                    except TimeoutError:
+                        self._host_answering = False
                 for _ in range(self.yields_per_tick):
                     await asyncio.sleep(0)
                 self._fast_now = now + self.tick_s

@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import math
 import multiprocessing
 import os
 import sys
@@ -37,158 +36,15 @@ from typing import Any
 
 import numpy as np
 
-from cablectl.calibration.emulated import EmulatedRig, emulated_rig
-from cablectl.calibration.procedures import model_poses
-from cablectl.control.calibration import RAW_FULL_SCALE, AxisCalibration, Calibration
-from cablectl.emulator import ClockMode, EmulatorParams
-from cablectl.emulator.plant import Plant
-from cablectl.errors import ApiError, CablectlError, LinkTimeoutError
-from cablectl.kinematics import RobotGeometry, arcs_to_actuator_lengths, tip_transform
-
-KINDS = ("lengths", "arcs", "arcs_straight", "arcs_on_axis", "tip", "trajectory")
-ON_AXIS = (0.0, math.pi / 3, 2 * math.pi / 3, math.pi, -math.pi / 3, -2 * math.pi / 3)
-WAIT_EXTRA_S = 30.0
-
-
-def bench_calibration(seed: int) -> Calibration:
-    """Each SoftPot track of the seed's built robot, fitted noise-free (a bench calibration)."""
-    sensors = Plant(EmulatorParams(seed=seed)).sensors
-    ref = np.linspace(0.0, 150.0, 301)
-    return Calibration(
-        axes=tuple(
-            AxisCalibration.fit(
-                [sensors.wiper_fraction(i, float(p)) * RAW_FULL_SCALE for p in ref],
-                ref,
-                segments=60,
-            )
-            for i in range(6)
-        )
-    )
-
-
-def _shape(
-    rng: np.random.Generator, geometry: RobotGeometry, kind: str
-) -> list[tuple[float, float]]:
-    """A random valid shape (per segment κ 1/m, φ rad) for ``kind``."""
-    (k1, p1), (k2, p2) = model_poses(
-        geometry, 1, seed=int(rng.integers(1 << 30)), bend_fraction=0.6, margin_mm=6.0
-    )[0]
-    shape = [(k1, p1), (k2, p2)]
-    if kind == "arcs_straight":
-        shape[int(rng.integers(2))] = (0.0, float(rng.uniform(-math.pi, math.pi)))
-    elif kind == "arcs_on_axis":
-        shape = [(k, float(ON_AXIS[int(rng.integers(len(ON_AXIS)))])) for k, _ in shape]
-    return shape
-
-
-def _arcs(geometry: RobotGeometry, shape: list[tuple[float, float]]) -> np.ndarray:
-    rest = geometry.arrays.rest_length_m
-    return np.array([[rest[0], *shape[0]], [rest[1], *shape[1]]])
-
-
-async def _command(
-    rig: EmulatedRig, kind: str, rng: np.random.Generator, geometry: RobotGeometry
-) -> dict[str, Any]:
-    """Send one random target of ``kind``; return the daemon's reply."""
-    client = rig.client
-    if kind == "trajectory":
-        # Three shapes near each other, 3 s apart: a slow cubic through them.
-        base = _shape(rng, geometry, "arcs")
-        points = []
-        for i in range(3):
-            k = [
-                (max(0.0, kp[0] + float(rng.uniform(-1.0, 1.0))) * (0.6 if i else 1.0), kp[1])
-                for kp in base
-            ]
-            points.append({"t_s": 3.0 * i, "arcs": [list(kp) for kp in k]})
-        return await client.follow_trajectory({"points": points, "interpolation": "cubic"})
-    shape = _shape(rng, geometry, kind)
-    if kind == "lengths":
-        lengths = arcs_to_actuator_lengths(_arcs(geometry, shape), geometry) * 1e3
-        return await client.set_cable_lengths([float(v) for v in lengths])
-    if kind == "tip":
-        tip = tip_transform(_arcs(geometry, shape), geometry)[:3, 3]
-        return await client.set_tip([float(v) for v in tip])
-    return await client.set_arcs(shape)
-
-
-async def _soak_seed(
-    seed: int, targets: int, clock: ClockMode, calibrated: bool, rng_seed: int
-) -> dict[str, Any]:
-    rng = np.random.default_rng([rng_seed, seed])
-    geometry = RobotGeometry()
-    moves: list[dict[str, Any]] = []
-    refused: list[str] = []
-    async with emulated_rig(EmulatorParams(seed=seed), clock=clock) as rig:
-        if calibrated:
-            path = os.path.join(rig.workdir, "softpots.toml")
-            bench_calibration(seed).save(path)
-            await rig.client.rpc.call("load_calibration", {"path": path})
-        for n in range(targets):
-            kind = KINDS[n % len(KINDS)] if n < len(KINDS) else KINDS[int(rng.integers(6))]
-            try:
-                reply = await _command(rig, kind, rng, geometry)
-            except ApiError as exc:
-                refused.append(f"{kind}: {exc}")
-                continue
-            except LinkTimeoutError as exc:  # no answer: the daemon itself is stuck
-                moves.append(
-                    {
-                        "kind": kind,
-                        "how": "no_answer",
-                        "planned_s": None,
-                        "duration_s": None,
-                        "wall_s": None,
-                        "error": str(exc),
-                    }
-                )
-                continue
-            planned = float(reply.get("duration_s") or 0.0)
-            wall = time.monotonic()
-            done = await rig.client.wait_until_arrived(planned + WAIT_EXTRA_S)
-            status = done["status"]
-            last = status.get("last_move") or {}
-            fault = status.get("fault")
-            if done["arrived"]:
-                how = "arrived"
-            elif fault is not None:
-                how = f"fault:{fault['cause']}"
-            elif last.get("cancelled"):
-                how = "cancelled"
-            elif not status["moving"]:
-                how = "ended"  # idle without arrival: counted apart, never silently
-            else:
-                how = "hang"
-            duration = last.get("duration_s")
-            planned_s = last.get("planned_duration_s") or planned
-            moves.append(
-                {
-                    "kind": kind,
-                    "how": how,
-                    "planned_s": planned_s,
-                    "duration_s": duration,
-                    "wall_s": time.monotonic() - wall,
-                }
-            )
-            if how != "arrived":
-                await rig.client.stop()
-                await rig.client.reset()
-        status = await rig.client.get_status()
-        motion = status.get("motion") or {}
-        chatter = (motion.get("chatter") or {}).get("events", [0] * 6)
-    return {
-        "seed": seed,
-        "calibrated": calibrated,
-        "moves": moves,
-        "refused": refused,
-        "chatter_events": int(sum(chatter)),
-    }
+from cablectl.emulator import ClockMode
+from cablectl.errors import CablectlError
+from cablectl.soak import soak_seed
 
 
 def _worker(args: tuple[int, int, str, bool, int]) -> dict[str, Any]:
     seed, targets, clock, calibrated, rng_seed = args
     try:
-        return asyncio.run(_soak_seed(seed, targets, ClockMode(clock), calibrated, rng_seed))
+        return asyncio.run(soak_seed(seed, targets, ClockMode(clock), calibrated, rng_seed))
     except (CablectlError, OSError, RuntimeError, TimeoutError) as exc:
         return {"seed": seed, "calibrated": calibrated, "error": repr(exc), "moves": []}
 

@@ -13,7 +13,7 @@ The control law, evaluated once per sample with ``dt = now − previous now``::
     D      = kd · (velocity_ff − rate)   # the setpoint never enters: no kick on steps
     FF     = ff_gain · velocity_ff
     DB     = ± deadband_duty, in the sign of P+I+D+FF, when |e| > deadband_error_mm
-             or the profile is moving (velocity_ff ≠ 0)
+             or the profile is moving (|velocity_ff| ≥ 0.2 mm/s)
     v      = P + I + D + FF + DB
     u      = slew-limit(clamp(v, ±output_limit))
     I     += (ki · e + (u − v) / Tt) · dt     # back-calculation, or
@@ -49,6 +49,8 @@ from pydantic import BaseModel, ConfigDict, Field
 __all__ = ["AntiWindup", "PidController", "PidGains"]
 
 AntiWindup = Literal["back_calculation", "conditional"]
+
+_CRAWL_MM_S = 0.2  # profile speeds below this get the deadband offset only as at standstill
 
 
 class PidGains(BaseModel):
@@ -256,7 +258,10 @@ class PidController:
 
     def _terms_without_integral(self, error: float, vff: float) -> float:
         demand = self._kp * error + self._kd * (vff - self._rate) + self._ff * vff
-        if self._db_duty > 0.0 and (vff != 0.0 or abs(error) > self._db_err):
+        # An axis the profile moves only crawling (a follower that barely travels) is treated
+        # as standing: flipping the offset's sign with every zero crossing of the demand
+        # would only buzz the motor.
+        if self._db_duty > 0.0 and (abs(vff) >= _CRAWL_MM_S or abs(error) > self._db_err):
             total = demand + self._integral
             if total > 0.0:
                 demand += self._db_duty

@@ -1,0 +1,179 @@
+"""Soak runs: random targets of every kind on an emulated rig, and how each move ended.
+
+Used by ``benchmarks/bench_soak.py`` (many seeds, real-time clock, under load) and by the
+quick test tier (a few seeds). Kinds: cable lengths, arcs (random, with a straight segment,
+with φ on a cable's axis), tips, and timed trajectories; all are shapes the robot can take
+(:func:`cablectl.calibration.procedures.model_poses`, within 60 % of the bend limits).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from typing import Any
+
+import numpy as np
+
+from cablectl.calibration.emulated import EmulatedRig, emulated_rig
+from cablectl.calibration.procedures import model_poses
+from cablectl.control.calibration import RAW_FULL_SCALE, AxisCalibration, Calibration
+from cablectl.emulator import ClockMode, EmulatorParams
+from cablectl.emulator.plant import Plant
+from cablectl.errors import ApiError, LinkTimeoutError
+from cablectl.kinematics import RobotGeometry, arcs_to_actuator_lengths, tip_transform
+
+__all__ = [
+    "KINDS",
+    "bench_calibration",
+    "random_shape",
+    "send_random_target",
+    "shape_arcs",
+    "soak_seed",
+]
+
+KINDS = ("lengths", "arcs", "arcs_straight", "arcs_on_axis", "tip", "trajectory")
+ON_AXIS = (0.0, math.pi / 3, 2 * math.pi / 3, math.pi, -math.pi / 3, -2 * math.pi / 3)
+WAIT_EXTRA_S = 30.0
+
+
+def bench_calibration(seed: int) -> Calibration:
+    """Each SoftPot track of the seed's built robot, fitted noise-free (a bench calibration)."""
+    sensors = Plant(EmulatorParams(seed=seed)).sensors
+    ref = np.linspace(0.0, 150.0, 301)
+    return Calibration(
+        axes=tuple(
+            AxisCalibration.fit(
+                [sensors.wiper_fraction(i, float(p)) * RAW_FULL_SCALE for p in ref],
+                ref,
+                segments=60,
+            )
+            for i in range(6)
+        )
+    )
+
+
+def random_shape(
+    rng: np.random.Generator, geometry: RobotGeometry, kind: str
+) -> list[tuple[float, float]]:
+    """A random valid shape (per segment κ 1/m, φ rad) for ``kind``."""
+    (k1, p1), (k2, p2) = model_poses(
+        geometry, 1, seed=int(rng.integers(1 << 30)), bend_fraction=0.6, margin_mm=6.0
+    )[0]
+    shape = [(k1, p1), (k2, p2)]
+    if kind == "arcs_straight":
+        shape[int(rng.integers(2))] = (0.0, float(rng.uniform(-math.pi, math.pi)))
+    elif kind == "arcs_on_axis":
+        shape = [(k, float(ON_AXIS[int(rng.integers(len(ON_AXIS)))])) for k, _ in shape]
+    return shape
+
+
+def shape_arcs(geometry: RobotGeometry, shape: list[tuple[float, float]]) -> np.ndarray:
+    """Arcs (2, 3) ``(s, κ, φ)`` of the inextensible robot for a shape."""
+    rest = geometry.arrays.rest_length_m
+    return np.array([[rest[0], *shape[0]], [rest[1], *shape[1]]])
+
+
+async def send_random_target(
+    rig: EmulatedRig, kind: str, rng: np.random.Generator, geometry: RobotGeometry
+) -> dict[str, Any]:
+    """Send one random target of ``kind``; return the daemon's reply."""
+    client = rig.client
+    if kind == "trajectory":
+        # Three shapes near each other, 5 s apart: a slow cubic through them (at most
+        # ~2.5 mm/s on any cable, under the trajectory speed limit).
+        base = random_shape(rng, geometry, "arcs")
+        points = []
+        for i in range(3):
+            k = [(kp[0] * (1.0 - 0.12 * i), kp[1] + 0.15 * i) for kp in base]
+            points.append({"t_s": 5.0 * i, "arcs": [list(kp) for kp in k]})
+        return await client.follow_trajectory({"points": points, "interpolation": "cubic"})
+    shape = random_shape(rng, geometry, kind)
+    if kind == "lengths":
+        lengths = arcs_to_actuator_lengths(shape_arcs(geometry, shape), geometry) * 1e3
+        return await client.set_cable_lengths([float(v) for v in lengths])
+    if kind == "tip":
+        tip = tip_transform(shape_arcs(geometry, shape), geometry)[:3, 3]
+        return await client.set_tip([float(v) for v in tip])
+    return await client.set_arcs(shape)
+
+
+async def soak_seed(
+    seed: int, targets: int, clock: ClockMode, calibrated: bool, rng_seed: int
+) -> dict[str, Any]:
+    """Run ``targets`` random targets on the built robot of ``seed``; every move's record.
+
+    Each record: ``kind``, ``how`` (``arrived``, ``fault:CAUSE``, ``cancelled``, ``ended``,
+    ``hang`` — not ended within the plan + 30 s — or ``no_answer``), ``planned_s`` and
+    ``duration_s`` (board clock), ``wall_s``. Refused targets are listed apart.
+    """
+    rng = np.random.default_rng([rng_seed, seed])
+    geometry = RobotGeometry()
+    moves: list[dict[str, Any]] = []
+    refused: list[str] = []
+    async with emulated_rig(EmulatorParams(seed=seed), clock=clock) as rig:
+        if calibrated:
+            path = os.path.join(rig.workdir, "softpots.toml")
+            bench_calibration(seed).save(path)
+            await rig.client.rpc.call("load_calibration", {"path": path})
+        for n in range(targets):
+            kind = KINDS[n % len(KINDS)] if n < len(KINDS) else KINDS[int(rng.integers(6))]
+            try:
+                reply = await send_random_target(rig, kind, rng, geometry)
+            except ApiError as exc:
+                refused.append(f"{kind}: {exc}")
+                continue
+            except LinkTimeoutError as exc:  # no answer: the daemon itself is stuck
+                moves.append(
+                    {
+                        "kind": kind,
+                        "how": "no_answer",
+                        "planned_s": None,
+                        "duration_s": None,
+                        "wall_s": None,
+                        "error": str(exc),
+                    }
+                )
+                continue
+            planned = float(reply.get("duration_s") or 0.0)
+            wall = time.monotonic()
+            done = await rig.client.wait_until_arrived(planned + WAIT_EXTRA_S)
+            status = done["status"]
+            last = status.get("last_move") or {}
+            fault = status.get("fault")
+            if done["arrived"]:
+                how = "arrived"
+            elif fault is not None:
+                how = f"fault:{fault['cause']}"
+            elif last.get("cancelled"):
+                how = "cancelled"
+            elif not status["moving"]:
+                how = "ended"  # idle without arrival: counted apart, never silently
+            else:
+                how = "hang"
+            duration = last.get("duration_s")
+            planned_s = last.get("planned_duration_s") or planned
+            moves.append(
+                {
+                    "kind": kind,
+                    "how": how,
+                    "planned_s": planned_s,
+                    "duration_s": duration,
+                    "wall_s": time.monotonic() - wall,
+                }
+            )
+            if how != "arrived":
+                await rig.client.stop()
+                await rig.client.reset()
+        status = await rig.client.get_status()
+        motion = status.get("motion") or {}
+        chatter_status = motion.get("chatter") or {}
+        chatter = chatter_status.get("events", [0] * 6)
+    return {
+        "seed": seed,
+        "calibrated": calibrated,
+        "moves": moves,
+        "refused": refused,
+        "chatter_events": int(sum(chatter)),
+        "chatter": chatter_status,
+    }

@@ -273,3 +273,22 @@ async def test_stop_decelerates_and_holds_and_is_not_an_arrival(fast_rig: Rig) -
     await advance_emulated(rig, 1_000_000, track)
     drift = max(abs(a - b) for a, b in zip(track[0], track[-1], strict=True))
     assert drift < 0.2
+
+
+@pytest.mark.slow
+async def test_moves_on_the_ideal_robot_take_at_most_1_05_times_the_physical_minimum(
+    ideal_fast_rig: Rig,
+) -> None:
+    """Bends and the way back to straight (which once took 1.06×), on the board's clock."""
+    rig = ideal_fast_rig
+    for kappa_phi in ([(4.0, 2.0), (6.0, -1.0)], [(0.0, 0.0), (0.0, 0.0)], [(4.5, 0.0), (0, 0)]):
+        start = rig.emulator.truth().positions_mm
+        await rig.client.set_arcs(kappa_phi)
+        done = await rig.client.wait_until_arrived(60)
+        assert done["arrived"] is True
+        end = rig.emulator.truth().positions_mm
+        travel = max(abs(a - b) for a, b in zip(start, end, strict=True))
+        t_min = slowest_axis_min_time_s(rig, start, end)
+        duration = done["status"]["last_move"]["duration_s"]
+        assert travel >= 15.0
+        assert duration <= 1.05 * t_min, (kappa_phi, duration, t_min)

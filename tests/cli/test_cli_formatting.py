@@ -239,3 +239,15 @@ def test_api_errors_show_their_details() -> None:
     )
     assert "segments.1.kappa_per_m: x" in describe_error(nested)
     assert describe_error(ApiError(-32002, "rejected", None)) == "[-32002] rejected"
+
+
+def test_status_names_a_latched_fault_and_duty_chatter() -> None:
+    text = format_status(
+        {
+            "fault": {"axis": 2, "cause": "no_progress", "message": "axes 2: 1.2 s past plan"},
+            "motion": {"chatter": {"events": [0, 0, 3, 0, 0, 1], "last_event_axis": 5}},
+        }
+    )
+    assert "FAULT no_progress (all axes stopped; send reset): axes 2: 1.2 s past plan" in text
+    assert "duty chatter events per axis: 0 0 3 0 0 1 (last on axis 5)" in text
+    assert "chatter" not in format_status({"motion": {"chatter": {"events": [0] * 6}}})

@@ -185,6 +185,20 @@ def format_status(status: dict[str, Any]) -> str:
         f"{_fmt(link.get('crc_errors'), 0, 'd')}, lost {_fmt(link.get('frames_lost'), 0, 'd')}, "
         f"reconnects {reconnects}"
     )
+    fault = _dict(status.get("fault"))
+    if fault:
+        lines.append(
+            f"FAULT {_text(fault.get('cause'))} (all axes stopped; send reset): "
+            f"{_text(fault.get('message'))}"
+        )
+    chatter = _dict(_dict(status.get("motion")).get("chatter"))
+    events = [e for e in _list(chatter.get("events")) if isinstance(e, int)]
+    if any(events):
+        lines.append(
+            "duty chatter events per axis: "
+            + " ".join(str(e) for e in events)
+            + f" (last on axis {_text(chatter.get('last_event_axis'))})"
+        )
     now = time.time()
     for e in _list(status.get("errors"))[-5:]:
         e = _dict(e)

@@ -115,7 +115,15 @@ class Robot:
         await self.client.set_arcs(list(kappa_phi))
         done = await self.client.wait_until_arrived(timeout_s)
         if not done["arrived"]:
-            raise CalibrationError(f"the move to {list(kappa_phi)} did not arrive")
+            status = done.get("status") or {}
+            fault = status.get("fault")
+            why = (
+                f"{fault['cause']} fault: {fault['message']}"
+                if fault
+                else "; ".join(e["message"] for e in (status.get("errors") or [])[-3:])
+                or ("still moving" if status.get("moving") else "cancelled")
+            )
+            raise CalibrationError(f"the move to {list(kappa_phi)} did not arrive ({why})")
         self.moves += 1
         await self.wait_board_s(SETTLE_S)
 

@@ -16,6 +16,7 @@ from collections.abc import AsyncIterator, Mapping, Sequence
 from types import TracebackType
 from typing import Any, Self
 
+from cablectl.daemon.stopsocket import StopMethod, urgent_call
 from cablectl.errors import UsageError
 from cablectl.rpc import RpcClient
 
@@ -63,8 +64,10 @@ def resolve_socket(socket_path: str | None = None, robot: str | None = None) -> 
 class CablectlClient:
     """Typed wrappers of the daemon's JSON-RPC methods (protocol.md Part 2)."""
 
-    def __init__(self, rpc: RpcClient) -> None:
+    def __init__(self, rpc: RpcClient, socket_path: str | None = None) -> None:
         self.rpc = rpc
+        self.socket_path = socket_path
+        """The API socket connected to (its stop socket is beside it); None: API only."""
 
     @classmethod
     async def connect(
@@ -72,7 +75,7 @@ class CablectlClient:
     ) -> Self:
         """Connect to the daemon (:func:`resolve_socket`); ``LinkError`` if it is not running."""
         path = resolve_socket(socket_path, robot)
-        return cls(await RpcClient.connect_unix(path, timeout=timeout))
+        return cls(await RpcClient.connect_unix(path, timeout=timeout), path)
 
     async def close(self) -> None:
         """Close the connection."""
@@ -150,14 +153,18 @@ class CablectlClient:
         return result
 
     async def stop(self) -> dict[str, Any]:
-        """Controlled stop."""
-        result: dict[str, Any] = await self.rpc.call("stop")
-        return result
+        """Controlled stop: through the real-time process's stop socket first, else the API."""
+        return await self._urgent("stop")
 
     async def estop(self) -> dict[str, Any]:
-        """Emergency stop (latched until :meth:`reset`)."""
-        result: dict[str, Any] = await self.rpc.call("estop")
-        return result
+        """Emergency stop (latched until :meth:`reset`): the stop socket first, else the API."""
+        return await self._urgent("estop")
+
+    async def _urgent(self, method: StopMethod) -> dict[str, Any]:
+        if self.socket_path is None:
+            result: dict[str, Any] = await self.rpc.call(method)
+            return result
+        return await urgent_call(self.socket_path, method, fallback=self.rpc)
 
     async def reset(self) -> dict[str, Any]:
         """Release the emergency stop and latched faults."""

@@ -12,14 +12,22 @@ link lost); 3 not arrived within ``--timeout`` (the move carries on, unless
 from __future__ import annotations
 
 import argparse
+import asyncio
 import json
 import math
 import sys
 import time
 from typing import Any
 
-from cablectl.cli._common import add_client_args, finite, positive_finite, run_client
+from cablectl.cli._common import (
+    add_client_args,
+    finite,
+    positive_finite,
+    run_client,
+    socket_of,
+)
 from cablectl.client import CablectlClient
+from cablectl.daemon.stopsocket import urgent_call
 from cablectl.errors import UsageError
 
 #: ``move`` exit status when the move did not arrive within ``--timeout``.
@@ -317,6 +325,12 @@ def _move(args: argparse.Namespace) -> int:
 
 
 def _simple(args: argparse.Namespace) -> int:
+    if args.method == "estop" or args.method == "stop":
+        # Straight to the real-time process's stop socket: no API connection first, whose
+        # accept a connection storm could delay (falls back to the API socket).
+        print(json.dumps(asyncio.run(urgent_call(socket_of(args), args.method))))
+        return 0
+
     async def body(client: CablectlClient) -> int:
         print(json.dumps(await client.rpc.call(args.method)))
         return 0

@@ -155,7 +155,9 @@ class ApiConfig(BaseModel):
     model_config = _FROZEN
 
     socket: str = Field(
-        default="/run/cablectl/cablectl.sock", description="Unix socket path of the API."
+        default="/run/cablectl/cablectl.sock",
+        description="Unix socket path of the API; the real-time process's stop socket is "
+        "beside it, named with .stop before the suffix (cablectl.stop.sock).",
     )
     socket_mode: FileMode = Field(
         default=0o660,

@@ -29,6 +29,7 @@ import structlog
 from cablectl.daemon.config import DaemonConfig
 from cablectl.daemon.ipc import (
     Channel,
+    Command,
     ErrorInfo,
     Event,
     Init,
@@ -40,7 +41,9 @@ from cablectl.daemon.ipc import (
 )
 from cablectl.daemon.link import BoardLink, LinkTiming, Opener
 from cablectl.daemon.rtcore import CommandRefusedError, LoopDriver
-from cablectl.rpc import INTERNAL_ERROR
+from cablectl.daemon.stopsocket import serve_stop_socket, stop_socket_path
+from cablectl.errors import CablectlError, RpcError
+from cablectl.rpc import INTERNAL_ERROR, RpcServer
 from cablectl.transport import ByteStream
 from cablectl.transport.serial import SerialStream, find_board_port
 
@@ -156,6 +159,31 @@ class RealtimeService:
         else:
             self.channel.send(Reply(message.id, result=result))
 
+    def _execute_local(self, command: Command) -> dict[str, Any]:
+        """Run a command of the stop socket: as one of the API process, answered in place."""
+        try:
+            return self.driver.execute(command)
+        except CommandRefusedError as exc:
+            raise RpcError(exc.info.code, exc.info.message, exc.info.data) from None
+        except Exception:
+            _log.exception("command_failed", command=type(command).__name__)
+            self.driver.stop_driving()
+            raise
+
+    async def _open_stop_socket(self) -> RpcServer | None:
+        """Serve ``estop``/``stop`` here, beside the API socket (protocol.md §2.1a)."""
+        api = self.config.api
+        path = stop_socket_path(api.socket)
+        try:
+            return await serve_stop_socket(path, self._execute_local, mode=api.socket_mode)
+        except CablectlError as exc:
+            # The API's estop still works; say loudly that the fast path is missing.
+            _log.error("stop_socket_unavailable", path=path, error=str(exc))
+            self.channel.send(
+                Event("error", time.time(), "realtime", f"no stop socket at {path}: {exc}")
+            )
+            return None
+
     def _on_eof(self) -> None:
         self._stop.set()  # the API process is gone: stop driving and exit
 
@@ -183,6 +211,7 @@ class RealtimeService:
         for sig in (signal.SIGTERM, signal.SIGINT):
             loop.add_signal_handler(sig, self._stop.set)
         self.channel.start()
+        stop_server = await self._open_stop_socket()
         nice, policy = _set_priority(self.config)
         # Everything built so far lives as long as the process: keep it out of the collector's
         # scans, so collections during operation stay short.
@@ -203,6 +232,9 @@ class RealtimeService:
             status = EXIT_FAILURE
         finally:
             self.driver.stop_driving()
+            if stop_server is not None:
+                with contextlib.suppress(Exception):
+                    await asyncio.wait_for(stop_server.aclose(), 1.0)
             for ident in self._shutdown_ids:
                 self.channel.send(Reply(ident, result={"stopped": True}))
             await asyncio.sleep(0.05)  # let the replies and the last log records go out

@@ -424,6 +424,7 @@ async def serve_unix(
     drain_timeout: float = 5.0,
     close_timeout: float = 5.0,
     eof_grace: float = 30.0,
+    max_clients: int = 256,
 ) -> RpcServer:
     """Listen on a Unix socket at ``path`` (a stale socket file is replaced; ``mode`` is set).
 
@@ -437,6 +438,7 @@ async def serve_unix(
         drain_timeout=drain_timeout,
         close_timeout=close_timeout,
         eof_grace=eof_grace,
+        max_clients=max_clients,
     )
     path_str = os.fspath(path)
     if len(os.fsencode(path_str)) > UNIX_PATH_MAX:

@@ -19,6 +19,7 @@ from typing import Any
 import structlog
 
 from cablectl.client import CablectlClient
+from cablectl.daemon.stopsocket import StopMethod, urgent_call
 from cablectl.errors import ApiError, LinkError, UsageError
 from cablectl.kinematics import RobotGeometry
 
@@ -91,8 +92,18 @@ class DaemonFeed:
         return None if self.status_monotonic_s is None else now_s - self.status_monotonic_s
 
     async def call(self, method: str, params: object = None, timeout_s: float = 10.0) -> Any:
-        """Forward one API call to the daemon; ``LinkError`` while not connected."""
+        """Forward one API call to the daemon; ``LinkError`` while not connected.
+
+        ``estop`` and ``stop`` go to the real-time process's stop socket first (even while
+        the API connection is down), then to the API.
+        """
         client = self._client
+        if method == "estop" or method == "stop":
+            urgent: StopMethod = "estop" if method == "estop" else "stop"
+            fallback = client.rpc if client is not None else None
+            return await asyncio.wait_for(
+                urgent_call(self.socket_path, urgent, fallback=fallback), timeout_s
+            )
         if client is None:
             raise LinkError(f"not connected to the daemon at {self.socket_path}")
         return await client.rpc.call(method, params, timeout=timeout_s)

@@ -5,10 +5,15 @@ emulator (a separate process, real-time clock, on a pty). The same move is run t
 then while two client processes connect/get_status/close in a loop, 40 subscribers take
 telemetry at 100 Hz and one subscriber never reads its socket. Printed, per phase: the
 move's duration on the board clock, the board's command-watchdog trips, late cycles and the
-sample-to-command age (p99/max) from the daemon, ``ping`` round trips, and the CPU of each
-process.
+sample-to-command age (p99/max) from the daemon, ``ping`` round trips on an open connection
+(p50/p99/max), and the CPU of each process. Then, quiet and under the same storm, the
+emergency stop's latency: from the request (``urgent_call``, as ``cablectl estop`` sends it:
+the real-time process's stop socket first) and from ``estop`` on an open API connection, to
+the ESTOP frame's arrival at the board, taken from the emulator's own record of the frames it
+receives (this script runs the emulator, with that record, as a process of its own; both
+sides read CLOCK_MONOTONIC).
 
-    .venv/bin/python benchmarks/bench_isolation.py [--flooders 2] [--subscribers 40]
+    .venv/bin/python benchmarks/bench_isolation.py [--flooders 2] [--subscribers 40] [--tries 60]
 """
 
 from __future__ import annotations
@@ -29,6 +34,10 @@ from typing import Any
 import numpy as np
 
 from cablectl.client import CablectlClient
+from cablectl.daemon.stopsocket import urgent_call
+from cablectl.emulator import BoardModel, BoardParams, Emulator, EmulatorParams
+from cablectl.emulator.control import serve_control
+from cablectl.protocol import Direction, EStop, FrameDecoder
 from cablectl.rpc import RpcClient
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
@@ -84,7 +93,91 @@ async def _subscribers(sock: str, count: int, rate_hz: float, seconds: float) ->
         print(json.dumps({"role": "subscribers", "per_subscriber_hz": round(rate, 1)}), flush=True)
 
 
+#: A line of the board role's output: an ESTOP frame arrived, at this CLOCK_MONOTONIC time.
+_ESTOP_RECORD = b"ESTOP-AT-BOARD "
+
+
+class _RecordingBoard(BoardModel):
+    """The model board, printing the host clock of every ESTOP frame it receives."""
+
+    def __init__(self, params: EmulatorParams) -> None:
+        super().__init__(params, 0.0, powered=False)
+        self._decoder = FrameDecoder(Direction.HOST_TO_BOARD)
+
+    def receive(self, data: bytes, now: float) -> bytes:
+        """Record ESTOP frames (arrival on CLOCK_MONOTONIC), then hand the bytes on."""
+        arrived = time.monotonic()
+        for frame in self._decoder.feed(data):
+            if isinstance(frame.message, EStop):
+                sys.stdout.buffer.write(_ESTOP_RECORD + repr(arrived).encode() + b"\n")
+                sys.stdout.flush()
+        return super().receive(data, now)
+
+
+async def _board(link: str, control: str) -> None:
+    params = EmulatorParams(seed=7, board=BoardParams(boot_delay_s=0.3))
+    emu = Emulator.pty(params, link=link, board=_RecordingBoard(params))
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    await emu.start()
+    server = await serve_control(control, emu)
+    print(json.dumps({"link": link}), flush=True)
+    try:
+        await stop.wait()
+    finally:
+        await server.aclose()
+        await emu.stop()
+
+
 # -- the measurement ---------------------------------------------------------------------------
+
+
+async def _board_record(stdout: asyncio.StreamReader, out: asyncio.Queue[float]) -> None:
+    while line := await stdout.readline():
+        if line.startswith(_ESTOP_RECORD):  # (the emulator's log lines go there too)
+            out.put_nowait(float(line[len(_ESTOP_RECORD) :]))
+
+
+def _percentiles_ms(samples_s: list[float]) -> dict[str, Any]:
+    p = np.asarray(samples_s) * 1e3
+    if not p.size:
+        return {"count": 0}
+    return {
+        "count": int(p.size),
+        "p50_ms": round(float(np.percentile(p, 50)), 2),
+        "p99_ms": round(float(np.percentile(p, 99)), 2),
+        "max_ms": round(float(p.max()), 2),
+    }
+
+
+async def _estop_latency(
+    name: str, api: str, probe: RpcClient, frames: asyncio.Queue[float], tries: int
+) -> dict[str, Any]:
+    """ESTOP at the board after the request, both ways, ``tries`` times each."""
+    out: dict[str, Any] = {"phase": name}
+    for way in ("stop_socket", "api"):
+        latencies: list[float] = []
+        vias: set[str] = set()
+        for _ in range(tries if way == "stop_socket" else max(tries // 3, 5)):
+            await asyncio.sleep(0.15)  # the previous ESTOP's re-sends are over (acked)
+            while not frames.empty():
+                frames.get_nowait()
+            t0 = time.monotonic()
+            if way == "stop_socket":
+                answer = await urgent_call(api, "estop")
+            else:
+                answer = await probe.call("estop", timeout=30.0)
+                answer["via"] = "api"
+            vias.add(str(answer.get("via")))
+            try:
+                at_board = await asyncio.wait_for(frames.get(), 30.0)
+            except TimeoutError:
+                continue
+            latencies.append(at_board - t0)
+        out[f"estop_{way}"] = _percentiles_ms(latencies) | {"via": sorted(vias)}
+    return out
 
 
 async def _ping_probe(client: RpcClient, out: list[float], period_s: float = 0.02) -> None:
@@ -132,6 +225,7 @@ async def _phase(
     t0, t1 = before["timing"], after["timing"]
     p = np.asarray(pings) * 1e3
     return {
+        "load_average_1min": round(os.getloadavg()[0], 2),
         "phase": name,
         "arrived": done["arrived"],
         "largest_travel_mm": round(travel, 2),
@@ -143,6 +237,7 @@ async def _phase(
         "command_age_p99_ms": round(t1["command_age"]["p99_us"] / 1e3, 3),
         "command_age_max_ms": round(t1["command_age"]["max_us"] / 1e3, 3),
         "ping_p50_ms": round(float(np.percentile(p, 50)), 2) if p.size else None,
+        "ping_p99_ms": round(float(np.percentile(p, 99)), 2) if p.size else None,
         "ping_max_ms": round(float(p.max()), 2) if p.size else None,
         "pings": int(p.size),
         "cpu_percent": {k: round(v, 1) for k, v in cpu.items()},
@@ -166,13 +261,14 @@ async def _measure(args: argparse.Namespace) -> None:
     py = sys.executable
     try:
         emulator = await asyncio.create_subprocess_exec(
-            py, "-m", "cablectl", "emulator", "--link", link, "--control", control,
-            "--seed", "7", "--boot-delay", "0.3",
+            py, HERE, "--role", "board", "--link", link, "--control", control,
             stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL,
         )  # fmt: skip
         procs.append(emulator)
         assert emulator.stdout is not None
         await emulator.stdout.readline()
+        frames: asyncio.Queue[float] = asyncio.Queue()
+        recorder = asyncio.create_task(_board_record(emulator.stdout, frames))
         nice = ["nice", "-n", str(args.nice)] if os.geteuid() == 0 else []
         daemon = await asyncio.create_subprocess_exec(
             *nice, py, "-m", "cablectl", "daemon", "--port", link, "--socket", api,
@@ -221,8 +317,11 @@ async def _measure(args: argparse.Namespace) -> None:
             pids["bridge"], pids["recorder"] = viewers[0].pid, viewers[1].pid
         quiet = await _phase("quiet", robot, probe, control, pids)
         print(json.dumps(quiet), flush=True)
+        quiet_estop = await _estop_latency("quiet", api, probe, frames, args.tries)
+        print(json.dumps(quiet_estop), flush=True)
+        await robot.reset()
 
-        load_s = 60.0
+        load_s = 60.0 + 0.6 * args.tries
         here = HERE
         loaders = [
             await asyncio.create_subprocess_exec(
@@ -264,6 +363,9 @@ async def _measure(args: argparse.Namespace) -> None:
         pids["subscribers"] = loaders[-1].pid
         loaded = await _phase("flood", robot, probe, control, pids)
         print(json.dumps(loaded), flush=True)
+        flood_estop = await _estop_latency("flood", api, probe, frames, args.tries)
+        flood_estop["load_average_1min"] = round(os.getloadavg()[0], 2)
+        print(json.dumps(flood_estop), flush=True)
         for proc in loaders:
             proc.send_signal(signal.SIGINT)
         for proc in loaders:
@@ -277,14 +379,21 @@ async def _measure(args: argparse.Namespace) -> None:
                 {
                     "duration_ratio_flood_over_quiet": round(ratio, 4),
                     "watchdog_trips_under_flood": loaded["watchdog_trips"],
+                    "ping_p99_ms_under_flood": loaded["ping_p99_ms"],
                     "ping_max_ms_under_flood": loaded["ping_max_ms"],
+                    "estop_stop_socket_p99_ms_under_flood": flood_estop["estop_stop_socket"].get(
+                        "p99_ms"
+                    ),
+                    "estop_api_p99_ms_under_flood": flood_estop["estop_api"].get("p99_ms"),
                     "late_cycles_under_flood": loaded["late_cycles"],
                 }
             ),
             flush=True,
         )
+        await robot.reset()
         await robot.close()
         await probe.close()
+        recorder.cancel()
     finally:
         for proc in reversed(procs):
             if proc.returncode is None:
@@ -299,7 +408,12 @@ async def _measure(args: argparse.Namespace) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--role", choices=["measure", "flood", "subscribers"], default="measure")
+    parser.add_argument(
+        "--role", choices=["measure", "flood", "subscribers", "board"], default="measure"
+    )
+    parser.add_argument("--link")
+    parser.add_argument("--control")
+    parser.add_argument("--tries", type=int, default=60, help="emergency stops timed per way")
     parser.add_argument("--socket")
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--flooders", type=int, default=2)
@@ -312,6 +426,8 @@ def main() -> None:
     if args.role == "flood":
         with contextlib.suppress(KeyboardInterrupt):
             asyncio.run(_flood(args.socket, args.seconds))
+    elif args.role == "board":
+        asyncio.run(_board(args.link, args.control))
     elif args.role == "subscribers":
         with contextlib.suppress(KeyboardInterrupt):
             asyncio.run(_subscribers(args.socket, args.subscribers, 100.0, args.seconds))

@@ -68,6 +68,14 @@ _FAST_MAX_AGE_MS = 1e9
 
 
 @pytest.fixture
+async def short_handshake_rig() -> AsyncIterator[Rig]:
+    """As ``fast_rig`` on the model board, with a 1 s handshake timeout (a connection soon
+    older than it)."""
+    async for r in _rig(ClockMode.FAST, lockstep_timeout_s=0.05, handshake_timeout_s=1.0):
+        yield r
+
+
+@pytest.fixture
 async def ideal_fast_rig() -> AsyncIterator[Rig]:
     """As ``fast_rig``, on the robot as drawn (``EmulatorParams.ideal``: linear SoftPots)."""
     async for r in _rig(ClockMode.FAST, lockstep_timeout_s=0.05, ideal=True):
@@ -81,6 +89,7 @@ async def _rig(
     *,
     ideal: bool = False,
     tick_s: float = 0.001,
+    handshake_timeout_s: float = 5.0,
 ) -> AsyncIterator[Rig]:
     # AF_UNIX paths are limited to 107 bytes: keep the directory short.
     workdir = tempfile.mkdtemp(prefix="cbl-", dir="/tmp")
@@ -100,6 +109,7 @@ async def _rig(
     config = DaemonConfig(
         link=LinkConfig(
             port=link,
+            handshake_timeout_s=handshake_timeout_s,
             backoff_min_s=0.1,
             backoff_max_s=0.5,
             max_sample_age_ms=_FAST_MAX_AGE_MS

@@ -71,6 +71,8 @@ class ScriptedBoard:
     origin_s: float = 0.0
     armed: asyncio.Event = field(default_factory=asyncio.Event)
     task: asyncio.Task[None] | None = None
+    mute: bool = False
+    """Answer nothing (a board still starting up)."""
 
     def start(self) -> None:
         self.task = asyncio.create_task(self._serve())
@@ -92,6 +94,8 @@ class ScriptedBoard:
                 for frame in decoder.feed(await self.stream.read()):
                     msg = frame.message
                     self.received.append(msg)
+                    if self.mute:
+                        continue
                     if isinstance(msg, Hello):
                         self.send(self.identify())
                     elif isinstance(msg, BoardConfig | EStop | Clear):
@@ -292,6 +296,7 @@ async def test_a_board_that_rebooted_while_silent_is_counted(rig: Rig) -> None:
     rig.board.origin_s = rig.clock.t  # its clock restarted: a hang ended by its watchdog
     await _stream_fresh(rig, 3)
     assert rig.link.stats()["reboots"] == 1
+    assert rig.link.stats()["board_silences"] == 0  # a reboot is not counted as a silence
 
 
 async def test_the_last_command_is_repeated_on_a_lossy_link_while_fresh(rig: Rig) -> None:
@@ -368,15 +373,57 @@ async def test_a_rebooted_board_gets_no_command_from_before_its_reboot(rig: Rig)
     assert rig.board.motors()[before:] == []
 
 
-async def test_a_refused_board_stays_refused_with_its_reason_until_another_answers() -> None:
-    r = await _make_rig(_timing(), versions=[PROTOCOL_VERSION + 1] * 3)
+async def test_a_refused_board_stays_refused_on_the_open_port_until_it_can_be_driven() -> None:
+    """Another protocol version: ``refused`` with the reason, the port not reopened (each
+    reopening resets an Uno), until the board (reflashed) announces a version we speak."""
+    r = await _make_rig(_timing(handshake_timeout_s=1.0), versions=[PROTOCOL_VERSION + 1])
     try:
-        await asyncio.wait_for(_wait_for(lambda: len(r.boards) >= 3), T)
-        assert r.link.state is LinkState.REFUSED
+        await asyncio.wait_for(_wait_for(lambda: r.link.state is LinkState.REFUSED), T)
         assert "version" in (r.link.last_error or "")
-        await asyncio.wait_for(r.handler.ready.wait(), T)  # the 4th board speaks v1
+        await r.clock.run_for(3.0, step_s=0.02)  # three handshake timeouts of host time
+        assert r.link.state is LinkState.REFUSED
+        assert (len(r.boards), r.link.connects) == (1, 1)
+        assert not any(isinstance(m, Hello) for m in r.board.received[1:])  # left alone
+        r.board.version = PROTOCOL_VERSION  # reflashed: it boots and announces itself
+        r.board.send(r.board.identify())
+        await asyncio.wait_for(r.handler.ready.wait(), T)
         assert r.link.state.value == "ready"
         assert r.link.last_error is None
+        assert r.link.connects == 1
+    finally:
+        r.task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await r.task
+
+
+@pytest.mark.parametrize("age_s", [1.0, 60.0])
+async def test_a_reboot_at_any_connection_age_is_handshaken_again_on_the_same_port(
+    age_s: float,
+) -> None:
+    """The handshake deadline counts from the reboot, not from the port's opening."""
+    # Ticks of 1 ms: each sees about one 40 ms step of host time, far from a stall (a stall
+    # would restart the deadline and hide a deadline kept from the port's opening).
+    r = await _make_rig(_timing(handshake_timeout_s=5.0, tick_s=0.001))
+    try:
+        await asyncio.wait_for(r.handler.ready.wait(), T)
+        # The connection gets ``age_s`` old, telemetry flowing.
+        await _stream_fresh(r, round(age_s / 0.04), period_s=0.04)
+        assert r.link.state is LinkState.READY
+        r.board.armed.clear()
+        r.board.origin_s = r.clock.t  # its clock restarts at 0
+        r.board.mute = True  # starting up: the first HELLOs go unanswered
+        r.board.send(r.board.identify())  # unsolicited: it reset
+        await r.clock.run_for(0.6)
+        r.board.mute = False
+        await r.clock.run_for(0.3)  # the next HELLO is answered
+        await asyncio.wait_for(r.board.armed.wait(), T)
+        await asyncio.wait_for(r.handler.ready.wait(), T)
+        await _stream_fresh(r, 5)
+        await r.clock.run_for(0.1)
+        assert r.link.state is LinkState.READY
+        stats = r.link.stats()
+        assert (stats["connects"], stats["reboots"], stats["board_silences"]) == (1, 1, 0)
+        assert len(r.boards) == 1
     finally:
         r.task.cancel()
         with contextlib.suppress(asyncio.CancelledError):

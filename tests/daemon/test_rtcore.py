@@ -130,3 +130,34 @@ async def test_link_loss_cancels_the_move_and_reports_it(rig: Rig) -> None:
     assert "during a move" in [e for e in rig.events if e.source == "link"][-1].message
     assert rig.states[-1].move is not None
     assert rig.states[-1].move.cancelled
+
+
+async def test_a_board_of_another_protocol_version_is_published_refused_at_once() -> None:
+    """The API process sees ``refused`` (not "starting"), with an error saying why (issue 20)."""
+    clock = FakeClock()
+    boards: list[ScriptedBoard] = []
+
+    async def opener() -> ByteStream:
+        host, board_end = memory_pair()
+        board = ScriptedBoard(board_end, version=2)
+        boards.append(board)
+        board.start()
+        return host
+
+    states: list[LoopState] = []
+    events: list[Event] = []
+    driver = LoopDriver(DaemonConfig(), publish=states.append, emit=events.append)
+    link = BoardLink(opener, driver, timing=LinkTiming(handshake_timeout_s=1.0), clock=clock)
+    driver.attach(link)
+    task = asyncio.create_task(link.run())
+    try:
+        await asyncio.wait_for(_wait_for(lambda: bool(states)), T)
+        assert states[-1].link_state == "refused"
+        assert any("version" in e.message for e in events if e.kind == "error")
+        await clock.run_for(3.0, step_s=0.02)  # past the handshake timeout three times
+        assert len(boards) == 1  # not reopened
+        assert link.stats()["state"] == "refused"
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task

@@ -11,8 +11,8 @@ from cablectl.daemon.session import (
     CommandAcked,
     CommandRejected,
     LinkReady,
+    LinkState,
     PongReceived,
-    SessionState,
     TelemetrySample,
 )
 from cablectl.daemon.session import HostSession as Session
@@ -31,6 +31,7 @@ from cablectl.protocol import (
     Nack,
     NackCode,
     Pong,
+    ResetCause,
     Telemetry,
 )
 
@@ -67,7 +68,7 @@ def handshake(session: Session, board: Board) -> None:
     assert config == BoardConfig()
     events, _ = session.receive(board.send(Ack(seq, MsgType.CONFIG)), 0.02)
     assert any(isinstance(e, LinkReady) for e in events)
-    assert session.state is SessionState.READY
+    assert session.state is LinkState.READY
 
 
 def test_handshake_then_motor() -> None:
@@ -94,7 +95,7 @@ def test_version_mismatch_is_refused() -> None:
     assert isinstance(refused, BoardRefused)
     assert isinstance(refused.error, VersionMismatchError)
     assert "v2" in str(refused.error)
-    assert session.state is SessionState.REFUSED
+    assert session.state is LinkState.REFUSED
     with pytest.raises(LocalProtocolError):
         session.motor([0] * 6)
 
@@ -116,7 +117,7 @@ def test_config_nack_refuses_the_board() -> None:
     [_, (seq, _)] = board.got(reply)
     events, _ = session.receive(board.send(Nack(seq, MsgType.CONFIG, NackCode.BAD_VALUE)), 0.02)
     assert isinstance(events[0], CommandRejected)
-    assert session.state is SessionState.REFUSED
+    assert session.state is LinkState.REFUSED
     assert session.poll(1.0) == b""  # CONFIG is no longer re-sent
 
 
@@ -125,9 +126,10 @@ def test_config_nack_not_armed_restarts_the_handshake() -> None:
     session.poll(0.0)
     _, reply = session.receive(board.send(identify()), 0.01)
     [_, (seq, _)] = board.got(reply)
-    session.receive(board.send(Nack(seq, MsgType.CONFIG, NackCode.NOT_ARMED)), 0.02)
-    assert session.state is SessionState.HANDSHAKING
-    assert [m.TYPE for _, m in board.got(session.poll(0.03))] == [MsgType.HELLO]
+    _, again = session.receive(board.send(Nack(seq, MsgType.CONFIG, NackCode.NOT_ARMED)), 0.02)
+    assert session.state is LinkState.HANDSHAKING
+    assert [m.TYPE for _, m in board.got(again)] == [MsgType.HELLO]  # at once
+    assert session.stats.reboots == 0  # not ready yet: no reboot
 
 
 def test_estop_retransmitted_until_acked() -> None:
@@ -173,7 +175,7 @@ def test_unsolicited_identify_means_reboot() -> None:
     board.tx = FrameEncoder()  # the board restarted its numbering
     events, reply = session.receive(board.send(identify()), 5.0)
     assert events == [BoardIdentified(identify(), rebooted=True)]
-    assert session.state is SessionState.HANDSHAKING
+    assert session.state is LinkState.HANDSHAKING
     assert [m.TYPE for _, m in board.got(reply)] == [MsgType.HELLO]
     assert session.stats.reboots == 1
 
@@ -216,7 +218,7 @@ def test_unsolicited_nack_and_early_faults_are_tolerated() -> None:
     assert hello.TYPE is MsgType.HELLO
     events, _ = session.receive(board.send(Ack(seq, MsgType.CONFIG)), 0.02)
     assert any(isinstance(e, LinkReady) for e in events)
-    assert session.state is SessionState.READY
+    assert session.state is LinkState.READY
 
 
 def test_a_new_config_while_ready_is_sent_until_acknowledged() -> None:
@@ -225,12 +227,106 @@ def test_a_new_config_while_ready_is_sent_until_acknowledged() -> None:
     _, reply = session.receive(board.send(identify()), 0.01)
     [_, (seq, _)] = board.got(reply)
     session.receive(board.send(Ack(seq, MsgType.CONFIG)), 0.02)
-    assert session.state is SessionState.READY
+    assert session.state is LinkState.READY
     new = BoardConfig(soft_min=(100,) * 6, soft_max=(16000,) * 6)
     [(seq2, sent)] = board.got(session.reconfigure(new, 0.03))
     assert sent == new
     assert len(board.got(session.poll(0.06))) == 1  # re-sent: no ACK yet
     session.receive(board.send(Ack(seq2 + 1, MsgType.CONFIG)), 0.07)
-    assert session.state is SessionState.READY  # still driving
+    assert session.state is LinkState.READY  # still driving
     assert session.poll(0.2) == b""  # acknowledged: nothing more to send
     assert session.board_config == new
+
+
+def _ready_and_streaming(session: Session, board: Board, age_s: float) -> None:
+    """Handshake at t = 0, then telemetry up to ``age_s`` (the connection's age)."""
+    handshake(session, board)
+    for k in range(1, 11):
+        t = age_s * k / 10
+        session.receive(board.send(telemetry(round(t * 1e6))), t)
+        assert session.poll(t) == b""
+        assert not session.handshake_expired(t)
+
+
+def _answer_handshake(session: Session, board: Board, reply: bytes, t: float) -> None:
+    """The rebooted board answers the HELLO in ``reply`` and ACKs the CONFIG that follows."""
+    assert [m.TYPE for _, m in board.got(reply)] == [MsgType.HELLO]
+    rebooted = Identify(1, 0xC0FFEE, 6, 16368, 200, 4, 100, int(ResetCause.BROWN_OUT))
+    _, reply = session.receive(board.send(rebooted), t + 0.01)
+    [_, (seq, config)] = board.got(reply)
+    assert isinstance(config, BoardConfig)
+    events, _ = session.receive(board.send(Ack(seq, MsgType.CONFIG)), t + 0.02)
+    assert any(isinstance(e, LinkReady) for e in events)
+
+
+@pytest.mark.parametrize("age_s", [1.0, 60.0])
+def test_a_reboot_while_ready_announced_by_identify_is_handshaken_again_at_any_age(
+    age_s: float,
+) -> None:
+    session, board = Session(handshake_timeout_s=5.0), Board()
+    _ready_and_streaming(session, board, age_s)
+    t = age_s + 0.005
+    boot = Identify(1, 0xC0FFEE, 6, 16368, 200, 4, 100, int(ResetCause.BROWN_OUT))
+    events, reply = session.receive(board.send(boot), t)  # unsolicited: it reset
+    assert events == [BoardIdentified(boot, rebooted=True)]
+    assert session.state is LinkState.HANDSHAKING
+    # The deadline counts from the reboot, not from the connection's start.
+    assert not session.handshake_expired(t + 4.9)
+    assert session.handshake_expired(t + 5.1)
+    _answer_handshake(session, board, reply, t)
+    assert session.state.value == "ready"
+    stats = session.stats_dict()
+    assert stats["reboots"] == 1
+    assert stats["last_reset_cause"] == "BROWN_OUT"  # the real cause, kept
+    assert stats["board_silences"] == 0
+
+
+@pytest.mark.parametrize("age_s", [1.0, 60.0])
+def test_a_reboot_found_by_config_refused_not_armed_is_handshaken_again_at_any_age(
+    age_s: float,
+) -> None:
+    session, board = Session(handshake_timeout_s=5.0), Board()
+    _ready_and_streaming(session, board, age_s)
+    t = age_s + 0.005
+    [(seq, _)] = board.got(session.reconfigure(BoardConfig(sample_rate_hz=100), t))
+    events, reply = session.receive(
+        board.send(Nack(seq, MsgType.CONFIG, NackCode.NOT_ARMED)), t + 0.001
+    )
+    assert any(isinstance(e, BoardIdentified) and e.rebooted for e in events)
+    assert session.state is LinkState.HANDSHAKING
+    assert not session.handshake_expired(t + 4.9)
+    _answer_handshake(session, board, reply, t)
+    assert session.stats.reboots == 1
+    assert session.stats_dict()["last_reset_cause"] == "BROWN_OUT"
+
+
+def test_a_silence_is_counted_once_resolved_and_a_reboot_is_not_a_silence() -> None:
+    session, board = Session(), Board()
+    _ready_and_streaming(session, board, 2.0)
+    reply = session.restart(3.0)  # silent: handshake again on the same port
+    assert session.stats_dict()["board_silences"] == 1  # provisional until it speaks
+    _answer_handshake(session, board, reply, 3.0)
+    session.receive(board.send(telemetry(100_000)), 3.1)  # its clock went back: rebooted
+    stats = session.stats_dict()
+    assert (stats["reboots"], stats["board_silences"]) == (1, 0)
+    reply = session.restart(5.0)
+    assert [m.TYPE for _, m in board.got(reply)] == [MsgType.HELLO]
+    _, reply = session.receive(board.send(identify()), 5.01)
+    [_, (seq, _)] = board.got(reply)
+    session.receive(board.send(Ack(seq, MsgType.CONFIG)), 5.02)
+    session.receive(board.send(telemetry(200_000)), 5.1)  # its clock went on: only quiet
+    stats = session.stats_dict()
+    assert (stats["reboots"], stats["board_silences"]) == (1, 1)
+
+
+def test_a_refused_board_is_handshaken_when_it_announces_a_version_we_speak() -> None:
+    session, board = Session(), Board()
+    session.poll(0.0)
+    _, reply = session.receive(board.send(identify(version=2)), 0.01)
+    assert session.state is LinkState.REFUSED
+    assert reply == b""
+    assert not session.handshake_expired(100.0)  # refused: no deadline, the port stays open
+    # Reflashed, it boots and announces version 1: handshaken on the same port.
+    _, reply = session.receive(board.send(identify()), 100.0)
+    assert session.state.value == "configuring"
+    assert [m.TYPE for _, m in board.got(reply)][-1] is MsgType.CONFIG

@@ -579,9 +579,10 @@ class Controller:
         ident = state.identify if state else None
         flags = StateFlag(state.state_flags) if state else StateFlag(0)
         link_stats: dict[str, Any] = dict(slow.link) if slow else {}
-        link_stats["state"] = (
-            state.link_state if state else ("starting" if self.rt.pid is not None else "none")
-        )
+        if state is not None:
+            link_stats["state"] = state.link_state
+        elif "state" not in link_stats:  # nothing from the real-time process yet
+            link_stats["state"] = "starting" if self.rt.pid is not None else "none"
         timing: dict[str, Any] = dict(slow.timing) if slow else {}
         for key in ("command_age", "cycle_latency"):
             if timing.get(key) is not None:

@@ -20,16 +20,22 @@ Time discipline (protocol.md §2.6):
 - Every way out of a connection that was driving (link loss, shutdown, task failure) first
   writes an all-zero MOTOR while the port is open.
 
-When the port fails, the board falls silent or never answers, the link closes the stream,
-backs off exponentially and opens it again. A board refused for its protocol version stays
-``refused`` (with the reason) until a different board answers.
+The connection has one state machine, :class:`~cablectl.daemon.session.LinkState`, kept by
+the sans-I/O session with its handshake deadline (this module adds only ``disconnected`` and
+``connecting`` between ports). One rule decides when the port is closed (protocol.md §2.6):
+only when it fails (I/O error, unplug) or when a handshake does not complete within
+``handshake_timeout_s`` of opening it or of the board's latest silence or reboot; then the link
+backs off exponentially and opens it again. A board that falls silent, reboots (an
+unsolicited IDENTIFY, a CONFIG refused NOT_ARMED) or is refused (another protocol version, our
+CONFIG rejected) is awaited on the open port, at any age of the connection: reopening resets
+an Uno and loses its reset cause. ``refused`` (with the reason) sticks until a board answers
+that it can be driven.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-import enum
 import time
 from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import dataclass
@@ -46,11 +52,11 @@ from cablectl.daemon.session import (
     HostSession,
     LinkEvent,
     LinkReady,
-    SessionState,
+    LinkState,
     TelemetrySample,
 )
 from cablectl.daemon.stats import LatencyRecorder
-from cablectl.errors import CablectlError, LinkError, LinkTimeoutError, VersionMismatchError
+from cablectl.errors import CablectlError, LinkTimeoutError
 from cablectl.protocol import FRAME_OVERHEAD, BoardConfig, Identify, Telemetry
 from cablectl.transport import ByteStream
 
@@ -68,14 +74,7 @@ _BACKLOG_BYTES = 2 * (Telemetry.PAYLOAD_SIZE + FRAME_OVERHEAD)
 _DRAIN_PASSES = 8
 
 
-class LinkState(enum.StrEnum):
-    """Externally visible state of the link."""
-
-    DISCONNECTED = "disconnected"
-    CONNECTING = "connecting"
-    HANDSHAKING = "handshaking"
-    READY = "ready"
-    REFUSED = "refused"
+__all__ = ["BoardLink", "CycleTiming", "LinkHandler", "LinkState", "LinkTiming", "Opener"]
 
 
 class LinkHandler(Protocol):
@@ -151,7 +150,8 @@ class BoardLink:
         self._clock = clock
         self._stream: ByteStream | None = None
         self._session: HostSession | None = None
-        self.state = LinkState.DISCONNECTED
+        self._phase = LinkState.DISCONNECTED  # while no port is open
+        self._refused = False  # sticky until a board reaches READY
         self.last_error: str | None = None
         self.connects = 0
         self.disconnects = 0
@@ -172,7 +172,15 @@ class BoardLink:
         self._last_cmd_sample_s = 0.0
         self._last_cmd_write_s = 0.0
         self.command_repeats = 0
-        self.board_silences = 0
+
+    @property
+    def state(self) -> LinkState:
+        """The connection's state: the session's while a port is open; ``refused`` sticks."""
+        session = self._session
+        current = session.state if session is not None else self._phase
+        if self._refused and current is not LinkState.READY:
+            return LinkState.REFUSED
+        return current
 
     # -- commands from the layer above ---------------------------------------------------------
 
@@ -197,7 +205,7 @@ class BoardLink:
 
     def send_zero(self) -> bool:
         """Send one all-zero MOTOR command now; False if the link is not READY."""
-        if self._session is None or self._session.state is not SessionState.READY:
+        if self._session is None or self._session.state is not LinkState.READY:
             return False
         self._last_cmd = _ZERO
         return self._write_with(lambda s, _now: s.motor(_ZERO))
@@ -216,7 +224,6 @@ class BoardLink:
         out.update(state=self.state.value, connects=self.connects, disconnects=self.disconnects)
         out["last_error"] = self.last_error
         out["command_repeats"] = self.command_repeats
-        out["board_silences"] = self.board_silences
         return out
 
     def timing_summary(self) -> dict[str, object]:
@@ -264,8 +271,7 @@ class BoardLink:
         """
         backoff = self._timing.backoff_min_s
         while True:
-            if self.state is not LinkState.REFUSED:
-                self.state = LinkState.CONNECTING
+            self._phase = LinkState.CONNECTING
             try:
                 stream = await self._opener()
             except CablectlError as exc:
@@ -274,9 +280,6 @@ class BoardLink:
                 self.connects += 1
                 try:
                     await self._serve(stream)
-                except VersionMismatchError as exc:
-                    self._note_error(str(exc))
-                    self.state = LinkState.REFUSED
                 except CablectlError as exc:
                     self._note_error(str(exc))
                 finally:
@@ -292,7 +295,7 @@ class BoardLink:
 
     async def _teardown(self, stream: ByteStream) -> None:
         session = self._session
-        was_up = session is not None and session.state is SessionState.READY
+        was_up = session is not None and session.state is LinkState.READY
         if was_up and not stream.is_closed:
             # Every exit from driving zeroes the duties first, while the port is still open.
             with contextlib.suppress(CablectlError, OSError):
@@ -301,10 +304,9 @@ class BoardLink:
             for key, value in session.stats_dict().items():
                 if isinstance(value, int):
                     self._totals[key] = self._totals.get(key, 0) + value
+        self._phase = LinkState.DISCONNECTED
         self._session = None
         self._stream = None
-        if self.state is not LinkState.REFUSED:
-            self.state = LinkState.DISCONNECTED
         self.disconnects += 1
         with contextlib.suppress(CablectlError, OSError):
             await stream.close()
@@ -312,18 +314,19 @@ class BoardLink:
             self._handler.on_link_down(self.last_error or "closed")
 
     async def _serve(self, stream: ByteStream) -> None:
-        session = HostSession(board_config=self._board_config)
+        session = HostSession(
+            board_config=self._board_config, handshake_timeout_s=self._timing.handshake_timeout_s
+        )
         self._session, self._stream = session, stream
         self._reached_ready = False
-        if self.state is not LinkState.REFUSED:
-            self.state = LinkState.HANDSHAKING
+        if not self._refused:
             self.last_error = None
         self.board_clock.reset()
         self._identified = False
         started = self._clock()
         last_rx = [started]
         reader = asyncio.create_task(self._read_loop(stream, session, last_rx))
-        ticker = asyncio.create_task(self._tick_loop(stream, session, last_rx, started))
+        ticker = asyncio.create_task(self._tick_loop(stream, session, last_rx))
         try:
             done, _ = await asyncio.wait({reader, ticker}, return_when=asyncio.FIRST_COMPLETED)
         except asyncio.CancelledError:
@@ -377,7 +380,7 @@ class BoardLink:
                     newest = event
                     continue
                 self._on_event(event, stream, session, now)
-            if newest is None or session.state is not SessionState.READY:
+            if newest is None or session.state is not LinkState.READY:
                 continue
             taken_at = clock.host_time_of(newest.board_time_us)  # the sample instant, host clock
             if taken_at is None:
@@ -410,31 +413,33 @@ class BoardLink:
         self._log_event(event)
         if isinstance(event, BoardIdentified):
             if event.rebooted:
-                self.state = LinkState.HANDSHAKING
                 self.board_clock.reset()
+                self._last_cmd = None
                 handler.on_link_down("board rebooted")
         elif isinstance(event, LinkReady):
-            self.state = LinkState.READY
+            self._refused = False
             self.last_error = None
             self._reached_ready = True
             self._last_cmd = None  # a command of an earlier session (a reboot) is never repeated
             if self._estop_wanted:
                 stream.write(session.estop(now))
             handler.on_link_ready(event.identify)
+        if session.state is LinkState.REFUSED and not self._refused:
+            # Never driven; awaited on the open port (reopening would reset an Uno) until it
+            # announces, rebooted or reflashed, that it can be.
+            self._refused = True
+            if isinstance(event, BoardRefused):
+                self._note_error(str(event.error))
+            else:
+                self._note_error("the board refused our configuration (NACK to CONFIG)")
         handler.on_link_event(event)
-        if isinstance(event, BoardRefused):
-            raise event.error
-        if session.state is SessionState.REFUSED:
-            self.state = LinkState.REFUSED
-            raise LinkError("the board refused our configuration (NACK to CONFIG)")
 
     async def _tick_loop(
-        self, stream: ByteStream, session: HostSession, last_rx: list[float], started: float
+        self, stream: ByteStream, session: HostSession, last_rx: list[float]
     ) -> None:
         t = self._timing
-        next_ping = started + t.ping_interval_s
-        last_tick = started
-        handshake_started = started
+        last_tick = last_rx[0]
+        next_ping = last_tick + t.ping_interval_s
         while True:
             await asyncio.sleep(t.tick_s)
             now = self._clock()
@@ -446,18 +451,17 @@ class BoardLink:
             if now >= next_ping:
                 next_ping = now + t.ping_interval_s
                 data += session.ping(now)
-            if session.state is SessionState.READY:
+            if session.state is LinkState.READY:
                 data += self._repeat_command(session, now)
             if data:
                 stream.write(data)
             # Silence counts only while the host was running: after a stall, the board
             # gets a full timeout from the stall's end to be heard (its frames are buffered).
             silent_s = now - max(last_rx[0], self._stall_end)
-            if session.state is SessionState.READY:
+            if session.state is LinkState.READY:
                 if silent_s > t.telemetry_timeout_s:
                     self._board_silent(stream, session, now)
-                    handshake_started = now
-            elif now - max(handshake_started, self._stall_end) > t.handshake_timeout_s:
+            elif session.handshake_expired(now, self._stall_end):
                 raise LinkTimeoutError(f"no handshake with the board in {t.handshake_timeout_s} s")
 
     def _repeat_command(self, session: HostSession, now: float) -> bytes:
@@ -485,12 +489,10 @@ class BoardLink:
         Reopening the port would reset the Uno (and lose why it went quiet); waiting on the
         same port sees a board that rebooted (its watchdog ended a hang) say so.
         """
-        self.board_silences += 1
         with contextlib.suppress(CablectlError, OSError):
             stream.write(session.motor(_ZERO))
         message = f"no telemetry from the board for {self._timing.telemetry_timeout_s} s"
         self._note_error(message)
-        self.state = LinkState.HANDSHAKING
         self.board_clock.reset()
         self._handler.on_link_down(message)
         stream.write(session.restart(now))

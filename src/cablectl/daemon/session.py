@@ -52,13 +52,29 @@ _WRAP_US = 1 << 32
 ESTOP_PREAMBLE = bytes(63)
 
 
-class SessionState(enum.Enum):
-    """Where the session is in the handshake."""
+class LinkState(enum.StrEnum):
+    """The one state machine of the connection to the board (``link.state``, protocol.md §2.4).
 
+    :class:`HostSession` moves between the last four while a port is open;
+    :class:`~cablectl.daemon.link.BoardLink` reports the first two when none is.
+    """
+
+    DISCONNECTED = "disconnected"
+    """No port open (between connections)."""
+    CONNECTING = "connecting"
+    """Opening the port."""
     HANDSHAKING = "handshaking"
+    """HELLO until a supported IDENTIFY (after opening, a silence or a reboot)."""
     CONFIGURING = "configuring"
+    """CONFIG until its ACK."""
     READY = "ready"
+    """Configured: telemetry is acted on, MOTOR commands flow."""
     REFUSED = "refused"
+    """Another protocol version, or our CONFIG refused: never driven, awaited on the port."""
+
+
+#: States in which the handshake deadline runs.
+_HANDSHAKE_STATES = (LinkState.HANDSHAKING, LinkState.CONFIGURING)
 
 
 @dataclass(frozen=True, slots=True)
@@ -150,6 +166,7 @@ class LinkStats:
     nacks: int = 0
     faults: int = 0
     reboots: int = 0
+    silences: int = 0
     last_reset_cause: int | None = None
     retransmits: int = 0
     rtt_last_s: float | None = None
@@ -171,7 +188,9 @@ class HostSession:
     """The host's end of one connection to the board (one port open)."""
 
     board_config: BoardConfig = field(default_factory=BoardConfig)
-    state: SessionState = SessionState.HANDSHAKING
+    handshake_timeout_s: float = 5.0
+    """A handshake (from opening, a silence or a reboot) must complete within this, s."""
+    state: LinkState = LinkState.HANDSHAKING
     identify: Identify | None = None
     stats: LinkStats = field(default_factory=LinkStats)
     _decoder: FrameDecoder = field(
@@ -186,6 +205,8 @@ class HostSession:
     _last_time_raw: int | None = field(init=False, default=None)
     _time_offset_us: int = field(init=False, default=0)
     _time_before_silence: int | None = field(init=False, default=None)
+    _silence_pending: bool = field(init=False, default=False)
+    _handshake_since: float | None = field(init=False, default=None)
 
     # -- outgoing -------------------------------------------------------------------------
 
@@ -196,7 +217,9 @@ class HostSession:
     def poll(self, now: float) -> bytes:
         """Return what must be (re)sent at ``now``: HELLO while handshaking, unacked commands."""
         out = bytearray()
-        if self.state is SessionState.HANDSHAKING and now >= self._next_hello:
+        if self.state in _HANDSHAKE_STATES and self._handshake_since is None:
+            self._handshake_since = now  # the first poll of a new connection
+        if self.state is LinkState.HANDSHAKING and now >= self._next_hello:
             self._next_hello = now + HELLO_INTERVAL_S
             out += self._send(Hello(PROTOCOL_VERSION))
         for pending in self._pending.values():
@@ -210,13 +233,25 @@ class HostSession:
                 out += self._send(pending.message)
         return bytes(out)
 
+    def handshake_expired(self, now: float, not_before: float = float("-inf")) -> bool:
+        """Whether a handshake has been running for longer than ``handshake_timeout_s``.
+
+        Counted from the connection's first :meth:`poll`, or from the latest silence or
+        reboot, whichever is later, and not before ``not_before`` (the end of a host stall).
+        Never while ready or refused.
+        """
+        since = self._handshake_since
+        if self.state not in _HANDSHAKE_STATES or since is None:
+            return False
+        return now - max(since, not_before) > self.handshake_timeout_s
+
     def reconfigure(self, config: BoardConfig, now: float) -> bytes:
         """Send a new CONFIG (e.g. soft limits of a new calibration) until acknowledged.
 
         While READY the board takes it at once; otherwise it goes out with the next handshake.
         """
         self.board_config = config
-        if self.state is not SessionState.READY:
+        if self.state is not LinkState.READY:
             return b""
         self._pending[MsgType.CONFIG] = _Pending(config, now)
         return self.poll(now)
@@ -225,15 +260,20 @@ class HostSession:
         """The board fell silent: handshake again on the same port; return what to send.
 
         If the board's clock is found to have gone back when telemetry resumes, it
-        rebooted meanwhile (a hang ended by its hardware watchdog) and ``reboots`` counts it.
+        rebooted meanwhile (a hang ended by its hardware watchdog) and ``reboots`` counts it;
+        otherwise ``silences`` does (a reboot is not counted as a silence).
         """
         if self._last_time_raw is not None:
             self._time_before_silence = self._last_time_raw
+            self._silence_pending = True
+        else:
+            self.stats.silences += 1
         return self._start_over(now)
 
     def _start_over(self, now: float) -> bytes:
         """Handshake again from HELLO: new sequence and time base, no CONFIG pending."""
-        self.state = SessionState.HANDSHAKING
+        self.state = LinkState.HANDSHAKING
+        self._handshake_since = now
         self._rx_seq.reset()
         self._last_time_raw = None
         self._time_offset_us = 0
@@ -243,7 +283,7 @@ class HostSession:
 
     def motor(self, duty: tuple[int, ...] | list[int]) -> bytes:
         """Encode one MOTOR command; only allowed once the session is READY."""
-        if self.state is not SessionState.READY:
+        if self.state is not LinkState.READY:
             raise LocalProtocolError(f"cannot send MOTOR while the link is {self.state.value}")
         return self._send(MotorCommand(tuple(duty)))
 
@@ -279,25 +319,28 @@ class HostSession:
         """
         events: list[LinkEvent] = []
         reply = bytearray()
-        if self.state is SessionState.REFUSED:
-            return events, b""
         for frame in self._decoder.feed(data):
-            if self.state is SessionState.REFUSED:
-                break
+            msg = frame.message
+            if self.state is LinkState.REFUSED:
+                # Refused boards are never driven; only one announcing (after a reboot, a
+                # reflash) a version we speak is handshaken again, on the same port.
+                if isinstance(msg, Identify) and msg.protocol_version == PROTOCOL_VERSION:
+                    reply += self._start_over(now)
+                else:
+                    continue
             lost = self._rx_seq.observe(frame.seq)
             if lost:
                 self.stats.seq_gaps += 1
                 self.stats.frames_lost += lost
-            msg = frame.message
             if isinstance(msg, Telemetry):
                 sample = self._telemetry(frame.seq, msg, lost)
                 # protocol.md R-EARLY-TELEMETRY: the board streams from the HELLO on, so
                 # samples can come before the CONFIG ACK; the control loop starts with READY
-                if self.state is SessionState.READY:
+                if self.state is LinkState.READY:
                     events.append(sample)
             elif isinstance(msg, Identify):
                 if msg.protocol_version != PROTOCOL_VERSION:
-                    self.state = SessionState.REFUSED
+                    self.state = LinkState.REFUSED
                     self._pending.clear()
                     self.identify = msg
                     error = VersionMismatchError(PROTOCOL_VERSION, msg.protocol_version)
@@ -307,7 +350,7 @@ class HostSession:
             elif isinstance(msg, Ack):
                 events.extend(self._acked(msg, now, reply))
             elif isinstance(msg, Nack):
-                events.append(self._nacked(msg))
+                events.extend(self._nacked(msg, now, reply))
             elif isinstance(msg, Fault):
                 self.stats.faults += 1
                 events.append(BoardFault(msg))
@@ -330,8 +373,11 @@ class HostSession:
         before = self._time_before_silence
         if before is not None:
             self._time_before_silence = None
+            self._silence_pending = False
             if raw < before:
                 self.stats.reboots += 1  # its clock restarted while it was silent
+            else:
+                self.stats.silences += 1  # it was only quiet
         last = self._last_time_raw
         if last is not None and raw < last:
             if last - raw > _WRAP_US // 2:
@@ -345,18 +391,18 @@ class HostSession:
 
     def _identified(self, msg: Identify, now: float, reply: bytearray) -> list[LinkEvent]:
         self.stats.last_reset_cause = int(msg.reset_cause)
-        if self.state is SessionState.READY:
+        if self.state is LinkState.READY:
             # We send no HELLO once READY: an IDENTIFY now is a board that reset. Start over.
             self.stats.reboots += 1
             reply += self._start_over(now)
             self.identify = msg
             return [BoardIdentified(msg, rebooted=True)]
         self.identify = msg
-        if self.state is SessionState.HANDSHAKING:
+        if self.state is LinkState.HANDSHAKING:
             # This IDENTIFY may be the unsolicited boot announcement, sent before our HELLO
             # reached a board still in its bootloader: say HELLO again right before CONFIG,
             # so the board is armed when CONFIG arrives whichever IDENTIFY this was.
-            self.state = SessionState.CONFIGURING
+            self.state = LinkState.CONFIGURING
             reply += self._send(Hello(PROTOCOL_VERSION))
             self._pending[MsgType.CONFIG] = _Pending(self.board_config, now)
             reply += self.poll(now)
@@ -366,8 +412,8 @@ class HostSession:
         kind = msg.acked_type
         pending = self._take_pending(kind, msg.acked_seq)
         events: list[LinkEvent] = [CommandAcked(kind, msg.acked_seq)]
-        if kind == MsgType.CONFIG and self.state is SessionState.CONFIGURING and pending:
-            self.state = SessionState.READY
+        if kind == MsgType.CONFIG and self.state is LinkState.CONFIGURING and pending:
+            self.state = LinkState.READY
             assert self.identify is not None
             events.append(LinkReady(self.identify))
         return events
@@ -380,18 +426,24 @@ class HostSession:
         del self._pending[kind]  # type: ignore[arg-type]
         return pending
 
-    def _nacked(self, msg: Nack) -> CommandRejected:
+    def _nacked(self, msg: Nack, now: float, reply: bytearray) -> list[LinkEvent]:
         self.stats.nacks += 1
         pending = self._take_pending(msg.acked_type, msg.acked_seq)
+        events: list[LinkEvent] = [CommandRejected(msg.acked_type, msg.acked_seq, msg.code)]
         if pending is not None and msg.acked_type == MsgType.CONFIG:
             if msg.code == NackCode.NOT_ARMED:
-                # The board was not (or no longer) armed: handshake again.
-                self.state = SessionState.HANDSHAKING
-                self._next_hello = float("-inf")
+                # The board was not (or no longer) armed: handshake again, on this port. While
+                # ready that is a board that reset (its IDENTIFY lost): a reboot.
+                rebooted = self.state is LinkState.READY
+                reply += self._start_over(now)
+                if rebooted and self.identify is not None:
+                    self.stats.reboots += 1
+                    events.append(BoardIdentified(self.identify, rebooted=True))
             else:
                 # The board refuses our configuration: never drive it with one it rejected.
-                self.state = SessionState.REFUSED
-        return CommandRejected(msg.acked_type, msg.acked_seq, msg.code)
+                self.state = LinkState.REFUSED
+                self._pending.clear()
+        return events
 
     # -- statistics -----------------------------------------------------------------------
 
@@ -412,6 +464,7 @@ class HostSession:
             "nacks": s.nacks,
             "faults": s.faults,
             "reboots": s.reboots,
+            "board_silences": s.silences + int(self._silence_pending),
             "last_reset_cause": None
             if s.last_reset_cause is None
             else "|".join(c.name or "" for c in ResetCause if c & s.last_reset_cause) or "none",

@@ -5,7 +5,7 @@ from __future__ import annotations
 import asyncio
 import socket
 
-from cablectl.daemon.ipc import Channel
+from cablectl.daemon.ipc import Channel, socket_pair
 
 
 async def test_a_peer_behind_gets_every_command_but_no_stale_state() -> None:
@@ -31,6 +31,30 @@ async def test_a_peer_behind_gets_every_command_but_no_stale_state() -> None:
                 break
             await asyncio.sleep(0.005)
         assert got == [("command", k) for k in range(sent + 1)]
+    finally:
+        sender.close()
+        receiver.close()
+
+
+async def test_a_message_larger_than_the_socket_buffers_crosses_whole() -> None:
+    """A 10-minute trajectory's table is 5.8 MB: fragmented, reassembled (issue 19)."""
+    ours, theirs = socket_pair()
+    got: list[object] = []
+    sender = Channel(ours, lambda m: None, lambda: None)
+    receiver = Channel(theirs, got.append, lambda: None)
+    sender.start()
+    receiver.start()
+    big = bytes(range(256)) * (6 * 1024 * 1024 // 256)
+    try:
+        assert sender.send(("table", big)) is True
+        assert sender.send(("after", 1)) is True  # order kept behind the fragments
+        for _ in range(2000):
+            if len(got) == 2:
+                break
+            await asyncio.sleep(0.005)
+        assert got == [("table", big), ("after", 1)]
+        assert not sender.closed
+        assert not receiver.closed
     finally:
         sender.close()
         receiver.close()

@@ -117,3 +117,37 @@ async def test_a_trajectory_stopped_during_its_lead_in_is_refused(ideal_fast_rig
         await request
     assert info.value.code == ErrorCode.REJECTED
     assert "cancelled before it started" in info.value.message
+
+
+async def test_a_ten_minute_trajectory_is_accepted_runs_and_is_stopped(
+    ideal_fast_rig: Rig,
+) -> None:
+    """Its 60,001-row table (5.8 MB) crosses to the real-time process (issue 19)."""
+    rig = ideal_fast_rig
+    reply = await rig.client.follow_trajectory({"points": rotating_bend(600.0, kappa=2.0)})
+    assert reply["duration_s"] == pytest.approx(600.0)
+    first = (await rig.client.get_status())["trajectory"]
+    await rig.sleep_emulated(3.0)
+    status = await rig.client.get_status()
+    progress = status["trajectory"]
+    assert status["realtime"]["alive"] is True
+    assert progress["duration_s"] == pytest.approx(600.0)
+    assert progress["elapsed_s"] > first["elapsed_s"]
+    assert progress["done"] is False
+    assert max(abs(e) for e in progress["tracking_error_mm"]) < 0.5  # following it
+    await rig.client.stop()
+    done = await rig.client.wait_until_arrived(30)
+    assert done["arrived"] is False
+    assert done["status"]["trajectory"]["cancelled"] is True
+
+
+async def test_a_trajectory_longer_than_the_limit_is_refused_naming_the_first_point_beyond(
+    ideal_fast_rig: Rig,
+) -> None:
+    points = rotating_bend(1800.0 * 41 / 40, n=42)  # the last point is past 1800 s
+    with pytest.raises(ApiError) as info:
+        await ideal_fast_rig.client.follow_trajectory({"points": points})
+    assert info.value.code == ErrorCode.OUT_OF_RANGE
+    assert isinstance(info.value.data, dict)
+    assert info.value.data["point_index"] == 41
+    assert "limit" in info.value.data["reason"]

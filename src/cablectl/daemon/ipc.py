@@ -12,7 +12,10 @@ link and the six loops; the API process serves clients. They talk over one
   states replace older ones and the loop never waits for it).
 
 Messages are frozen, slotted dataclasses, pickled (both ends are this program; the socket is
-a private socket pair, never a path anyone else can open).
+a private socket pair, never a path anyone else can open). A message larger than one datagram
+(:data:`MAX_DATAGRAM_BYTES`: a long trajectory's table, 9.6 kB per second of it) crosses as
+consecutive fragments, reassembled by the receiving channel: no message is too large for the
+socket's buffers, and the loops read it a datagram at a time.
 """
 
 from __future__ import annotations
@@ -27,7 +30,13 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from cablectl.control import LoopStats
+from cablectl.errors import LinkError
 from cablectl.protocol import Identify
+
+#: Payload bytes per datagram; a larger pickled message is sent as fragments of this size.
+MAX_DATAGRAM_BYTES = 60_000
+#: First byte of each datagram: a whole message, a fragment with more to come, the last one.
+_WHOLE, _MORE, _LAST = b"\x00", b"\x01", b"\x02"
 
 # -- API → real time ---------------------------------------------------------------------------
 
@@ -261,6 +270,7 @@ class Channel:
         self._max_queued = max_queued
         self._loop: asyncio.AbstractEventLoop | None = None
         self._closed = False
+        self._assembler = _Assembler()
         self.dropped = 0
         """Droppable messages not sent because the peer was behind."""
         self.lost = 0
@@ -283,20 +293,27 @@ class Channel:
         if self._queue and droppable:  # behind already: not even worth pickling
             self.dropped += 1
             return False
-        data = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
-        if self._queue:
-            self._enqueue(data)
-            return True
-        try:
-            self._sock.send(data)
-        except BlockingIOError:
-            if droppable:
-                self.dropped += 1
-                return False
-            self._enqueue(data)
-        except OSError:
-            self._gone()
+        datagrams = _datagrams(pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL))
+        if droppable and len(datagrams) > 1:
+            self.dropped += 1  # a state that large is a bug; never worth a queue
             return False
+        if self._queue:
+            for data in datagrams:
+                self._enqueue(data)
+            return True
+        for k, data in enumerate(datagrams):
+            try:
+                self._sock.send(data)
+            except BlockingIOError:
+                if droppable:
+                    self.dropped += 1
+                    return False
+                for rest in datagrams[k:]:  # the rest in order, as the socket drains
+                    self._enqueue(rest)
+                return True
+            except OSError:
+                self._gone()
+                return False
         return True
 
     def _enqueue(self, data: bytes) -> None:
@@ -323,7 +340,7 @@ class Channel:
     def _readable(self) -> None:
         while not self._closed:
             try:
-                data = self._sock.recv(1 << 20)
+                data = self._sock.recv(MAX_DATAGRAM_BYTES + 1)
             except BlockingIOError:
                 return
             except OSError:
@@ -332,7 +349,13 @@ class Channel:
             if not data:
                 self._gone()
                 return
-            self._on_message(pickle.loads(data))
+            try:
+                message = self._assembler.add(data)
+            except LinkError:
+                self._gone()  # a garbled stream between our own processes: a bug, stop
+                return
+            if message is not _INCOMPLETE:
+                self._on_message(message)
 
     def _gone(self) -> None:
         if self._closed:
@@ -351,6 +374,51 @@ class Channel:
             with contextlib.suppress(Exception):
                 self._loop.remove_writer(self._sock.fileno())
         self._sock.close()
+
+
+def _datagrams(data: bytes) -> list[bytes]:
+    """One pickled message as the datagrams that carry it."""
+    if len(data) <= MAX_DATAGRAM_BYTES:
+        return [_WHOLE + data]
+    chunks = [data[i : i + MAX_DATAGRAM_BYTES] for i in range(0, len(data), MAX_DATAGRAM_BYTES)]
+    return [_MORE + c for c in chunks[:-1]] + [_LAST + chunks[-1]]
+
+
+_INCOMPLETE = object()
+
+
+class _Assembler:
+    """Reassembles the datagrams of :func:`_datagrams` into messages."""
+
+    def __init__(self) -> None:
+        self._parts: list[bytes] = []
+
+    def add(self, datagram: bytes) -> object:
+        """The message this datagram completes, or ``_INCOMPLETE``."""
+        kind, payload = datagram[:1], datagram[1:]
+        if kind == _WHOLE:
+            if self._parts:
+                raise LinkError("IPC: a whole message inside a fragmented one")
+            return pickle.loads(payload)
+        if kind not in (_MORE, _LAST):
+            raise LinkError(f"IPC: unknown datagram kind {kind!r}")
+        self._parts.append(payload)
+        if kind == _MORE:
+            return _INCOMPLETE
+        data, self._parts = b"".join(self._parts), []
+        return pickle.loads(data)
+
+
+def read_first_message(sock: socket.socket) -> object:
+    """Receive one whole message on a blocking socket (the real-time process's :class:`Init`)."""
+    assembler = _Assembler()
+    while True:
+        data = sock.recv(MAX_DATAGRAM_BYTES + 1)
+        if not data:
+            raise EOFError("the peer closed the socket")
+        message = assembler.add(data)
+        if message is not _INCOMPLETE:
+            return message
 
 
 def socket_pair() -> tuple[socket.socket, socket.socket]:

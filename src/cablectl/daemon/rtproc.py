@@ -38,6 +38,7 @@ from cablectl.daemon.ipc import (
     Shutdown,
     SlowState,
     Started,
+    read_first_message,
 )
 from cablectl.daemon.link import BoardLink, LinkTiming, Opener
 from cablectl.daemon.rtcore import CommandRefusedError, LoopDriver
@@ -252,8 +253,8 @@ def main(argv: list[str] | None = None) -> int:
     sock.setblocking(True)
     sock.settimeout(30.0)
     try:
-        init = pickle.loads(sock.recv(1 << 20))
-    except (OSError, pickle.UnpicklingError, EOFError) as exc:
+        init = read_first_message(sock)
+    except (OSError, pickle.UnpicklingError, EOFError, CablectlError) as exc:
         sys.stderr.write(f"cablectl realtime: no configuration from the daemon: {exc}\n")
         return 2
     if not isinstance(init, Init):

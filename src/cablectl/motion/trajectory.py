@@ -17,7 +17,8 @@ continuously.
 The result, :class:`Trajectory`, is a dense table (every ``grid_s``) of actuator
 positions and velocities: cheap to sample in the real-time loop (it is a
 :class:`cablectl.control.loop.Reference`). :func:`build_trajectory` refuses the whole
-trajectory with :class:`TrajectoryError` naming the first bad point: out of stroke,
+trajectory with :class:`TrajectoryError` naming the first bad point: beyond
+:data:`MAX_DURATION_S`, out of stroke,
 over a bend limit, unreachable, or faster than ``max_speed_mm_s`` anywhere on the grid,
 including between points.
 """
@@ -46,6 +47,7 @@ from cablectl.motion.paths import (
 )
 
 __all__ = [
+    "MAX_DURATION_S",
     "FollowTrajectoryParams",
     "Trajectory",
     "TrajectoryError",
@@ -53,6 +55,10 @@ __all__ = [
     "build_trajectory",
     "natural_cubic",
 ]
+
+#: The longest trajectory accepted, s (protocol.md §2.3): its table, every 10 ms, is 9.6 kB per
+#: second (17 MB at the limit) held by both daemon processes.
+MAX_DURATION_S = 1800.0
 
 FloatArray = npt.NDArray[np.float64]
 StrictFinite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
@@ -295,6 +301,13 @@ def build_trajectory(
     geom = geometry or RobotGeometry()
     amap = axis_map or AxisMap()
     times = np.array([p.t_s for p in params.points])
+    if times[-1] > MAX_DURATION_S:
+        beyond = int(np.argmax(times > MAX_DURATION_S))
+        raise TrajectoryError(
+            beyond,
+            f"the trajectory lasts {times[-1]:g} s, longer than the limit of"
+            f" {MAX_DURATION_S:g} s: split it",
+        )
     point_pos, q = _point_positions(params, geom, amap, initial_arcs, arc_length_tolerance_m)
     n_grid = math.ceil(times[-1] / grid_s - 1e-9) + 1
     tq = np.minimum(np.arange(n_grid) * grid_s, times[-1])

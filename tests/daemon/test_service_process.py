@@ -143,3 +143,28 @@ async def test_sigint_also_exits_cleanly(sig: signal.Signals) -> None:
             proc.kill()
             await proc.wait()
         shutil.rmtree(workdir, ignore_errors=True)
+
+
+def test_print_config_names_the_unset_settings_in_their_tables() -> None:
+    """link.port, link.max_sample_age_ms, axes.calibration_file: the README says set them."""
+    import subprocess
+
+    out = subprocess.run(
+        [sys.executable, "-m", "cablectl", "daemon", "--print-config"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    tables: dict[str, list[str]] = {}
+    table = ""
+    for line in out.splitlines():
+        if line.startswith("[") and not line.startswith("[["):
+            table = line.strip("[]")
+        tables.setdefault(table, []).append(line)
+    for table, name in (
+        ("link", "port"),
+        ("link", "max_sample_age_ms"),
+        ("axes", "calibration_file"),
+    ):
+        assert any(line.startswith(f"# {name} = ") for line in tables[table]), (table, name)
+    assert DaemonConfig.from_toml(out) == DaemonConfig().synced()  # comments change nothing

@@ -330,8 +330,32 @@ class DaemonConfig(BaseModel):
         return self.model_copy(update={"control": control})
 
     def to_toml(self) -> str:
-        """Serialise (None fields omitted, as TOML has no null)."""
-        return tomli_w.dumps(self.model_dump(mode="json", exclude_none=True))
+        """Serialise; an unset (None) field, which TOML cannot hold, as a commented-out line.
+
+        ``cablectl daemon --print-config`` prints this: every setting appears, the unset ones
+        (``link.port``, ``link.max_sample_age_ms``, ``axes.calibration_file``, …) as
+        ``# name = …`` with what leaving them unset means, in their own table.
+        """
+        text = tomli_w.dumps(self.model_dump(mode="json", exclude_none=True))
+        unset: dict[str, list[str]] = {}
+        _unset_fields(self, "", unset)
+        lines = [
+            "# The configuration in force. A line '# name = ...' is a setting left unset (TOML",
+            "# has no null): what that means follows it; set it by writing the line without '#'.",
+            "",
+        ]
+        table = ""
+        for line in text.splitlines():
+            header = line.startswith("[") and not line.startswith("[[")
+            if header:
+                at = len(lines) - 1 if lines and not lines[-1] else len(lines)
+                lines[at:at] = unset.pop(table, [])  # before the blank line that ends it
+                table = line.strip("[]")
+            lines.append(line)
+        lines.extend(unset.pop(table, []))
+        for name, comments in unset.items():  # tables with nothing set at all
+            lines.extend(["", f"[{name}]", *comments])
+        return "\n".join(lines) + "\n"
 
     # -- derived objects -------------------------------------------------------------------
 
@@ -408,3 +432,15 @@ class DaemonConfig(BaseModel):
             soft_max=tuple(soft_max),
             invert_mask=invert,
         )
+
+
+def _unset_fields(model: BaseModel, table: str, out: dict[str, list[str]]) -> None:
+    """Collect ``# name = ...  # description`` lines of the None fields, by TOML table."""
+    for name, info in type(model).model_fields.items():
+        value = getattr(model, name)
+        path = f"{table}.{name}" if table else name
+        if isinstance(value, BaseModel):
+            _unset_fields(value, path, out)
+        elif value is None and table:
+            about = " ".join((info.description or "").split())
+            out.setdefault(table, []).append(f"# {name} = ...  # unset: {about}")

@@ -124,7 +124,17 @@ async def test_a_ten_minute_trajectory_is_accepted_runs_and_is_stopped(
 ) -> None:
     """Its 60,001-row table (5.8 MB) crosses to the real-time process (issue 19)."""
     rig = ideal_fast_rig
-    reply = await rig.client.follow_trajectory({"points": rotating_bend(600.0, kappa=2.0)})
+    # From the straight rest shape (no lead-in move), segment 1 bending up and back down
+    # while its direction turns: 41 points over 600 s.
+    points = [
+        {
+            "t_s": 15.0 * k,
+            "arcs": [[2.0 * math.sin(math.pi * k / 40), 2 * math.pi * k / 40], [0.0, 0.0]],
+        }
+        for k in range(41)
+    ]
+    # Generous: building and sending the 5.8 MB table takes a while on a loaded machine.
+    reply = await rig.client.rpc.call("follow_trajectory", {"points": points}, timeout=120.0)
     assert reply["duration_s"] == pytest.approx(600.0)
     first = (await rig.client.get_status())["trajectory"]
     await rig.sleep_emulated(3.0)

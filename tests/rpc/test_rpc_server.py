@@ -9,6 +9,7 @@ import os
 import shutil
 import socket
 import stat
+import sys
 import tempfile
 from collections.abc import AsyncIterator, Iterator
 from pathlib import Path
@@ -400,6 +401,53 @@ async def test_clients_beyond_max_clients_get_server_busy(app: App, sock_path: P
         finally:
             await first.close()
             await second.close()
+
+
+async def test_connections_beyond_the_per_peer_limit_get_server_busy_others_do_not(
+    app: App, sock_path: Path
+) -> None:
+    """One process cannot take every connection (a storm); another process still gets in."""
+    config = ServerConfig(max_clients=10, max_clients_per_peer=2)
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    sock.bind(str(sock_path))
+    async with await serve_socket(sock, app.dispatcher, config=config):
+        first = await RpcClient.connect_unix(sock_path)
+        second = await RpcClient.connect_unix(sock_path)
+        try:
+            assert await second.call("add", {"a": 1}) == 1
+            third = await Raw.connect(sock_path)
+            try:
+                reply = await third.line()
+                assert reply["error"]["code"] == ErrorCode.SERVER_BUSY
+                assert "connections from process" in reply["error"]["message"]
+                assert await third.at_eof()
+            finally:
+                await third.close()
+            other = await asyncio.create_subprocess_exec(
+                sys.executable,
+                "-c",
+                "import socket, sys; s = socket.socket(socket.AF_UNIX); s.connect(sys.argv[1]);"
+                ' s.sendall(b\'{"jsonrpc":"2.0","method":"add","params":'
+                '{"a":1},"id":7}\\n\'); print(s.makefile().readline())',
+                str(sock_path),
+                stdout=asyncio.subprocess.PIPE,
+            )
+            out, _ = await asyncio.wait_for(other.communicate(), 30.0)
+            assert json.loads(out)["result"] == 1  # another peer is served
+        finally:
+            await first.close()
+            await second.close()
+        for _ in range(200):  # the server sees the close
+            fourth = await Raw.connect(sock_path)
+            try:
+                await fourth.send(b'{"jsonrpc":"2.0","method":"add","params":{"a":2},"id":1}\n')
+                reply = await fourth.line()
+            finally:
+                await fourth.close()
+            if "result" in reply:
+                break
+            await asyncio.sleep(0.01)
+        assert reply["result"] == 2  # the count went down again
 
 
 # --- concurrency and id matching ---------------------------------------------------------------

@@ -12,6 +12,7 @@ import asyncio
 import contextlib
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Annotated, Any
 
@@ -197,6 +198,46 @@ class Subscriptions:
                     await asyncio.wait_for(self._wake.wait(), delay)
 
 
+#: A cached ``get_status`` answer is rebuilt at least this often (its error ages move on), s.
+STATUS_CACHE_MAX_AGE_S = 0.1
+
+
+class StatusCache:
+    """``get_status`` built once per change of its inputs, not once per request.
+
+    A connection storm of ``get_status`` calls (protocol.md §2.1) then costs one status per new
+    state of the real-time process (at most its rate), not one per call: cheap enough that the
+    clients already connected stay served.
+    """
+
+    def __init__(
+        self, controller: Controller, *, clock: Callable[[], float] = time.monotonic
+    ) -> None:
+        self._controller = controller
+        self._clock = clock
+        self._inputs: tuple[object, ...] | None = None
+        self._built_s = -math.inf
+        self._result: dict[str, Any] = {}
+        self.builds = 0
+        """How many times the status was actually built."""
+
+    def get(self, subscribers: int) -> dict[str, Any]:
+        """The status now (the cached one while nothing it depends on changed)."""
+        inputs = self._controller.status_inputs(subscribers)
+        now = self._clock()
+        cached = self._inputs
+        if (
+            cached is None
+            or now - self._built_s > STATUS_CACHE_MAX_AGE_S
+            or len(cached) != len(inputs)
+            or any(a is not b and a != b for a, b in zip(cached, inputs, strict=True))
+        ):
+            self._result = self._controller.status(subscribers=subscribers).model_dump(mode="json")
+            self._inputs, self._built_s = inputs, now
+            self.builds += 1
+        return self._result
+
+
 def build_dispatcher(
     controller: Controller, *, max_subscribe_hz: float
 ) -> tuple[Dispatcher, Subscriptions]:
@@ -213,10 +254,12 @@ def build_dispatcher(
         """Liveness check."""
         return {"pong": True, "version": __version__}
 
+    status_cache = StatusCache(controller)
+
     @rpc.method("get_status")
     async def get_status(params: NoParams, ctx: ClientContext) -> dict[str, Any]:
         """Link, board, axes, errors and loop statistics."""
-        return controller.status(subscribers=len(subs)).model_dump(mode="json")
+        return status_cache.get(len(subs))
 
     @rpc.method("get_config")
     async def get_config(params: NoParams, ctx: ClientContext) -> dict[str, Any]:

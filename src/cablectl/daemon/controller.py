@@ -97,6 +97,8 @@ class Controller:
         self.geometry = config.geometry
         self.rt = RealtimeProcess(config, on_state=self._on_state, on_event=self._on_event)
         self.errors: deque[ErrorRecord] = deque(maxlen=ERROR_HISTORY)
+        self.errors_total = 0
+        """Errors noted so far (the history keeps the last ERROR_HISTORY)."""
         self._rest_m = np.asarray(self.geometry.arrays.rest_length_m)
         self._last_reset_unix_s = 0.0
         self._awaited_command = 0
@@ -134,6 +136,7 @@ class Controller:
     def note_error(self, source: str, message: str, when: float | None = None) -> None:
         """Remember an error for get_status and log it."""
         self.errors.append(ErrorRecord(time.time() if when is None else when, source, message))
+        self.errors_total += 1
         _log.warning("error", source=source, message=message)
 
     @property
@@ -540,6 +543,20 @@ class Controller:
             fault=None if state is None or state.fault is None else state.fault.cause,
             fault_axis=None if state is None or state.fault is None else state.fault.axis,
             trajectory=state.trajectory if state is not None else None,
+        )
+
+    def status_inputs(self, subscribers: int) -> tuple[object, ...]:
+        """What :meth:`status` depends on besides the clock: equal inputs, equal status."""
+        rt = self.rt
+        return (
+            rt.state,
+            rt.slow,
+            rt.started,
+            rt.alive,
+            self.errors_total,
+            self._last_reset_unix_s,
+            self.geometry,
+            subscribers,
         )
 
     def status(self, *, subscribers: int = 0) -> Status:

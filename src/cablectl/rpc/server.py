@@ -11,7 +11,12 @@ Decisions:
 - At most ``max_inflight`` requests run per connection. A connection that pipelines more is
   not read from until one finishes (nor while its outgoing queue holds ``max_queue`` lines):
   every request is answered, in due course, and the socket's buffers push back on the client.
-- At most ``max_clients`` connections at once; one more is answered ``SERVER_BUSY`` and closed.
+- At most ``max_clients`` connections at once, and at most ``max_clients_per_peer`` from one
+  peer process (``SO_PEERCRED`` pid; Unix sockets); one more is answered ``SERVER_BUSY`` and
+  closed.
+- Fair accepting: at most ``accept_batch`` new connections are accepted per pass of the event
+  loop (the rest wait in the kernel's listen queue), so that a connection storm cannot keep
+  the loop from reading the connections already open.
 - Notifications to a full queue are dropped and counted; a client whose socket accepts no
   data for ``drain_timeout`` seconds, or that lets its responses pile up, is disconnected.
 - When a client half-closes (EOF), its in-flight requests get up to ``eof_grace`` seconds to
@@ -60,6 +65,10 @@ DEFAULT_MAX_LINE_BYTES: Final = 65536
 UNIX_PATH_MAX: Final = 107
 
 
+#: Connections the kernel queues for the server before refusing (see ``accept_batch``).
+LISTEN_BACKLOG = 128
+
+
 @dataclass(frozen=True, slots=True)
 class ServerConfig:
     """Limits and timeouts of a server (seconds, bytes, counts)."""
@@ -68,12 +77,21 @@ class ServerConfig:
     max_queue: int = 256
     max_inflight: int = 16
     max_clients: int = 256
+    max_clients_per_peer: int = 64
+    accept_batch: int = 8
     drain_timeout: float = 5.0
     close_timeout: float = 5.0
     eof_grace: float = 30.0
 
     def __post_init__(self) -> None:
-        for name in ("max_line_bytes", "max_queue", "max_inflight", "max_clients"):
+        for name in (
+            "max_line_bytes",
+            "max_queue",
+            "max_inflight",
+            "max_clients",
+            "max_clients_per_peer",
+            "accept_batch",
+        ):
             if getattr(self, name) < 1:
                 raise UsageError(f"{name} must be >= 1")
         for name in ("drain_timeout", "close_timeout", "eof_grace"):
@@ -106,6 +124,7 @@ class RpcServer:
         self._unix_inode: int | None = None
         self._listener: asyncio.Server | None = None
         self._clients: set[ClientContext] = set()
+        self._per_peer: dict[int, int] = {}
         self._streams: dict[ClientContext, tuple[asyncio.StreamReader, asyncio.StreamWriter]] = {}
         self._connection_tasks: set[asyncio.Task[None]] = set()
         self._closing = False
@@ -136,12 +155,21 @@ class RpcServer:
     async def _start(self, sock: socket.socket) -> None:
         if sock.family == socket.AF_UNIX:
             self._listener = await asyncio.start_unix_server(
-                self._on_connect, sock=sock, limit=self.config.max_line_bytes
+                self._on_connect,
+                sock=sock,
+                limit=self.config.max_line_bytes,
+                backlog=self.config.accept_batch,
             )
         else:
             self._listener = await asyncio.start_server(
-                self._on_connect, sock=sock, limit=self.config.max_line_bytes
+                self._on_connect,
+                sock=sock,
+                limit=self.config.max_line_bytes,
+                backlog=self.config.accept_batch,
             )
+        # ``backlog`` above is also the number accepted per pass; the kernel's queue stays
+        # long (a full one would make a non-blocking Unix connect fail with EAGAIN).
+        sock.listen(LISTEN_BACKLOG)
 
     async def _on_connect(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         task = asyncio.current_task()
@@ -168,15 +196,25 @@ class RpcServer:
         if self._closing:
             writer.close()
             return
+        busy_reason = None
         if len(self._clients) >= self.config.max_clients:
-            self.stats.error_responses += 1
-            busy = error_response(
-                None, SERVER_BUSY, f"server busy: {self.config.max_clients} clients connected"
+            busy_reason = f"server busy: {self.config.max_clients} clients connected"
+        elif peer is not None and self._per_peer.get(peer.pid, 0) >= (
+            self.config.max_clients_per_peer
+        ):
+            busy_reason = (
+                f"server busy: {self.config.max_clients_per_peer} connections from process "
+                f"{peer.pid} already"
             )
+        if busy_reason is not None:
+            self.stats.error_responses += 1
+            busy = error_response(None, SERVER_BUSY, busy_reason)
             with contextlib.suppress(ConnectionError, OSError):
                 writer.write(encode_message(busy))
                 writer.close()
             return
+        if peer is not None:
+            self._per_peer[peer.pid] = self._per_peer.get(peer.pid, 0) + 1
         self._clients.add(ctx)
         self._streams[ctx] = (reader, writer)
         self.stats.clients_connected += 1
@@ -201,6 +239,10 @@ class RpcServer:
                 writer_task.cancel()
                 writer.transport.abort()
             self._clients.discard(ctx)
+            if peer is not None:
+                left = self._per_peer.pop(peer.pid, 1) - 1
+                if left > 0:
+                    self._per_peer[peer.pid] = left
             self._streams.pop(ctx, None)
             self.stats.clients_connected -= 1
             await ctx.finalize()
@@ -425,6 +467,8 @@ async def serve_unix(
     close_timeout: float = 5.0,
     eof_grace: float = 30.0,
     max_clients: int = 256,
+    max_clients_per_peer: int = 64,
+    accept_batch: int = 8,
 ) -> RpcServer:
     """Listen on a Unix socket at ``path`` (a stale socket file is replaced; ``mode`` is set).
 
@@ -439,6 +483,8 @@ async def serve_unix(
         close_timeout=close_timeout,
         eof_grace=eof_grace,
         max_clients=max_clients,
+        max_clients_per_peer=max_clients_per_peer,
+        accept_batch=accept_batch,
     )
     path_str = os.fspath(path)
     if len(os.fsencode(path_str)) > UNIX_PATH_MAX:

@@ -101,9 +101,17 @@ class DaemonFeed:
         if method == "estop" or method == "stop":
             urgent: StopMethod = "estop" if method == "estop" else "stop"
             fallback = client.rpc if client is not None else None
-            return await asyncio.wait_for(
-                urgent_call(self.socket_path, urgent, fallback=fallback), timeout_s
-            )
+            try:
+                return await asyncio.wait_for(
+                    urgent_call(self.socket_path, urgent, fallback=fallback), timeout_s
+                )
+            except LinkError as exc:
+                if client is not None:
+                    raise
+                raise LinkError(
+                    f"not connected to the daemon at {self.socket_path} (nor to its stop"
+                    f" socket): {exc}"
+                ) from None
         if client is None:
             raise LinkError(f"not connected to the daemon at {self.socket_path}")
         return await client.rpc.call(method, params, timeout=timeout_s)

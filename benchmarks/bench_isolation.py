@@ -260,8 +260,11 @@ async def _measure(args: argparse.Namespace) -> None:
     procs: list[asyncio.subprocess.Process] = []
     py = sys.executable
     try:
+        # The emulator stands for the board, a processor of its own: as root it runs at the
+        # daemon's priority, so that what is timed is the daemon, not the emulator's wait.
+        nice = ["nice", "-n", str(args.nice)] if os.geteuid() == 0 else []
         emulator = await asyncio.create_subprocess_exec(
-            py, HERE, "--role", "board", "--link", link, "--control", control,
+            *nice, py, HERE, "--role", "board", "--link", link, "--control", control,
             stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.DEVNULL,
         )  # fmt: skip
         procs.append(emulator)
@@ -269,7 +272,6 @@ async def _measure(args: argparse.Namespace) -> None:
         await emulator.stdout.readline()
         frames: asyncio.Queue[float] = asyncio.Queue()
         recorder = asyncio.create_task(_board_record(emulator.stdout, frames))
-        nice = ["nice", "-n", str(args.nice)] if os.geteuid() == 0 else []
         daemon = await asyncio.create_subprocess_exec(
             *nice, py, "-m", "cablectl", "daemon", "--port", link, "--socket", api,
             stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.DEVNULL,

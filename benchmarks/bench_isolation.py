@@ -8,7 +8,8 @@ move's duration on the board clock, the board's command-watchdog trips, late cyc
 sample-to-command age (p99/max) from the daemon, ``ping`` round trips on an open connection
 (p50/p99/max), and the CPU of each process. Then, quiet and under the same storm, the
 emergency stop's latency: from the request (``urgent_call``, as ``cablectl estop`` sends it:
-the real-time process's stop socket first) and from ``estop`` on an open API connection, to
+the real-time process's stop socket first), on a stop-socket connection held open, and from
+``estop`` on an open API connection, to
 the ESTOP frame's arrival at the board, taken from the emulator's own record of the frames it
 receives (this script runs the emulator, with that record, as a process of its own; both
 sides read CLOCK_MONOTONIC).
@@ -34,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from cablectl.client import CablectlClient
-from cablectl.daemon.stopsocket import urgent_call
+from cablectl.daemon.stopsocket import stop_socket_path, urgent_call
 from cablectl.emulator import BoardModel, BoardParams, Emulator, EmulatorParams
 from cablectl.emulator.control import serve_control
 from cablectl.protocol import Direction, EStop, FrameDecoder
@@ -157,16 +158,20 @@ async def _estop_latency(
 ) -> dict[str, Any]:
     """ESTOP at the board after the request, both ways, ``tries`` times each."""
     out: dict[str, Any] = {"phase": name}
-    for way in ("stop_socket", "api"):
+    held = await RpcClient.connect_unix(stop_socket_path(api))
+    for way in ("stop_socket", "stop_socket_open", "api"):
         latencies: list[float] = []
         vias: set[str] = set()
-        for _ in range(tries if way == "stop_socket" else max(tries // 3, 5)):
+        for _ in range(tries if way != "api" else max(tries // 3, 5)):
             await asyncio.sleep(0.15)  # the previous ESTOP's re-sends are over (acked)
             while not frames.empty():
                 frames.get_nowait()
             t0 = time.monotonic()
-            if way == "stop_socket":
+            if way == "stop_socket":  # as `cablectl estop`: connect, ask, close
                 answer = await urgent_call(api, "estop")
+            elif way == "stop_socket_open":  # on a connection held open
+                answer = await held.call("estop", timeout=30.0)
+                answer["via"] = "stop_socket"
             else:
                 answer = await probe.call("estop", timeout=30.0)
                 answer["via"] = "api"
@@ -177,6 +182,7 @@ async def _estop_latency(
                 continue
             latencies.append(at_board - t0)
         out[f"estop_{way}"] = _percentiles_ms(latencies) | {"via": sorted(vias)}
+    await held.close()
     return out
 
 
@@ -242,6 +248,13 @@ async def _phase(
         "pings": int(p.size),
         "cpu_percent": {k: round(v, 1) for k, v in cpu.items()},
     }
+
+
+def _measuring_priority(args: argparse.Namespace, *, on: bool) -> None:
+    """With ``--measure-nice``, the measuring clients (ping probe, estop requester) at it."""
+    if args.measure_nice is None or os.geteuid() != 0:
+        return
+    os.setpriority(os.PRIO_PROCESS, 0, args.measure_nice if on else 0)
 
 
 async def _wait_path(path: str, timeout: float) -> None:
@@ -317,11 +330,13 @@ async def _measure(args: argparse.Namespace) -> None:
             procs.extend(viewers)
             await asyncio.sleep(3.0)
             pids["bridge"], pids["recorder"] = viewers[0].pid, viewers[1].pid
+        _measuring_priority(args, on=True)
         quiet = await _phase("quiet", robot, probe, control, pids)
         print(json.dumps(quiet), flush=True)
         quiet_estop = await _estop_latency("quiet", api, probe, frames, args.tries)
         print(json.dumps(quiet_estop), flush=True)
         await robot.reset()
+        _measuring_priority(args, on=False)  # the storm's processes start at nice 0
 
         load_s = 60.0 + 0.6 * args.tries
         here = HERE
@@ -363,6 +378,7 @@ async def _measure(args: argparse.Namespace) -> None:
         for i, proc in enumerate(loaders[: args.flooders]):
             pids[f"flood_{i}"] = proc.pid
         pids["subscribers"] = loaders[-1].pid
+        _measuring_priority(args, on=True)
         loaded = await _phase("flood", robot, probe, control, pids)
         print(json.dumps(loaded), flush=True)
         flood_estop = await _estop_latency("flood", api, probe, frames, args.tries)
@@ -421,6 +437,14 @@ def main() -> None:
     parser.add_argument("--flooders", type=int, default=2)
     parser.add_argument("--subscribers", type=int, default=40)
     parser.add_argument("--nice", type=int, default=-10)
+    parser.add_argument(
+        "--measure-nice",
+        type=int,
+        default=None,
+        help="as root: run the measuring clients at this niceness (e.g. -10), so that on a "
+        "machine loaded by others the figures are the daemon's, not the measuring process's "
+        "waits for a CPU (default: nice 0, as a person's `cablectl estop`)",
+    )
     parser.add_argument(
         "--viewers", action="store_true", help="attach the Foxglove bridge and a recorder"
     )

@@ -388,7 +388,10 @@ async def _measure(args: argparse.Namespace) -> None:
             proc.send_signal(signal.SIGINT)
         for proc in loaders:
             assert proc.stdout is not None
-            line = await asyncio.wait_for(proc.stdout.readline(), 10)
+            try:
+                line = await asyncio.wait_for(proc.stdout.readline(), 30)
+            except TimeoutError:
+                line = b'{"role": "?", "note": "no summary within 30 s (machine loaded)"}'
             print(line.decode().strip(), flush=True)
         deaf.close()
         ratio = loaded["move_duration_s"] / quiet["move_duration_s"]

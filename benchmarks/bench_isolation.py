@@ -161,6 +161,7 @@ async def _estop_latency(
     held = await RpcClient.connect_unix(stop_socket_path(api))
     for way in ("stop_socket", "stop_socket_open", "api"):
         latencies: list[float] = []
+        to_write: list[float] = []
         vias: set[str] = set()
         for _ in range(tries if way != "api" else max(tries // 3, 5)):
             await asyncio.sleep(0.15)  # the previous ESTOP's re-sends are over (acked)
@@ -181,7 +182,11 @@ async def _estop_latency(
             except TimeoutError:
                 continue
             latencies.append(at_board - t0)
+            if "written_monotonic_s" in answer:
+                to_write.append(float(answer["written_monotonic_s"]) - t0)
         out[f"estop_{way}"] = _percentiles_ms(latencies) | {"via": sorted(vias)}
+        if to_write:  # the request to the frame written, in the real-time process
+            out[f"estop_{way}_written"] = _percentiles_ms(to_write)
     await held.close()
     return out
 

@@ -37,6 +37,8 @@ async def test_estop_is_answered_and_sent_while_the_api_process_is_blocked(fast_
     # Block the API process's loop (no await, on purpose) until the answer comes, at most 30 s.
     assert answered.wait(30.0), "estop was not answered while the API process was blocked"
     worker.join(5.0)
+    written = result[0].pop("written_monotonic_s")
+    assert isinstance(written, float)
     assert result[0] == {"estopped": True, "sent_to_board": True, "via": "stop_socket"}
     # The board latched it (the emulator reads its port again now that the loop runs).
     for _ in range(500):
@@ -61,6 +63,7 @@ async def test_the_python_client_and_stop_use_the_stop_socket(fast_rig: Rig) -> 
     assert stopped["via"] == "stop_socket"
     assert "stopping" in stopped
     estopped = await fast_rig.client.estop()
+    assert estopped.pop("written_monotonic_s") > 0.0
     assert estopped == {"estopped": True, "sent_to_board": True, "via": "stop_socket"}
     assert (await fast_rig.client.reset())["estopped"] is False
 

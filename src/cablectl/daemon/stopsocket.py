@@ -13,6 +13,7 @@ Python client) try it first and fall back to the API socket.
 from __future__ import annotations
 
 import os
+import time
 from collections.abc import Callable
 from typing import Any, Literal
 
@@ -58,8 +59,10 @@ def build_stop_dispatcher(execute: Callable[[Command], dict[str, Any]]) -> Dispa
 
     @rpc.method("estop")
     async def estop(params: NoParams, ctx: ClientContext) -> dict[str, Any]:
-        """Emergency stop, as the API's ``estop``."""
-        return _public(execute(EStop()))
+        """Emergency stop, as the API's ``estop`` (and when it was written, host clock)."""
+        result = _public(execute(EStop()))
+        result["written_monotonic_s"] = time.monotonic()
+        return result
 
     @rpc.method("stop")
     async def stop(params: NoParams, ctx: ClientContext) -> dict[str, Any]:

@@ -156,8 +156,9 @@ def _percentiles_ms(samples_s: list[float]) -> dict[str, Any]:
 async def _estop_latency(
     name: str, api: str, probe: RpcClient, frames: asyncio.Queue[float], tries: int
 ) -> dict[str, Any]:
-    """ESTOP at the board after the request, both ways, ``tries`` times each."""
+    """ESTOP at the board after the request, each way, ``tries`` times (a third via the API)."""
     out: dict[str, Any] = {"phase": name}
+    stalls0 = (await probe.call("get_status", timeout=30.0))["timing"]["host_stalls"]
     held = await RpcClient.connect_unix(stop_socket_path(api))
     for way in ("stop_socket", "stop_socket_open", "api"):
         latencies: list[float] = []
@@ -188,6 +189,10 @@ async def _estop_latency(
         if to_write:  # the request to the frame written, in the real-time process
             out[f"estop_{way}_written"] = _percentiles_ms(to_write)
     await held.close()
+    timing = (await probe.call("get_status", timeout=30.0))["timing"]
+    # The real-time process not scheduled for > 50 ms meanwhile (the machine, not the daemon).
+    out["realtime_host_stalls"] = timing["host_stalls"] - stalls0
+    out["realtime_host_stall_max_ms"] = timing["host_stall_max_ms"]
     return out
 
 

@@ -30,6 +30,7 @@ import socket
 import sys
 import tempfile
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -295,8 +296,14 @@ async def _measure(args: argparse.Namespace) -> None:
         await emulator.stdout.readline()
         frames: asyncio.Queue[float] = asyncio.Queue()
         recorder = asyncio.create_task(_board_record(emulator.stdout, frames))
+        extra: list[str] = []
+        if args.fifo is not None:  # realtime.sched_fifo_priority
+            config = os.path.join(workdir, "daemon.toml")
+            text = f"[realtime]\nsched_fifo_priority = {args.fifo}\n"
+            await asyncio.to_thread(Path(config).write_text, text, encoding="utf-8")
+            extra = ["--config", config]
         daemon = await asyncio.create_subprocess_exec(
-            *nice, py, "-m", "cablectl", "daemon", "--port", link, "--socket", api,
+            *nice, py, "-m", "cablectl", "daemon", "--port", link, "--socket", api, *extra,
             stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.DEVNULL,
         )  # fmt: skip
         procs.append(daemon)
@@ -450,6 +457,13 @@ def main() -> None:
     parser.add_argument("--flooders", type=int, default=2)
     parser.add_argument("--subscribers", type=int, default=40)
     parser.add_argument("--nice", type=int, default=-10)
+    parser.add_argument(
+        "--fifo",
+        type=int,
+        default=None,
+        metavar="PRIORITY",
+        help="run the daemon's real-time process SCHED_FIFO at PRIORITY (needs root)",
+    )
     parser.add_argument(
         "--measure-nice",
         type=int,

@@ -50,6 +50,7 @@ async def test_status_move_watch_estop_reset(rig: Rig) -> None:
     code, out, _ = await cablectl("estop", *sock)
     assert code == 0
     assert json.loads(out)["estopped"] is True
+    assert json.loads(out)["via"] == "stop_socket"  # the real-time process's own socket
     code, _, err = await cablectl("move", "--arc", "0", "0", "0", "0", *sock)
     assert code == 1
     assert "-32002" in err  # REJECTED while latched

@@ -40,7 +40,7 @@ from cablectl.daemon.ipc import (
     TuneAxis,
 )
 from cablectl.daemon.link import BoardLink, LinkState
-from cablectl.daemon.session import BoardFault, BoardRefused, LinkEvent, TelemetrySample
+from cablectl.daemon.session import BoardFault, LinkEvent, TelemetrySample
 from cablectl.errors import UsageError
 from cablectl.protocol import FaultCode, Identify, Telemetry
 from cablectl.rpc import NOT_READY, OUT_OF_RANGE, REJECTED
@@ -284,9 +284,10 @@ class LoopDriver:
 
     def on_link_event(self, event: LinkEvent) -> None:
         """Record board faults; publish a refused link (no sample will follow to say so)."""
-        if self.link is not None and self.link.state is LinkState.REFUSED:
-            if isinstance(event, BoardRefused):
-                self.note_error("link", f"board refused: {event.error}")
+        link = self.link
+        if link is not None and link.state is LinkState.REFUSED:
+            # The one event of a refusal (the session ignores the board from then on).
+            self.note_error("link", f"board refused: {link.last_error}")
             self._published()
             return
         if isinstance(event, BoardFault):

@@ -2,9 +2,11 @@
 
 Started by the API process (:class:`~cablectl.daemon.rtclient.RealtimeProcess`) as
 ``python -m cablectl.daemon.rtproc FD``, with ``FD`` its end of the socket pair
-(:mod:`cablectl.daemon.ipc`). Nothing else runs here: no client socket, no IK, no JSON, no
-log output (log records are forwarded to the API process, which writes them), so neither a
-flooding client nor a slow journal shares the loops' interpreter, GIL or event loop.
+(:mod:`cablectl.daemon.ipc`). Nothing else runs here: no IK, no log output (log records are
+forwarded to the API process, which writes them), and of the clients only the small stop
+socket (:mod:`cablectl.daemon.stopsocket`: ``estop`` and ``stop``, 8 connections, 1 KiB
+lines), so that neither a flooding client nor a slow journal shares the loops' interpreter,
+GIL or event loop, and nothing the API process does delays an emergency stop.
 
 Exit status: 0 after a requested shutdown (or SIGTERM/SIGINT, or the API process gone),
 70 after an unexpected failure — in every case after an all-zero MOTOR was written.

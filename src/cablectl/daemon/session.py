@@ -1,12 +1,16 @@
 """Host side of the wire protocol as a sans-I/O state machine.
 
 :class:`HostSession` consumes the bytes the board sends and produces the bytes to
-send back, plus :class:`LinkEvent` objects for the layer above. It owns the
-handshake (HELLO until IDENTIFY, version check, CONFIG until ACK), the
-retransmission of ESTOP and CLEAR until acknowledged, the unwrapping of the
-board's 32-bit microsecond clock and the link statistics. Time is passed in as
-``now`` (host monotonic seconds); it is used only for retransmission deadlines
-and round-trip times, never as the control clock.
+send back, plus :class:`LinkEvent` objects for the layer above. It is the connection's
+one state machine (:class:`LinkState`): it owns the handshake (HELLO until IDENTIFY,
+version check, CONFIG until ACK) and its deadline (from the port's opening, a silence or
+a reboot: :meth:`HostSession.handshake_expired`), a reboot while ready (an unsolicited
+IDENTIFY, or CONFIG refused NOT_ARMED) handshaken again on the same port, a refused board
+awaited until it announces a version we speak, the retransmission of ESTOP and CLEAR until
+acknowledged, the unwrapping of the board's 32-bit microsecond clock and the link
+statistics (a reboot is never counted as a silence). Time is passed in as ``now`` (host
+monotonic seconds); it is used only for deadlines and round-trip times, never as the
+control clock.
 """
 
 from __future__ import annotations

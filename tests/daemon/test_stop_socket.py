@@ -10,7 +10,7 @@ from typing import Any
 import pytest
 from daemon_rig import Rig
 
-from cablectl.daemon.stopsocket import stop_socket_path, urgent_call
+from cablectl.daemon.stopsocket import STOP_SOCKET_MAX_CLIENTS, stop_socket_path, urgent_call
 from cablectl.errors import ApiError
 from cablectl.protocol import StateFlag
 from cablectl.rpc import ErrorCode, RpcClient
@@ -90,3 +90,18 @@ async def test_without_a_stop_socket_estop_falls_back_to_the_api(fast_rig: Rig) 
         assert answer["estopped"] is True
     finally:
         await client.close()
+
+
+async def test_a_full_stop_socket_falls_back_to_the_api(fast_rig: Rig) -> None:
+    """Eight idle connections hold every slot: the ninth is busy, estop goes via the API."""
+    path = stop_socket_path(fast_rig.daemon.socket_path)
+    holders = [await RpcClient.connect_unix(path) for _ in range(STOP_SOCKET_MAX_CLIENTS)]
+    try:
+        for holder in holders:
+            assert (await holder.call("ping"))["stop_socket"] is True  # each one is in
+        answer = await urgent_call(fast_rig.daemon.socket_path, "estop")
+        assert answer["via"] == "api"
+        assert answer["estopped"] is True
+    finally:
+        for holder in holders:
+            await holder.close()

@@ -98,6 +98,8 @@ class Controller:
         self.geometry = config.geometry
         self.rt = RealtimeProcess(config, on_state=self._on_state, on_event=self._on_event)
         self.errors: deque[ErrorRecord] = deque(maxlen=ERROR_HISTORY)
+        self.errors_total = 0
+        """Errors noted so far (the history keeps the last ERROR_HISTORY)."""
         self._rest_m = np.asarray(self.geometry.arrays.rest_length_m)
         self._last_reset_unix_s = 0.0
         self._awaited_command = 0
@@ -135,6 +137,7 @@ class Controller:
     def note_error(self, source: str, message: str, when: float | None = None) -> None:
         """Remember an error for get_status and log it."""
         self.errors.append(ErrorRecord(time.time() if when is None else when, source, message))
+        self.errors_total += 1
         _log.warning("error", source=source, message=message)
 
     @property
@@ -543,6 +546,20 @@ class Controller:
             trajectory=state.trajectory if state is not None else None,
         )
 
+    def status_inputs(self, subscribers: int) -> tuple[object, ...]:
+        """What :meth:`status` depends on besides the clock: equal inputs, equal status."""
+        rt = self.rt
+        return (
+            rt.state,
+            rt.slow,
+            rt.started,
+            rt.alive,
+            self.errors_total,
+            self._last_reset_unix_s,
+            self.geometry,
+            subscribers,
+        )
+
     def status(self, *, subscribers: int = 0) -> Status:
         """Everything get_status reports."""
         state = self.rt.state
@@ -580,9 +597,10 @@ class Controller:
         ident = state.identify if state else None
         flags = StateFlag(state.state_flags) if state else StateFlag(0)
         link_stats: dict[str, Any] = dict(slow.link) if slow else {}
-        link_stats["state"] = (
-            state.link_state if state else ("starting" if self.rt.pid is not None else "none")
-        )
+        if state is not None:
+            link_stats["state"] = state.link_state
+        elif "state" not in link_stats:  # nothing from the real-time process yet
+            link_stats["state"] = "starting" if self.rt.pid is not None else "none"
         timing: dict[str, Any] = dict(slow.timing) if slow else {}
         for key in ("command_age", "cycle_latency"):
             if timing.get(key) is not None:

@@ -320,7 +320,13 @@ class LoopDriver:
         )
 
     def on_link_event(self, event: LinkEvent) -> None:
-        """Record board faults."""
+        """Record board faults; publish a refused link (no sample will follow to say so)."""
+        link = self.link
+        if link is not None and link.state is LinkState.REFUSED:
+            # The one event of a refusal (the session ignores the board from then on).
+            self.note_error("link", f"board refused: {link.last_error}")
+            self._published()
+            return
         if isinstance(event, BoardFault):
             f = event.fault
             name = f.code.name if isinstance(f.code, FaultCode) else str(f.code)

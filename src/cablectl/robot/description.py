@@ -1,0 +1,322 @@
+"""The robot and hardware description: N segments, routed cables, actuator maps (pydantic).
+
+One frozen model, loaded from TOML, says everything about a robot that the software needs:
+
+* ``[[segments]]``, base first (1 to 5): rest length, sections (``"continuous"`` for a
+  continuous backbone), bend limit, and as metadata the material and diameter;
+* ``[[cables]]``: which segment the cable ends on (``ends_on_segment``, 1-based; it passes
+  through every segment below it), its hole in each segment's discs (``route``: one
+  ``{radius_m, angle_rad | angle_deg}`` per segment from the base up to the one it ends on,
+  the angle measured in that segment's no-twist frame), an optional length offset, and its
+  ``[cables.actuator]``: board, channel, sign, zero, stroke and end-stop margin (mm);
+* optional ``[mechanics]``: what a calibration from motion capture adds beyond the geometry
+  (base pose of the tracker frame, the marker offset, per-cable slack and hysteresis).
+
+Actuator convention: position ``p = zero_mm + sign * 1000 * (L_zero - L)`` with ``L_zero`` the
+cable's actuator-side length at the straight shape (rest length plus ``length_offset_m``): with
+``sign = +1`` a higher position pulls the cable in (today's robot), with ``sign = -1`` a pull is
+negative (the FTDCR recordings).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+import tomli_w
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from cablectl.errors import ConfigError
+
+__all__ = [
+    "MAX_SEGMENTS",
+    "ActuatorMap",
+    "CableHole",
+    "CableMechanics",
+    "CableSpec",
+    "Mechanics",
+    "RobotDescription",
+    "SegmentSpec",
+]
+
+MAX_SEGMENTS = 5
+_DEG = math.pi / 180.0
+_FROZEN = ConfigDict(frozen=True, extra="forbid")
+
+
+def _deg_to_rad(data: Any, deg_key: str, rad_key: str) -> Any:
+    """Replace ``deg_key`` by ``rad_key`` in a dict (refusing both); anything else unchanged."""
+    if not isinstance(data, dict) or deg_key not in data:
+        return data
+    data = dict(data)
+    if rad_key in data:
+        raise ValueError(f"give {deg_key} or {rad_key}, not both")
+    value = data.pop(deg_key)
+    if isinstance(value, list | tuple):
+        data[rad_key] = [float(v) * _DEG for v in value]
+    else:
+        data[rad_key] = float(value) * _DEG
+    return data
+
+
+class SegmentSpec(BaseModel):
+    """One segment: rest length, sections, bend limit; material and diameter as metadata."""
+
+    model_config = _FROZEN
+
+    rest_length_m: float = Field(gt=0.0, le=10.0, description="backbone arc length")
+    sections: int | None = Field(
+        default=None, ge=1, le=1000, description="n sections (n + 1 discs); None = continuous"
+    )
+    max_bend_rad: float = Field(default=120.0 * _DEG, gt=0.0, le=2.0 * math.pi)
+    material: str = Field(default="", description="metadata only")
+    diameter_m: float | None = Field(default=None, gt=0.0, description="metadata only")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _accept_degrees(cls, data: Any) -> Any:
+        data = _deg_to_rad(data, "max_bend_deg", "max_bend_rad")
+        if isinstance(data, dict) and data.get("sections") == "continuous":
+            data = {**data, "sections": None}
+        return data
+
+
+class CableHole(BaseModel):
+    """Where a cable passes the discs of one segment: radius and angle in its frame."""
+
+    model_config = _FROZEN
+
+    radius_m: float = Field(ge=0.0, le=1.0, description="0 = a central channel")
+    angle_rad: float = Field(default=0.0, allow_inf_nan=False)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _accept_degrees(cls, data: Any) -> Any:
+        return _deg_to_rad(data, "angle_deg", "angle_rad")
+
+    @property
+    def xy_m(self) -> tuple[float, float]:
+        """Hole position ``(x, y)`` in the segment's disc frame, m."""
+        return self.radius_m * math.cos(self.angle_rad), self.radius_m * math.sin(self.angle_rad)
+
+
+class ActuatorMap(BaseModel):
+    """How a cable's actuator is wired and where its travel lies (mm at the edge)."""
+
+    model_config = _FROZEN
+
+    board: int = Field(default=0, ge=0, le=15)
+    channel: int = Field(ge=0, le=63)
+    sign: Literal[-1, 1] = 1
+    zero_mm: float = Field(default=0.0, allow_inf_nan=False, description="straight shape")
+    min_mm: float = Field(default=0.0, allow_inf_nan=False, description="travel start")
+    stroke_mm: float = Field(gt=0.0, le=10_000.0, description="travel from min_mm")
+    end_stop_margin_mm: float = Field(default=0.0, ge=0.0)
+    column: str | None = Field(
+        default=None, description="this actuator's column in a recording (e.g. servo_4_mm)"
+    )
+
+    @model_validator(mode="after")
+    def _zero_inside_travel(self) -> ActuatorMap:
+        low = self.min_mm + self.end_stop_margin_mm
+        high = self.min_mm + self.stroke_mm - self.end_stop_margin_mm
+        if not low <= self.zero_mm <= high:
+            raise ValueError(
+                f"zero_mm {self.zero_mm} is outside the usable travel [{low}, {high}] mm "
+                "(min_mm + end_stop_margin_mm ... min_mm + stroke_mm - end_stop_margin_mm)"
+            )
+        return self
+
+    @property
+    def usable_mm(self) -> tuple[float, float]:
+        """Lowest and highest position a target may ask for, mm."""
+        return (
+            self.min_mm + self.end_stop_margin_mm,
+            self.min_mm + self.stroke_mm - self.end_stop_margin_mm,
+        )
+
+
+class CableSpec(BaseModel):
+    """One cable: the segment it ends on, its holes in every segment it passes, its actuator."""
+
+    model_config = _FROZEN
+
+    name: str = Field(min_length=1)
+    ends_on_segment: int = Field(ge=1, le=MAX_SEGMENTS, description="1-based, base = 1")
+    route: tuple[CableHole, ...] = Field(
+        min_length=1, description="one hole per segment, base first, up to ends_on_segment"
+    )
+    length_offset_m: float = Field(
+        default=0.0, ge=-0.05, le=0.05, description="length at the zero position minus nominal"
+    )
+    actuator: ActuatorMap
+
+    @model_validator(mode="after")
+    def _route_matches_end(self) -> CableSpec:
+        if len(self.route) != self.ends_on_segment:
+            raise ValueError(
+                f"cable {self.name!r} ends on segment {self.ends_on_segment} and so needs "
+                f"{self.ends_on_segment} route entries (one per segment it passes), got "
+                f"{len(self.route)}"
+            )
+        return self
+
+
+class CableMechanics(BaseModel):
+    """Per cable, what motion capture adds: slack taken up before a pull bites, hysteresis."""
+
+    model_config = _FROZEN
+
+    slack_mm: float = Field(default=0.0, ge=0.0, le=50.0)
+    hysteresis_mm: float = Field(default=0.0, ge=0.0, le=50.0, description="play width")
+    gain: float = Field(default=1.0, gt=0.0, le=5.0, description="effective / commanded")
+
+
+class Mechanics(BaseModel):
+    """Calibrated extras beyond the geometry: tracker base pose, marker offset, per-cable terms."""
+
+    model_config = _FROZEN
+
+    base_position_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    base_rotation_vector_rad: tuple[float, float, float] = Field(
+        default=(0.0, 0.0, 0.0), description="axis * angle: robot base frame in tracker frame"
+    )
+    marker_offset_m: float = Field(default=0.0, ge=-0.5, le=0.5, description="along tip z")
+    cables: tuple[CableMechanics, ...] = Field(
+        default=(), description="empty or one per cable, in the cables' order"
+    )
+
+
+class RobotDescription(BaseModel):
+    """The whole robot: segments (base first), cables with routing and actuators, mechanics."""
+
+    model_config = _FROZEN
+
+    name: str = Field(default="robot", min_length=1)
+    segments: tuple[SegmentSpec, ...] = Field(min_length=1, max_length=MAX_SEGMENTS)
+    cables: tuple[CableSpec, ...] = Field(min_length=3)
+    mechanics: Mechanics = Mechanics()
+
+    @field_validator("cables")
+    @classmethod
+    def _unique_cables(cls, cables: tuple[CableSpec, ...]) -> tuple[CableSpec, ...]:
+        names = [c.name for c in cables]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise ValueError(f"cable names must be unique, repeated: {dup}")
+        wires = [(c.actuator.board, c.actuator.channel) for c in cables]
+        clash = sorted({w for w in wires if wires.count(w) > 1})
+        if clash:
+            raise ValueError(f"two cables on one (board, channel): {clash}")
+        cols = [c.actuator.column for c in cables if c.actuator.column is not None]
+        if len(set(cols)) != len(cols):
+            raise ValueError("two cables read the same recording column")
+        return cables
+
+    @model_validator(mode="after")
+    def _every_segment_actuated(self) -> RobotDescription:
+        n = len(self.segments)
+        for c in self.cables:
+            if c.ends_on_segment > n:
+                raise ValueError(
+                    f"cable {c.name!r} ends on segment {c.ends_on_segment}, "
+                    f"but the robot has {n} segments"
+                )
+        for j in range(1, n + 1):
+            ending = [c for c in self.cables if c.ends_on_segment == j]
+            if len(ending) < 3:
+                raise ValueError(
+                    f"segment {j} has {len(ending)} cables ending on it; bending it in any "
+                    "direction needs at least 3"
+                )
+            xy = [c.route[j - 1].xy_m for c in ending]
+            # the holes must span the plane around the backbone: not all on one line
+            x0, y0 = xy[0]
+            spread = max(
+                abs((x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0))
+                for (x1, y1) in xy[1:]
+                for (x2, y2) in xy[1:]
+            )
+            if spread < 1e-12:
+                raise ValueError(
+                    f"the holes of the cables ending on segment {j} lie on one line: "
+                    "their lengths cannot tell every bend apart"
+                )
+        m = self.mechanics.cables
+        if m and len(m) != len(self.cables):
+            raise ValueError(
+                f"mechanics.cables needs one entry per cable ({len(self.cables)}), got {len(m)}"
+            )
+        return self
+
+    @property
+    def segment_count(self) -> int:
+        """Number of segments N."""
+        return len(self.segments)
+
+    @property
+    def cable_count(self) -> int:
+        """Number of cables C."""
+        return len(self.cables)
+
+    def cable_mechanics(self) -> tuple[CableMechanics, ...]:
+        """Per cable its mechanics (defaults when the file gives none)."""
+        return self.mechanics.cables or tuple(CableMechanics() for _ in self.cables)
+
+    # -- TOML --------------------------------------------------------------------------
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> RobotDescription:
+        """Validate a parsed TOML table; raise :class:`ConfigError` naming what is wrong."""
+        try:
+            return cls.model_validate(data)
+        except ValidationError as exc:
+            lines = [
+                f"  {'.'.join(str(p) for p in e['loc']) or '(robot)'}: {e['msg']}"
+                for e in exc.errors()
+            ]
+            raise ConfigError("invalid robot description:\n" + "\n".join(lines)) from exc
+
+    @classmethod
+    def from_toml_str(cls, text: str) -> RobotDescription:
+        """Parse a description from TOML text; raise :class:`ConfigError` when invalid."""
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"robot description TOML is malformed: {exc}") from exc
+        return cls.from_dict(data)
+
+    @classmethod
+    def from_toml(cls, path: str | Path) -> RobotDescription:
+        """Load a description from a TOML file; raise :class:`ConfigError` when unreadable."""
+        try:
+            text = Path(path).read_text(encoding="utf-8")
+        except OSError as exc:
+            raise ConfigError(f"cannot read robot file {path}: {exc}") from exc
+        try:
+            return cls.from_toml_str(text)
+        except ConfigError as exc:
+            raise ConfigError(f"{path}: {exc}") from exc
+
+    def to_toml_str(self) -> str:
+        """Serialise to TOML in SI/radian fields (None fields left out)."""
+        data = self.model_dump(exclude_none=True)
+        for seg in data["segments"]:
+            if seg.get("sections") is None:
+                seg["sections"] = "continuous"
+        return tomli_w.dumps(_lists(data))
+
+    def save_toml(self, path: str | Path) -> None:
+        """Write :meth:`to_toml_str` to ``path``."""
+        Path(path).write_text(self.to_toml_str(), encoding="utf-8")
+
+
+def _lists(value: Any) -> Any:
+    """Tuples to lists, recursively (tomli_w writes lists)."""
+    if isinstance(value, dict):
+        return {k: _lists(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_lists(v) for v in value]
+    return value

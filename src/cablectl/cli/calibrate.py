@@ -4,6 +4,10 @@ Both drive the robot through the daemon (``--socket``), read a reference (``--re
 ``emulator:CONTROL_SOCKET``, ``manual``, ``csv:FILE``, or for the sensors ``hardstops``),
 fit, write ``--out`` atomically with its metadata and a residual plot beside it (``.png``),
 and make the running daemon use it at once (``load_calibration`` / ``load_geometry``).
+
+``calibrate model --robot-file ROBOT --reference csv:FILE [--validate csv:FILE] --out OUT``
+needs no daemon: it fits the robot description to a motion-capture recording and writes the
+fitted description to OUT and the errors (RMSE, median, p95) as JSON beside it.
 """
 
 from __future__ import annotations
@@ -50,11 +54,64 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
             )
         else:
             q.add_argument("--poses", type=int, default=40, help="poses (default 40)")
+            q.add_argument(
+                "--robot-file",
+                metavar="ROBOT",
+                default=None,
+                help="fit this robot description to a motion-capture recording "
+                "(--reference csv:FILE; no daemon)",
+            )
+            q.add_argument(
+                "--validate", metavar="csv:FILE", default=None, help="held-out recording"
+            )
+            q.add_argument(
+                "--model",
+                default="statics+hysteresis",
+                help="with --robot-file: cc | statics | statics+hysteresis (default)",
+            )
+            q.add_argument(
+                "--max-evaluations",
+                type=int,
+                default=60,
+                help="with --robot-file: least-squares iterations (default 60)",
+            )
         q.set_defaults(handler=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
+    if getattr(args, "robot_file", None) is not None:
+        return _mocap(args)
+    if getattr(args, "validate", None) is not None:
+        from cablectl.errors import UsageError
+
+        raise UsageError("--validate needs --robot-file (a motion-capture fit)")
     return asyncio.run(_calibrate(args))
+
+
+def _mocap(args: argparse.Namespace) -> int:
+    from cablectl.calibration.mocap_run import mocap_to_file
+
+    run = mocap_to_file(
+        args.robot_file,
+        args.reference,
+        args.out,
+        validate=args.validate,
+        model=args.model,
+        max_evaluations=args.max_evaluations,
+    )
+    f = run.fit
+    line = (
+        f"wrote {run.out} and {run.report}: model {f.model}, "
+        f"fit RMSE {f.train.rmse_mm:.2f} mm on {f.train.count} samples"
+    )
+    if f.validation is not None:
+        v = f.validation
+        line += (
+            f"; held out ({v.count}): RMSE {v.rmse_mm:.2f} mm, median {v.median_mm:.2f} mm, "
+            f"p95 {v.p95_mm:.2f} mm"
+        )
+    print(line)
+    return 0
 
 
 async def _calibrate(args: argparse.Namespace) -> int:

@@ -187,6 +187,12 @@ class Mechanics(BaseModel):
     cables: tuple[CableMechanics, ...] = Field(
         default=(), description="empty or one per cable, in the cables' order"
     )
+    model: Literal["cc", "statics", "statics+hysteresis"] = Field(
+        default="cc", description="how actuator positions become a shape (calibration/mocap.py)"
+    )
+    log10_stiffness_ratio: tuple[float, ...] = Field(
+        default=(), description="statics: per segment log10(k_cable / EI) [1/m^2]"
+    )
 
 
 class RobotDescription(BaseModel):
@@ -244,6 +250,12 @@ class RobotDescription(BaseModel):
                     f"the holes of the cables ending on segment {j} lie on one line: "
                     "their lengths cannot tell every bend apart"
                 )
+        ratio = self.mechanics.log10_stiffness_ratio
+        if ratio and len(ratio) != n:
+            raise ValueError(
+                f"mechanics.log10_stiffness_ratio needs one value per segment ({n}), "
+                f"got {len(ratio)}"
+            )
         m = self.mechanics.cables
         if m and len(m) != len(self.cables):
             raise ValueError(

@@ -1,0 +1,527 @@
+"""Calibration of a robot description from motion capture: actuator positions -> tracked tip.
+
+A recording (CSV: ``timestamp``, ``pattern_label``, one column per actuator in mm, ``tip_x``,
+``tip_y``, ``tip_z`` in mm; the actuator columns named in the description's
+``actuator.column``) is fitted by :func:`scipy.optimize.least_squares` with one of these
+models, from the simplest to the one that explains the data best:
+
+``cc``
+    Kinematic constant curvature: every cable's length follows its actuator (times a gain
+    per segment), the shape is solved from the lengths (:func:`lengths_to_arcs`). Parameters:
+    base pose (6), marker offset, per segment gain, angle offset and length scale.
+``statics``
+    Gravity-free statics on the same kinematics: the shape minimises the backbone's bending
+    energy ``sum_j EI_j s_j |k_j|^2 / 2`` plus the cables' elastic energy
+    ``sum_c k_t stretch_c^2 / 2`` (``stretch_c`` = path length in the shape minus the length
+    the actuator leaves, only when positive: a cable cannot push). So a cable that the
+    kinematic model would have to lengthen goes slack instead, the cables of an upper segment
+    bend the segments below them by their tension, and each segment's stiffness weights how
+    the bend is split. Parameters: as ``cc`` (gain per cable) plus per cable a slack length,
+    per segment the stiffness ratio ``k_t / EI_j``.
+``statics+hysteresis``
+    ``statics`` with each actuator's displacement passed through a play (backlash) operator
+    of fitted width before it reaches the cable: the motion direction decides which side of
+    the play the cable is on, so the same actuator positions reach different tips on a pull
+    and on a release.
+
+The fitted description carries the geometry (hole angles, length offsets) and the extras in
+``[mechanics]``; :func:`predict_tips_m` evaluates any fitted description on a recording.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.optimize import least_squares
+
+from cablectl.errors import ConfigError, KinematicsError
+from cablectl.robot.description import RobotDescription
+from cablectl.robot.kinematics import (
+    RoutedModel,
+    cable_lengths,
+    cable_lengths_jacobian_u,
+    lengths_to_arcs,
+    routed_model,
+    segment_frames,
+    u_to_arcs,
+)
+
+__all__ = [
+    "MODELS",
+    "ErrorStats",
+    "MocapFit",
+    "Recording",
+    "error_stats",
+    "fit_recording",
+    "initial_parameters",
+    "play_operator",
+    "predict_tips_m",
+    "read_recording",
+    "rotation_from_vector",
+]
+
+FloatArray = NDArray[np.float64]
+MODELS = ("cc", "statics", "statics+hysteresis")
+
+
+@dataclass(frozen=True, slots=True)
+class Recording:
+    """A motion-capture recording in the description's cable order."""
+
+    timestamps_s: FloatArray
+    labels: tuple[str, ...]
+    positions_mm: FloatArray
+    """(T, C) actuator positions, the description's cables in order."""
+    tips_m: FloatArray
+    """(T, 3) tracked marker positions, tracker frame."""
+
+
+def _columns(description: RobotDescription) -> list[str]:
+    cols = [c.actuator.column for c in description.cables]
+    missing = [c.name for c, col in zip(description.cables, cols, strict=True) if col is None]
+    if missing:
+        raise ConfigError(f"robot file: no actuator.column for cables {missing}")
+    return [str(c) for c in cols]
+
+
+def read_recording(path: str | Path, description: RobotDescription) -> Recording:
+    """Read a recording CSV; raise :class:`ConfigError` on a missing file, column or value."""
+    cols = _columns(description)
+    try:
+        with Path(path).open(newline="", encoding="utf-8") as fh:
+            rows = list(csv.DictReader(fh))
+    except OSError as exc:
+        raise ConfigError(f"cannot read recording {path}: {exc}") from exc
+    if not rows:
+        raise ConfigError(f"recording {path} has no rows")
+    need = ["timestamp", "tip_x", "tip_y", "tip_z", *cols]
+    absent = [c for c in need if c not in rows[0]]
+    if absent:
+        raise ConfigError(f"recording {path} lacks the columns {absent}")
+    try:
+        ts = np.array([float(r["timestamp"]) for r in rows])
+        pos = np.array([[float(r[c]) for c in cols] for r in rows])
+        tips = np.array([[float(r[k]) for k in ("tip_x", "tip_y", "tip_z")] for r in rows])
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"recording {path}: a value is not a number ({exc})") from exc
+    if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(tips)) and np.all(np.isfinite(ts))):
+        raise ConfigError(f"recording {path}: values must be finite")
+    order = np.argsort(ts, kind="stable")
+    labels = tuple(str(rows[i].get("pattern_label", "")) for i in order)
+    return Recording(ts[order], labels, pos[order], tips[order] * 1e-3)
+
+
+def rotation_from_vector(v: ArrayLike) -> FloatArray:
+    """Rotation matrix (3, 3) of an axis-angle vector (rad), Rodrigues' formula."""
+    w = np.asarray(v, dtype=np.float64)
+    angle = float(np.linalg.norm(w))
+    k = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    # sin(a)/a and (1 - cos a)/a^2 stay exact at a = 0
+    a = math.sin(angle) / angle if angle > 1e-12 else 1.0
+    b = (1.0 - math.cos(angle)) / angle**2 if angle > 1e-6 else 0.5
+    out: FloatArray = np.eye(3) + a * k + b * (k @ k)
+    return out
+
+
+def play_operator(x: ArrayLike, width: ArrayLike) -> FloatArray:
+    """Backlash (play) operator along axis 0: the output follows ``x`` only beyond ``width/2``.
+
+    ``x`` is (T, C), ``width`` (C,); the output starts at ``x[0]`` and is moved by the input
+    only when the input leaves the band ``[y - width/2, y + width/2]``.
+    """
+    xs = np.asarray(x, dtype=np.float64)
+    half = 0.5 * np.asarray(width, dtype=np.float64)
+    out = np.empty_like(xs)
+    y = xs[0].copy()
+    for t in range(xs.shape[0]):
+        y = np.minimum(np.maximum(y, xs[t] - half), xs[t] + half)
+        out[t] = y
+    return out
+
+
+# -- parameters --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class _Block:
+    name: str
+    init: FloatArray
+    lower: FloatArray
+    upper: FloatArray
+    scale: FloatArray
+
+
+@dataclass(frozen=True, slots=True)
+class _Layout:
+    blocks: tuple[_Block, ...]
+
+    def split(self, x: FloatArray) -> dict[str, FloatArray]:
+        out: dict[str, FloatArray] = {}
+        i = 0
+        for b in self.blocks:
+            out[b.name] = x[i : i + b.init.size]
+            i += b.init.size
+        return out
+
+    def stack(self, attr: str) -> FloatArray:
+        return np.concatenate([getattr(b, attr) for b in self.blocks])
+
+
+def _block(name: str, init: ArrayLike, bound: ArrayLike, scale: ArrayLike) -> _Block:
+    i = np.atleast_1d(np.asarray(init, dtype=np.float64))
+    bnd = np.broadcast_to(np.asarray(bound, dtype=np.float64), i.shape)
+    return _Block(
+        name, i, i - bnd, i + bnd, np.broadcast_to(np.asarray(scale, dtype=np.float64), i.shape)
+    )
+
+
+# -- models ------------------------------------------------------------------------------
+
+
+def _with_geometry(
+    description: RobotDescription, cable_angles: FloatArray, length_scale: FloatArray
+) -> RobotDescription:
+    """The description with each cable's holes turned by its angle (along its whole route)
+    and the segments' rest lengths scaled."""
+    data: dict[str, Any] = description.model_dump()
+    for j, seg in enumerate(data["segments"]):
+        seg["rest_length_m"] *= float(length_scale[j])
+    for cab, turn in zip(data["cables"], cable_angles, strict=True):
+        for hole in cab["route"]:
+            hole["angle_rad"] = math.remainder(hole["angle_rad"] + float(turn), 2 * math.pi)
+    return RobotDescription.model_validate(data)
+
+
+def _marker(arcs: FloatArray, offset_m: float) -> FloatArray:
+    frames = segment_frames(arcs)[..., -1, :, :]
+    result: FloatArray = frames[..., :3, 3] + offset_m * frames[..., :3, 2]
+    return result
+
+
+class _Statics:
+    """The gravity-free energy minimum, solved per sample by damped Gauss-Newton (warm start)."""
+
+    def __init__(self) -> None:
+        self.warm: dict[int, FloatArray] = {}
+
+    def solve(
+        self,
+        m: RoutedModel,
+        available_m: FloatArray,
+        ratio_per_m2: FloatArray,
+        key: int,
+        iterations: int = 40,
+    ) -> FloatArray:
+        """Curvature vectors (T, N, 2) of the minimum; ``ratio`` = k_t / EI per segment."""
+        t, n = available_m.shape[0], m.segment_count
+        k = self.warm.get(key)
+        k = np.zeros((t, n, 2)) if k is None or k.shape != (t, n, 2) else k.copy()
+        u = np.empty((t, n, 3))
+        u[..., 0] = m.rest_length_m
+        bend_weight = np.repeat(m.rest_length_m / ratio_per_m2, 2)  # EI s / k_t
+        for _ in range(iterations):
+            u[..., 1:] = k
+            path = cable_lengths(u_to_arcs(u), m)
+            jac = cable_lengths_jacobian_u(u, m)[..., 1:].reshape(t, m.cable_count, 2 * n)
+            stretch = path - available_m
+            # a smooth hinge (width 5 um) keeps the Newton steps well defined at slack
+            eps = 5e-6
+            root = np.sqrt(stretch * stretch + eps * eps)
+            tension = 0.5 * (stretch + root)
+            dtension = 0.5 * (1.0 + stretch / root)
+            q = k.reshape(t, 2 * n)
+            grad = bend_weight * q + np.einsum("tc,tci->ti", tension, jac)
+            hess = np.einsum("tc,tci,tcj->tij", dtension, jac, jac)
+            hess += np.eye(2 * n) * bend_weight
+            step = np.linalg.solve(hess, grad[..., None])[..., 0]
+            limit = 0.5 * np.repeat(m.max_curvature_per_m, 2)
+            step = np.clip(step, -limit, limit)
+            k = (q - step).reshape(t, n, 2)
+            if float(np.max(np.abs(step))) < 1e-9:
+                break
+        self.warm[key] = k
+        return k
+
+
+@dataclass
+class _Problem:
+    description: RobotDescription
+    model: str
+    layout: _Layout = field(init=False)
+    statics: _Statics = field(default_factory=_Statics)
+
+    def __post_init__(self) -> None:
+        d = self.description
+        n, c = d.segment_count, d.cable_count
+        mech = d.mechanics
+        blocks = [
+            _block("base_position_mm", np.array(mech.base_position_m) * 1e3, 300.0, 10.0),
+            _block("base_rotation_rad", mech.base_rotation_vector_rad, math.pi, 0.1),
+            _block("marker_offset_mm", mech.marker_offset_m * 1e3, 20.0, 1.0),
+            _block("segment_length_scale", np.ones(n), 0.3, 0.05),
+        ]
+        if self.model == "cc":
+            # per segment: one turn of its cable set and one gain
+            blocks.append(_block("set_angle_rad", np.zeros(n), 0.6, 0.1))
+            blocks.append(_block("segment_gain", np.ones(n), [0.9] * n, 0.1))
+        else:
+            blocks.append(_block("cable_angle_rad", np.zeros(c), 0.6, 0.1))
+            blocks.append(_block("cable_gain", np.ones(c), 0.9, 0.1))
+            blocks.append(_block("cable_slack_mm", np.zeros(c), [3.0] * c, 0.3))
+            # log10 of k_t / EI [1/m^2]: 1e5 makes the cables near inextensible for this scale
+            blocks.append(_block("log_stiffness_ratio", np.full(n, 6.0), 3.0, 0.3))
+            if self.model == "statics+hysteresis":
+                blocks.append(_block("play_mm", np.full(c, 0.5), 0.5, 0.1))
+        self.layout = _Layout(tuple(blocks))
+
+    def _angles(self, p: dict[str, FloatArray]) -> FloatArray:
+        if "cable_angle_rad" in p:
+            return p["cable_angle_rad"]
+        ends = [cab.ends_on_segment - 1 for cab in self.description.cables]
+        angles: FloatArray = p["set_angle_rad"][ends]
+        return angles
+
+    def base(self, p: dict[str, FloatArray]) -> tuple[FloatArray, FloatArray]:
+        return rotation_from_vector(p["base_rotation_rad"]), p["base_position_mm"] * 1e-3
+
+    def predict(self, x: FloatArray, rec: Recording, key: int) -> FloatArray:
+        """Predicted marker positions (T, 3) in the tracker frame, m."""
+        p = self.layout.split(x)
+        d = _with_geometry(self.description, self._angles(p), p["segment_length_scale"])
+        m = routed_model(d)
+        seg_of = m.ends_on
+        if self.model == "cc":
+            gain = p["segment_gain"][seg_of]
+            lengths = m.zero_lengths_m - m.sign * 1e-3 * gain * (rec.positions_mm - m.zero_mm)
+            arcs = lengths_to_arcs(lengths, m)
+        else:
+            disp = rec.positions_mm - m.zero_mm
+            if self.model == "statics+hysteresis":
+                disp = play_operator(disp, p["play_mm"])
+            available = (
+                m.zero_lengths_m
+                + 1e-3 * p["cable_slack_mm"]
+                - m.sign * 1e-3 * p["cable_gain"] * disp
+            )
+            k = self.statics.solve(m, available, 10.0 ** p["log_stiffness_ratio"], key)
+            u = np.empty((k.shape[0], m.segment_count, 3))
+            u[..., 0] = m.rest_length_m
+            u[..., 1:] = k
+            arcs = u_to_arcs(u)
+        marker = _marker(arcs, float(p["marker_offset_mm"][0]) * 1e-3)
+        rot, pos = self.base(p)
+        result: FloatArray = marker @ rot.T + pos
+        return result
+
+    def fitted_description(self, x: FloatArray) -> RobotDescription:
+        p = self.layout.split(x)
+        d = _with_geometry(self.description, self._angles(p), p["segment_length_scale"])
+        data: dict[str, Any] = d.model_dump()
+        mech = data["mechanics"]
+        mech["base_position_m"] = tuple(float(v) * 1e-3 for v in p["base_position_mm"])
+        mech["base_rotation_vector_rad"] = tuple(float(v) for v in p["base_rotation_rad"])
+        mech["marker_offset_m"] = float(p["marker_offset_mm"][0]) * 1e-3
+        c = d.cable_count
+        if self.model == "cc":
+            gains = p["segment_gain"][[cab.ends_on_segment - 1 for cab in d.cables]]
+            slack = np.zeros(c)
+            play = np.zeros(c)
+        else:
+            gains = p["cable_gain"]
+            slack = p["cable_slack_mm"]
+            play = p["play_mm"] if "play_mm" in p else np.zeros(c)
+        mech["cables"] = [
+            {"gain": float(g), "slack_mm": float(max(s, 0.0)), "hysteresis_mm": float(w)}
+            for g, s, w in zip(gains, slack, play, strict=True)
+        ]
+        # negative fitted slack is a cable crimped short: an offset, not slack
+        for cab, s in zip(data["cables"], slack, strict=True):
+            cab["length_offset_m"] = float(min(s, 0.0)) * 1e-3 + cab["length_offset_m"]
+        if self.model != "cc":
+            mech["log10_stiffness_ratio"] = [float(v) for v in p["log_stiffness_ratio"]]
+        mech["model"] = self.model
+        return RobotDescription.model_validate(data)
+
+
+# -- fitting -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class ErrorStats:
+    """Tip error statistics of a prediction, mm."""
+
+    rmse_mm: float
+    median_mm: float
+    p95_mm: float
+    max_mm: float
+    count: int
+
+    def as_dict(self) -> dict[str, float | int]:
+        """JSON-ready."""
+        return {
+            "rmse_mm": self.rmse_mm,
+            "median_mm": self.median_mm,
+            "p95_mm": self.p95_mm,
+            "max_mm": self.max_mm,
+            "count": self.count,
+        }
+
+
+def error_stats(predicted_m: ArrayLike, measured_m: ArrayLike) -> ErrorStats:
+    """RMSE, median, 95th percentile and max of the tip distance, mm."""
+    e = np.linalg.norm(np.asarray(predicted_m) - np.asarray(measured_m), axis=-1) * 1e3
+    return ErrorStats(
+        float(np.sqrt(np.mean(e**2))),
+        float(np.median(e)),
+        float(np.percentile(e, 95)),
+        float(np.max(e)),
+        int(e.size),
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class MocapFit:
+    """A fitted description and its errors on the fitted and the held-out recording."""
+
+    model: str
+    description: RobotDescription
+    parameters: dict[str, tuple[float, ...]]
+    train: ErrorStats
+    validation: ErrorStats | None
+    evaluations: int
+
+    def report(self) -> dict[str, Any]:
+        """JSON-ready summary."""
+        return {
+            "model": self.model,
+            "parameters": {k: list(v) for k, v in self.parameters.items()},
+            "train": self.train.as_dict(),
+            "validation": None if self.validation is None else self.validation.as_dict(),
+            "evaluations": self.evaluations,
+        }
+
+
+def _initial_base(problem: _Problem, x: FloatArray, rec: Recording) -> FloatArray:
+    """Start the base pose where the straight robot's tip meets the data's rest samples."""
+    x = x.copy()
+    p = problem.layout.split(x)
+    if np.allclose(p["base_position_mm"], 0.0) and np.allclose(p["base_rotation_rad"], 0.0):
+        rest = np.linalg.norm(rec.positions_mm - np.median(rec.positions_mm, axis=0), axis=1)
+        near = rest <= np.percentile(rest, 5)
+        centroid = np.mean(rec.tips_m, axis=0)
+        tip0 = np.mean(rec.tips_m[near], axis=0)
+        axis = tip0 - centroid
+        length = sum(s.rest_length_m for s in problem.description.segments)
+        z = axis / max(float(np.linalg.norm(axis)), 1e-12)
+        # a rotation taking +z to the rest direction, then the base below the rest tip
+        cross = np.cross([0.0, 0.0, 1.0], z)
+        angle = math.atan2(float(np.linalg.norm(cross)), float(z[2]))
+        vec = cross / max(float(np.linalg.norm(cross)), 1e-12) * angle
+        i = 0
+        for b in problem.layout.blocks:
+            if b.name == "base_rotation_rad":
+                x[i : i + 3] = vec
+            if b.name == "base_position_mm":
+                x[i : i + 3] = (tip0 - z * length) * 1e3
+            i += b.init.size
+    return x
+
+
+def fit_recording(
+    description: RobotDescription,
+    train: Recording,
+    *,
+    validation: Recording | None = None,
+    model: str = "statics+hysteresis",
+    max_evaluations: int = 200,
+    start: MocapFit | None = None,
+    progress: Callable[[int, float], None] | None = None,
+) -> MocapFit:
+    """Fit ``model`` (one of :data:`MODELS`) to ``train``; score it on ``validation``.
+
+    Raises :class:`ConfigError` for an unknown model, mismatched shapes or too little data.
+    """
+    if model not in MODELS:
+        raise ConfigError(f"unknown model {model!r}; choose one of {', '.join(MODELS)}")
+    if train.positions_mm.shape[1] != description.cable_count:
+        raise ConfigError("the recording's columns do not match the robot's cables")
+    problem = _Problem(description, model)
+    layout = problem.layout
+    if train.positions_mm.shape[0] * 3 < 2 * layout.stack("init").size:
+        raise ConfigError(f"too few samples ({train.positions_mm.shape[0]}) for model {model}")
+    x0 = _initial_base(problem, layout.stack("init"), train)
+    lower, upper = layout.stack("lower"), layout.stack("upper")
+    x0 = np.clip(x0, lower, upper)
+    if start is not None:
+        x0 = _carry(problem, start, x0)
+    count = [0]
+
+    def residuals(x: FloatArray) -> FloatArray:
+        count[0] += 1
+        try:
+            out: FloatArray = (problem.predict(x, train, key=0) - train.tips_m).ravel() * 1e3
+        except (KinematicsError, ValueError):
+            out = np.full(train.tips_m.size, 1e3)
+        if progress is not None:
+            progress(count[0], float(np.sqrt(np.mean(out**2))))
+        return out
+
+    result = least_squares(
+        residuals,
+        x0,
+        bounds=(lower, upper),
+        x_scale=layout.stack("scale"),
+        diff_step=1e-5,
+        max_nfev=max_evaluations,
+        method="trf",
+    )
+    x = np.asarray(result.x)
+    fitted = problem.fitted_description(x)
+    train_stats = error_stats(problem.predict(x, train, key=0), train.tips_m)
+    val_stats = None
+    if validation is not None:
+        val_stats = error_stats(problem.predict(x, validation, key=1), validation.tips_m)
+    params = {k: tuple(float(v) for v in vals) for k, vals in layout.split(x).items()}
+    return MocapFit(model, fitted, params, train_stats, val_stats, count[0])
+
+
+def _carry(problem: _Problem, start: MocapFit, x0: FloatArray) -> FloatArray:
+    """Start from the parameters of an earlier fit where the blocks share a name."""
+    x = x0.copy()
+    i = 0
+    for b in problem.layout.blocks:
+        if b.name in start.parameters and len(start.parameters[b.name]) == b.init.size:
+            x[i : i + b.init.size] = np.clip(start.parameters[b.name], b.lower, b.upper)
+        i += b.init.size
+    return x
+
+
+def initial_parameters(description: RobotDescription, model: str) -> dict[str, FloatArray]:
+    """The parameter blocks of ``model`` at their starting values (nominal geometry)."""
+    problem = _Problem(description, model)
+    return problem.layout.split(problem.layout.stack("init"))
+
+
+def predict_tips_m(
+    description: RobotDescription,
+    model: str,
+    parameters: Mapping[str, ArrayLike],
+    recording: Recording,
+) -> FloatArray:
+    """Marker positions (T, 3) [m], tracker frame, that ``model`` with ``parameters``
+    (the blocks of :func:`initial_parameters`, all of them) predicts for a recording."""
+    problem = _Problem(description, model)
+    x = np.concatenate(
+        [
+            np.atleast_1d(np.asarray(parameters[b.name], dtype=np.float64))
+            for b in problem.layout.blocks
+        ]
+    )
+    return problem.predict(x, recording, key=0)

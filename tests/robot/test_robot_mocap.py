@@ -1,0 +1,219 @@
+"""Calibration from motion capture: a synthetic recording of a known robot is fitted back.
+
+The real recordings (shared/reference/tdcr-mocap beside the clone, or CABLECTL_MOCAP_DIR) are
+only read by the last test, skipped when they are absent.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cablectl.calibration.mocap import (
+    Recording,
+    error_stats,
+    fit_recording,
+    initial_parameters,
+    play_operator,
+    predict_tips_m,
+    read_recording,
+)
+from cablectl.cli import main
+from cablectl.errors import ConfigError
+from cablectl.robot import RobotDescription
+
+ROOT = Path(__file__).resolve().parents[2]
+FTDCR = ROOT / "examples" / "robots" / "ftdcr-v4.toml"
+MOCAP_DIR = Path(
+    os.environ.get("CABLECTL_MOCAP_DIR", ROOT.parent / "shared" / "reference" / "tdcr-mocap")
+)
+
+
+def _positions(rng: np.random.Generator, count: int, cables: int) -> np.ndarray:
+    """Smooth random pulls (mm, negative = in) per segment's cable set, starting at rest."""
+    t = np.linspace(0.0, 1.0, count)
+    out = np.zeros((count, cables))
+    for c in range(cables):
+        f = rng.uniform(1.0, 4.0)
+        out[:, c] = -rng.uniform(0.5, 3.0) * (1 - np.cos(2 * np.pi * f * t + rng.uniform(0, 1)))
+    out[:5] = 0.0
+    return out
+
+
+def _synthetic(model: str, truth: dict[str, np.ndarray], count: int, seed: int) -> Recording:
+    d = RobotDescription.from_toml(FTDCR)
+    rng = np.random.default_rng(seed)
+    pos = _positions(rng, count, d.cable_count)
+    rec = Recording(
+        np.arange(count, dtype=np.float64) * 0.5, ("synthetic",) * count, pos, np.zeros((count, 3))
+    )
+    tips = predict_tips_m(d, model, truth, rec)
+    return Recording(rec.timestamps_s, rec.labels, pos, tips)
+
+
+def _truth(model: str) -> dict[str, np.ndarray]:
+    d = RobotDescription.from_toml(FTDCR)
+    p = {k: v.copy() for k, v in initial_parameters(d, model).items()}
+    p["base_position_mm"] = np.array([4.0, -3.0, 6.0])
+    p["base_rotation_rad"] = np.array([0.04, -0.03, 0.3])
+    p["marker_offset_mm"] = np.array([9.0])
+    p["segment_length_scale"] = np.array([1.04, 0.97, 1.02])
+    if model == "cc":
+        p["set_angle_rad"] = np.array([0.0, 0.06, -0.05])
+        p["segment_gain"] = np.array([0.85, 0.9, 0.8])
+    else:
+        p["cable_gain"] = np.array([0.9, 0.85, 0.95, 0.9, 0.8, 0.9, 0.95, 0.85, 0.9])
+        p["cable_slack_mm"] = np.array([0.3, 0.0, 0.2, 0.0, 0.4, 0.1, 0.0, 0.2, 0.3])
+        p["log_stiffness_ratio"] = np.array([6.3, 6.0, 5.8])
+        if "play_mm" in p:
+            p["play_mm"] = np.array([0.4, 0.6, 0.3, 0.5, 0.4, 0.7, 0.5, 0.3, 0.6])
+    return p
+
+
+def test_cc_fit_recovers_the_parameters() -> None:
+    truth = _truth("cc")
+    train = _synthetic("cc", truth, 200, seed=1)
+    held = _synthetic("cc", truth, 60, seed=2)
+    d = RobotDescription.from_toml(FTDCR)
+    fit = fit_recording(d, train, validation=held, model="cc", max_evaluations=60)
+    assert fit.train.rmse_mm < 1e-3
+    assert fit.validation is not None
+    assert fit.validation.rmse_mm < 1e-3
+    # the base turn about z and a common turn of every cable set are one motion: compare
+    # the set angles relative to segment 1's
+    got = {k: np.array(v) for k, v in fit.parameters.items()}
+    got["set_angle_rad"] = got["set_angle_rad"] - got["set_angle_rad"][0]
+    for name in ("base_position_mm", "marker_offset_mm", "segment_length_scale", "segment_gain"):
+        np.testing.assert_allclose(got[name], truth[name], atol=2e-3, err_msg=name)
+    np.testing.assert_allclose(got["set_angle_rad"], truth["set_angle_rad"], atol=2e-3)
+
+
+def test_hysteresis_model_fits_its_own_data_better_than_cc() -> None:
+    truth = _truth("statics+hysteresis")
+    train = _synthetic("statics+hysteresis", truth, 80, seed=3)
+    d = RobotDescription.from_toml(FTDCR)
+    cc = fit_recording(d, train, model="cc", max_evaluations=40)
+    hyst = fit_recording(d, train, model="statics+hysteresis", max_evaluations=6, start=cc)
+    assert hyst.train.rmse_mm < 0.5 * cc.train.rmse_mm
+    assert hyst.description.mechanics.model == "statics+hysteresis"
+
+
+def test_play_operator() -> None:
+    x = np.array([[0.0], [1.0], [2.0], [1.5], [1.0], [0.0], [0.4]])
+    y = play_operator(x, np.array([1.0]))
+    np.testing.assert_allclose(y[:, 0], [0.0, 0.5, 1.5, 1.5, 1.5, 0.5, 0.5])
+
+
+def test_error_stats() -> None:
+    s = error_stats(
+        np.zeros((4, 3)), np.array([[0.001, 0, 0], [0, 0.002, 0], [0, 0, 0], [0.003, 0, 0]])
+    )
+    assert s.rmse_mm == pytest.approx(np.sqrt((1 + 4 + 9) / 4))
+    assert s.median_mm == pytest.approx(1.5)
+    assert s.count == 4
+
+
+def test_read_recording_maps_columns_and_refuses_missing(tmp_path: Path) -> None:
+    d = RobotDescription.from_toml(FTDCR)
+    cols = [c.actuator.column for c in d.cables]
+    header = [
+        "timestamp",
+        "pattern_label",
+        *reversed([str(c) for c in cols]),
+        "tip_x",
+        "tip_y",
+        "tip_z",
+    ]
+    lines = [",".join(header)]
+    for i in range(3):
+        lines.append(
+            ",".join([str(10 - i), "p", *[str(i * 10 + k) for k in range(9)], "1", "2", "3"])
+        )
+    f = tmp_path / "r.csv"
+    f.write_text("\n".join(lines) + "\n")
+    rec = read_recording(f, d)
+    assert rec.timestamps_s.tolist() == [8.0, 9.0, 10.0]  # sorted by time
+    np.testing.assert_allclose(rec.positions_mm[0], [28 - k for k in range(9)])
+    np.testing.assert_allclose(rec.tips_m[0], [0.001, 0.002, 0.003])
+    f.write_text("\n".join(lines).replace("servo_7_mm", "servo_x") + "\n")
+    with pytest.raises(ConfigError, match="servo_7_mm"):
+        read_recording(f, d)
+
+
+def test_cli_robot_file_writes_fit_and_report(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    truth = _truth("cc")
+    d = RobotDescription.from_toml(FTDCR)
+    cols = [str(c.actuator.column) for c in d.cables]
+    for name, seed, count in (("train", 4, 150), ("val", 5, 40)):
+        rec = _synthetic("cc", truth, count, seed)
+        lines = [",".join(["timestamp", "pattern_label", *cols, "tip_x", "tip_y", "tip_z"])]
+        for t, p, tip in zip(rec.timestamps_s, rec.positions_mm, rec.tips_m * 1e3, strict=True):
+            lines.append(
+                ",".join([repr(float(t)), "syn", *map(repr, p.tolist()), *map(repr, tip.tolist())])
+            )
+        (tmp_path / f"{name}.csv").write_text("\n".join(lines) + "\n")
+    out = tmp_path / "fitted.toml"
+    code = main(
+        [
+            "calibrate",
+            "model",
+            "--robot-file",
+            str(FTDCR),
+            "--reference",
+            f"csv:{tmp_path / 'train.csv'}",
+            "--validate",
+            f"csv:{tmp_path / 'val.csv'}",
+            "--out",
+            str(out),
+            "--model",
+            "cc",
+            "--max-evaluations",
+            "40",
+        ]
+    )
+    assert code == 0
+    assert "held out (40)" in capsys.readouterr().out
+    fitted = RobotDescription.from_toml(out)
+    assert fitted.mechanics.model == "cc"
+    assert fitted.mechanics.marker_offset_m == pytest.approx(0.009, abs=1e-4)
+    report = json.loads(out.with_suffix(".json").read_text())
+    assert report["validation"]["rmse_mm"] < 1e-2
+    assert set(report["validation"]) >= {"rmse_mm", "median_mm", "p95_mm"}
+
+
+def test_cli_validate_needs_robot_file(capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(
+        [
+            "calibrate",
+            "model",
+            "--reference",
+            "csv:x.csv",
+            "--validate",
+            "csv:y.csv",
+            "--out",
+            "o.toml",
+        ]
+    )
+    assert code == 1
+    assert "--validate needs --robot-file" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(
+    not (MOCAP_DIR / "ftdcr_v4" / "train.csv").exists(),
+    reason=f"no motion-capture data at {MOCAP_DIR} (set CABLECTL_MOCAP_DIR)",
+)
+def test_real_recording_cc_matches_the_anchor() -> None:
+    d = RobotDescription.from_toml(FTDCR)
+    train = read_recording(MOCAP_DIR / "ftdcr_v4" / "train.csv", d)
+    val = read_recording(MOCAP_DIR / "ftdcr_v4" / "val.csv", d)
+    assert train.positions_mm.shape == (1620, 9)
+    fit = fit_recording(d, train, validation=val, model="cc", max_evaluations=100)
+    assert fit.validation is not None
+    # the README's anchor for calibrated constant curvature: 12.5-12.8 mm
+    assert fit.validation.rmse_mm < 13.5

@@ -9,6 +9,9 @@ models, from the simplest to the one that explains the data best:
     Kinematic constant curvature: every cable's length follows its actuator (times a gain
     per segment), the shape is solved from the lengths (:func:`lengths_to_arcs`). Parameters:
     base pose (6), marker offset, per segment gain, angle offset and length scale.
+``cc-inextensible``
+    As ``cc``, but the backbone keeps its length: what all cables of a segment share (a
+    common pull, i.e. pretension) is ignored and only their differences bend it.
 ``statics``
     Gravity-free statics on the same kinematics: the shape minimises the backbone's bending
     energy ``sum_j EI_j s_j |k_j|^2 / 2`` plus the cables' elastic energy
@@ -68,7 +71,7 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
-MODELS = ("cc", "statics", "statics+hysteresis")
+MODELS = ("cc", "cc-inextensible", "statics", "statics+hysteresis")
 
 
 @dataclass(frozen=True, slots=True)
@@ -205,6 +208,34 @@ def _marker(arcs: FloatArray, offset_m: float) -> FloatArray:
     return result
 
 
+def _inextensible_arcs(change_m: FloatArray, m: RoutedModel) -> FloatArray:
+    """Shapes (T, N, 3) from the cables' length changes (T, C), every segment at rest length.
+
+    Per segment (from the base) the changes of its own cables, less the part the segments
+    below explain, are fitted by ``dS - S (kx x + ky y)``; the common ``dS`` is dropped and
+    ``S k`` gives the bend: ``|S k| = 2n sin(kappa s / (2n))`` (``kappa s`` if continuous).
+    """
+    remaining = change_m.copy()
+    t = change_m.shape[0]
+    u = np.zeros((t, m.segment_count, 3))
+    u[..., 0] = m.rest_length_m
+    for j in range(m.segment_count):
+        idx = m.own_cables[j]
+        _, skx, sky = m.solve_matrices[j] @ remaining[:, idx].T
+        norm = np.hypot(skx, sky)
+        s = float(m.rest_length_m[j])
+        h = float(m.half_inv_sections[j])
+        kappa = norm / s if h == 0.0 else np.arcsin(np.minimum(norm * h, 1.0)) / (h * s)
+        scale = kappa / np.maximum(norm, 1e-300)
+        u[:, j, 1], u[:, j, 2] = skx * scale, sky * scale
+        straight = np.zeros_like(u)
+        straight[..., 0] = m.rest_length_m
+        only_j = straight.copy()
+        only_j[:, j] = u[:, j]
+        remaining -= cable_lengths(u_to_arcs(only_j), m) - cable_lengths(u_to_arcs(straight), m)
+    return u_to_arcs(u)
+
+
 class _Statics:
     """The gravity-free energy minimum, solved per sample by damped Gauss-Newton (warm start)."""
 
@@ -265,16 +296,16 @@ class _Problem:
             _block("base_position_mm", np.array(mech.base_position_m) * 1e3, 300.0, 10.0),
             _block("base_rotation_rad", mech.base_rotation_vector_rad, math.pi, 0.1),
             _block("marker_offset_mm", mech.marker_offset_m * 1e3, 20.0, 1.0),
-            _block("segment_length_scale", np.ones(n), 0.3, 0.05),
+            _block("segment_length_scale", np.ones(n), 0.5, 0.05),
         ]
-        if self.model == "cc":
+        if self.model in ("cc", "cc-inextensible"):
             # per segment: one turn of its cable set and one gain
             blocks.append(_block("set_angle_rad", np.zeros(n), 0.6, 0.1))
             blocks.append(_block("segment_gain", np.ones(n), [0.9] * n, 0.1))
         else:
             blocks.append(_block("cable_angle_rad", np.zeros(c), 0.6, 0.1))
             blocks.append(_block("cable_gain", np.ones(c), 0.9, 0.1))
-            blocks.append(_block("cable_slack_mm", np.zeros(c), [3.0] * c, 0.3))
+            blocks.append(_block("cable_slack_mm", np.zeros(c), [8.0] * c, 0.3))
             # log10 of k_t / EI [1/m^2]: 1e5 makes the cables near inextensible for this scale
             blocks.append(_block("log_stiffness_ratio", np.full(n, 6.0), 3.0, 0.3))
             if self.model == "statics+hysteresis":
@@ -297,10 +328,14 @@ class _Problem:
         d = _with_geometry(self.description, self._angles(p), p["segment_length_scale"])
         m = routed_model(d)
         seg_of = m.ends_on
-        if self.model == "cc":
+        if self.model in ("cc", "cc-inextensible"):
             gain = p["segment_gain"][seg_of]
             lengths = m.zero_lengths_m - m.sign * 1e-3 * gain * (rec.positions_mm - m.zero_mm)
-            arcs = lengths_to_arcs(lengths, m)
+            arcs = (
+                lengths_to_arcs(lengths, m)
+                if self.model == "cc"
+                else _inextensible_arcs(lengths - m.zero_lengths_m, m)
+            )
         else:
             disp = rec.positions_mm - m.zero_mm
             if self.model == "statics+hysteresis":
@@ -329,7 +364,7 @@ class _Problem:
         mech["base_rotation_vector_rad"] = tuple(float(v) for v in p["base_rotation_rad"])
         mech["marker_offset_m"] = float(p["marker_offset_mm"][0]) * 1e-3
         c = d.cable_count
-        if self.model == "cc":
+        if self.model in ("cc", "cc-inextensible"):
             gains = p["segment_gain"][[cab.ends_on_segment - 1 for cab in d.cables]]
             slack = np.zeros(c)
             play = np.zeros(c)
@@ -344,7 +379,7 @@ class _Problem:
         # negative fitted slack is a cable crimped short: an offset, not slack
         for cab, s in zip(data["cables"], slack, strict=True):
             cab["length_offset_m"] = float(min(s, 0.0)) * 1e-3 + cab["length_offset_m"]
-        if self.model != "cc":
+        if "log_stiffness_ratio" in p:
             mech["log10_stiffness_ratio"] = [float(v) for v in p["log_stiffness_ratio"]]
         mech["model"] = self.model
         return RobotDescription.model_validate(data)

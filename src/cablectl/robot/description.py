@@ -187,7 +187,7 @@ class Mechanics(BaseModel):
     cables: tuple[CableMechanics, ...] = Field(
         default=(), description="empty or one per cable, in the cables' order"
     )
-    model: Literal["cc", "statics", "statics+hysteresis"] = Field(
+    model: Literal["cc", "cc-inextensible", "statics", "statics+hysteresis"] = Field(
         default="cc", description="how actuator positions become a shape (calibration/mocap.py)"
     )
     log10_stiffness_ratio: tuple[float, ...] = Field(

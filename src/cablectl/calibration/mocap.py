@@ -12,6 +12,21 @@ models, from the simplest to the one that explains the data best:
 ``cc-inextensible``
     As ``cc``, but the backbone keeps its length: what all cables of a segment share (a
     common pull, i.e. pretension) is ignored and only their differences bend it.
+``cc-cable``, ``cc-cable+hysteresis``
+    ``cc-inextensible`` with a hole angle and a gain per cable instead of per segment; the
+    second with the play operator described under ``statics+hysteresis``.
+``cc-cable+coupling`` (``+hysteresis``)
+    ``cc-cable`` plus a fitted coupling of the segments: the tension of the cables that run
+    on through a segment bends it along with the segments above, ``k_i += sum_{j>i} a_ij
+    k_j`` (curvature vectors in the no-twist frames, so their components compare).
+``linear``, ``linear+hysteresis``
+    Every cable constrains every segment it passes: the bends minimise
+    ``sum_c (dl_c(k) - a_c)^2 + sum_j lambda_j |k_j|^2`` with ``dl_c(k) = -sum_j s_j k_j . r_cj``
+    (the length change of cable ``c`` on a continuous backbone, exact there, the straight-shape
+    tangent for discs) and ``a_c`` the change its actuator commands: the stiff-cable limit of
+    ``statics`` without slack, one (2N, C) matrix for all samples. A common pull of the cables
+    of a segment (pretension) does not bend it; a segment is bent by the cables that end
+    above it too. Parameters: as ``cc-cable`` plus per segment ``log10 lambda_j`` (relative).
 ``statics``
     Gravity-free statics on the same kinematics: the shape minimises the backbone's bending
     energy ``sum_j EI_j s_j |k_j|^2 / 2`` plus the cables' elastic energy
@@ -45,9 +60,10 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import least_squares
 
 from cablectl.errors import ConfigError, KinematicsError
-from cablectl.robot.description import RobotDescription
+from cablectl.robot.description import RobotDescription, parse_model
 from cablectl.robot.kinematics import (
     RoutedModel,
+    arcs_to_u,
     cable_lengths,
     cable_lengths_jacobian_u,
     lengths_to_arcs,
@@ -71,7 +87,20 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
-MODELS = ("cc", "cc-inextensible", "statics", "statics+hysteresis")
+MODELS = (
+    "cc",
+    "cc-inextensible",
+    "cc-cable",
+    "cc-cable+hysteresis",
+    "cc-cable+coupling+hysteresis",
+    "cc-cable+coupling+links+hysteresis",
+    "linear+hysteresis",
+    "linear+links+hysteresis",
+    "statics",
+    "statics+hysteresis",
+)
+"""The models the benchmark tries; any ``base+options`` of :func:`parse_model` is accepted."""
+_PER_SEGMENT = ("cc", "cc-inextensible")
 
 
 @dataclass(frozen=True, slots=True)
@@ -202,8 +231,17 @@ def _with_geometry(
     return RobotDescription.model_validate(data)
 
 
-def _marker(arcs: FloatArray, offset_m: float) -> FloatArray:
-    frames = segment_frames(arcs)[..., -1, :, :]
+def _marker(arcs: FloatArray, offset_m: float, links_m: FloatArray | None = None) -> FloatArray:
+    """Marker positions: ``offset_m`` beyond the tip along its axis; with ``links_m`` a
+    straight piece of that length after each segment's arc."""
+    if links_m is None:
+        frames = segment_frames(arcs)[..., -1, :, :]
+    else:
+        frames = np.broadcast_to(np.eye(4), (*arcs.shape[:-2], 4, 4)).copy()
+        for j in range(arcs.shape[-2]):
+            local = segment_frames(arcs[..., j : j + 1, :])[..., 1, :, :]
+            frames = frames @ local
+            frames[..., :3, 3] += float(links_m[j]) * frames[..., :3, 2]
     result: FloatArray = frames[..., :3, 3] + offset_m * frames[..., :3, 2]
     return result
 
@@ -234,6 +272,37 @@ def _inextensible_arcs(change_m: FloatArray, m: RoutedModel) -> FloatArray:
         only_j[:, j] = u[:, j]
         remaining -= cable_lengths(u_to_arcs(only_j), m) - cable_lengths(u_to_arcs(straight), m)
     return u_to_arcs(u)
+
+
+def _linear_arcs(change_m: FloatArray, m: RoutedModel, log_weight: FloatArray) -> FloatArray:
+    """Shapes (T, N, 3) at rest length: regularised least squares of all cables' changes."""
+    n = m.segment_count
+    a = np.zeros((m.cable_count, 2 * n))
+    for j in range(n):
+        s = float(m.rest_length_m[j])
+        a[:, 2 * j] = -s * m.hole_x_m[:, j] * m.passes[:, j]
+        a[:, 2 * j + 1] = -s * m.hole_y_m[:, j] * m.passes[:, j]
+    ata = a.T @ a
+    typical = float(np.mean(np.diag(ata)))
+    reg = np.repeat(10.0**log_weight, 2) * typical
+    solve = np.linalg.solve(ata + np.diag(reg), a.T)
+    k = change_m @ solve.T
+    u = np.empty((change_m.shape[0], n, 3))
+    u[..., 0] = m.rest_length_m
+    u[..., 1] = k[:, 0::2]
+    u[..., 2] = k[:, 1::2]
+    return u_to_arcs(u)
+
+
+def _couple(arcs: FloatArray, a: FloatArray) -> FloatArray:
+    """``k_i + sum_{j > i} a_ij k_j`` for every segment ``i`` (``a`` row by row, i < j)."""
+    u = arcs_to_u(arcs)
+    out = u.copy()
+    n = u.shape[-2]
+    pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
+    for (i, j), coef in zip(pairs, a, strict=True):
+        out[..., i, 1:] += coef * u[..., j, 1:]
+    return u_to_arcs(out)
 
 
 class _Statics:
@@ -286,9 +355,12 @@ class _Problem:
     description: RobotDescription
     model: str
     layout: _Layout = field(init=False)
+    base: str = field(init=False)
+    options: frozenset[str] = field(init=False)
     statics: _Statics = field(default_factory=_Statics)
 
     def __post_init__(self) -> None:
+        self.base, self.options = parse_model(self.model)
         d = self.description
         n, c = d.segment_count, d.cable_count
         mech = d.mechanics
@@ -298,18 +370,27 @@ class _Problem:
             _block("marker_offset_mm", mech.marker_offset_m * 1e3, 20.0, 1.0),
             _block("segment_length_scale", np.ones(n), 0.5, 0.05),
         ]
-        if self.model in ("cc", "cc-inextensible"):
+        if self.base in _PER_SEGMENT:
             # per segment: one turn of its cable set and one gain
             blocks.append(_block("set_angle_rad", np.zeros(n), 0.6, 0.1))
             blocks.append(_block("segment_gain", np.ones(n), [0.9] * n, 0.1))
         else:
             blocks.append(_block("cable_angle_rad", np.zeros(c), 0.6, 0.1))
             blocks.append(_block("cable_gain", np.ones(c), 0.9, 0.1))
+        if self.base == "linear":
+            blocks.append(_block("log_bend_weight", np.full(n, -2.0), 4.0, 0.3))
+        if self.base == "statics":
             blocks.append(_block("cable_slack_mm", np.zeros(c), [8.0] * c, 0.3))
-            # log10 of k_t / EI [1/m^2]: 1e5 makes the cables near inextensible for this scale
+            # log10 of k_t / EI [1/m^2]: about 1e6 for this robot's backbone and tendons
             blocks.append(_block("log_stiffness_ratio", np.full(n, 6.0), 3.0, 0.3))
-            if self.model == "statics+hysteresis":
-                blocks.append(_block("play_mm", np.full(c, 0.5), 0.5, 0.1))
+        if "coupling" in self.options:
+            blocks.append(_block("coupling", np.zeros(n * (n - 1) // 2), 1.0, 0.05))
+        if "links" in self.options:
+            blocks.append(
+                _Block("link_mm", np.full(n, 2.0), np.zeros(n), np.full(n, 40.0), np.ones(n))
+            )
+        if "hysteresis" in self.options:
+            blocks.append(_block("play_mm", np.full(c, 0.5), 0.5, 0.1))
         self.layout = _Layout(tuple(blocks))
 
     def _angles(self, p: dict[str, FloatArray]) -> FloatArray:
@@ -319,7 +400,7 @@ class _Problem:
         angles: FloatArray = p["set_angle_rad"][ends]
         return angles
 
-    def base(self, p: dict[str, FloatArray]) -> tuple[FloatArray, FloatArray]:
+    def base_pose(self, p: dict[str, FloatArray]) -> tuple[FloatArray, FloatArray]:
         return rotation_from_vector(p["base_rotation_rad"]), p["base_position_mm"] * 1e-3
 
     def predict(self, x: FloatArray, rec: Recording, key: int) -> FloatArray:
@@ -327,19 +408,22 @@ class _Problem:
         p = self.layout.split(x)
         d = _with_geometry(self.description, self._angles(p), p["segment_length_scale"])
         m = routed_model(d)
-        seg_of = m.ends_on
-        if self.model in ("cc", "cc-inextensible"):
-            gain = p["segment_gain"][seg_of]
-            lengths = m.zero_lengths_m - m.sign * 1e-3 * gain * (rec.positions_mm - m.zero_mm)
+        gain = p["segment_gain"][m.ends_on] if "segment_gain" in p else p["cable_gain"]
+        disp = rec.positions_mm - m.zero_mm
+        if "play_mm" in p:
+            disp = play_operator(disp, p["play_mm"])
+        if self.base == "linear":
+            arcs = _linear_arcs(-m.sign * 1e-3 * gain * disp, m, p["log_bend_weight"])
+        elif self.base.startswith("cc"):
+            change = -m.sign * 1e-3 * gain * disp
             arcs = (
-                lengths_to_arcs(lengths, m)
-                if self.model == "cc"
-                else _inextensible_arcs(lengths - m.zero_lengths_m, m)
+                lengths_to_arcs(m.zero_lengths_m + change, m)
+                if self.base == "cc"
+                else _inextensible_arcs(change, m)
             )
+            if "coupling" in p:
+                arcs = _couple(arcs, p["coupling"])
         else:
-            disp = rec.positions_mm - m.zero_mm
-            if self.model == "statics+hysteresis":
-                disp = play_operator(disp, p["play_mm"])
             available = (
                 m.zero_lengths_m
                 + 1e-3 * p["cable_slack_mm"]
@@ -350,8 +434,9 @@ class _Problem:
             u[..., 0] = m.rest_length_m
             u[..., 1:] = k
             arcs = u_to_arcs(u)
-        marker = _marker(arcs, float(p["marker_offset_mm"][0]) * 1e-3)
-        rot, pos = self.base(p)
+        links = p["link_mm"] * 1e-3 if "link_mm" in p else None
+        marker = _marker(arcs, float(p["marker_offset_mm"][0]) * 1e-3, links)
+        rot, pos = self.base_pose(p)
         result: FloatArray = marker @ rot.T + pos
         return result
 
@@ -364,14 +449,12 @@ class _Problem:
         mech["base_rotation_vector_rad"] = tuple(float(v) for v in p["base_rotation_rad"])
         mech["marker_offset_m"] = float(p["marker_offset_mm"][0]) * 1e-3
         c = d.cable_count
-        if self.model in ("cc", "cc-inextensible"):
+        if "segment_gain" in p:
             gains = p["segment_gain"][[cab.ends_on_segment - 1 for cab in d.cables]]
-            slack = np.zeros(c)
-            play = np.zeros(c)
         else:
             gains = p["cable_gain"]
-            slack = p["cable_slack_mm"]
-            play = p["play_mm"] if "play_mm" in p else np.zeros(c)
+        slack = p["cable_slack_mm"] if "cable_slack_mm" in p else np.zeros(c)
+        play = p["play_mm"] if "play_mm" in p else np.zeros(c)
         mech["cables"] = [
             {"gain": float(g), "slack_mm": float(max(s, 0.0)), "hysteresis_mm": float(w)}
             for g, s, w in zip(gains, slack, play, strict=True)
@@ -379,8 +462,14 @@ class _Problem:
         # negative fitted slack is a cable crimped short: an offset, not slack
         for cab, s in zip(data["cables"], slack, strict=True):
             cab["length_offset_m"] = float(min(s, 0.0)) * 1e-3 + cab["length_offset_m"]
+        if "log_bend_weight" in p:
+            mech["log10_bend_weight"] = [float(v) for v in p["log_bend_weight"]]
+        if "coupling" in p:
+            mech["coupling"] = [float(v) for v in p["coupling"]]
         if "log_stiffness_ratio" in p:
             mech["log10_stiffness_ratio"] = [float(v) for v in p["log_stiffness_ratio"]]
+        if "link_mm" in p:
+            mech["links_m"] = [float(v) * 1e-3 for v in p["link_mm"]]
         mech["model"] = self.model
         return RobotDescription.model_validate(data)
 
@@ -483,8 +572,10 @@ def fit_recording(
 
     Raises :class:`ConfigError` for an unknown model, mismatched shapes or too little data.
     """
-    if model not in MODELS:
-        raise ConfigError(f"unknown model {model!r}; choose one of {', '.join(MODELS)}")
+    try:
+        parse_model(model)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from exc
     if train.positions_mm.shape[1] != description.cable_count:
         raise ConfigError("the recording's columns do not match the robot's cables")
     problem = _Problem(description, model)

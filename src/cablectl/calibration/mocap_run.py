@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from cablectl.calibration.files import atomic_write_text
-from cablectl.calibration.mocap import MODELS, MocapFit, fit_recording, read_recording
+from cablectl.calibration.mocap import MocapFit, fit_recording, read_recording
 from cablectl.errors import ConfigError, UsageError
 from cablectl.robot.description import RobotDescription
 
@@ -52,8 +52,6 @@ def mocap_to_file(
     progress: Callable[[int, float], None] | None = None,
 ) -> MocapRun:
     """Fit ``model`` to the ``reference`` recording; write the fitted robot and the report."""
-    if model not in MODELS:
-        raise UsageError(f"unknown model {model!r}; choose one of {', '.join(MODELS)}")
     description = RobotDescription.from_toml(robot_file)
     train = read_recording(parse_csv_reference(reference, "--reference"), description)
     held = None

@@ -32,6 +32,8 @@ from cablectl.errors import ConfigError
 
 __all__ = [
     "MAX_SEGMENTS",
+    "MODEL_BASES",
+    "MODEL_OPTIONS",
     "ActuatorMap",
     "CableHole",
     "CableMechanics",
@@ -39,6 +41,7 @@ __all__ = [
     "Mechanics",
     "RobotDescription",
     "SegmentSpec",
+    "parse_model",
 ]
 
 MAX_SEGMENTS = 5
@@ -164,6 +167,25 @@ class CableSpec(BaseModel):
         return self
 
 
+MODEL_BASES = ("cc", "cc-inextensible", "cc-cable", "linear", "statics")
+"""How a calibrated description turns actuator positions into a shape (calibration/mocap.py)."""
+MODEL_OPTIONS = ("coupling", "links", "hysteresis")
+"""What may be added to a model base, joined by ``+`` in this order (``cc-cable+hysteresis``)."""
+
+
+def parse_model(name: str) -> tuple[str, frozenset[str]]:
+    """Split ``base+option+...`` into the base and the options; ``ValueError`` if unknown."""
+    base, *options = name.split("+")
+    if base not in MODEL_BASES:
+        raise ValueError(f"unknown model base {base!r}; one of {', '.join(MODEL_BASES)}")
+    unknown = [o for o in options if o not in MODEL_OPTIONS]
+    if unknown or len(set(options)) != len(options):
+        raise ValueError(
+            f"model options must be distinct, from {', '.join(MODEL_OPTIONS)}; got {options}"
+        )
+    return base, frozenset(options)
+
+
 class CableMechanics(BaseModel):
     """Per cable, what motion capture adds: slack taken up before a pull bites, hysteresis."""
 
@@ -187,12 +209,27 @@ class Mechanics(BaseModel):
     cables: tuple[CableMechanics, ...] = Field(
         default=(), description="empty or one per cable, in the cables' order"
     )
-    model: Literal["cc", "cc-inextensible", "statics", "statics+hysteresis"] = Field(
+    model: str = Field(
         default="cc", description="how actuator positions become a shape (calibration/mocap.py)"
+    )
+    links_m: tuple[float, ...] = Field(
+        default=(), description="+links: per segment a straight piece after its arc, m"
+    )
+    coupling: tuple[float, ...] = Field(
+        default=(), description="cc-cable+coupling: a_ij for i < j, row by row"
+    )
+    log10_bend_weight: tuple[float, ...] = Field(
+        default=(), description="linear: per segment log10 of the bend regularisation"
     )
     log10_stiffness_ratio: tuple[float, ...] = Field(
         default=(), description="statics: per segment log10(k_cable / EI) [1/m^2]"
     )
+
+    @field_validator("model")
+    @classmethod
+    def _known_model(cls, value: str) -> str:
+        parse_model(value)
+        return value
 
 
 class RobotDescription(BaseModel):

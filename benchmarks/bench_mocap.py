@@ -4,11 +4,11 @@ Run: .venv/bin/python benchmarks/bench_mocap.py [--data DIR] [--models a,b] [--e
 
 Reads ``train.csv`` and ``val.csv`` from DIR (default ``../shared/reference/tdcr-mocap/
 ftdcr_v4`` relative to the repository root, or ``$CABLECTL_MOCAP_DIR/ftdcr_v4``), fits each
-model of :mod:`cablectl.calibration.mocap` to train (the statics models start from the
-previous fit) and prints per model the fit RMSE on train and the validation RMSE, median
-and p95 (tip position error, mm), the number of model evaluations and the time. Also the
-IK success rate of the N-segment solver on reachable targets of the fitted-geometry-free
-examples (1, 2 and 3 segments of FTDCR v4, today's robot).
+model of :mod:`cablectl.calibration.mocap` to train (each starting from the previous fit
+where they share parameters) and prints per model the fit RMSE on train and the validation
+RMSE, median and p95 (tip position error, mm), the number of model evaluations and the
+time. Then the IK success rate of the N-segment solver on reachable targets (1, 2 and 3
+segments of FTDCR v4, and today's robot).
 """
 
 from __future__ import annotations
@@ -64,7 +64,10 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=_default_data())
     parser.add_argument("--models", default=",".join(MODELS))
-    parser.add_argument("--evals", type=int, default=60, help="least-squares iterations")
+    parser.add_argument("--evals", type=int, default=100, help="least-squares iterations")
+    parser.add_argument(
+        "--statics-evals", type=int, default=40, help="iterations of the (slow) statics models"
+    )
     parser.add_argument("--ik-targets", type=int, default=10000)
     args = parser.parse_args()
     robot = RobotDescription.from_toml(ROBOT)
@@ -85,7 +88,7 @@ def main() -> int:
             train,
             validation=val,
             model=model,
-            max_evaluations=args.evals,
+            max_evaluations=args.statics_evals if model.startswith("statics") else args.evals,
             start=previous,
         )
         dt = time.perf_counter() - t0

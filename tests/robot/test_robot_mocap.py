@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from cablectl.calibration.mocap import (
+    MODELS,
     Recording,
     error_stats,
     fit_recording,
@@ -100,6 +101,42 @@ def test_hysteresis_model_fits_its_own_data_better_than_cc() -> None:
     hyst = fit_recording(d, train, model="statics+hysteresis", max_evaluations=6, start=cc)
     assert hyst.train.rmse_mm < 0.5 * cc.train.rmse_mm
     assert hyst.description.mechanics.model == "statics+hysteresis"
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_every_model_predicts_and_its_fit_round_trips(model: str, tmp_path: Path) -> None:
+    d = RobotDescription.from_toml(FTDCR)
+    rec = _synthetic("cc", _truth("cc"), 40, seed=6)
+    fit = fit_recording(d, rec, validation=rec, model=model, max_evaluations=1)
+    assert np.isfinite(fit.train.rmse_mm)
+    assert fit.description.mechanics.model == model
+    again = RobotDescription.from_toml_str(fit.description.to_toml_str())
+    assert again == fit.description
+    nominal = predict_tips_m(d, model, initial_parameters(d, model), rec)
+    assert nominal.shape == (40, 3)
+    assert np.all(np.isfinite(nominal))
+
+
+@pytest.mark.parametrize(
+    ("name", "message"),
+    [
+        ("spline", "unknown model base"),
+        ("cc+magic", "model options"),
+        ("cc+links+links", "distinct"),
+    ],
+)
+def test_unknown_models_are_refused(name: str, message: str) -> None:
+    d = RobotDescription.from_toml(FTDCR)
+    rec = _synthetic("cc", _truth("cc"), 20, seed=7)
+    with pytest.raises(ConfigError, match=message):
+        fit_recording(d, rec, model=name)
+
+
+def test_gravity_needs_the_linear_model() -> None:
+    d = RobotDescription.from_toml(FTDCR)
+    rec = _synthetic("cc", _truth("cc"), 20, seed=7)
+    with pytest.raises(ConfigError, match="gravity option needs the linear model"):
+        fit_recording(d, rec, model="cc-cable+gravity")
 
 
 def test_play_operator() -> None:

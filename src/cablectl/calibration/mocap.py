@@ -27,6 +27,16 @@ models, from the simplest to the one that explains the data best:
     ``statics`` without slack, one (2N, C) matrix for all samples. A common pull of the cables
     of a segment (pretension) does not bend it; a segment is bent by the cables that end
     above it too. Parameters: as ``cc-cable`` plus per segment ``log10 lambda_j`` (relative).
+``+routing``
+    The radius of the holes a cable passes below its own segment, scaled per (segment passed,
+    segment ended on): the coupling of the segments through the routing, as ``d2_in_1``.
+``+friction``
+    The bend of segment ``j >= 2`` is attenuated by ``exp(-mu_j theta_below)``, ``theta_below``
+    the bend of the segments below: friction in their holes (capstan) takes part of the pull
+    of the cables passing them.
+``linear+gravity`` (the option needs ``linear``)
+    Adds the weight of a lumped mass at every segment tip (a vector in the tracker frame, over
+    the cable stiffness): the robot is compliant in ``linear``, so it sags.
 ``statics``
     Gravity-free statics on the same kinematics: the shape minimises the backbone's bending
     energy ``sum_j EI_j s_j |k_j|^2 / 2`` plus the cables' elastic energy
@@ -69,6 +79,7 @@ from cablectl.robot.kinematics import (
     lengths_to_arcs,
     routed_model,
     segment_frames,
+    tip_jacobian_u,
     u_to_arcs,
 )
 
@@ -94,8 +105,11 @@ MODELS = (
     "cc-cable+hysteresis",
     "cc-cable+coupling+hysteresis",
     "cc-cable+coupling+links+hysteresis",
+    "cc-cable+routing+hysteresis",
+    "cc-cable+friction+hysteresis",
     "linear+hysteresis",
     "linear+links+hysteresis",
+    "linear+gravity+links+hysteresis",
     "statics",
     "statics+hysteresis",
 )
@@ -218,16 +232,26 @@ def _block(name: str, init: ArrayLike, bound: ArrayLike, scale: ArrayLike) -> _B
 
 
 def _with_geometry(
-    description: RobotDescription, cable_angles: FloatArray, length_scale: FloatArray
+    description: RobotDescription,
+    cable_angles: FloatArray,
+    length_scale: FloatArray,
+    through_scale: FloatArray | None = None,
 ) -> RobotDescription:
-    """The description with each cable's holes turned by its angle (along its whole route)
-    and the segments' rest lengths scaled."""
+    """The description with each cable's holes turned by its angle (along its whole route),
+    the segments' rest lengths scaled and, with ``through_scale``, the radius of the holes a
+    cable passes below the segment it ends on scaled per (segment passed, segment ended on)
+    pair, row by row (``i < e``)."""
     data: dict[str, Any] = description.model_dump()
+    n = len(data["segments"])
+    pairs = {pair: k for k, pair in enumerate((i, e) for e in range(n) for i in range(e))}
     for j, seg in enumerate(data["segments"]):
         seg["rest_length_m"] *= float(length_scale[j])
     for cab, turn in zip(data["cables"], cable_angles, strict=True):
-        for hole in cab["route"]:
+        end = cab["ends_on_segment"] - 1
+        for i, hole in enumerate(cab["route"]):
             hole["angle_rad"] = math.remainder(hole["angle_rad"] + float(turn), 2 * math.pi)
+            if through_scale is not None and i < end:
+                hole["radius_m"] *= float(through_scale[pairs[(i, end)]])
     return RobotDescription.model_validate(data)
 
 
@@ -274,8 +298,19 @@ def _inextensible_arcs(change_m: FloatArray, m: RoutedModel) -> FloatArray:
     return u_to_arcs(u)
 
 
-def _linear_arcs(change_m: FloatArray, m: RoutedModel, log_weight: FloatArray) -> FloatArray:
-    """Shapes (T, N, 3) at rest length: regularised least squares of all cables' changes."""
+def _linear_arcs(
+    change_m: FloatArray,
+    m: RoutedModel,
+    log_weight: FloatArray,
+    gravity_m: FloatArray | None = None,
+    iterations: int = 8,
+) -> FloatArray:
+    """Shapes (T, N, 3) at rest length: regularised least squares of all cables' changes.
+
+    With ``gravity_m`` (3,), the weight of a lumped mass at every segment tip over the cable
+    stiffness, in the robot base frame: its generalised force ``sum_j J_j^T g`` joins the
+    right-hand side, solved by fixed-point iteration from the gravity-free shape.
+    """
     n = m.segment_count
     a = np.zeros((m.cable_count, 2 * n))
     for j in range(n):
@@ -285,13 +320,32 @@ def _linear_arcs(change_m: FloatArray, m: RoutedModel, log_weight: FloatArray) -
     ata = a.T @ a
     typical = float(np.mean(np.diag(ata)))
     reg = np.repeat(10.0**log_weight, 2) * typical
-    solve = np.linalg.solve(ata + np.diag(reg), a.T)
-    k = change_m @ solve.T
+    rhs = change_m @ a
     u = np.empty((change_m.shape[0], n, 3))
     u[..., 0] = m.rest_length_m
+    inverse: FloatArray = np.linalg.inv(ata + np.diag(reg)).astype(np.float64)
+    k: FloatArray = rhs @ inverse
+    if gravity_m is not None:
+        for _ in range(iterations):
+            u[..., 1], u[..., 2] = k[:, 0::2], k[:, 1::2]
+            force = np.zeros_like(k)
+            for j in range(1, n + 1):
+                jac = tip_jacobian_u(u[:, :j, :])[:, :3, :, 1:].reshape(-1, 3, 2 * j)
+                force[:, : 2 * j] += np.einsum("tij,i->tj", jac, gravity_m)
+            k = (rhs + force) @ inverse
     u[..., 1] = k[:, 0::2]
     u[..., 2] = k[:, 1::2]
     return u_to_arcs(u)
+
+
+def _attenuate(arcs: FloatArray, mu: FloatArray) -> FloatArray:
+    """Segment ``j >= 2`` bends by ``exp(-mu_j * total bend below it)`` of its kinematic bend:
+    friction in the holes of the segments below eats the pull of the cables that pass them
+    (capstan), more the more those segments are bent."""
+    out = np.asarray(arcs, dtype=np.float64).copy()
+    below = np.cumsum(out[..., 0] * out[..., 1], axis=-1)
+    out[..., 1:, 1] *= np.exp(-mu * below[..., :-1])
+    return out
 
 
 def _couple(arcs: FloatArray, a: FloatArray) -> FloatArray:
@@ -385,12 +439,30 @@ class _Problem:
             blocks.append(_block("log_stiffness_ratio", np.full(n, 6.0), 3.0, 0.3))
         if "coupling" in self.options:
             blocks.append(_block("coupling", np.zeros(n * (n - 1) // 2), 1.0, 0.05))
+        if "routing" in self.options:
+            blocks.append(_block("through_radius_scale", np.ones(n * (n - 1) // 2), 0.6, 0.05))
+        if "friction" in self.options:
+            blocks.append(
+                _Block(
+                    "friction",
+                    np.full(n - 1, 0.05),
+                    np.zeros(n - 1),
+                    np.full(n - 1, 2.0),
+                    np.full(n - 1, 0.05),
+                )
+            )
+        if "gravity" in self.options:
+            if self.base != "linear":
+                raise ConfigError("the gravity option needs the linear model (a compliant one)")
+            blocks.append(_block("gravity_um", [0.0, 0.0, -1.0], 100.0, 1.0))
         if "links" in self.options:
             blocks.append(
                 _Block("link_mm", np.full(n, 2.0), np.zeros(n), np.full(n, 40.0), np.ones(n))
             )
         if "hysteresis" in self.options:
-            blocks.append(_block("play_mm", np.full(c, 0.5), 0.5, 0.1))
+            blocks.append(
+                _Block("play_mm", np.full(c, 0.5), np.zeros(c), np.full(c, 8.0), np.full(c, 0.3))
+            )
         self.layout = _Layout(tuple(blocks))
 
     def _angles(self, p: dict[str, FloatArray]) -> FloatArray:
@@ -406,14 +478,23 @@ class _Problem:
     def predict(self, x: FloatArray, rec: Recording, key: int) -> FloatArray:
         """Predicted marker positions (T, 3) in the tracker frame, m."""
         p = self.layout.split(x)
-        d = _with_geometry(self.description, self._angles(p), p["segment_length_scale"])
+        d = _with_geometry(
+            self.description,
+            self._angles(p),
+            p["segment_length_scale"],
+            p.get("through_radius_scale"),
+        )
         m = routed_model(d)
         gain = p["segment_gain"][m.ends_on] if "segment_gain" in p else p["cable_gain"]
         disp = rec.positions_mm - m.zero_mm
         if "play_mm" in p:
             disp = play_operator(disp, p["play_mm"])
         if self.base == "linear":
-            arcs = _linear_arcs(-m.sign * 1e-3 * gain * disp, m, p["log_bend_weight"])
+            gravity = None
+            if "gravity_um" in p:
+                # given in the tracker frame (where "down" is one fixed direction)
+                gravity = self.base_pose(p)[0].T @ (p["gravity_um"] * 1e-6)
+            arcs = _linear_arcs(-m.sign * 1e-3 * gain * disp, m, p["log_bend_weight"], gravity)
         elif self.base.startswith("cc"):
             change = -m.sign * 1e-3 * gain * disp
             arcs = (
@@ -423,6 +504,8 @@ class _Problem:
             )
             if "coupling" in p:
                 arcs = _couple(arcs, p["coupling"])
+            if "friction" in p:
+                arcs = _attenuate(arcs, p["friction"])
         else:
             available = (
                 m.zero_lengths_m
@@ -442,7 +525,12 @@ class _Problem:
 
     def fitted_description(self, x: FloatArray) -> RobotDescription:
         p = self.layout.split(x)
-        d = _with_geometry(self.description, self._angles(p), p["segment_length_scale"])
+        d = _with_geometry(
+            self.description,
+            self._angles(p),
+            p["segment_length_scale"],
+            p.get("through_radius_scale"),
+        )
         data: dict[str, Any] = d.model_dump()
         mech = data["mechanics"]
         mech["base_position_m"] = tuple(float(v) * 1e-3 for v in p["base_position_mm"])
@@ -468,6 +556,10 @@ class _Problem:
             mech["coupling"] = [float(v) for v in p["coupling"]]
         if "log_stiffness_ratio" in p:
             mech["log10_stiffness_ratio"] = [float(v) for v in p["log_stiffness_ratio"]]
+        if "friction" in p:
+            mech["friction_per_rad"] = [float(v) for v in p["friction"]]
+        if "gravity_um" in p:
+            mech["gravity_m"] = [float(v) * 1e-6 for v in p["gravity_um"]]
         if "link_mm" in p:
             mech["links_m"] = [float(v) * 1e-3 for v in p["link_mm"]]
         mech["model"] = self.model
@@ -566,9 +658,15 @@ def fit_recording(
     model: str = "statics+hysteresis",
     max_evaluations: int = 200,
     start: MocapFit | None = None,
+    robust_scale_mm: float | None = None,
     progress: Callable[[int, float], None] | None = None,
 ) -> MocapFit:
     """Fit ``model`` (one of :data:`MODELS`) to ``train``; score it on ``validation``.
+
+    ``robust_scale_mm``: residuals (per coordinate) beyond about this size count less than
+    quadratically (``soft_l1`` loss), so that a regime the model cannot describe (the
+    recordings' pretensioned single-tendon pulls) does not drag the fit; None for plain least
+    squares. The reported errors are always plain RMSE over every sample.
 
     Raises :class:`ConfigError` for an unknown model, mismatched shapes or too little data.
     """
@@ -607,6 +705,8 @@ def fit_recording(
         diff_step=1e-5,
         max_nfev=max_evaluations,
         method="trf",
+        loss="linear" if robust_scale_mm is None else "soft_l1",
+        f_scale=1.0 if robust_scale_mm is None else robust_scale_mm,
     )
     x = np.asarray(result.x)
     fitted = problem.fitted_description(x)

@@ -169,7 +169,7 @@ class CableSpec(BaseModel):
 
 MODEL_BASES = ("cc", "cc-inextensible", "cc-cable", "linear", "statics")
 """How a calibrated description turns actuator positions into a shape (calibration/mocap.py)."""
-MODEL_OPTIONS = ("coupling", "links", "hysteresis")
+MODEL_OPTIONS = ("routing", "coupling", "friction", "gravity", "links", "hysteresis")
 """What may be added to a model base, joined by ``+`` in this order (``cc-cable+hysteresis``)."""
 
 
@@ -211,6 +211,12 @@ class Mechanics(BaseModel):
     )
     model: str = Field(
         default="cc", description="how actuator positions become a shape (calibration/mocap.py)"
+    )
+    friction_per_rad: tuple[float, ...] = Field(
+        default=(), description="+friction: per segment above the base, bend attenuation"
+    )
+    gravity_m: tuple[float, ...] = Field(
+        default=(), description="+gravity: lumped tip weight over cable stiffness, tracker frame"
     )
     links_m: tuple[float, ...] = Field(
         default=(), description="+links: per segment a straight piece after its arc, m"

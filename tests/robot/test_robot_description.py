@@ -195,3 +195,37 @@ def test_frozen() -> None:
     d = RobotDescription.from_dict(_minimal())
     with pytest.raises(ValueError, match="frozen"):
         d.segments[0].rest_length_m = 1.0
+
+
+def _one_segment(d: float, sigma: list[float], sections: int | None, s: float) -> RobotDescription:
+    return RobotDescription.from_dict(
+        {
+            "segments": [
+                {"rest_length_m": s, "sections": "continuous" if sections is None else sections}
+            ],
+            "cables": [
+                {
+                    "name": f"c{i}",
+                    "ends_on_segment": 1,
+                    "route": [{"radius_m": d, "angle_rad": a}],
+                    "actuator": {"channel": i, "stroke_mm": 10.0},
+                }
+                for i, a in enumerate(sigma)
+            ],
+        }
+    )
+
+
+def test_reference_vectors_one_segment() -> None:
+    data = json.loads(VECTORS.read_text())
+    lengths_cases = [c for c in data["cases"] if c["kind"] == "arc_to_lengths"]
+    transform_cases = [c for c in data["cases"] if c["kind"] == "arc_transform"]
+    assert lengths_cases
+    assert transform_cases
+    for case in lengths_cases:
+        robot = _one_segment(case["d"], case["sigma"], case["sections"], case["s"])
+        arcs = np.array([[case["s"], case["kappa"], case["phi"]]])
+        np.testing.assert_allclose(rk.cable_lengths(arcs, robot), case["lengths"], atol=1e-12)
+    for case in transform_cases:
+        arcs = np.array([[case["s"], case["kappa"], case["phi"]]])
+        np.testing.assert_allclose(rk.tip_transform(arcs), case["T"], atol=1e-12)

@@ -21,6 +21,7 @@ from cablectl.calibration.mocap import (
     initial_parameters,
     play_operator,
     predict_tips_m,
+    predict_with_description,
     read_recording,
 )
 from cablectl.cli import main
@@ -112,6 +113,13 @@ def test_every_model_predicts_and_its_fit_round_trips(model: str, tmp_path: Path
     assert fit.description.mechanics.model == model
     again = RobotDescription.from_toml_str(fit.description.to_toml_str())
     assert again == fit.description
+    # the fitted file alone predicts what the fit did
+    np.testing.assert_allclose(
+        predict_with_description(again, rec),
+        predict_tips_m(d, model, fit.parameters, rec),
+        rtol=0,
+        atol=1e-9,
+    )
     nominal = predict_tips_m(d, model, initial_parameters(d, model), rec)
     assert nominal.shape == (40, 3)
     assert np.all(np.isfinite(nominal))

@@ -93,6 +93,7 @@ __all__ = [
     "initial_parameters",
     "play_operator",
     "predict_tips_m",
+    "predict_with_description",
     "read_recording",
     "rotation_from_vector",
 ]
@@ -751,3 +752,41 @@ def predict_tips_m(
         ]
     )
     return problem.predict(x, recording, key=0)
+
+
+def predict_with_description(fitted: RobotDescription, recording: Recording) -> FloatArray:
+    """Marker positions (T, 3) [m], tracker frame, of a fitted description (its ``[mechanics]``
+    say the model and the extras; the geometry is already in its segments and routes)."""
+    mech = fitted.mechanics
+    n, c = fitted.segment_count, fitted.cable_count
+    cables = fitted.cable_mechanics()
+    gains = np.array([cm.gain for cm in cables])
+    first = [
+        next(i for i, cab in enumerate(fitted.cables) if cab.ends_on_segment == j + 1)
+        for j in range(n)
+    ]
+    pairs = n * (n - 1) // 2
+    values: dict[str, ArrayLike] = {
+        "base_position_mm": np.array(mech.base_position_m) * 1e3,
+        "base_rotation_rad": mech.base_rotation_vector_rad,
+        "marker_offset_mm": mech.marker_offset_m * 1e3,
+        "segment_length_scale": np.ones(n),
+        "set_angle_rad": np.zeros(n),
+        "segment_gain": gains[first],
+        "cable_angle_rad": np.zeros(c),
+        "cable_gain": gains,
+        "log_bend_weight": mech.log10_bend_weight,
+        "cable_slack_mm": [cm.slack_mm for cm in cables],
+        "log_stiffness_ratio": mech.log10_stiffness_ratio,
+        "coupling": mech.coupling,
+        "through_radius_scale": np.ones(pairs),
+        "friction": mech.friction_per_rad,
+        "gravity_um": np.array(mech.gravity_m) * 1e6,
+        "link_mm": np.array(mech.links_m) * 1e3,
+        "play_mm": [cm.hysteresis_mm for cm in cables],
+    }
+    problem = _Problem(fitted, mech.model)
+    needed = {b.name for b in problem.layout.blocks}
+    return predict_tips_m(
+        fitted, mech.model, {k: v for k, v in values.items() if k in needed}, recording
+    )

@@ -44,8 +44,8 @@ models, from the simplest to the one that explains the data best:
     the actuator leaves, only when positive: a cable cannot push). So a cable that the
     kinematic model would have to lengthen goes slack instead, the cables of an upper segment
     bend the segments below them by their tension, and each segment's stiffness weights how
-    the bend is split. Parameters: as ``cc`` (gain per cable) plus per cable a slack length,
-    per segment the stiffness ratio ``k_t / EI_j``.
+    the bend is split. Parameters: as ``cc-cable`` plus per cable a slack length (negative:
+    pretension, stored as a length offset), per segment the stiffness ratio ``k_t / EI_j``.
 ``statics+hysteresis``
     ``statics`` with each actuator's displacement passed through a play (backlash) operator
     of fitted width before it reaches the cable: the motion direction decides which side of
@@ -53,7 +53,8 @@ models, from the simplest to the one that explains the data best:
     and on a release.
 
 The fitted description carries the geometry (hole angles, length offsets) and the extras in
-``[mechanics]``; :func:`predict_tips_m` evaluates any fitted description on a recording.
+``[mechanics]``; :func:`predict_with_description` evaluates a fitted description (a file)
+on a recording, :func:`predict_tips_m` a model with explicit parameters.
 """
 
 from __future__ import annotations
@@ -656,8 +657,8 @@ def fit_recording(
     train: Recording,
     *,
     validation: Recording | None = None,
-    model: str = "statics+hysteresis",
-    max_evaluations: int = 200,
+    model: str = "cc-cable+coupling+hysteresis",
+    max_evaluations: int = 100,
     start: MocapFit | None = None,
     robust_scale_mm: float | None = None,
     progress: Callable[[int, float], None] | None = None,

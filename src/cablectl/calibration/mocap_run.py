@@ -47,8 +47,8 @@ def mocap_to_file(
     out: str | Path,
     *,
     validate: str | None = None,
-    model: str = "statics+hysteresis",
-    max_evaluations: int = 60,
+    model: str = "cc-cable+coupling+hysteresis",
+    max_evaluations: int = 100,
     progress: Callable[[int, float], None] | None = None,
 ) -> MocapRun:
     """Fit ``model`` to the ``reference`` recording; write the fitted robot and the report."""

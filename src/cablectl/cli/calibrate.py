@@ -66,14 +66,16 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
             )
             q.add_argument(
                 "--model",
-                default="statics+hysteresis",
-                help="with --robot-file: cc | statics | statics+hysteresis (default)",
+                default="cc-cable+coupling+hysteresis",
+                help="with --robot-file: BASE[+OPTION...], BASE one of cc, cc-inextensible, "
+                "cc-cable, linear, statics; OPTIONs routing, coupling, friction, gravity, links, "
+                "hysteresis (default cc-cable+coupling+hysteresis; see calibration/mocap.py)",
             )
             q.add_argument(
                 "--max-evaluations",
                 type=int,
-                default=60,
-                help="with --robot-file: least-squares iterations (default 60)",
+                default=100,
+                help="with --robot-file: least-squares iterations (default 100)",
             )
         q.set_defaults(handler=_run)
 

@@ -34,6 +34,9 @@ models, from the simplest to the one that explains the data best:
     The bend of segment ``j >= 2`` is attenuated by ``exp(-mu_j theta_below)``, ``theta_below``
     the bend of the segments below: friction in their holes (capstan) takes part of the pull
     of the cables passing them.
+``+twist``
+    The frame after segment ``j`` (below the last) turns about its axis by ``t_j`` times the
+    segment's bend: a backbone of little torsional stiffness twists under the cables.
 ``linear+gravity`` (the option needs ``linear``)
     Adds the weight of a lumped mass at every segment tip (a vector in the tracker frame, over
     the cable stiffness): the robot is compliant in ``linear``, so it sags.
@@ -109,6 +112,7 @@ MODELS = (
     "cc-cable+coupling+links+hysteresis",
     "cc-cable+routing+hysteresis",
     "cc-cable+friction+hysteresis",
+    "cc-cable+coupling+twist+hysteresis",
     "linear+hysteresis",
     "linear+links+hysteresis",
     "linear+gravity+links+hysteresis",
@@ -257,17 +261,34 @@ def _with_geometry(
     return RobotDescription.model_validate(data)
 
 
-def _marker(arcs: FloatArray, offset_m: float, links_m: FloatArray | None = None) -> FloatArray:
+def _marker(
+    arcs: FloatArray,
+    offset_m: float,
+    links_m: FloatArray | None = None,
+    twist_per_rad: FloatArray | None = None,
+) -> FloatArray:
     """Marker positions: ``offset_m`` beyond the tip along its axis; with ``links_m`` a
-    straight piece of that length after each segment's arc."""
-    if links_m is None:
+    straight piece of that length after each segment's arc; with ``twist_per_rad`` the frame
+    after segment ``j`` (below the last) turned about its axis by ``twist_j`` times its bend."""
+    if links_m is None and twist_per_rad is None:
         frames = segment_frames(arcs)[..., -1, :, :]
     else:
+        n = arcs.shape[-2]
+        links = np.zeros(n) if links_m is None else links_m
+        twist = np.zeros(n - 1) if twist_per_rad is None else twist_per_rad
         frames = np.broadcast_to(np.eye(4), (*arcs.shape[:-2], 4, 4)).copy()
-        for j in range(arcs.shape[-2]):
+        for j in range(n):
             local = segment_frames(arcs[..., j : j + 1, :])[..., 1, :, :]
             frames = frames @ local
-            frames[..., :3, 3] += float(links_m[j]) * frames[..., :3, 2]
+            frames[..., :3, 3] += float(links[j]) * frames[..., :3, 2]
+            if j < n - 1 and twist[j] != 0.0:
+                psi = twist[j] * arcs[..., j, 0] * arcs[..., j, 1]
+                rz = np.zeros((*psi.shape, 4, 4))
+                rz[..., 0, 0] = rz[..., 1, 1] = np.cos(psi)
+                rz[..., 0, 1] = -np.sin(psi)
+                rz[..., 1, 0] = np.sin(psi)
+                rz[..., 2, 2] = rz[..., 3, 3] = 1.0
+                frames = frames @ rz
     result: FloatArray = frames[..., :3, 3] + offset_m * frames[..., :3, 2]
     return result
 
@@ -453,6 +474,8 @@ class _Problem:
                     np.full(n - 1, 0.05),
                 )
             )
+        if "twist" in self.options:
+            blocks.append(_block("twist", np.zeros(n - 1), 2.0, 0.05))
         if "gravity" in self.options:
             if self.base != "linear":
                 raise ConfigError("the gravity option needs the linear model (a compliant one)")
@@ -520,7 +543,7 @@ class _Problem:
             u[..., 1:] = k
             arcs = u_to_arcs(u)
         links = p["link_mm"] * 1e-3 if "link_mm" in p else None
-        marker = _marker(arcs, float(p["marker_offset_mm"][0]) * 1e-3, links)
+        marker = _marker(arcs, float(p["marker_offset_mm"][0]) * 1e-3, links, p.get("twist"))
         rot, pos = self.base_pose(p)
         result: FloatArray = marker @ rot.T + pos
         return result
@@ -562,6 +585,8 @@ class _Problem:
             mech["friction_per_rad"] = [float(v) for v in p["friction"]]
         if "gravity_um" in p:
             mech["gravity_m"] = [float(v) * 1e-6 for v in p["gravity_um"]]
+        if "twist" in p:
+            mech["twist_per_rad"] = [float(v) for v in p["twist"]]
         if "link_mm" in p:
             mech["links_m"] = [float(v) * 1e-3 for v in p["link_mm"]]
         mech["model"] = self.model
@@ -685,6 +710,12 @@ def fit_recording(
     x0 = _initial_base(problem, layout.stack("init"), train)
     lower, upper = layout.stack("lower"), layout.stack("upper")
     x0 = np.clip(x0, lower, upper)
+    if start is None and model != "cc":
+        # the richer models have more local minima (a base turned the wrong way about its
+        # axis): start them where the plain constant-curvature fit ends
+        start = fit_recording(
+            description, train, model="cc", max_evaluations=max_evaluations, progress=progress
+        )
     if start is not None:
         x0 = _carry(problem, start, x0)
     count = [0]
@@ -784,6 +815,7 @@ def predict_with_description(fitted: RobotDescription, recording: Recording) -> 
         "friction": mech.friction_per_rad,
         "gravity_um": np.array(mech.gravity_m) * 1e6,
         "link_mm": np.array(mech.links_m) * 1e3,
+        "twist": mech.twist_per_rad,
         "play_mm": [cm.hysteresis_mm for cm in cables],
     }
     problem = _Problem(fitted, mech.model)

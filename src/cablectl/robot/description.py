@@ -169,7 +169,7 @@ class CableSpec(BaseModel):
 
 MODEL_BASES = ("cc", "cc-inextensible", "cc-cable", "linear", "statics")
 """How a calibrated description turns actuator positions into a shape (calibration/mocap.py)."""
-MODEL_OPTIONS = ("routing", "coupling", "friction", "gravity", "links", "hysteresis")
+MODEL_OPTIONS = ("routing", "coupling", "friction", "gravity", "twist", "links", "hysteresis")
 """What may be added to a model base, joined by ``+`` in this order (``cc-cable+hysteresis``)."""
 
 
@@ -217,6 +217,9 @@ class Mechanics(BaseModel):
     )
     gravity_m: tuple[float, ...] = Field(
         default=(), description="+gravity: lumped tip weight over cable stiffness, tracker frame"
+    )
+    twist_per_rad: tuple[float, ...] = Field(
+        default=(), description="+twist: per segment below the last, twist over bend"
     )
     links_m: tuple[float, ...] = Field(
         default=(), description="+links: per segment a straight piece after its arc, m"

@@ -329,6 +329,10 @@ static void after_reset(void) {
     hanging = 0;
     last_mux = -1;
     ++resets;
+    /* avr_reset() restores the extint module's strict level-trigger mode: every cycle would
+     * poll D2/D3 again (10x slower after the first reset) */
+    avr_extint_set_strict_lvl_trig(avr, 0, 0);
+    avr_extint_set_strict_lvl_trig(avr, 1, 0);
 }
 
 static void do_reset(uint8_t mcusr) {

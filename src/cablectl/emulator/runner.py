@@ -30,6 +30,8 @@ import os
 from collections.abc import Callable
 from typing import Any, Generic, Self, TypeVar
 
+import structlog
+
 from cablectl.emulator.board import BoardModel
 from cablectl.emulator.faults import FaultKind, FaultSpec, apply_board_fault, fault_from_kwargs
 from cablectl.emulator.params import EmulatorParams
@@ -47,12 +49,16 @@ __all__ = [
     "MemoryPortFactory",
     "PortFactory",
     "PtyPortFactory",
+    "RealtimeMeter",
 ]
 
 _SILENT_WAIT_S = 0.002
 """Lockstep wait for a host that left the last frame unanswered, s."""
 
 HostT = TypeVar("HostT")
+_log = structlog.get_logger("cablectl.emulator")
+REALTIME_WINDOW_S = 1.0
+"""Wall-time window over which the board's real-time factor is measured and reported."""
 
 
 class ClockMode(enum.StrEnum):
@@ -182,6 +188,7 @@ class Emulator(Generic[HostT]):
         self._host: HostT | None = None
         self._fast_now = 0.0
         self._wall_origin = 0.0
+        self.realtime = RealtimeMeter()
         self._main: asyncio.Task[None] | None = None
         self._reader: asyncio.Task[None] | None = None
         self._wake = asyncio.Event()
@@ -250,7 +257,9 @@ class Emulator(Generic[HostT]):
         limit = self.board.max_catchup_s
         if limit is not None and t - self.board.now > limit:
             # the board cannot keep up: let emulated time slip rather than block the loop
-            self._wall_origin += (t - self.board.now - limit) / self.speed
+            slip = t - self.board.now - limit
+            self._wall_origin += slip / self.speed
+            self.realtime.slipped_s += slip
             t = self.board.now + limit
         return t
 
@@ -261,6 +270,7 @@ class Emulator(Generic[HostT]):
         self._running = True
         self._wall_origin = asyncio.get_running_loop().time()
         self._fast_now = 0.0
+        self.realtime = RealtimeMeter(self._wall_origin, 0.0)
         host = self._plug()
         self._main = asyncio.create_task(self._run(), name="emulator-clock")
         return host
@@ -361,6 +371,8 @@ class Emulator(Generic[HostT]):
                         self._rx.set()
             self._send(self.board.advance(now))
             advanced_to = now
+            if self.clock is not ClockMode.FAST:
+                self.realtime.observe(asyncio.get_running_loop().time(), now, self.speed)
             if self.clock is ClockMode.FAST:
                 if (
                     self.lockstep_timeout_s is not None
@@ -400,6 +412,8 @@ class Emulator(Generic[HostT]):
         stats["plugged"] = self.plugged
         stats["plugs"] = self.plugs
         stats["time_s"] = self.now()
+        if self.clock is not ClockMode.FAST:
+            stats["realtime"] = self.realtime.as_dict()
         stream = self._stream
         if isinstance(stream, PtyMasterStream):
             stats["pty_tx_dropped"] = stream.tx_dropped
@@ -422,3 +436,51 @@ class Emulator(Generic[HostT]):
     def clear_faults(self) -> None:
         """Repair every injected board and link fault (a pulled cable stays pulled)."""
         self.board.clear_faults()
+
+
+class RealtimeMeter:
+    """Board time over wall time, per :data:`REALTIME_WINDOW_S` window; loud when behind.
+
+    The emulator lets its clock slip when the board cannot keep up (``max_catchup_s``);
+    this measures by how much, so a slow board is seen rather than silently slowing time.
+    """
+
+    def __init__(self, wall_s: float = 0.0, board_s: float = 0.0) -> None:
+        self._wall0 = wall_s
+        self._board0 = board_s
+        self.windows = 0
+        self.behind_windows = 0
+        self.factor_last: float | None = None
+        self.factor_min: float | None = None
+        self.slipped_s = 0.0
+
+    def observe(self, wall_s: float, board_s: float, speed: float) -> None:
+        """Close the window once it spans :data:`REALTIME_WINDOW_S` of wall time."""
+        span = wall_s - self._wall0
+        if span < REALTIME_WINDOW_S:
+            return
+        factor = (board_s - self._board0) / (span * speed)
+        self._wall0, self._board0 = wall_s, board_s
+        self.windows += 1
+        self.factor_last = factor
+        self.factor_min = factor if self.factor_min is None else min(self.factor_min, factor)
+        if factor < 0.99:
+            self.behind_windows += 1
+            _log.warning(
+                "board_behind_real_time",
+                factor=round(factor, 3),
+                window_s=round(span, 3),
+                slipped_total_s=round(self.slipped_s, 3),
+                hint="the emulated board ran slower than real time: timings are not the chip's",
+            )
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready figures for ``get_stats``."""
+        return {
+            "window_s": REALTIME_WINDOW_S,
+            "windows": self.windows,
+            "behind_windows": self.behind_windows,
+            "factor_last": self.factor_last,
+            "factor_min": self.factor_min,
+            "slipped_s": self.slipped_s,
+        }

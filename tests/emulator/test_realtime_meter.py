@@ -1,0 +1,31 @@
+"""The emulator measures its board's real-time factor and says so loudly when it falls behind."""
+
+from __future__ import annotations
+
+import structlog
+
+from cablectl.emulator.runner import REALTIME_WINDOW_S, RealtimeMeter
+
+
+def test_factor_per_window_and_a_warning_when_behind() -> None:
+    meter = RealtimeMeter(10.0, 0.0)
+    meter.observe(10.0 + REALTIME_WINDOW_S / 2, 0.5, 1.0)  # window not complete: nothing yet
+    assert meter.windows == 0
+    with structlog.testing.capture_logs() as logs:
+        meter.observe(10.0 + REALTIME_WINDOW_S, REALTIME_WINDOW_S, 1.0)  # kept up
+        meter.observe(10.0 + 2 * REALTIME_WINDOW_S, 1.5 * REALTIME_WINDOW_S, 1.0)  # half speed
+    assert meter.windows == 2
+    assert meter.behind_windows == 1
+    assert meter.factor_last == 0.5
+    assert meter.factor_min == 0.5
+    assert [e["event"] for e in logs] == ["board_behind_real_time"]
+    assert logs[0]["log_level"] == "warning"
+    assert logs[0]["factor"] == 0.5
+    assert meter.as_dict()["factor_min"] == 0.5
+
+
+def test_paced_clock_counts_the_speed() -> None:
+    meter = RealtimeMeter(0.0, 0.0)
+    meter.observe(REALTIME_WINDOW_S, 2 * REALTIME_WINDOW_S, 2.0)  # 2x pace, kept up
+    assert meter.factor_last == 1.0
+    assert meter.behind_windows == 0

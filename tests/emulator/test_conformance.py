@@ -288,7 +288,8 @@ def test_rail_latched_channel_has_no_soft_limit(board: BoardModel) -> None:
     host.run(0.05, duty=[0] * 6)
     assert [(f.code, f.channel) for f in host.of(Fault)] == [(FaultCode.SENSOR_RAIL, 0)]
     assert all(t.limit_mask == 0 for t in host.telemetry())
-    assert all(t.rail_mask == 1 for t in host.telemetry()[1:])
+    # R-RAIL-CONFIRM: latched by the sample that confirms the low rail (one after it is seen)
+    assert all(t.rail_mask == 1 for t in host.telemetry()[2:])
 
 
 def test_sample_grid_survives_hello_and_stalls(board: BoardModel) -> None:
@@ -364,3 +365,45 @@ def test_outputs_wait_for_the_first_sample(board: BoardModel) -> None:
     assert board.positions_mm == (75.0,) * 6
     host.run(0.1, duty=[1000] * 6)
     assert all(p > 75.0 for p in board.positions_mm)
+
+
+def test_estop_button_latches_reports_and_holds_until_released_and_cleared(
+    board: BoardModel,
+) -> None:
+    """R-ESTOP-BUTTON: the button (its contact opens the SoftPots' supply) latches the stop."""
+    from cablectl.emulator.faults import FaultKind, FaultSpec, apply_board_fault
+
+    host = armed(board)
+    host.run(0.03, duty=[300] * 6)
+    assert host.telemetry()[-1].duty == (300,) * 6
+    host.clear()
+    host.deliver(apply_board_fault(board, FaultSpec(kind=FaultKind.ESTOP_BUTTON), host.t))
+    host.run(0.03, duty=[300] * 6)
+    faults = host.of(Fault)
+    assert [f.code for f in faults] == [FaultCode.ESTOP_BUTTON]  # no SENSOR_RAIL, no ESTOP
+    assert faults[0].channel == 255
+    pressed = [t for t in host.telemetry() if t.state_flags & StateFlag.ESTOP_BUTTON]
+    assert pressed, "TELEMETRY shows the button"
+    assert all(t.state_flags & StateFlag.ESTOP for t in pressed)
+    assert all(t.duty == (0,) * 6 for t in pressed)
+    assert {t.rail_mask for t in host.telemetry()} == {0}
+    # a CLEAR while the button is down releases nothing
+    host.send(Clear())
+    host.run(0.02, duty=[300] * 6)
+    assert (MsgType.CLEAR, NackCode.ESTOP_LATCHED) in nacks(host)
+    assert host.telemetry()[-1].state_flags & StateFlag.ESTOP
+    # released: the latch holds until a CLEAR
+    board.clear_faults()
+    host.clear()
+    host.run(0.03, duty=[300] * 6)
+    last = host.telemetry()[-1]
+    assert last.state_flags & StateFlag.ESTOP
+    assert not last.state_flags & StateFlag.ESTOP_BUTTON
+    assert last.duty == (0,) * 6
+    host.send(Clear())
+    host.run(0.02)
+    assert any(a.acked_type == MsgType.CLEAR for a in host.of(Ack))
+    host.clear()
+    host.run(0.03, duty=[300] * 6)
+    assert host.telemetry()[-1].duty == (300,) * 6
+    assert not host.of(Fault)

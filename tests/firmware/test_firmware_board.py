@@ -16,8 +16,10 @@ import pytest
 
 HELLO, MOTOR, CONFIG, ESTOP, CLEAR, PING = 1, 2, 3, 4, 5, 6
 F_WATCHDOG, F_RAIL, F_LIMIT, F_ESTOP, F_HW_RESET, F_RX_OVERFLOW = 1, 2, 3, 4, 5, 6
+F_ESTOP_BUTTON = 7
 N_UNKNOWN, N_BAD_VALUE, N_NOT_ARMED, N_ESTOP, N_VERSION = 1, 2, 3, 4, 5
 FLAG_ESTOP, FLAG_WATCHDOG, FLAG_ARMED, FLAG_RX_OVERFLOW = 1, 2, 4, 8
+FLAG_ESTOP_BUTTON = 16
 MID = [512] * 6  # mid-travel conversion values: raw 8192, far from rails and limits
 # The grid starts at boot: the first instant one period (5 ms) on, its acquisition (one
 # thrown-away + 4 conversions per channel at 104 us) done 3120 us later; rounded up to the
@@ -503,6 +505,10 @@ def test_rail_reading_stops_the_channel_and_latches_until_clear(
     sim.motor([400] * 6)
     sim.adc([512, 512, value, 512, 512, 512])
     out = sim.advance(5_000)
+    if value < 512:  # R-RAIL-CONFIRM: the low rail stops the channel at once, latches next
+        assert sim.state()["outputs"] == [400, 400, 0, 400, 400, 400]
+        assert fields(out, "FAULT") == []
+        out = sim.advance(5_000)
     rail = [f for f in fields(out, "FAULT") if f["code"] == F_RAIL]
     assert [(f["channel"], f["detail"]) for f in rail] == [(2, raw)]
     assert sim.state()["outputs"] == [400, 400, 0, 400, 400, 400]
@@ -528,10 +534,48 @@ def test_just_inside_the_rails_is_no_fault(sim: Sim) -> None:
     assert sim.state()["outputs"] == [100] * 6
 
 
+def test_one_sample_at_the_low_rail_stops_the_channel_but_latches_nothing(sim: Sim) -> None:
+    """R-RAIL-CONFIRM: a press of the e-stop during an acquisition reads only some channels."""
+    sim.armed()
+    sim.motor([400] * 6)
+    sim.adc([512, 512, 512, 0, 0, 0])
+    sim.advance(5_000)
+    assert sim.state()["outputs"] == [400, 400, 400, 0, 0, 0]
+    sim.adc(MID)
+    out = sim.advance(5_000)
+    assert fields(out, "FAULT") == []
+    assert fields(out, "TELEMETRY")[-1]["rail_mask"] == 0
+    assert sim.state()["outputs"] == [400] * 6  # the commanded duty applies again
+
+
+def test_estop_button_latches_until_released_and_cleared(sim: Sim) -> None:
+    """R-ESTOP-BUTTON: all six at the low rail at once is the button: ESTOP, its own FAULT."""
+    sim.armed()
+    sim.motor([400] * 6)
+    sim.adc([0] * 6)
+    out = sim.advance(5_000)
+    assert [(f["code"], f["channel"]) for f in fields(out, "FAULT")] == [(F_ESTOP_BUTTON, 255)]
+    assert sim.state()["outputs"] == [0] * 6
+    flags = fields(out, "TELEMETRY")[-1]["state_flags"]
+    assert flags & FLAG_ESTOP
+    assert flags & FLAG_ESTOP_BUTTON
+    sim.send(fw.clear(sim.seq()))  # still pressed: refused, nothing released
+    assert (CLEAR, N_ESTOP) in [(n["acked_type"], n["code"]) for n in fields(sim.events, "NACK")]
+    sim.adc(MID)  # released: the latch holds until CLEAR
+    sim.motor([400] * 6)
+    out = sim.advance(10_000)
+    assert not fields(out, "TELEMETRY")[-1]["state_flags"] & FLAG_ESTOP_BUTTON
+    assert sim.state()["outputs"] == [0] * 6
+    sim.send(fw.clear(sim.seq()))
+    sim.motor([400] * 6)
+    assert sim.state()["outputs"] == [400] * 6
+    assert [f["code"] for f in fields(sim.events, "FAULT")].count(F_ESTOP_BUTTON) == 1
+
+
 def test_rail_fault_reappears_after_clear_while_still_at_the_rail(sim: Sim) -> None:
     sim.armed()
     sim.adc([0, 512, 512, 512, 512, 512])
-    sim.advance(5_000)
+    sim.advance(10_000)
     sim.send(fw.clear(sim.seq()))
     out = sim.advance(5_000)
     assert [(f["code"], f["channel"]) for f in fields(out, "FAULT")] == [(F_RAIL, 0)]

@@ -75,7 +75,7 @@ def test_type_ids_sizes_and_directions_match_the_spec() -> None:
 
 
 def test_enum_values() -> None:
-    assert [int(c) for c in FaultCode] == [1, 2, 3, 4, 5, 6]
+    assert [int(c) for c in FaultCode] == [1, 2, 3, 4, 5, 6, 7]
     assert [c.name for c in NackCode] == [
         "UNKNOWN_TYPE",
         "BAD_VALUE",

@@ -24,6 +24,9 @@ Board::Board() : decoder_(HOST_TO_BOARD) {
     memset(raw_, 0, sizeof raw_);
     have_raw_ = false;
     estop_ = false;
+    estop_button_ = false;
+    low_seen_mask_ = 0;
+    suspect_mask_ = 0;
     watchdog_tripped_ = false;
     rail_mask_ = 0;
     limit_mask_ = 0;
@@ -67,6 +70,7 @@ uint8_t Board::state_flags() const {
     if (watchdog_tripped_) flags |= FLAG_WATCHDOG;
     if (state_ == ARMED) flags |= FLAG_ARMED;
     if (rx_overflow_since_telemetry_) flags |= FLAG_RX_OVERFLOW;
+    if (estop_button_) flags |= FLAG_ESTOP_BUTTON;
     return flags;
 }
 
@@ -222,6 +226,10 @@ void Board::handle_frame(const FrameView& f, uint32_t now_us) {
             break;
         }
         case CLEAR: {
+            if (estop_button_) {  // R-ESTOP-BUTTON: released only with the button up
+                send_nack(f, NACK_ESTOP_LATCHED);
+                break;
+            }
             estop_ = false;
             rail_mask_ = 0;
             estop_nack_blocked_ = false;
@@ -276,7 +284,8 @@ void Board::apply_outputs() {
     for (uint8_t ch = 0; ch < CHANNELS; ++ch) {
         const uint8_t bit = (uint8_t)(1u << ch);
         int16_t duty = commanded_[ch];
-        if (state_ != ARMED || estop_ || watchdog_tripped_ || !have_raw_ || (rail_mask_ & bit)) {
+        if (state_ != ARMED || estop_ || watchdog_tripped_ || !have_raw_ ||
+            ((rail_mask_ | suspect_mask_) & bit)) {
             duty = 0;
         } else if (duty != 0) {
             const bool inverted = (cfg_.invert_mask & bit) != 0;
@@ -355,19 +364,48 @@ void Board::on_sample(const uint16_t sums[CHANNELS], uint8_t k, uint32_t time_us
     }
     have_raw_ = true;
 
-    uint8_t new_rail = 0;
+    // R-ESTOP-BUTTON: the hardware e-stop's normally-closed contact feeds the six SoftPots, so
+    // every channel at the low rail at once is the button pressed (or its wire cut), not six
+    // sensor faults: latch the emergency stop, and judge no rail or limit on this sample.
+    bool pressed = true;
+    for (uint8_t ch = 0; ch < CHANNELS; ++ch) pressed = pressed && raw_[ch] <= cfg_.rail_low;
+    if (pressed) {
+        const bool newly = !estop_button_;
+        estop_button_ = true;
+        low_seen_mask_ = 0;  // the button's samples confirm no sensor fault
+        suspect_mask_ = 0;
+        estop_ = true;
+        memset(commanded_, 0, sizeof commanded_);
+        apply_outputs();
+        if (newly) send_fault(FAULT_ESTOP_BUTTON, FAULT_CHANNEL_BOARD, 0, time_us);
+        if (state_ == ARMED) send_telemetry(time_us);
+        return;
+    }
+    estop_button_ = false;
+
+    // R-RAIL-CONFIRM: the channels are converted one after the other, so a press (or release)
+    // of the button during an acquisition reads some channels at the low rail and not the
+    // others. A channel newly at the low rail is therefore held at 0 at once but latched (and
+    // reported) only when the next sample confirms it; the high rail latches at once.
+    uint8_t low = 0;
+    uint8_t high = 0;
+    for (uint8_t ch = 0; ch < CHANNELS; ++ch) {
+        if (raw_[ch] <= cfg_.rail_low) low |= (uint8_t)(1u << ch);
+        if (raw_[ch] >= cfg_.rail_high) high |= (uint8_t)(1u << ch);
+    }
+    const uint8_t new_rail = (uint8_t)((high | (low & low_seen_mask_)) & ~rail_mask_);
+    suspect_mask_ = (uint8_t)(low & ~low_seen_mask_ & ~rail_mask_);
+    low_seen_mask_ = low;
+
     uint8_t new_limit = 0;
     uint8_t limit = 0;
     for (uint8_t ch = 0; ch < CHANNELS; ++ch) {
         const uint8_t bit = (uint8_t)(1u << ch);
         const uint16_t raw = raw_[ch];
-        if (!(rail_mask_ & bit) && (raw <= cfg_.rail_low || raw >= cfg_.rail_high)) {
-            new_rail |= bit;
-        }
         // A limit is held from the reading reaching it until it is back inside by the
         // hysteresis (protocol.md §1.5), so noise at the boundary neither chatters the drive
-        // nor repeats the FAULT. A rail-latched channel's reading is not trusted for them.
-        if ((rail_mask_ | new_rail) & bit) {
+        // nor repeats the FAULT. A rail-latched (or suspect) channel's reading is not trusted.
+        if ((rail_mask_ | new_rail | suspect_mask_) & bit) {
             at_max_mask_ = (uint8_t)(at_max_mask_ & ~bit);
             at_min_mask_ = (uint8_t)(at_min_mask_ & ~bit);
             continue;

@@ -86,6 +86,9 @@ class Board {
     bool have_raw_;                       // a sample exists since arming
 
     bool estop_;
+    bool estop_button_;  // the latest sample read every channel at the low rail (the button)
+    uint8_t low_seen_mask_;  // channels at the low rail in the latest sample (R-RAIL-CONFIRM)
+    uint8_t suspect_mask_;   // newly at the low rail, unconfirmed: held at 0, not latched
     bool watchdog_tripped_;
     uint8_t rail_mask_;
     uint8_t limit_mask_;

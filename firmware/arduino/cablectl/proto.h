@@ -63,6 +63,7 @@ enum FaultCode {
     FAULT_ESTOP = 4,
     FAULT_HW_RESET = 5,
     FAULT_RX_OVERFLOW = 6,
+    FAULT_ESTOP_BUTTON = 7,  // the hardware e-stop was pressed (protocol.md §1.5 rule 6)
 };
 const uint8_t FAULT_CHANNEL_BOARD = 255;
 
@@ -78,6 +79,7 @@ enum NackCode {
 const uint8_t FLAG_ESTOP = 0x01;
 const uint8_t FLAG_WATCHDOG = 0x02;
 const uint8_t FLAG_ARMED = 0x04;
+const uint8_t FLAG_ESTOP_BUTTON = 0x10;  // the hardware e-stop is pressed (latest sample)
 const uint8_t FLAG_RX_OVERFLOW = 0x08;
 
 // IDENTIFY reset_cause bits (the AVR's MCUSR layout).

@@ -415,6 +415,7 @@ class BoardModel:
     def clear_faults(self) -> None:
         """Repair every injected fault (sensors, actuators, link, silence, hang)."""
         self.plant.sensors.modes[:] = [SensorMode.OK] * CHANNELS
+        self.plant.sensors.supply_open = False  # the hardware e-stop button released
         self.plant.actuators.stalled.clear()
         self.plant.actuators.slips.clear()
         self.plant.motor_from_pin = list(range(CHANNELS))
@@ -431,6 +432,7 @@ class BoardModel:
         }
         return {
             "sensors": sensors,
+            "estop_button": self.plant.sensors.supply_open,
             "stalled": sorted(self.plant.actuators.stalled),
             "slipping": {
                 str(ch): {"loss_fraction": s.loss_fraction, "drift_mm_s": s.drift_mm_s}

@@ -45,6 +45,9 @@ class FaultKind(enum.StrEnum):
     the other way round (needs both)."""
     REVERSE_MOTOR = "reverse_motor"
     """A motor wired the other way round: positive duty drives it backwards (``channel``)."""
+    ESTOP_BUTTON = "estop_button"
+    """Press the hardware e-stop: its normally-closed contact, in the SoftPots' supply, opens
+    (every wiper reads 0) until ``clear_faults`` releases it (protocol.md §1.5 rule 6)."""
 
 
 _CHANNEL_KINDS = {
@@ -120,6 +123,8 @@ def apply_board_fault(board: BoardModel, spec: FaultSpec, now: float) -> bytes:
         routing[channel], routing[other] = routing[other], routing[channel]
     elif kind is FaultKind.REVERSE_MOTOR:
         board.plant.reversed_wiring_mask ^= 1 << channel
+    elif kind is FaultKind.ESTOP_BUTTON:
+        board.plant.sensors.supply_open = True
     else:
         raise UsageError(f"fault {kind.value!r} is handled by the emulator runner, not the board")
     if kind in (FaultKind.SWAP_CHANNELS, FaultKind.REVERSE_MOTOR) and board.firmware is not None:

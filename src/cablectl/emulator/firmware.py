@@ -122,12 +122,16 @@ class Firmware:
         self.applied: tuple[int, ...] = _ZERO
         self.raw: tuple[int, ...] = _ZERO
         self.estop_latched = False
+        #: The hardware e-stop is pressed: the latest sample read every channel at the low rail.
+        self.estop_button = False
         self.watchdog_tripped = False
         self.rx_overflow_seen = False
         self.rail_mask = 0
         self.limit_mask = 0
         self._at_max_mask = 0
         self._at_min_mask = 0
+        self._low_seen_mask = 0  # channels at the low rail in the latest sample
+        self._suspect_mask = 0  # newly at the low rail, not yet confirmed: held at 0
         self.last_motor_seq = 0
         #: Board time (µs) of every accepted MOTOR, newest last (for tests and figures).
         self.motor_log: deque[int] = deque(maxlen=16384)
@@ -178,6 +182,8 @@ class Firmware:
             flags |= StateFlag.ARMED
         if self.rx_overflow_seen:
             flags |= StateFlag.RX_OVERFLOW
+        if self.estop_button:
+            flags |= StateFlag.ESTOP_BUTTON
         return flags
 
     # ------------------------------------------------------------------ time
@@ -244,12 +250,28 @@ class Firmware:
         cfg = self.config
         self.raw = self._pins.read(cfg.oversample)
         self._have_sample = True
-        for ch, raw in enumerate(self.raw):
+        pressed = all(raw <= cfg.rail_low for raw in self.raw)
+        if pressed and not self.estop_button:
+            # R-ESTOP-BUTTON: the button's contact feeds the SoftPots; all six at the low rail
+            # at once is the button, not six sensor faults: latch the emergency stop
+            self.estop_latched = True
+            self.commanded = _ZERO
+            self._update_outputs()
+            self._fault(FaultCode.ESTOP_BUTTON, BOARD_CHANNEL, 0, instant_us)
+        self.estop_button = pressed
+        # R-RAIL-CONFIRM: a channel newly at the low rail is held at 0 but latched only when
+        # the next sample confirms it (a press of the button during an acquisition reads only
+        # some channels at the rail); the high rail latches at once
+        low = 0 if pressed else sum(1 << ch for ch, r in enumerate(self.raw) if r <= cfg.rail_low)
+        confirmed = low & self._low_seen_mask
+        self._suspect_mask = low & ~self._low_seen_mask & ~self.rail_mask
+        self._low_seen_mask = low
+        for ch, raw in enumerate(self.raw if not pressed else ()):
             bit = 1 << ch
-            if (raw <= cfg.rail_low or raw >= cfg.rail_high) and not self.rail_mask & bit:
+            if (confirmed & bit or raw >= cfg.rail_high) and not self.rail_mask & bit:
                 self.rail_mask |= bit
                 self._fault(FaultCode.SENSOR_RAIL, ch, raw, instant_us)
-            if self.rail_mask & bit:
+            if (self.rail_mask | self._suspect_mask) & bit:
                 # a rail-latched channel's reading is not trusted for the soft limits: no
                 # limit state and no SOFT_LIMIT until CLEAR (protocol.md §1.5 rule 5)
                 self._at_max_mask &= ~bit
@@ -286,7 +308,7 @@ class Firmware:
 
     def _allowed(self, ch: int, duty: int) -> int:
         """``duty`` for channel ``ch`` after the channel's safety rules."""
-        if duty == 0 or self.rail_mask >> ch & 1:
+        if duty == 0 or (self.rail_mask | self._suspect_mask) >> ch & 1:
             return 0
         raises = (duty > 0) != bool(self.config.invert_mask >> ch & 1)
         if raises and self._at_max_mask >> ch & 1:
@@ -338,6 +360,9 @@ class Firmware:
         elif isinstance(msg, BoardConfig):
             self._on_config(seq, msg)
         elif isinstance(msg, Clear):
+            if self.estop_button:  # R-ESTOP-BUTTON: released only with the button up
+                self._nack(seq, MsgType.CLEAR, NackCode.ESTOP_LATCHED)
+                return
             self.estop_latched = False
             self.rail_mask = 0
             self.commanded = _ZERO

@@ -435,6 +435,7 @@ class Emulator(Generic[HostT]):
 
     def clear_faults(self) -> None:
         """Repair every injected board and link fault (a pulled cable stays pulled)."""
+        self._send(self.board.advance(self.now()))  # what happened before, under the fault
         self.board.clear_faults()
 
 

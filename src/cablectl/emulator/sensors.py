@@ -49,6 +49,7 @@ class SoftPotBank:
         "_params",
         "_rng",
         "modes",
+        "supply_open",
     )
 
     def __init__(
@@ -73,6 +74,9 @@ class SoftPotBank:
         self._harmonics = np.pi * np.arange(1, self._params.nonlinearity_terms + 1)
         self._np_rng = np.random.default_rng(self._rng.getrandbits(64))
         self.modes: list[SensorMode] = [SensorMode.OK] * CHANNELS
+        #: The hardware e-stop's normally-closed contact is open (the button is pressed): it
+        #: feeds the six SoftPots, so every wiper reads 0 (protocol.md §1.5 rule 6).
+        self.supply_open = False
 
     def _shape(self, rng: random.Random, peak_mm: float) -> tuple[float, ...]:
         """Seeded sine-series amplitudes whose sum peaks at exactly ``peak_mm``."""
@@ -105,7 +109,7 @@ class SoftPotBank:
     def wiper_fraction(self, channel: int, position_mm: float) -> float:
         """Noise-free wiper voltage as a fraction of the supply (mode included)."""
         mode = self.modes[channel]
-        if mode is SensorMode.OPEN:
+        if mode is SensorMode.OPEN or self.supply_open:
             return 0.0
         if mode is SensorMode.SHORT:
             return 1.0
@@ -124,7 +128,7 @@ class SoftPotBank:
         seen_mm = track + (self._amp_matrix * np.sin(np.outer(u, self._harmonics))).sum(axis=1)
         fraction = np.clip(seen_mm / p.active_length_mm, 0.0, 1.0)
         for channel, mode in enumerate(self.modes):
-            if mode is SensorMode.OPEN:
+            if mode is SensorMode.OPEN or self.supply_open:
                 fraction[channel] = 0.0
             elif mode is SensorMode.SHORT:
                 fraction[channel] = 1.0

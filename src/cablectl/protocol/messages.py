@@ -109,6 +109,8 @@ class FaultCode(enum.IntEnum):
     ESTOP = 4
     HW_RESET = 5
     RX_OVERFLOW = 6
+    ESTOP_BUTTON = 7
+    """The hardware e-stop button was pressed (protocol.md §1.5 rule 6): the latch is set."""
 
 
 class NackCode(enum.IntEnum):
@@ -128,6 +130,8 @@ class StateFlag(enum.IntFlag):
     WATCHDOG = 2
     ARMED = 4
     RX_OVERFLOW = 8
+    ESTOP_BUTTON = 16
+    """The hardware e-stop button is pressed now (its latest sample says so)."""
 
 
 class ResetCause(enum.IntFlag):

@@ -207,6 +207,36 @@ async def test_estop_latches_until_reset(rig: Rig) -> None:
     assert (await rig.client.wait_until_arrived(30))["arrived"] is True
 
 
+async def test_hardware_estop_button_stops_and_holds_until_released_and_reset(rig: Rig) -> None:
+    """Issue 19: the board's e-stop input, end to end: status, refusals, release, reset."""
+    await rig.client.set_arcs([(1.5, 0.0), (0.0, 0.0)])
+    waiting = asyncio.create_task(rig.client.wait_until_arrived(30))
+    await rig.sleep_emulated(0.5)
+    await rig.emulator.inject_fault("estop_button")
+    assert (await asyncio.wait_for(waiting, 5))["arrived"] is False
+    await assert_actuators_at_rest(rig, coast_s=0.2)
+    status = await rig.client.get_status()
+    assert status["estopped"] is True
+    assert status["estop_button"] is True
+    assert {"ESTOP", "ESTOP_BUTTON"} <= set(status["board"]["flags"])
+    assert any("hardware e-stop" in e["message"] for e in status["errors"])
+    for request in (rig.client.set_arcs([(0.0, 0.0), (0.0, 0.0)]), rig.client.reset()):
+        with pytest.raises(ApiError) as info:
+            await request
+        assert info.value.code == ErrorCode.REJECTED
+    rig.emulator.clear_faults()  # released: the latch holds until reset
+    await rig.sleep_emulated(0.1)
+    status = await rig.client.get_status()
+    assert status["estop_button"] is False
+    assert status["estopped"] is True
+    assert "ESTOP" in status["board"]["flags"]
+    await rig.client.reset()
+    await rig.sleep_emulated(0.1)
+    assert "ESTOP" not in (await rig.client.get_status())["board"]["flags"]
+    await rig.client.set_arcs([(0.0, 0.0), (0.0, 0.0)])
+    assert (await rig.client.wait_until_arrived(30))["arrived"] is True
+
+
 async def test_unplug_mid_move_stops_motors_and_daemon_reconnects(rig: Rig) -> None:
     await rig.client.set_arcs([(2.0, 1.0), (0.0, 0.0)])
     waiting = asyncio.create_task(rig.client.wait_until_arrived(30))

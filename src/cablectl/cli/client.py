@@ -159,7 +159,8 @@ def format_status(status: dict[str, Any]) -> str:
     board = _dict(status.get("board"))
     lines = [
         f"link: {_text(link.get('state'))}   board: {_text(board.get('build_id'))}   "
-        f"moving: {_text(status.get('moving'))}   estop: {_text(status.get('estopped'))}",
+        f"moving: {_text(status.get('moving'))}   estop: {_text(status.get('estopped'))}"
+        + ("   E-STOP BUTTON PRESSED" if status.get("estop_button") is True else ""),
         "axis  target_mm  measured_mm  error_mm  position_mm  duty_permille  fault",
     ]
     for row, a in enumerate(_list(status.get("axes"))):
@@ -217,7 +218,8 @@ def format_telemetry(note: dict[str, Any]) -> str:
     lines = [
         f"board time: {_fmt(None if t_s is None else t_s * 1e-6, 10, '.3f')} s   "
         f"link: {_text(note.get('link_state'))}   moving: {_text(note.get('moving'))}   "
-        f"estop: {_text(note.get('estopped'))}",
+        f"estop: {_text(note.get('estopped'))}"
+        + ("   E-STOP BUTTON PRESSED" if note.get("estop_button") is True else ""),
         "axis  target_mm  measured_mm  error_mm  duty_permille",
     ]
     targets, measured, duty = (_list(note.get(k)) for k in ("target_mm", "measured_mm", "duty"))

@@ -531,6 +531,7 @@ class Controller:
             board_time_us=state.board_time_us if state else None,
             moving=bool(state and state.moving),
             estopped=bool(state and state.estopped),
+            estop_button=bool(state and state.state_flags & StateFlag.ESTOP_BUTTON),
             link_state=state.link_state if state else "starting",
             measured_mm=[_finite(v) for v in lengths] if lengths else [None] * AXIS_COUNT,
             target_mm=list(targets) if targets else [None] * AXIS_COUNT,
@@ -609,6 +610,7 @@ class Controller:
             moving=bool(state and state.moving),
             mode=state.mode if state else "idle",
             estopped=bool(state and state.estopped),
+            estop_button=StateFlag.ESTOP_BUTTON in flags,
             fault=None
             if state is None or state.fault is None
             else FaultStatus(

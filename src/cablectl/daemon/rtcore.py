@@ -42,7 +42,7 @@ from cablectl.daemon.ipc import (
 from cablectl.daemon.link import BoardLink, LinkState
 from cablectl.daemon.session import BoardFault, LinkEvent, TelemetrySample
 from cablectl.errors import UsageError
-from cablectl.protocol import FaultCode, Identify, Telemetry
+from cablectl.protocol import FaultCode, Identify, StateFlag, Telemetry
 from cablectl.rpc import NOT_READY, OUT_OF_RANGE, REJECTED
 
 _log = structlog.get_logger("cablectl.rt")
@@ -207,6 +207,12 @@ class LoopDriver:
         """One control cycle: calibrate, step the loop, return the duties (None: send none)."""
         started = time.perf_counter()
         tel = sample.telemetry
+        if tel.state_flags & StateFlag.ESTOP_BUTTON:
+            # the hardware e-stop's contact feeds the SoftPots: while it is pressed they read 0
+            # and mean nothing (the positions keep their last value); the board has latched
+            self.last_sample = sample
+            self._button_estop()
+            return None
         rail = tel.rail_mask
         self.positions_mm = positions = _measured_mm(self.calibration, tel)
         self.last_sample = sample
@@ -324,10 +330,24 @@ class LoopDriver:
         if isinstance(event, BoardFault):
             f = event.fault
             name = f.code.name if isinstance(f.code, FaultCode) else str(f.code)
+            if f.code == FaultCode.ESTOP_BUTTON:
+                self._button_estop()
+                return
             if self.estopped and f.code in (FaultCode.WATCHDOG, FaultCode.ESTOP):
                 return  # expected while the emergency stop holds the outputs at zero
             where = "board" if f.channel == 255 else f"channel {f.channel}"
             self.note_error("board", f"fault {name} on {where} (detail {f.detail})")
+
+    def _button_estop(self) -> None:
+        """The board's hardware e-stop is pressed: hold the emergency stop here too."""
+        if self.estopped:
+            return
+        self.estopped = True
+        self._idle()
+        self.note_error(
+            "board",
+            "hardware e-stop button pressed: the board stopped every axis; release it, then reset",
+        )
 
     def on_link_down(self, reason: str) -> None:
         """The link is gone: the board's watchdog has stopped the motors; cancel any move."""
@@ -676,6 +696,11 @@ class LoopDriver:
         return {"estopped": True, "sent_to_board": sent}
 
     def _reset(self) -> dict[str, Any]:
+        sample = self.last_sample
+        if sample is not None and sample.telemetry.state_flags & StateFlag.ESTOP_BUTTON:
+            raise CommandRefusedError(
+                REJECTED, "the hardware e-stop button is pressed: release it, then reset"
+            )
         self.estopped = False
         cleared = self.fault
         self.fault = None

@@ -205,6 +205,8 @@ class Status(BaseModel):
     moving: bool
     mode: str
     estopped: bool
+    estop_button: bool = False
+    """The board's hardware e-stop button is pressed now (protocol.md §1.5 rule 6)."""
     fault: FaultStatus | None
     arcs: list[ArcStatus] | None
     tip_position_m: list[float] | None
@@ -228,6 +230,8 @@ class TelemetrySnapshot(BaseModel):
     moving: bool
     estopped: bool
     link_state: str
+    estop_button: bool = False
+    """The board's hardware e-stop button is pressed now."""
     measured_mm: list[float | None]
     target_mm: list[float | None]
     duty: list[int | None]

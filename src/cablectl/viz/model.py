@@ -348,6 +348,7 @@ class TelemetryBuilder:
             "board_time_us": snapshot.get("board_time_us"),
             "moving": bool(snapshot.get("moving")),
             "estopped": bool(snapshot.get("estopped")),
+            "estop_button": bool(snapshot.get("estop_button")),
             "link_state": snapshot.get("link_state"),
             "axes": axes,
             "arcs": _arcs_json(measured_arcs),

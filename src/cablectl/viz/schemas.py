@@ -37,6 +37,7 @@ TELEMETRY_SCHEMA: Final[dict[str, Any]] = {
         "board_time_us": {"type": ["integer", "null"]},
         "moving": {"type": "boolean"},
         "estopped": {"type": "boolean"},
+        "estop_button": {"type": "boolean"},
         "link_state": {"type": ["string", "null"]},
         "axes": {
             "type": "array",

@@ -16,7 +16,7 @@
 //   rxq <hex>                          queue bytes without a poll (a main-loop stall)
 //   advance <us> [<step_us>]           move the clock, polling every step (default 100)
 //   adc <v0..v5> / adc2 <v0..v5>       10-bit conversion values (adc2: odd rounds)
-//   adctime <us>                       conversion time per conversion (default 104)
+//   adctime <us>                       conversion time per conversion (default 120: 15 ADC clocks)
 //   txroom <n>                         free TX space the fake reports (default 255)
 //   overflow                           make hal_rx_take_overflow() report a loss
 //   state                              {"state": ..., "applied": [...], ...}
@@ -379,7 +379,7 @@ static Decoder g_tx_decoder(BOARD_TO_HOST);  // checks every byte the board send
 
 static uint16_t g_adc_value[CHANNELS];
 static uint16_t g_adc_value_odd[CHANNELS];
-static uint32_t g_adc_conv_us = 104;
+static uint32_t g_adc_conv_us = 120;
 static bool g_adc_busy = false;
 static uint8_t g_adc_k = 0;
 static uint32_t g_adc_start_us = 0;
@@ -395,20 +395,30 @@ static bool g_adc_conv_set = false;  // `adctime` given: use it whatever the ADC
 
 void hal_output_service(uint32_t now_us) { (void)now_us; }
 
-void hal_adc_start(uint8_t oversample, bool fast) {
-    if (g_adc_busy) abort();  // the board must never restart a running acquisition
+void hal_adc_arm(uint32_t start_us, uint8_t oversample, bool fast) {
+    if (g_adc_busy) abort();  // the board must never re-arm a running acquisition
+    if ((int32_t)(start_us - g_now_us) < 0) abort();  // nor arm one to start in the past
     g_adc_busy = true;
     g_adc_k = oversample;
     g_adc_fast = fast;
-    g_adc_start_us = g_now_us;
-    printf("{\"t\":%u,\"adc_start\":%u,\"fast\":%d}\n", g_now_us, oversample, fast ? 1 : 0);
+    g_adc_start_us = start_us;  // the chip's interrupt starts it then, whatever the loop does
+    printf("{\"t\":%u,\"adc_start\":%u,\"fast\":%d}\n", start_us, oversample, fast ? 1 : 0);
+}
+
+bool hal_adc_disarm() {
+    if (!g_adc_busy || (int32_t)(g_now_us - g_adc_start_us) >= 0) return false;
+    g_adc_busy = false;
+    return true;
 }
 
 bool hal_adc_poll(uint16_t sums[6]) {
     if (!g_adc_busy) return false;
     // one thrown-away conversion per channel, then k: 6 x (k + 1) conversions
-    const uint32_t conv_us = g_adc_conv_set ? g_adc_conv_us : (g_adc_fast ? 52 : 104);
-    if (g_now_us - g_adc_start_us < conv_us * CHANNELS * (g_adc_k + 1u)) return false;
+    // 15 ADC clocks a conversion (board.cpp's model of the chip)
+    const uint32_t conv_us = g_adc_conv_set ? g_adc_conv_us : (g_adc_fast ? 60 : 120);
+    if ((int32_t)(g_now_us - g_adc_start_us) < (int32_t)(conv_us * CHANNELS * (g_adc_k + 1u))) {
+        return false;
+    }
     for (int ch = 0; ch < CHANNELS; ++ch) {
         uint32_t sum = 0;
         for (int round = 0; round < g_adc_k; ++round) {
@@ -420,7 +430,10 @@ bool hal_adc_poll(uint16_t sums[6]) {
     return true;
 }
 
-bool hal_rx_read(uint8_t* byte) {
+void hal_estop_cut_release() {}
+
+bool hal_rx_read(uint8_t* byte, bool* estop_cut) {
+    *estop_cut = false;  // the harness has no receive interrupt: the board's decoder decides
     if (g_rx.empty()) return false;
     *byte = g_rx.front();
     g_rx.pop_front();

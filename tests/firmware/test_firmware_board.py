@@ -22,9 +22,9 @@ FLAG_ESTOP, FLAG_WATCHDOG, FLAG_ARMED, FLAG_RX_OVERFLOW = 1, 2, 4, 8
 FLAG_ESTOP_BUTTON = 16
 MID = [512] * 6  # mid-travel conversion values: raw 8192, far from rails and limits
 # The grid starts at boot: the first instant one period (5 ms) on, its acquisition (one
-# thrown-away + 4 conversions per channel at 104 us) done 3120 us later; rounded up to the
-# harness's 100 us poll step, so later polls stay on multiples of 100 us.
-FIRST_SAMPLE_DONE_US = 8200
+# thrown-away + 4 conversions per channel at 120 us, 15 ADC clocks) done 3600 us later; a
+# multiple of the harness's 100 us poll step, so later polls stay on multiples of 100 us.
+FIRST_SAMPLE_DONE_US = 8600
 
 
 class Sim:

@@ -396,3 +396,49 @@ def test_a_stalled_loop_trips_the_watchdog_before_a_buffered_motor(
     assert faults[0].detail >= 150
     frames = board.run(20_000)
     assert messages(frames, protocol.Telemetry)[-1].duty == (200,) * 6
+
+
+def test_estop_switches_the_outputs_off_from_the_receive_interrupt(
+    board: SimAvr, built: tuple[Path, Path]
+) -> None:
+    """R-ESTOP-ISR: outputs off within one byte time of the frame's end, the main loop stalled."""
+    board.adc([2500] * 6)
+    _armed(board)
+    board.do("outlog 1")
+    board.send(fw.motor(board.seq(), [600] * 6))
+    board.run(5_000)
+    assert all(_pwm_on(board.regs()).values())
+    board.do(f"hang 50000 {_symbol(built[1], '__stop_program')} {_symbol(built[1], 'loop')}")
+    board.run(1_000)
+    sent_at = board.now_us
+    board.send(fw.estop(board.seq()))
+    (result,) = board.do("run 2000")  # the loop is still parked: only interrupts run
+    assert not any(_pwm_on(board.regs()).values())
+    last_byte = sent_at + 6 * 40
+    offs = [t for t, _, duty in result["outs"] if duty == 0]
+    assert offs, "the pins went off during the stall"
+    assert max(offs) - last_byte <= 40  # one byte time
+    frames = board.run(60_000)  # the stall ends: the decoder latches it, ACK, FAULT
+    assert [m.acked_type for m in messages(frames, protocol.Ack)] == [protocol.MsgType.ESTOP]
+    assert [f.code for f in messages(frames, protocol.Fault)] == [protocol.FaultCode.ESTOP]
+    board.send(fw.motor(board.seq(), [600] * 6))  # refused: latched
+    board.run(5_000)
+    assert not any(_pwm_on(board.regs()).values())
+
+
+def test_an_estop_look_alike_inside_another_frame_stops_nothing_for_long(board: SimAvr) -> None:
+    """R-ESTOP-ISR: ESTOP-like bytes inside a MOTOR's payload: cut at once, then resumed."""
+    board.adc([2500] * 6)
+    _armed(board)
+    board.send(fw.motor(board.seq(), [600] * 6))
+    board.run(5_000)
+    payload = bytes.fromhex(fw.estop(7)) + bytes(6)  # duty 0x0706 > 1000: refused, harmless
+    board.send(fw.frame(0x02, board.seq(), payload))
+    board.run(18 * 40 - 6 * 40 + 20)  # up to the look-alike's last byte (mid-frame)
+    assert not any(_pwm_on(board.regs()).values())  # the interrupt cut them at once
+    frames = board.run(10_000)  # the decoder took the bytes for a MOTOR: the outputs resume
+    assert not messages(frames, protocol.Ack)
+    assert [n.code for n in messages(frames, protocol.Nack)] == [protocol.NackCode.BAD_VALUE]
+    assert all(_pwm_on(board.regs()).values())
+    assert messages(frames, protocol.Telemetry)[-1].duty == (600,) * 6
+    assert not messages(frames, protocol.Telemetry)[-1].state_flags & protocol.StateFlag.ESTOP

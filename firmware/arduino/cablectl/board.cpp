@@ -9,8 +9,14 @@ using namespace proto;
 
 namespace {
 const uint8_t MAX_RX_BYTES_PER_POLL = 64;  // keeps one pass short even under a byte flood
-// One 10-bit conversion: 13 ADC clocks, 104 us at 125 kHz (52 us at 250 kHz).
-const uint32_t CONVERSION_US_SLOW = 104;
+// One conversion as the acquisition runs them (single conversions, each started from the
+// previous one's interrupt): 13 ADC clocks, plus the wait for the next ADC clock edge after
+// ADSC is set and the interrupt's latency: 15 ADC clocks at most, 120 us at 125 kHz (60 us at
+// 250 kHz). (The ADC stays enabled, so the 25-clock first conversion comes once, at boot.)
+const uint32_t CONVERSION_US_SLOW = 120;
+// The next acquisition is armed only for an instant at least this far ahead: nearer ones are
+// skipped (a stall, a rate change), so an acquisition never starts late.
+const int32_t ARM_LEAD_US = 20;
 }
 
 Board::Board() : decoder_(HOST_TO_BOARD) {
@@ -24,6 +30,9 @@ Board::Board() : decoder_(HOST_TO_BOARD) {
     memset(raw_, 0, sizeof raw_);
     have_raw_ = false;
     estop_ = false;
+    estop_cut_ = false;
+    estop_frames_ = 0;
+    estop_frames_at_cut_ = 0;
     estop_button_ = false;
     low_seen_mask_ = 0;
     suspect_mask_ = 0;
@@ -101,10 +110,16 @@ void Board::poll(uint32_t now_us) {
 void Board::poll_input(uint32_t now_us) {
     check_watchdog(now_us);
     uint8_t byte;
-    for (uint8_t n = 0; n < MAX_RX_BYTES_PER_POLL && hal_rx_read(&byte); ++n) {
+    bool cut;
+    for (uint8_t n = 0; n < MAX_RX_BYTES_PER_POLL && hal_rx_read(&byte, &cut); ++n) {
+        if (cut) {
+            estop_cut_ = true;
+            estop_frames_at_cut_ = estop_frames_;
+        }
         decoder_.push(byte);
         last_rx_us_ = now_us;
         drain_decoder(now_us);
+        release_estop_cut();
     }
     // A LEN-like byte left by garbage makes step 2 wait for bytes that may never come, and
     // holds back the frames queued behind it (an ESTOP!). Once the line has been idle for
@@ -113,6 +128,7 @@ void Board::poll_input(uint32_t now_us) {
         decoder_.drop_head();
         drain_decoder(now_us);
     }
+    release_estop_cut();
 
     if (hal_rx_take_overflow()) {
         rx_overflow_since_telemetry_ = true;
@@ -125,8 +141,8 @@ void Board::poll_input(uint32_t now_us) {
 }
 
 uint32_t Board::quiet_us(uint32_t now_us) const {
-    if (state_ == BOOT) return 0;
-    int32_t until = (int32_t)(next_sample_us_ - now_us);
+    if (state_ == BOOT || !sampling_) return 0;  // the next acquisition is to be armed
+    int32_t until = 0x7FFFFFFF;  // the armed acquisition wakes the loop when it is done
     if (state_ == ARMED && !watchdog_tripped_) {
         const int32_t dog = watchdog_due_us(now_us);
         if (dog < until) until = dog;
@@ -148,6 +164,17 @@ void Board::drain_decoder(uint32_t now_us) {
             send_nack(f, NACK_UNKNOWN_TYPE);
         }
     }
+}
+
+// R-ESTOP-ISR: the outputs the receive interrupt switched off stay off until the decoder has
+// decided on that frame: accepted as an ESTOP (latched: they stay 0), or not a frame at all
+// once the decoder has let go of its bytes (they lay inside another frame, or garbage): then
+// the sequencer drives the commanded duties again, glitch-free (pwm_seq forced_off).
+void Board::release_estop_cut() {
+    if (!estop_cut_) return;
+    if (estop_frames_ == estop_frames_at_cut_ && decoder_.pending()) return;  // undecided
+    estop_cut_ = false;
+    hal_estop_cut_release();
 }
 
 // ---------------------------------------------------------------- messages
@@ -212,11 +239,15 @@ void Board::handle_frame(const FrameView& f, uint32_t now_us) {
             const bool rate_changed = c.sample_rate_hz != cfg_.sample_rate_hz;
             cfg_ = c;  // applies at once; soft limits and rails from the next sample
             choose_adc_clock();
-            if (rate_changed) restart_sample_grid(now_us);  // next instant: one new period on
+            if (rate_changed) {  // next instant: one new period on (an armed one is dropped)
+                restart_sample_grid(now_us);
+                if (sampling_ && hal_adc_disarm()) sampling_ = false;
+            }
             send_ack(f);
             break;
         }
         case ESTOP: {
+            ++estop_frames_;
             zero_outputs_now();  // before anything else, the ACK included
             memset(commanded_, 0, sizeof commanded_);
             const bool newly = !estop_;
@@ -336,23 +367,17 @@ void Board::choose_adc_clock() {
 }
 
 void Board::schedule_sample(uint32_t now_us) {
-    if ((int32_t)(now_us - next_sample_us_) < 0) return;
-    // An instant that comes due while the previous acquisition is still running is skipped
-    // rather than served late, so every sample stays on the t0 + k / rate grid (the host
-    // sees a board_time_us step of two periods).
-    uint32_t instant;
-    do {
-        instant = next_sample_us_;  // the latest instant due: a stall skips the older ones
-        advance_sample_time();
-    } while ((int32_t)(now_us - next_sample_us_) >= 0);
-    if (!sampling_) {
-        // TELEMETRY's board_time_us is this instant on the grid; the conversions start now,
-        // one main-loop pass after it at most (when the loop is not stalled)
-        sample_time_us_ = instant;
-        acq_oversample_ = cfg_.oversample;
-        sampling_ = true;
-        hal_adc_start(acq_oversample_, adc_fast_);
-    }
+    if (sampling_) return;
+    // The acquisition starts by interrupt at its instant (hal_adc_arm), not at a pass of this
+    // loop. The next one is armed once the previous one is done: an instant that came due
+    // while it ran (or during a stall) is skipped, so every sample stays on the t0 + k / rate
+    // grid (the host sees a board_time_us step of two periods).
+    while ((int32_t)(next_sample_us_ - now_us) < ARM_LEAD_US) advance_sample_time();
+    sample_time_us_ = next_sample_us_;  // TELEMETRY's board_time_us: the instant on the grid
+    advance_sample_time();
+    acq_oversample_ = cfg_.oversample;
+    sampling_ = true;
+    hal_adc_arm(sample_time_us_, acq_oversample_, adc_fast_);
 }
 
 void Board::on_sample(const uint16_t sums[CHANNELS], uint8_t k, uint32_t time_us) {

@@ -55,6 +55,7 @@ class Board {
 
   private:
     void drain_decoder(uint32_t now_us);
+    void release_estop_cut();
     void handle_frame(const proto::FrameView& f, uint32_t now_us);
     void on_sample(const uint16_t sums[proto::CHANNELS], uint8_t k, uint32_t time_us);
     void check_watchdog(uint32_t now_us);
@@ -86,6 +87,9 @@ class Board {
     bool have_raw_;                       // a sample exists since arming
 
     bool estop_;
+    bool estop_cut_;          // the RX interrupt switched the outputs off for an ESTOP ...
+    uint8_t estop_frames_;    // ... and the decoder has accepted this many ESTOPs ...
+    uint8_t estop_frames_at_cut_;  // ... of which this many before that byte
     bool estop_button_;  // the latest sample read every channel at the low rail (the button)
     uint8_t low_seen_mask_;  // channels at the low rail in the latest sample (R-RAIL-CONFIRM)
     uint8_t suspect_mask_;   // newly at the low rail, unconfirmed: held at 0, not latched

@@ -16,17 +16,27 @@ void hal_set_output(uint8_t ch, int16_t duty_permille);
 // Move pending output changes on (pwm_seq.h); the board calls it on every pass.
 void hal_output_service(uint32_t now_us);
 
-// Start one acquisition in the background: per SoftPot input 0..5, one conversion that is
-// thrown away (the sample-and-hold settles on the new channel) and then `oversample`
-// 10-bit conversions that are summed. `fast`: 250 kHz ADC clock instead of 125 kHz.
-void hal_adc_start(uint8_t oversample, bool fast);
+// Arm one acquisition to start at board time `start_us` (the sample instant), by interrupt,
+// whatever the main loop is doing then (protocol.md R-GRID): per SoftPot input 0..5, one
+// conversion that is thrown away (the sample-and-hold settles on the new channel) and then
+// `oversample` 10-bit conversions that are summed. `fast`: 250 kHz ADC clock, not 125 kHz.
+void hal_adc_arm(uint32_t start_us, uint8_t oversample, bool fast);
 
-// True once, when the acquisition started by hal_adc_start() has finished; then `sums[ch]`
-// holds the sum of its `oversample` conversions of channel ch (at most 16 x 1023).
+// Cancel an armed acquisition that has not started; false if it has (it then completes).
+bool hal_adc_disarm();
+
+// True once, when the armed acquisition has finished; then `sums[ch]` holds the sum of its
+// `oversample` conversions of channel ch (at most 16 x 1023).
 bool hal_adc_poll(uint16_t sums[6]);
 
-// Next received byte, if any.
-bool hal_rx_read(uint8_t* byte);
+// Next received byte, if any. `*estop_cut` is set when the receive interrupt took this byte
+// for the last one of an ESTOP frame and has switched every output off already
+// (protocol.md R-ESTOP-ISR); the outputs then stay off until hal_estop_cut_release().
+bool hal_rx_read(uint8_t* byte, bool* estop_cut);
+
+// The board has decided on the ESTOP the receive interrupt saw (accepted it, or found it was
+// none): the outputs may be driven again, as the board sets them.
+void hal_estop_cut_release();
 
 // True (once) if received bytes were lost since the last call: the RX queue was full or the
 // UART overran.

@@ -28,10 +28,12 @@
 #include <avr/interrupt.h>
 #include <avr/io.h>
 #include <avr/wdt.h>
+#include <util/crc16.h>
 #include <Arduino.h>
 
 #include "hal.h"
 #include "hal_avr.h"
+#include "proto.h"
 #include "pwm_seq.h"
 
 // ---------------------------------------------------------------- reset cause
@@ -115,16 +117,24 @@ bool pwm_hw_pin_high(uint8_t ch) {
     }
 }
 
+static volatile bool estop_cut;  // the RX interrupt switched the outputs off (R-ESTOP-ISR)
+
 void pwm_hw_connect(uint8_t ch, bool on) {
-    switch (ch) {
-        case 0: if (on) TCCR2A |= _BV(COM2B1); else TCCR2A &= (uint8_t)~_BV(COM2B1); break;
-        case 1: if (on) TCCR0A |= _BV(COM0B1); else TCCR0A &= (uint8_t)~_BV(COM0B1); break;
-        case 2: if (on) TCCR0A |= _BV(COM0A1); else TCCR0A &= (uint8_t)~_BV(COM0A1); break;
-        case 3: if (on) TCCR1A |= _BV(COM1A1); else TCCR1A &= (uint8_t)~_BV(COM1A1); break;
-        case 4: if (on) TCCR1A |= _BV(COM1B1); else TCCR1A &= (uint8_t)~_BV(COM1B1); break;
-        case 5: if (on) TCCR2A |= _BV(COM2A1); else TCCR2A &= (uint8_t)~_BV(COM2A1); break;
-        default: break;
+    // atomic: the RX interrupt's ESTOP clears these same registers (read-modify-write)
+    const uint8_t sreg = SREG;
+    cli();
+    if (!(on && estop_cut)) {  // nothing drives until the board has seen that ESTOP
+        switch (ch) {
+            case 0: if (on) TCCR2A |= _BV(COM2B1); else TCCR2A &= (uint8_t)~_BV(COM2B1); break;
+            case 1: if (on) TCCR0A |= _BV(COM0B1); else TCCR0A &= (uint8_t)~_BV(COM0B1); break;
+            case 2: if (on) TCCR0A |= _BV(COM0A1); else TCCR0A &= (uint8_t)~_BV(COM0A1); break;
+            case 3: if (on) TCCR1A |= _BV(COM1A1); else TCCR1A &= (uint8_t)~_BV(COM1A1); break;
+            case 4: if (on) TCCR1A |= _BV(COM1B1); else TCCR1A &= (uint8_t)~_BV(COM1B1); break;
+            case 5: if (on) TCCR2A |= _BV(COM2A1); else TCCR2A &= (uint8_t)~_BV(COM2A1); break;
+            default: break;
+        }
     }
+    SREG = sreg;
 }
 
 void pwm_hw_pin_output(uint8_t ch, bool output) {
@@ -173,41 +183,94 @@ void pwm_hw_write_dir(uint8_t ch, bool positive) {
 
 void hal_set_output(uint8_t ch, int16_t duty_permille) { pwm::set(ch, duty_permille, micros()); }
 
-void hal_output_service(uint32_t now_us) { pwm::service(now_us); }
+void hal_output_service(uint32_t now_us) {
+    if (!estop_cut) pwm::service(now_us);
+}
+
+void hal_estop_cut_release() { estop_cut = false; }
 
 // ---------------------------------------------------------------- ADC
 
 // Per channel 0..5: one conversion thrown away right after the input switch (a lifted wiper
 // held only by its pull-down cannot recharge the sample-and-hold from the previous channel
 // in one sampling window), then `rounds` conversions summed.
+//
+// The start: every compare unit drives a PWM pin, so no timer is free to trigger the ADC at
+// the instant. While an acquisition is armed, the ADC itself is the timer: it converts its
+// GND input (result unused) with the prescaler that brings the instant closest (104 us steps
+// while far, then 26 us, then 13 us), and the interrupt that finds the instant (about) due
+// starts the acquisition: within ~16 us of the instant, whatever the main loop is doing.
 static volatile uint16_t adc_sum[6];
 static volatile uint8_t adc_ch;
 static volatile uint8_t adc_left;  // conversions left on this channel, the thrown-away one included
 static volatile uint8_t adc_rounds;
 static volatile bool adc_done;
+static volatile uint8_t adc_phase;  // ADC_IDLE, ADC_ARMED (converting GND until the instant), ADC_RUNNING
+static volatile uint32_t adc_start_at;
+static uint8_t adc_acq_ps;  // prescaler bits of the acquisition's conversions
+enum { ADC_IDLE = 0, ADC_ARMED = 1, ADC_RUNNING = 2 };
 
 static const uint8_t ADMUX_AVCC = _BV(REFS0);  // AVcc reference, right-adjusted result
+static const uint8_t ADMUX_GND = 0x0F;        // MUX3..0 = 1111: 0 V, a conversion as a delay
 static const uint8_t ADCSRA_BASE = _BV(ADEN) | _BV(ADIE);
-static const uint8_t ADPS_125K = _BV(ADPS2) | _BV(ADPS1) | _BV(ADPS0);  // /128
-static const uint8_t ADPS_250K = _BV(ADPS2) | _BV(ADPS1);               // /64
+static const uint8_t ADPS_125K = _BV(ADPS2) | _BV(ADPS1) | _BV(ADPS0);  // /128: 104 us
+static const uint8_t ADPS_250K = _BV(ADPS2) | _BV(ADPS1);               // /64: 52 us
+static const uint8_t ADPS_500K = _BV(ADPS2) | _BV(ADPS0);               // /32: 26 us
+static const uint8_t ADPS_1M = _BV(ADPS2);                              // /16: 13 us
 
-void hal_adc_start(uint8_t oversample, bool fast) {
+// With the ADC idle: start the acquisition if its instant is due, else one GND conversion
+// that ends nearer to it.
+static void adc_tick() {
+    const int32_t left_us = (int32_t)(adc_start_at - micros());
+    if (left_us <= 4) {  // micros() counts in 4 us steps
+        adc_phase = ADC_RUNNING;
+        ADMUX = ADMUX_AVCC | 0;
+        ADCSRA = ADCSRA_BASE | adc_acq_ps | _BV(ADSC);
+        return;
+    }
+    const uint8_t ps = left_us > 240 ? ADPS_125K : left_us > 40 ? ADPS_500K : ADPS_1M;
+    ADMUX = ADMUX_AVCC | ADMUX_GND;
+    ADCSRA = ADCSRA_BASE | ps | _BV(ADSC);
+}
+
+void hal_adc_arm(uint32_t start_us, uint8_t oversample, bool fast) {
+    const uint8_t sreg = SREG;
+    cli();
     for (uint8_t ch = 0; ch < 6; ++ch) adc_sum[ch] = 0;
     adc_ch = 0;
     adc_rounds = oversample ? oversample : 1;
     adc_left = (uint8_t)(adc_rounds + 1);
     adc_done = false;
-    ADMUX = ADMUX_AVCC | 0;
-    ADCSRA = ADCSRA_BASE | (fast ? ADPS_250K : ADPS_125K) | _BV(ADSC);
+    adc_acq_ps = fast ? ADPS_250K : ADPS_125K;
+    adc_start_at = start_us;
+    adc_phase = ADC_ARMED;
+    if (!(ADCSRA & _BV(ADSC))) adc_tick();  // else the conversion in flight ends in a tick
+    SREG = sreg;
+}
+
+bool hal_adc_disarm() {
+    const uint8_t sreg = SREG;
+    cli();
+    const bool armed = adc_phase == ADC_ARMED;
+    if (armed) adc_phase = ADC_IDLE;  // the GND conversion in flight ends unheeded
+    SREG = sreg;
+    return armed;
 }
 
 ISR(ADC_vect) {
+    const uint8_t phase = adc_phase;
+    if (phase == ADC_ARMED) {
+        adc_tick();
+        return;
+    }
+    if (phase != ADC_RUNNING) return;
     const uint16_t value = ADC;
     uint8_t ch = adc_ch;
     uint8_t left = adc_left;
     if (left <= adc_rounds) adc_sum[ch] += value;  // else: the thrown-away conversion
     if (--left == 0) {
         if (++ch == 6) {
+            adc_phase = ADC_IDLE;
             adc_done = true;
             return;
         }
@@ -235,15 +298,44 @@ static volatile uint8_t rx_head, rx_tail;
 static volatile bool rx_lost;
 static volatile uint8_t tx_buf[TX_SIZE];
 static volatile uint8_t tx_head, tx_tail;
+static uint8_t rx_window[5];          // the five bytes received before the latest one
+static volatile uint8_t rx_mark_idx;  // ring index of the byte that ended an ESTOP ...
+static volatile bool rx_mark;         // ... while the main loop has not read it yet
+
+// R-ESTOP-ISR: an ESTOP frame (LEN 6, any SEQ, TYPE 0x04, CRC, SYNC) switches every output off
+// from this interrupt, the moment its last byte is in, whatever the main loop is doing; the
+// board's decoder then handles the frame as any other (latch, ACK, FAULT). The CRC is
+// computed only for a byte sequence that already looks like one (rare), in about 100 cycles.
+static bool ends_estop(uint8_t byte) {
+    if (byte != proto::SYNC || rx_window[0] != 6 || rx_window[2] != proto::ESTOP) return false;
+    uint16_t crc = 0xFFFF;
+    for (uint8_t i = 0; i < 3; ++i) crc = _crc_ccitt_update(crc, rx_window[i]);
+    return crc == (uint16_t)(rx_window[3] | (uint16_t)rx_window[4] << 8);
+}
 
 ISR(USART_RX_vect) {
     const uint8_t status = UCSR0A;
     const uint8_t byte = UDR0;
     if (status & _BV(DOR0)) rx_lost = true;  // the UART overran before this byte
+    const bool estop = ends_estop(byte);
+    for (uint8_t i = 0; i < 4; ++i) rx_window[i] = rx_window[i + 1];
+    rx_window[4] = byte;
+    if (estop) {
+        pwm_off_all();  // every pin to its PORT value, 0, now
+        estop_cut = true;
+    }
     const uint8_t next = (uint8_t)((rx_head + 1) & (RX_SIZE - 1));
     if (next == rx_tail) {
         rx_lost = true;
+        if (estop && rx_head != rx_tail) {  // mark the last byte kept: the board decides then
+            rx_mark_idx = (uint8_t)((rx_head - 1) & (RX_SIZE - 1));
+            rx_mark = true;
+        }
         return;
+    }
+    if (estop) {
+        rx_mark_idx = rx_head;
+        rx_mark = true;
     }
     rx_buf[rx_head] = byte;
     rx_head = next;
@@ -259,9 +351,15 @@ ISR(USART_UDRE_vect) {
     tx_tail = (uint8_t)((tail + 1) & (TX_SIZE - 1));
 }
 
-bool hal_rx_read(uint8_t* byte) {
+bool hal_rx_read(uint8_t* byte, bool* estop_cut_here) {
     const uint8_t tail = rx_tail;
+    *estop_cut_here = false;
     if (tail == rx_head) return false;
+    if (rx_mark && rx_mark_idx == tail) {
+        rx_mark = false;
+        *estop_cut_here = true;
+        pwm::forced_off(micros());  // the sequencer learns now what the interrupt did
+    }
     *byte = rx_buf[tail];
     rx_tail = (uint8_t)((tail + 1) & (RX_SIZE - 1));
     return true;

@@ -108,6 +108,16 @@ void service(uint32_t now_us) {
     for (uint8_t ch = 0; ch < 6; ++ch) step(ch, now_us);
 }
 
+void forced_off(uint32_t now_us) {
+    for (uint8_t ch = 0; ch < 6; ++ch) {
+        Channel& c = chans[ch];
+        pwm_hw_write_ocr(ch, 0);
+        c.state = OFF_HIGH;
+        c.since_us = now_us;
+        started[ch] = true;
+    }
+}
+
 bool active(uint8_t ch) { return ch < 6 && chans[ch].want_dir != 0; }
 
 bool pending() {

@@ -40,6 +40,10 @@ uint8_t compare_value(int16_t duty_permille);
 bool active(uint8_t ch);
 // True if a channel waits for service() (latch clearing, dead time): the loop must not idle.
 bool pending();
+// Every compare output was switched off behind the sequencer's back (the receive interrupt's
+// ESTOP): each channel's latch is unknown, so each is cleared as if frozen high before it may
+// drive again; what was requested stays requested.
+void forced_off(uint32_t now_us);
 // Forget every channel's state (the host harness between runs; the chip resets instead).
 void reset();
 

@@ -19,10 +19,12 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import os
 import statistics
 import subprocess
 import sys
 import tempfile
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -41,17 +43,22 @@ class Host:
         self.encoder = protocol.FrameEncoder()
         self.decoder = protocol.FrameDecoder(protocol.Direction.BOARD_TO_HOST)
         self.outs: list[tuple[int, int, int]] = []
+        self.line_free_us = 0  # the last byte queued for the board is in by then
+        self.rx_us: list[float] = []  # the board's UART receive interrupt entered (a byte in)
 
     def send(self, message: protocol.Message) -> int:
-        """Send now; return the simulated time its last byte reaches the board."""
+        """Send now; return the simulated time its last byte reaches the board (after the
+        bytes still queued on the line)."""
         data = self.encoder.encode(message)
         self.sim.send(data)
-        return self.sim.t_us + len(data) * BYTE_US
+        self.line_free_us = max(self.line_free_us, self.sim.t_us) + len(data) * BYTE_US
+        return self.line_free_us
 
     def run(self, us: int) -> list[tuple[int, protocol.Message]]:
         """(time of the last byte, message) of every frame the board sent."""
         sent, outs = self.sim.run(us)
         self.outs += outs
+        self.rx_us += self.sim.rx_log()
         got = []
         for t, byte in sent:
             got += [(t, f.message) for f in self.decoder.feed(bytes((byte,)))]
@@ -64,28 +71,39 @@ def pct(values: Sequence[float], q: float) -> float:
 
 
 def telemetry_timing(host: Host, rate_hz: int, oversample: int, seconds: float) -> None:
+    """A MOTOR answering every TELEMETRY; instants served and acquisition start latency."""
     k = oversample
     host.send(dataclasses.replace(protocol.BoardConfig(), sample_rate_hz=rate_hz, oversample=k))
     host.run(50_000)
+    host.sim.adc_log()
     arrivals: list[tuple[int, int]] = []  # (board_time_us, arrival of the last byte)
     end = host.sim.t_us + int(seconds * 1e6)
+    wall = time.perf_counter()
     while host.sim.t_us < end:
         for t, msg in host.run(250):
             if isinstance(msg, protocol.Telemetry):
                 arrivals.append((msg.board_time_us, t))
-                host.send(protocol.MotorCommand(duty=(0,) * 6))
+                host.send(protocol.MotorCommand(duty=(300,) * 6))
+    wall = time.perf_counter() - wall
+    starts, _ = host.sim.adc_log()  # the sketch's micros() at each acquisition start
     period = 1e6 / rate_hz
     stamps = [b for b, _ in arrivals]
     steps = [b - a for a, b in itertools.pairwise(stamps)]
-    latency = [t - b for b, t in arrivals]  # arrival on the wire after the sample instant
-    base = min(latency)
-    spread = [v - base for v in latency]
+    # each sample's acquisition: the first start within a period after (or 50 us before) it
+    latency: list[float] = []
+    for stamp in stamps:
+        near = [s - stamp for s in starts if -50 <= s - stamp < period]
+        if near:
+            latency.append(near[0])
     expected = int((stamps[-1] - stamps[0]) / period) + 1
+    arrive = [t - b for b, t in arrivals]
     print(
-        f"  {rate_hz} Hz x{k}: {len(stamps)} frames of {expected} instants, period "
-        f"{statistics.fmean(steps):.1f} us (board_time_us steps {min(steps)}..{max(steps)} us); "
-        f"wire arrival after the instant {base} us + jitter p50 {pct(spread, 0.5):.0f} / "
-        f"p99 {pct(spread, 0.99):.0f} / max {max(spread):.0f} us"
+        f"  {rate_hz} Hz x{k}, a MOTOR per sample: {len(stamps)} of {expected} instants served "
+        f"(board_time_us steps {min(steps)}..{max(steps)} us); acquisition start after the "
+        f"instant (board clock, 4 us steps; {len(latency)} found) min {min(latency):.0f} / p50 "
+        f"{pct(latency, 0.5):.0f} / p99 {pct(latency, 0.99):.0f} / max {max(latency):.0f} us; "
+        f"TELEMETRY's last byte "
+        f"{min(arrive)}..{max(arrive)} us after the instant; simavr {seconds / wall:.1f}x real time"
     )
 
 
@@ -146,33 +164,34 @@ def main() -> None:
         host.send(protocol.BoardConfig())
         host.run(20_000)
         # watchdog: drive, go silent, time the stop
-        stops: list[int] = []
+        stops: list[float] = []
         for _ in range(5):
             last = drive(host, 600, 200_000)
             host.run(200_000)
-            off = all_off_after(host, last)
+            off = all_off_after(host, last - 1_000)
             if off is not None:
-                stops.append(off - last)
+                stops.append(off - max(t for t in host.rx_us if t <= off))
         print(
-            f"  watchdog (100 ms): last MOTOR in -> outputs off {min(stops) / 1e3:.3f}.."
+            f"  watchdog (100 ms): last byte in -> outputs off {min(stops) / 1e3:.3f}.."
             f"{max(stops) / 1e3:.3f} ms"
         )
-        # ESTOP while driving
-        lat: list[int] = []
+        # ESTOP while driving: from its last byte in to every output off
+        lat: list[float] = []
         for _ in range(20):
             drive(host, 600, 30_000 + 1_357 * len(lat))
             t_in = host.send(protocol.EStop())
             host.run(5_000)
-            off = all_off_after(host, t_in - 40)
-            if off is not None:
-                lat.append(off - t_in)
+            off = all_off_after(host, t_in - 6 * BYTE_US)
+            if off is not None:  # from the receive interrupt of the ESTOP's last byte
+                lat.append(off - max(t for t in host.rx_us if t <= off))
             host.send(protocol.Clear())
             host.run(5_000)
         print(
-            f"  ESTOP written -> outputs off, less its {6 * BYTE_US} us on an idle line: median "
-            f"{statistics.median(lat):.0f} us, max {max(lat)} us (it may queue behind the "
-            f"MOTOR just sent: {18 * BYTE_US} us)"
+            f"  ESTOP last byte in -> every output off (from the receive interrupt): "
+            f"min {min(lat):.1f} / median {statistics.median(lat):.1f} / max {max(lat):.1f} us "
+            f"({len(lat)} stops while driving 600 per mille with a MOTOR per sample)"
         )
+        print(f"  load average while this ran: {os.getloadavg()}")
     finally:
         sim.close()
 

@@ -33,6 +33,15 @@
  *                          and also sets R2; the application starts at once (no delay)
  *   outlog <0|1>           report pin changes in `step`
  *   sleepstat              {"sleep_cycles": n, "cycles": n}
+ *   adclog                 {"acq_starts": [cycle, ...], "acq_micros": [us, ...], "conv":
+ *                          [[cycle, ch], ...]} since the last call: the start of every
+ *                          acquisition (a conversion of A0 after one of another input), also
+ *                          as the sketch's micros() then (with `microsaddr`), and of every
+ *                          conversion (ch -1: not A0..A5); cycles (16 per us) across resets;
+ *                          at most 4096 of each
+ *   rxlog                  {"rx_us": [us, ...]}: since the last call, when the UART receive
+ *                          interrupt was entered (a byte complete), at most 4096
+ *   microsaddr <addr>      data address of the core's timer0_overflow_count (for adclog)
  *
  * Every reply ends with a line "ok" (or "err <reason>").
  */
@@ -105,6 +114,20 @@ static uint8_t hiz_mask;
 static int last_mux = -1;
 static unsigned last_value_mv = 0;
 static uint64_t rng_state = 0x9E3779B97F4A7C15ull;
+#define MAX_ADCLOG 4096
+static uint64_t acq_start_log[MAX_ADCLOG];
+static uint32_t acq_micros_log[MAX_ADCLOG];
+static unsigned micros_addr;
+static size_t acq_start_len;
+static struct {
+    uint64_t cycle;
+    int ch;
+} conv_log[MAX_ADCLOG];
+static size_t conv_len;
+static int prev_conv_ch = -2;
+#define RX_VECTOR_PC 0x48 /* USART_RX, vector 18, byte address */
+static uint64_t rx_isr_log[MAX_ADCLOG];
+static size_t rx_isr_len;
 
 /* bootloader emulation */
 enum { BOOT_NONE, BOOT_OPTI44, BOOT_OPTI6, BOOT_OPTI8 };
@@ -195,6 +218,23 @@ static void on_xoff(struct avr_irq_t *irq, uint32_t value, void *param) {
     rx_xoff = 1;
 }
 
+/* What the Arduino core's micros() would return now: TCNT0 read the way an IN instruction
+ * reads it (simavr updates the register only in its read callback), the overflow count from
+ * RAM, a pending overflow counted. 0 without `microsaddr`. */
+static uint32_t sketch_micros(void) {
+    if (!micros_addr) return 0;
+    const uint16_t tcnt0 = 0x46, tifr0 = 0x35;
+    uint8_t t = avr->data[tcnt0];
+    if (avr->io[AVR_DATA_TO_IO(tcnt0)].r.c) {
+        t = avr->io[AVR_DATA_TO_IO(tcnt0)].r.c(avr, tcnt0, avr->io[AVR_DATA_TO_IO(tcnt0)].r.param);
+    }
+    uint32_t m = (uint32_t)avr->data[micros_addr] | (uint32_t)avr->data[micros_addr + 1] << 8 |
+                 (uint32_t)avr->data[micros_addr + 2] << 16 |
+                 (uint32_t)avr->data[micros_addr + 3] << 24;
+    if ((avr->data[tifr0] & 1) && t < 255) ++m;
+    return ((m << 8) + t) * 4u;
+}
+
 /* A conversion starts: put the voltage of the selected input on it. */
 static void on_adc_trigger(struct avr_irq_t *irq, uint32_t value, void *param) {
     (void)irq;
@@ -204,7 +244,18 @@ static void on_adc_trigger(struct avr_irq_t *irq, uint32_t value, void *param) {
         uint32_t v;
     } e = {.v = value};
     int ch = (int)e.mux.src;
-    if (e.mux.kind != ADC_MUX_SINGLE || ch < 0 || ch > 5) return;
+    int logged = (e.mux.kind == ADC_MUX_SINGLE && ch >= 0 && ch <= 5) ? ch : -1;
+    if (conv_len < MAX_ADCLOG) {
+        conv_log[conv_len].cycle = now_cycles();
+        conv_log[conv_len].ch = logged;
+        ++conv_len;
+    }
+    if (logged == 0 && prev_conv_ch != 0 && acq_start_len < MAX_ADCLOG) {
+        acq_micros_log[acq_start_len] = sketch_micros();
+        acq_start_log[acq_start_len++] = now_cycles();
+    }
+    prev_conv_ch = logged;
+    if (logged < 0) return;
     unsigned mv;
     if (adc_use_counts) {
         double c = adc_counts[ch] + (adc_sigma > 0 ? adc_sigma * rng_gauss() : 0.0);
@@ -366,6 +417,7 @@ static int simulate(uint64_t cycles) {
             after_reset();
         }
         last_cycle = avr->cycle;
+        if (avr->pc == RX_VECTOR_PC && rx_isr_len < MAX_ADCLOG) rx_isr_log[rx_isr_len++] = now_cycles();
         if (hanging && now_cycles() >= hang_until && avr->pc == hang_spin_pc && avr->sreg[S_I]) {
             avr->pc = hang_saved_pc;
             hanging = 0;
@@ -546,6 +598,43 @@ static int command(char *line) {
         outlog = atoi(arg);
         return 1;
     }
+    if (!strcmp(cmd, "adclog")) {
+        outf("{\"acq_starts\":[");
+        for (size_t i = 0; i < acq_start_len; ++i) {
+            outf("%s%llu", i ? "," : "", (unsigned long long)acq_start_log[i]);
+        }
+        outf("],\"acq_micros\":[");
+        for (size_t i = 0; i < acq_start_len; ++i) {
+            outf("%s%lu", i ? "," : "", (unsigned long)acq_micros_log[i]);
+        }
+        outf("],\"conv\":[");
+        for (size_t i = 0; i < conv_len; ++i) {
+            outf("%s[%llu,%d]", i ? "," : "", (unsigned long long)conv_log[i].cycle, conv_log[i].ch);
+        }
+        outf("]}\n");
+        acq_start_len = conv_len = 0;
+        return 1;
+    }
+    if (!strcmp(cmd, "rxlog")) {
+        outf("{\"rx_us\":[");
+        for (size_t i = 0; i < rx_isr_len; ++i) {
+            outf("%s%.4f", i ? "," : "", (double)rx_isr_log[i] / CYCLES_PER_US);
+        }
+        outf("]}\n");
+        rx_isr_len = 0;
+        return 1;
+    }
+    if (!strcmp(cmd, "uartstat")) {
+        outf("{\"cycles_per_byte\":%llu}\n",
+             (unsigned long long)(uart0 ? uart0->cycles_per_byte : 0));
+        return 1;
+    }
+    if (!strcmp(cmd, "microsaddr")) {
+        char *arg = next_arg();
+        if (!arg) return 0;
+        micros_addr = (unsigned)strtoul(arg, NULL, 0) & 0xFFFF;
+        return 1;
+    }
     if (!strcmp(cmd, "sleepstat")) {
         outf("{\"sleep_cycles\":%llu,\"cycles\":%llu}\n", (unsigned long long)sleep_cycles,
                (unsigned long long)now_cycles());
@@ -612,6 +701,10 @@ int simrun_open(const char *elf) {
     rx_xoff = 0;
     tx_len = 0;
     sleep_cycles = 0;
+    acq_start_len = conv_len = 0;
+    prev_conv_ch = -2;
+    micros_addr = 0;
+    rx_isr_len = 0;
     adc_use_counts = 0;
     adc_sigma = 0;
     hiz_mask = 0;

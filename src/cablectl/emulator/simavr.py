@@ -183,6 +183,7 @@ class SimrunProcess:
             raise UsageError(f"firmware ELF {self.elf} not found (build it: make -C firmware)")
         self._spin = _elf_symbol(self.elf, _SPIN_SYMBOL)
         self._loop = _elf_symbol(self.elf, _LOOP_SYMBOL)
+        self._micros_addr = _elf_symbol(self.elf, "timer0_overflow_count") & 0xFFFF
         lib = ctypes.CDLL(str(simrun or build_simrun()))
         lib.simrun_open.argtypes = [ctypes.c_char_p]
         lib.simrun_open.restype = ctypes.c_int
@@ -199,6 +200,7 @@ class SimrunProcess:
         self._lib: ctypes.CDLL | None = lib
         self.t_us = 0
         self._cmd(f"seed {seed}")
+        self._cmd(f"microsaddr {self._micros_addr}")
 
     def _cmd(self, line: str) -> list[str]:
         lib = self._lib
@@ -268,6 +270,23 @@ class SimrunProcess:
     def hang(self, us: int) -> None:
         """Stall the main loop for ``us`` (between two passes; interrupts keep running)."""
         self._cmd(f"hang {int(us)} {self._spin} {self._loop}")
+
+    def peek(self, address: int, count: int) -> bytes:
+        """``count`` bytes of the MCU's data space from ``address`` (registers, then SRAM)."""
+        (line,) = self._cmd(f"peek {int(address)} {int(count)}")
+        return bytes(json.loads(line)["bytes"])
+
+    def adc_log(self) -> tuple[list[int], list[tuple[float, int]]]:
+        """Since the last call: the sketch's micros() at each acquisition start, and (simulated
+        µs, input or -1) of every conversion."""
+        (line,) = self._cmd("adclog")
+        log = json.loads(line)
+        return [int(m) for m in log["acq_micros"]], [(c / 16, int(ch)) for c, ch in log["conv"]]
+
+    def rx_log(self) -> list[float]:
+        """Since the last call: simulated µs at which the UART receive interrupt was entered."""
+        (line,) = self._cmd("rxlog")
+        return [float(t) for t in json.loads(line)["rx_us"]]
 
     def outlog(self, on: bool) -> None:
         """Report every pin change in :meth:`step`."""

@@ -28,9 +28,13 @@
  *   cli                    clear the I flag (with `jump`: a hang with interrupts blocked)
  *   reset <mcusr>          reset the MCU now with these MCUSR flags (power-on 1, external 2)
  *   boot <none|optiboot44|optiboot6|optiboot8>  what a bootloader does to MCUSR and R2 after
- *                          every reset: optiboot44 clears MCUSR (R2 untouched), optiboot6
- *                          clears it and hands the flags over in R2, optiboot8 leaves MCUSR
- *                          and also sets R2; the application starts at once (no delay)
+ *                          every reset (the application then starts at once, no delay):
+ *                          optiboot44 (4.4, the stock Uno's) clears MCUSR, R2 untouched;
+ *                          optiboot6 (4.6 to 6.x) clears MCUSR and hands the flags over in
+ *                          R2; optiboot8 (7.x, 8) keeps MCUSR and also sets R2. After an
+ *                          external reset each runs and leaves through its own watchdog
+ *                          reset: optiboot6 then hands over WDRF alone, optiboot8 EXTRF|WDRF
+ *                          in R2 with MCUSR = EXTRF (it clears the WDRF it caused)
  *   outlog <0|1>           report pin changes in `step`
  *   sleepstat              {"sleep_cycles": n, "cycles": n}
  *   adclog                 {"acq_starts": [cycle, ...], "acq_micros": [us, ...], "conv":
@@ -367,14 +371,17 @@ static void check_outputs(void) {
 
 /* After any reset, before the first instruction: what the bootloader does. */
 static void after_reset(void) {
-    uint8_t flags = avr->data[R_MCUSR];
+    const uint8_t flags = avr->data[R_MCUSR];
+    const uint8_t EXTRF = 0x02, WDRF = 0x08;
     switch (boot_mode) {
-        case BOOT_OPTI44: avr->data[R_MCUSR] = 0; break;
+        case BOOT_OPTI44: avr->data[R_MCUSR] = 0; break;  /* its watchdog exit: cleared too */
         case BOOT_OPTI6:
-            avr->data[2] = flags;  /* R2 */
+            avr->data[2] = (flags & EXTRF) ? WDRF : flags;  /* R2: its own watchdog exit */
             avr->data[R_MCUSR] = 0;
             break;
-        case BOOT_OPTI8: avr->data[2] = flags; break;
+        case BOOT_OPTI8:
+            avr->data[2] = (flags & EXTRF) ? (uint8_t)(flags | WDRF) : flags;
+            break;
         default: break;
     }
     hanging = 0;

@@ -313,7 +313,8 @@ def test_hung_main_loop_is_caught_by_the_hardware_watchdog(
     [
         ("none", "blocked", True),  # MCUSR survives: no bootloader
         ("optiboot8", "blocked", True),  # leaves MCUSR
-        ("optiboot6", "blocked", True),  # clears MCUSR, hands it over in R2
+        ("optiboot6", "enabled", True),  # the watchdog interrupt's marker
+        ("optiboot6", "blocked", False),  # R2's WDRF is also its own exit's: not trusted
         ("optiboot44", "enabled", True),  # clears MCUSR; the watchdog interrupt's marker
         ("optiboot44", "blocked", False),  # stock Uno: nothing left to tell (documented)
     ],
@@ -337,17 +338,23 @@ def test_watchdog_reset_cause_survives_the_bootloader(
     assert faults == ([protocol.FaultCode.HW_RESET] if reported else [])
 
 
-def test_power_on_and_external_resets_are_not_taken_for_the_watchdog(board: SimAvr) -> None:
-    board.do("boot optiboot6")
-    (identify,) = messages(board.run(20_000), protocol.Identify)
-    assert identify.reset_cause == 0  # power-on: MCUSR cleared, R2 = 0 (cold RAM not trusted)
+@pytest.mark.parametrize(
+    ("bootloader", "external_cause"),
+    [("none", 2), ("optiboot44", 0), ("optiboot6", 0), ("optiboot8", 2)],
+)
+def test_power_on_and_external_resets_are_not_taken_for_the_watchdog(
+    board: SimAvr, bootloader: str, external_cause: int
+) -> None:
+    """R-RESET-CAUSE: no HW_RESET after a DTR reset, though the bootloader left by its watchdog."""
+    board.do(f"boot {bootloader}")
+    frames = board.run(20_000)
+    (identify,) = messages(frames, protocol.Identify)
+    assert identify.reset_cause == (1 if bootloader in ("none", "optiboot8") else 0)
     board.do("reset 2")  # DTR: external reset
-    (identify,) = messages(board.run(20_000), protocol.Identify)
-    assert identify.reset_cause == 2  # warm start: the flags Optiboot handed over in R2
-    board.do("boot none")
-    board.do("reset 2")
-    (identify,) = messages(board.run(20_000), protocol.Identify)
-    assert identify.reset_cause == 2
+    frames = board.run(20_000)
+    (identify,) = messages(frames, protocol.Identify)
+    assert identify.reset_cause == external_cause
+    assert not messages(frames, protocol.Fault)
 
 
 def test_throw_away_conversion_after_a_channel_switch(board: SimAvr) -> None:

@@ -71,17 +71,19 @@ void hal_capture_reset() {
 }
 
 uint8_t hal_reset_cause() {
-    // 1. MCUSR itself, when no bootloader cleared it (no bootloader, or Optiboot 8, which
-    //    leaves it). 2. Otherwise R2, if a bootloader handed the flags over there (Optiboot
-    //    5 to 7 clear MCUSR and pass it in R2) and this is a warm start (RAM kept, so R2 is
-    //    the value a bootloader left, not power-on noise). 3. The marker the watchdog
-    //    interrupt leaves (it ran: interrupts were enabled when the main loop hung).
-    // Limit: the Uno's stock Optiboot 4.4 clears MCUSR and passes nothing; after a hang with
-    //    interrupts blocked the watchdog cause is then lost and reset_cause reads 0.
+    // 1. MCUSR itself, when no bootloader cleared it (no bootloader, or Optiboot 7 and 8,
+    //    which keep it). 2. Otherwise R2, if a bootloader handed the flags over there
+    //    (Optiboot 4.6 to 6.x clear MCUSR and pass it in R2) and this is a warm start (RAM
+    //    kept, so R2 is the value a bootloader left, not power-on noise) -- but not its WDRF:
+    //    after an external reset (DTR, at every port open) those bootloaders leave through
+    //    their own watchdog, so WDRF in R2 cannot tell that from a hung sketch. 3. The marker
+    //    the watchdog interrupt leaves (it ran: interrupts were enabled when the loop hung).
+    // Limit: with Optiboot 4.4 (the stock Uno's, it clears MCUSR and passes nothing) and
+    //    4.6 to 6.x, a hang with interrupts blocked loses the watchdog cause (reads 0).
     uint8_t cause = (uint8_t)(cablectl_mcusr_at_boot & 0x0F);
     if (cause == 0 && warm_marker == WARM_MAGIC && cablectl_r2_at_boot != 0 &&
         (cablectl_r2_at_boot & 0xF0) == 0) {
-        cause = cablectl_r2_at_boot;
+        cause = (uint8_t)(cablectl_r2_at_boot & 0x07);  // WDRF from R2: see 2. above
     }
     if (wdt_fired_marker == WDT_FIRED_MAGIC) cause |= 0x08;  // WDRF
     wdt_fired_marker = 0;

@@ -86,3 +86,46 @@ def test_check_size_fails_when_over_the_limit(avr_build: tuple[Path, str]) -> No
     )
     assert proc.returncode != 0
     assert "FAIL: flash exceeds" in proc.stdout
+
+
+# Instructions whose first operand r2 is only read (the others write it).
+_READS_FIRST_OPERAND = {"push", "cp", "cpc", "cpse", "sbrc", "sbrs", "bst", "tst"}
+
+
+def r2_writers(disassembly: str) -> list[str]:
+    """Instructions in an ``avr-objdump -d`` listing that write R2, with their function."""
+    found: list[str] = []
+    function = "?"
+    for line in disassembly.splitlines():
+        head = re.match(r"^[0-9a-f]+ <(.+)>:$", line)
+        if head:
+            function = head.group(1)
+            continue
+        parts = line.split("\t")
+        if len(parts) < 4:
+            continue
+        mnemonic, operands = parts[2].strip(), parts[3].split(";")[0]
+        first = operands.split(",")[0].strip()
+        if first == "r2" and mnemonic not in _READS_FIRST_OPERAND:
+            found.append(f"{function}: {mnemonic} {operands.strip()}")
+    return found
+
+
+def test_r2_checker_finds_a_write() -> None:
+    listing = "00000100 <foo>:\n     100:\t20 2e       \tmov\tr2, r16\n"
+    listing += "     102:\t2f 92       \tpush\tr2\n"
+    assert r2_writers(listing) == ["foo: mov r2, r16"]
+
+
+def test_nothing_but_the_reset_capture_writes_r2(avr_build: tuple[Path, str]) -> None:
+    """-ffixed-r2 covers the sketch and the core, not libgcc or avr-libc: check the image."""
+    build, _ = avr_build
+    out = subprocess.run(
+        ["avr-objdump", "-d", str(build / "cablectl.elf")],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    writers = [w for w in r2_writers(out) if not w.startswith("_Z17hal_capture_resetv:")]
+    assert writers == []
+    assert len(r2_writers(out)) == 2  # the capture's own IN and CLR (EOR) are found

@@ -21,8 +21,7 @@ import pytest
 from cablectl import protocol
 
 SIMAVR_HEADER = Path("/usr/include/simavr/sim_avr.h")
-# simavr's UART model runs at about 88 us per byte here (it ignores U2X), so waits below are
-# sized for that rather than the real link's 40 us.
+# simrun makes simavr's UART 40 us a byte, as on the wire (10 bits at 250000 baud).
 ADC_FULL_MV = 5000
 
 
@@ -153,8 +152,8 @@ def test_boot_configures_the_hardware_and_sends_identify(board: SimAvr) -> None:
     assert identify.adc_max == 16368
     assert (identify.sample_rate_hz, identify.oversample, identify.watchdog_ms) == (200, 4, 100)
     regs = board.regs()
-    assert regs["UBRR0L"] == 7
-    assert regs["UCSR0A"] & 0x02  # U2X: 250000 baud exactly
+    assert regs["UBRR0L"] == 3  # 250000 baud exactly at 16 samples a bit
+    assert not regs["UCSR0A"] & 0x02  # no U2X: not needed
     assert regs["UCSR0B"] & 0x98 == 0x98  # RXCIE, RXEN, TXEN
     assert regs["TCCR0A"] & 0x03 == 0x03  # Timer0 fast PWM, as the core set it
     assert regs["TCCR0B"] & 0x07 == 0x03  # /64: millis()/micros() untouched

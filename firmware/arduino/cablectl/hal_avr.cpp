@@ -466,10 +466,12 @@ void hal_init() {
     ADMUX = ADMUX_AVCC;
     ADCSRA = ADCSRA_BASE | ADPS_125K;
 
-    // USART0: 250000 baud with U2X (UBRR = 16e6 / (8 * 250000) - 1 = 7, exact), 8N1. U2X
-    // first: the chip does not care, but simavr derives its byte time when UBRR is written.
-    UCSR0A = _BV(U2X0);
-    UBRR0 = 7;
+    // USART0: 250000 baud, 8N1, normal speed: UBRR = 16e6 / (16 * 250000) - 1 = 3, exact. No
+    // U2X: it is not needed for an exact rate here, and without it the receiver takes 16
+    // samples a bit instead of 8 (datasheet 20.8: more tolerance of noise and rate error).
+    // UCSR0A first: the chip does not care, but simavr derives its byte time from UBRR's write.
+    UCSR0A = 0;
+    UBRR0 = 3;
     UCSR0C = _BV(UCSZ01) | _BV(UCSZ00);
     UCSR0B = _BV(RXEN0) | _BV(TXEN0) | _BV(RXCIE0);
 

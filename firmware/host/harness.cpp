@@ -395,6 +395,12 @@ static bool g_adc_conv_set = false;  // `adctime` given: use it whatever the ADC
 
 void hal_output_service(uint32_t now_us) { (void)now_us; }
 
+// The fake pins switch at once (the sequencer's timing is test_firmware_pwm's): a channel
+// drives whenever its duty gives a non-zero compare value.
+bool hal_output_driving(uint8_t ch) { return pwm::compare_value(g_output[ch]) != 0; }
+
+uint32_t hal_clock_us() { return g_now_us; }
+
 void hal_adc_arm(uint32_t start_us, uint8_t oversample, bool fast) {
     if (g_adc_busy) abort();  // the board must never re-arm a running acquisition
     if ((int32_t)(start_us - g_now_us) < 0) abort();  // nor arm one to start in the past

@@ -407,3 +407,10 @@ def test_estop_button_latches_reports_and_holds_until_released_and_cleared(
     host.run(0.03, duty=[300] * 6)
     assert host.telemetry()[-1].duty == (300,) * 6
     assert not host.of(Fault)
+
+
+def test_telemetry_reports_the_duty_the_pins_drive(board: BoardModel) -> None:
+    """R-TELEMETRY-DUTY: 1..3 per mille give compare value 0: the pins drive 0, and say so."""
+    host = armed(board)
+    host.run(0.03, duty=[3, -3, 4, -4, 1000, 0])
+    assert host.telemetry()[-1].duty == (0, 0, 4, -4, 1000, 0)

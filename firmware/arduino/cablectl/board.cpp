@@ -274,7 +274,7 @@ void Board::handle_frame(const FrameView& f, uint32_t now_us) {
             unpack_ping(f.payload, m);
             Pong r;
             r.token = m.token;
-            r.board_time_us = now_us;
+            r.board_time_us = hal_clock_us();  // now, not the start of this pass
             uint8_t p[PONG_SIZE];
             send(PONG, p, pack_pong(r, p), false);
             break;
@@ -521,7 +521,9 @@ void Board::send_telemetry(uint32_t time_us) {
     m.board_time_us = time_us;
     for (uint8_t ch = 0; ch < CHANNELS; ++ch) {
         m.raw[ch] = raw_[ch];
-        m.duty[ch] = applied_[ch];
+        // R-TELEMETRY-DUTY: what the pins drive, not what was asked (0 while the sequencer
+        // holds a reversal low, and for 1..3 per mille, whose compare value is 0)
+        m.duty[ch] = hal_output_driving(ch) ? applied_[ch] : 0;
     }
     m.state_flags = state_flags();
     m.rail_mask = rail_mask_;

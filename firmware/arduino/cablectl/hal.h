@@ -13,6 +13,13 @@
 // once; a reversal or a restart is sequenced glitch-free (pwm_seq.h).
 void hal_set_output(uint8_t ch, int16_t duty_permille);
 
+// True if channel `ch`'s pins drive a duty now: its output is connected with a non-zero
+// compare value (not while a stop, a reversal's dead time or a latch clearing holds it low).
+bool hal_output_driving(uint8_t ch);
+
+// The board clock now (micros() on the chip), for a reply that reports the time it is made.
+uint32_t hal_clock_us();
+
 // Move pending output changes on (pwm_seq.h); the board calls it on every pass.
 void hal_output_service(uint32_t now_us);
 

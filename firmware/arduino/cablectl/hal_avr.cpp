@@ -185,6 +185,10 @@ void pwm_hw_write_dir(uint8_t ch, bool positive) {
 
 void hal_set_output(uint8_t ch, int16_t duty_permille) { pwm::set(ch, duty_permille, micros()); }
 
+bool hal_output_driving(uint8_t ch) { return !estop_cut && pwm::driving(ch); }
+
+uint32_t hal_clock_us() { return micros(); }
+
 void hal_output_service(uint32_t now_us) {
     if (!estop_cut) pwm::service(now_us);
 }

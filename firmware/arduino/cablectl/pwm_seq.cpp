@@ -118,6 +118,8 @@ void forced_off(uint32_t now_us) {
     }
 }
 
+bool driving(uint8_t ch) { return ch < 6 && chans[ch].state == ON; }
+
 bool active(uint8_t ch) { return ch < 6 && chans[ch].want_dir != 0; }
 
 bool pending() {

@@ -38,6 +38,8 @@ void service(uint32_t now_us);
 uint8_t compare_value(int16_t duty_permille);
 // True if channel ch drives (or waits to drive) a non-zero duty.
 bool active(uint8_t ch);
+// True if channel ch's output is connected and driving (not stopped, waiting or clearing).
+bool driving(uint8_t ch);
 // True if a channel waits for service() (latch clearing, dead time): the loop must not idle.
 bool pending();
 // Every compare output was switched off behind the sequencer's back (the receive interrupt's

@@ -326,7 +326,11 @@ class Firmware:
         ):
             applied = _ZERO
         else:
-            applied = tuple(self._allowed(ch, d) for ch, d in enumerate(self.commanded))
+            # R-TELEMETRY-DUTY: 1..3 per mille give PWM compare value 0: the pins drive nothing
+            applied = tuple(
+                d if abs(d) * 255 // 1000 else 0
+                for d in (self._allowed(ch, d) for ch, d in enumerate(self.commanded))
+            )
         self.applied = applied
         # invert_mask only tells the safety rules which way a duty moves the reading
         # (protocol.md §1.4); the firmware never changes what a duty means at the pins.

@@ -26,8 +26,11 @@
 // one tick after the compare match, and frozen while disconnected; the pin is the latch when
 // connected, the PORT bit (0) when not, and floats (read low: the pull-down) as an input)
 // runs under the PWM sequencer (pwm_seq.cpp), without the board:
-//   pwminit <phase0> <phase1> <phase2> [naive]   reset the timers (TCNT0..2 at t = 0) and the
-//                                      sequencer; `naive`: the pre-fix sequence instead
+//   pwminit <phase0> <phase1> <phase2> [naive|delay <ticks>]   reset the timers (TCNT0..2 at
+//                                      t = 0) and the sequencer; `naive`: the pre-fix sequence
+//                                      instead; `delay`: the timers run on this many ticks
+//                                      after every pin read (the chip's instructions between
+//                                      reading PINx and writing TCCRxA)
 //   pwmset <ch> <duty>                 request a duty now
 //   pwmrun <us> [<service_us>]         run the model tick by tick, calling the sequencer's
 //                                      service every service_us (default 20); prints
@@ -484,9 +487,13 @@ Chan ch[6];
 uint32_t now_us;
 bool naive;
 bool irq_blocked;
+int read_delay_ticks;
 const uint8_t TIMER_OF[6] = {2, 0, 0, 1, 1, 2};
 
-void init(const uint8_t phase[3], bool use_naive) {
+void tick();
+
+void init(const uint8_t phase[3], bool use_naive, int delay_ticks) {
+    read_delay_ticks = delay_ticks;
     for (int t = 0; t < 3; ++t) tcnt[t] = phase[t];
     for (int c = 0; c < 6; ++c) {
         ch[c] = Chan();
@@ -522,7 +529,11 @@ void tick() {
 
 void pwm_hw_lock() { model::irq_blocked = true; }
 void pwm_hw_unlock() { model::irq_blocked = false; }
-bool pwm_hw_pin_high(uint8_t c) { return model::pin(c) == 1; }
+bool pwm_hw_pin_high(uint8_t c) {
+    const bool high = model::pin(c) == 1;
+    for (int i = 0; i < model::read_delay_ticks; ++i) model::tick();
+    return high;
+}
 void pwm_hw_connect(uint8_t c, bool on) { model::ch[c].com = on; }
 void pwm_hw_pin_output(uint8_t c, bool output) { model::ch[c].ddr = output; }
 void pwm_hw_write_ocr(uint8_t c, uint8_t v) { model::ch[c].ocr_buf = v; }
@@ -716,8 +727,10 @@ static bool run(const std::string& line, std::string& err) {
         }
         std::string mode;
         in >> mode;
+        int delay = 0;
+        if (mode == "delay" && !(in >> delay)) return err = "pwminit: delay <ticks>", false;
         const uint8_t phase[3] = {(uint8_t)ph[0], (uint8_t)ph[1], (uint8_t)ph[2]};
-        model::init(phase, mode == "naive");
+        model::init(phase, mode == "naive", delay);
         return true;
     }
     if (cmd == "pwmset") {

@@ -47,10 +47,16 @@ def compare_value(duty: int) -> int:
 
 
 def run(
-    h: fw.Harness, ch: int, script: list[tuple[int, int]], phase: int, naive: bool = False
+    h: fw.Harness,
+    ch: int,
+    script: list[tuple[int, int]],
+    phase: int,
+    naive: bool = False,
+    read_delay_ticks: int = 0,
 ) -> tuple[list[dict[str, int]], list[int]]:
     """Run ``script`` [(time_us, duty)] on channel ``ch``; return pin events and command times."""
-    h.cmd(f"pwminit {phase} {phase} {phase}" + (" naive" if naive else ""))
+    mode = " naive" if naive else f" delay {read_delay_ticks}" if read_delay_ticks else ""
+    h.cmd(f"pwminit {phase} {phase} {phase}{mode}")
     events: list[dict[str, int]] = []
     now = 0
     for at, duty in script:
@@ -76,8 +82,11 @@ def pulses(events: list[dict[str, int]]) -> list[Pulse]:
     return out
 
 
-def violations(events: list[dict[str, int]], script: list[tuple[int, int]]) -> list[str]:
-    """Everything the sequence must never do; empty if the waveform is safe."""
+def violations(
+    events: list[dict[str, int]], script: list[tuple[int, int]], stop_slack_us: int = 0
+) -> list[str]:
+    """Everything the sequence must never do; empty if the waveform is safe (a stop may take
+    ``stop_slack_us`` to reach the pin)."""
     bad: list[str] = []
     try:
         ps = pulses(events)
@@ -89,6 +98,8 @@ def violations(events: list[dict[str, int]], script: list[tuple[int, int]]) -> l
         for p in ps:
             if not at <= p.start_us < until:
                 continue
+            if p.end_us <= at + stop_slack_us:
+                continue  # the old duty's last instant, before the stop reached the pin
             if duty == 0:
                 bad.append(f"pulse at {p.start_us} us after duty 0 at {at} us")
             elif p.dir != (1 if duty > 0 else 0):
@@ -96,7 +107,11 @@ def violations(events: list[dict[str, int]], script: list[tuple[int, int]]) -> l
             elif v < 255 and p.end_us - p.start_us > (v + 1) * TICK_US:  # 255: always on
                 bad.append(f"pulse at {p.start_us} us lasts {p.end_us - p.start_us} us > duty")
         if duty == 0:  # zero means off at once: no pulse running past the command
-            bad += [f"pulse running past stop at {at} us" for p in ps if p.start_us < at < p.end_us]
+            bad += [
+                f"pulse running past stop at {at} us"
+                for p in ps
+                if p.start_us < at < p.end_us - stop_slack_us
+            ]
     for a, b in itertools.pairwise(ps):
         if a.dir != b.dir and b.start_us - a.end_us < PERIOD_US:
             bad.append(f"reversal with {b.start_us - a.end_us} us dead time at {b.start_us} us")
@@ -156,3 +171,21 @@ def test_the_checks_catch_the_old_sequence(harness: fw.Harness) -> None:
         events, _ = run(harness, 0, script, phase=rng.randrange(256), naive=True)
         caught += bool(violations(events, script))
     assert caught == 20
+
+
+RACE_SCRIPTS = {
+    "stop then restart backwards": [(2_000, 500), (5_000, 0), (5_300, -100)],
+    "reversal +500 -> -100": [(2_000, 500), (5_000, -100)],
+}
+
+
+@pytest.mark.parametrize("script_name", sorted(RACE_SCRIPTS))
+def test_a_bottom_between_the_pin_read_and_the_disconnect_is_caught(
+    harness: fw.Harness, script_name: str
+) -> None:
+    """The latch is read from the pin, then the output disconnected a few cycles later: a
+    BOTTOM in between sets the latch unseen. Every phase, so one stop lands on that BOTTOM."""
+    script = RACE_SCRIPTS[script_name]
+    for phase in range(256):
+        events, _ = run(harness, 1, script, phase=phase, read_delay_ticks=1)
+        assert violations(events, script, stop_slack_us=TICK_US) == [], (script_name, phase)

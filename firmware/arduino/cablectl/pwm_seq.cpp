@@ -26,8 +26,12 @@ void stop(uint8_t ch, uint32_t now_us) {
     Channel& c = chans[ch];
     if (c.state == ON) {
         pwm_hw_lock();
-        const bool high = pwm_hw_pin_high(ch);  // the latch, as the pin shows it
-        pwm_hw_connect(ch, false);              // pin -> PORT = 0, now
+        const uint8_t before = pwm_hw_counter(ch);
+        const bool pin = pwm_hw_pin_high(ch);  // the latch, as the pin shows it ...
+        pwm_hw_connect(ch, false);             // pin -> PORT = 0, now
+        // ... unless a BOTTOM (which sets the latch) fell between the read and the disconnect,
+        // a few cycles apart: the counter wrapped then. Taken as high: cleared to be sure.
+        const bool high = pin || pwm_hw_counter(ch) < before;
         pwm_hw_unlock();
         pwm_hw_write_ocr(ch, 0);
         c.state = high ? OFF_HIGH : OFF_LOW;

@@ -414,3 +414,53 @@ def test_telemetry_reports_the_duty_the_pins_drive(board: BoardModel) -> None:
     host = armed(board)
     host.run(0.03, duty=[3, -3, 4, -4, 1000, 0])
     assert host.telemetry()[-1].duty == (0, 0, 4, -4, 1000, 0)
+
+
+def test_clear_zeroes_every_channel_and_keeps_the_watchdog_flag(board: BoardModel) -> None:
+    """R-CLEAR: all outputs 0 until the next MOTOR; WATCHDOG untouched by CLEAR."""
+    host = armed(board)
+    host.run(0.03, duty=[300] * 6)
+    host.run(0.15)  # a silent host: the watchdog trips
+    assert host.telemetry()[-1].state_flags & StateFlag.WATCHDOG
+    host.clear()
+    host.send(Clear())
+    host.run(0.02)
+    assert any(a.acked_type == MsgType.CLEAR for a in host.of(Ack))
+    assert all(t.state_flags & StateFlag.WATCHDOG for t in host.telemetry())
+    assert all(t.duty == (0,) * 6 for t in host.telemetry())
+    host.run(0.03, duty=[300] * 6)  # a MOTOR clears the flag and applies
+    assert host.telemetry()[-1].duty == (300,) * 6
+    assert not host.telemetry()[-1].state_flags & StateFlag.WATCHDOG
+    host.run(0.01)
+    host.send(Clear())  # while driving: every channel to 0, not only released ones
+    host.clear()
+    host.run(0.02)
+    assert host.telemetry()[-1].duty == (0,) * 6
+
+
+def test_a_duty_held_by_a_soft_limit_applies_again_when_it_releases(board: BoardModel) -> None:
+    """R-LIMIT-RESUME, R-CONFIG-APPLY: no new MOTOR needed once the limit lets go."""
+    host = armed(board)
+    host.send(dataclasses.replace(BoardConfig(), soft_max=(1000,) * 6))  # mid-stroke is past it
+    host.run(0.02)
+    host.send(MotorCommand(duty=(300,) * 6))  # raises the reading: held back
+    host.run(0.02)
+    assert host.telemetry()[-1].duty == (0,) * 6
+    assert host.telemetry()[-1].limit_mask == 0b111111
+    host.send(BoardConfig())  # the window back to the whole track
+    host.clear()
+    host.run(0.02)
+    assert host.telemetry()[-1].limit_mask == 0
+    assert host.telemetry()[-1].duty == (300,) * 6
+
+
+def test_telemetry_comes_in_the_order_of_its_instants(board: BoardModel) -> None:
+    """R-TELEMETRY-TIME: each instant's TELEMETRY before any later one's, whatever the delay."""
+    host = armed(board)
+    host.send(dataclasses.replace(BoardConfig(), sample_rate_hz=500, oversample=3))
+    host.run(0.01)
+    host.clear()
+    host.run(0.2, duty=[100] * 6, step_s=0.002)
+    stamps = [t.board_time_us for t in host.telemetry()]
+    assert len(stamps) >= 95
+    assert all(b - a == 2000 for a, b in itertools.pairwise(stamps))

@@ -17,8 +17,8 @@ from cablectl.daemon.config import ApiConfig, DaemonConfig, LinkConfig
 from cablectl.emulator import BoardModel, BoardParams, ClockMode, Emulator, EmulatorParams
 
 #: The board behind the pty: the Python model of the firmware, or the compiled firmware in
-#: simavr (tests/fwbuild.py: skipped locally without avr-gcc/libsimavr, required in CI). The
-#: firmware runs at about real time in simavr, so its variants are in the slow tier (--full).
+#: simavr (tests/fwbuild.py: skipped locally without avr-gcc/libsimavr, required in CI). Its
+#: variants are in the slow tier (--full); in real time they first check that simavr keeps up.
 BACKENDS = ("model", pytest.param("firmware", marks=pytest.mark.slow))
 
 #: How long (wall) the FAST clock waits for the daemon's answer to each telemetry frame. A
@@ -79,6 +79,22 @@ async def ideal_fast_rig() -> AsyncIterator[Rig]:
         yield r
 
 
+async def _require_real_time(emulator: Emulator[str]) -> None:
+    """A real-time test on the firmware needs simavr to keep up: measure that first (one
+    second of the emulator's own real-time factor) and skip, saying so, when it does not."""
+    seen = emulator.realtime.windows
+    for _ in range(100):  # a whole window after the start-up (which the daemon, in this
+        if emulator.realtime.windows > seen + 1:  # event loop, holds up): up to 2 s
+            break
+        await asyncio.sleep(0.05)
+    factor = emulator.realtime.factor_last
+    if factor is not None and factor < 0.99:
+        pytest.skip(
+            f"the firmware in simavr ran at {factor:.2f}x real time on this machine (busy): "
+            "this test needs a board that keeps real time"
+        )
+
+
 async def _rig(
     clock: ClockMode,
     lockstep_timeout_s: float | None = None,
@@ -120,6 +136,8 @@ async def _rig(
         await daemon.wait_started()
         await daemon.wait_ready(10.0)
         client = await CablectlClient.connect(config.api.socket)
+        if backend == "firmware" and clock is ClockMode.REALTIME:
+            await _require_real_time(emulator)
         yield Rig(emulator, daemon, client, workdir)
     finally:
         if client is not None:

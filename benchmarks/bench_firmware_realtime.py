@@ -1,0 +1,128 @@
+"""The daemon against the compiled firmware in simavr, in real time: move time and real-time factor.
+
+The emulator runs the sketch in simavr in its own process (``cablectl emulator --firmware``, real
+time, a control socket); the daemon runs in this process and its real-time process beside it, on
+the emulator's pty. Optionally ``--burn N`` CPU-bound processes (``yes > /dev/null``) run beside
+them. For each move it prints the move's time on the board's clock (from the command to the
+settled arrival, ``get_status.last_move``) over the physical minimum of the true travel (the
+slowest axis at its true top speed: the tests' definition, tests/daemon/test_e2e_pty.py), and at
+the end the emulator's own real-time factor of its board (board time over wall time per second,
+``get_stats.realtime``: last, minimum, seconds behind).
+
+    .venv/bin/python benchmarks/bench_firmware_realtime.py --burn 1 --moves 4
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+from cablectl.daemon.app import Daemon
+from cablectl.daemon.config import ApiConfig, DaemonConfig, LinkConfig
+from cablectl.emulator import EmulatorParams
+from cablectl.rpc import RpcClient
+from cablectl.service import configure_logging
+
+ROOT = Path(__file__).resolve().parents[1]
+SHAPES = ([(4.5, 0.0), (0.0, 0.0)], [(0.0, 0.0), (0.0, 0.0)], [(4.0, 2.0), (6.0, -1.0)])
+
+
+def min_time_s(params: EmulatorParams, start: list[float], goal: list[float]) -> float:
+    """True distance over true top speed of each axis (the emulator's load model), worst axis."""
+    p = params.actuator
+    worst = 0.0
+    for a, b in zip(start, goal, strict=True):
+        speed = p.full_speed_mm_s
+        if b > a:  # pulling the cable in: slower under tension
+            speed *= 1.0 - p.pull_slowdown * (0.5 + 0.5 * max(a, b) / p.stroke_mm)
+        worst = max(worst, abs(b - a) / speed)
+    return worst
+
+
+async def run(elf: Path, moves: int, burn: int, seed: int) -> None:
+    workdir = tempfile.mkdtemp(prefix="cbl-", dir="/tmp")
+    link, control = os.path.join(workdir, "board"), os.path.join(workdir, "ctl")
+    emulator = await asyncio.create_subprocess_exec(
+        sys.executable,
+        *("-m", "cablectl", "emulator", "--firmware", str(elf)),
+        *("--link", link, "--control", control, "--seed", str(seed)),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+    )
+    params = EmulatorParams(seed=seed)
+    try:
+        assert emulator.stdout is not None
+        json.loads(await emulator.stdout.readline())  # the emulator is up
+        ctl = await RpcClient.connect_unix(control)
+        config = DaemonConfig(
+            link=LinkConfig(port=link),
+            api=ApiConfig(socket=os.path.join(workdir, "api.sock")),
+        )
+        daemon = Daemon(config)
+        served = asyncio.create_task(daemon.run())
+        await daemon.wait_started()
+        await daemon.wait_ready(30.0)
+        controller = daemon.controller
+        print(f"daemon against the firmware in simavr, real time, {burn} CPU-bound beside:")
+        for i in range(moves):
+            start = (await ctl.call("get_truth"))["positions_mm"]
+            await controller.set_arcs(SHAPES[i % len(SHAPES)])
+            await asyncio.wait_for(controller.idle.wait(), 60)
+            await asyncio.sleep(0.3)
+            goal = (await ctl.call("get_truth"))["positions_mm"]
+            move = controller.status().last_move
+            minimum = min_time_s(params, start, goal)
+            took = move.duration_s if move is not None and move.duration_s else float("nan")
+            print(
+                f"  move {SHAPES[i % len(SHAPES)]}: {took:.3f} s on the board clock vs minimum "
+                f"{minimum:.3f} s ({took / minimum:.3f}x)"
+            )
+        stats = await ctl.call("get_stats")
+        rt = stats["realtime"]
+        print(
+            f"  emulator's real-time factor of the board: last {rt['factor_last']:.3f}, "
+            f"minimum {rt['factor_min']:.3f} over {rt['windows']} s, {rt['behind_windows']} s "
+            f"behind, {rt['slipped_s']:.3f} s slipped in all"
+        )
+        print(f"  load average: {os.getloadavg()}")
+        await ctl.close()
+        daemon.request_stop()
+        await served
+    finally:
+        emulator.terminate()
+        await emulator.wait()
+        shutil.rmtree(workdir, ignore_errors=True)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--moves", type=int, default=3)
+    parser.add_argument("--burn", type=int, default=1, help="CPU-bound processes beside (yes)")
+    parser.add_argument("--seed", type=int, default=11)
+    args = parser.parse_args()
+    configure_logging(level="error")
+    build = Path(tempfile.mkdtemp(prefix="cablectl-bench-fwrt-"))
+    subprocess.run(
+        ["make", "-C", str(ROOT / "firmware"), f"BUILD={build}", "-j2", "all"],
+        check=True,
+        capture_output=True,
+    )
+    burners = [subprocess.Popen(["yes"], stdout=subprocess.DEVNULL) for _ in range(args.burn)]
+    try:
+        asyncio.run(run(build / "cablectl.elf", args.moves, args.burn, args.seed))
+    finally:
+        for b in burners:
+            b.terminate()
+            b.wait()
+        shutil.rmtree(build, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -413,22 +413,33 @@ static void on_reset(struct avr_t *a) {
 static int simulate(uint64_t cycles) {
     uint64_t target = now_cycles() + cycles;
     while (now_cycles() < target) {
-        int state = avr_run(avr);
-        if (state == cpu_Done || state == cpu_Crashed) {
-            outf("err cpu stopped (state %d) at pc 0x%x\n", state, avr->pc);
-            return -1;
-        }
-        if (avr->cycle < last_cycle) cycle_base += last_cycle;  /* a reset restarted the count */
-        if (reset_seen) {  /* simavr reset the MCU itself (the watchdog) */
-            reset_seen = 0;
-            after_reset();
-        }
-        last_cycle = avr->cycle;
-        if (avr->pc == RX_VECTOR_PC && rx_isr_len < MAX_ADCLOG) rx_isr_log[rx_isr_len++] = now_cycles();
-        if (hanging && now_cycles() >= hang_until && avr->pc == hang_spin_pc && avr->sreg[S_I]) {
-            avr->pc = hang_saved_pc;
-            hanging = 0;
-        }
+        /* instruction by instruction up to the next microsecond (or a reset); the checks
+         * below (pins, watchdog, UART, RX feed) once a microsecond: their results are
+         * reported in microseconds, and per instruction they cost as much as simavr's own
+         * decoding of it */
+        uint64_t us_end = (now_cycles() / CYCLES_PER_US + 1) * CYCLES_PER_US;
+        if (us_end > target) us_end = target;
+        do {
+            int state = avr_run(avr);
+            if (state == cpu_Done || state == cpu_Crashed) {
+                outf("err cpu stopped (state %d) at pc 0x%x\n", state, avr->pc);
+                return -1;
+            }
+            if (avr->cycle < last_cycle) cycle_base += last_cycle;  /* a reset restarted it */
+            if (reset_seen) {  /* simavr reset the MCU itself (the watchdog) */
+                reset_seen = 0;
+                after_reset();
+            }
+            last_cycle = avr->cycle;
+            if (avr->pc == RX_VECTOR_PC && rx_isr_len < MAX_ADCLOG) {
+                rx_isr_log[rx_isr_len++] = now_cycles();
+            }
+            if (hanging && now_cycles() >= hang_until && avr->pc == hang_spin_pc &&
+                avr->sreg[S_I]) {
+                avr->pc = hang_saved_pc;
+                hanging = 0;
+            }
+        } while (now_cycles() < us_end);
         if (rx_tail != rx_head) feed();
         check_outputs();
         fix_watchdog();

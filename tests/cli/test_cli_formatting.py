@@ -251,3 +251,10 @@ def test_status_names_a_latched_fault_and_duty_chatter() -> None:
     assert "FAULT no_progress (all axes stopped; send reset): axes 2: 1.2 s past plan" in text
     assert "duty chatter events per axis: 0 0 3 0 0 1 (last on axis 5)" in text
     assert "chatter" not in format_status({"motion": {"chatter": {"events": [0] * 6}}})
+
+
+def test_status_and_live_view_say_when_the_hardware_estop_is_pressed() -> None:
+    assert "E-STOP BUTTON PRESSED" in format_status({"estopped": True, "estop_button": True})
+    assert "E-STOP BUTTON" not in format_status({"estopped": True, "estop_button": False})
+    assert "E-STOP BUTTON PRESSED" in format_telemetry({"estop_button": True})
+    assert "E-STOP BUTTON" not in format_telemetry({})

@@ -91,6 +91,7 @@ async def run(elf: Path, moves: int, burn: int, seed: int) -> None:
             f"minimum {rt['factor_min']:.3f} over {rt['windows']} s, {rt['behind_windows']} s "
             f"behind, {rt['slipped_s']:.3f} s slipped in all"
         )
+        print(f"  per second (oldest first): {rt['recent']}")
         print(f"  load average: {os.getloadavg()}")
         await ctl.close()
         daemon.request_stop()

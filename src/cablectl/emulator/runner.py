@@ -24,6 +24,7 @@ Usage in-process (the daemon's tests)::
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import enum
 import os
@@ -270,7 +271,6 @@ class Emulator(Generic[HostT]):
         self._running = True
         self._wall_origin = asyncio.get_running_loop().time()
         self._fast_now = 0.0
-        self.realtime = RealtimeMeter(self._wall_origin, 0.0)
         host = self._plug()
         self._main = asyncio.create_task(self._run(), name="emulator-clock")
         return host
@@ -356,6 +356,9 @@ class Emulator(Generic[HostT]):
 
     async def _run(self) -> None:
         advanced_to = self.now()
+        # measured from the first pass: what ran between start() and here (the caller's own
+        # set-up, in this event loop) held up the clock, not the board
+        self.realtime = RealtimeMeter(asyncio.get_running_loop().time(), advanced_to)
         while True:
             now = self.now()
             sent_before = self._telemetry_sent()
@@ -454,6 +457,8 @@ class RealtimeMeter:
         self.factor_last: float | None = None
         self.factor_min: float | None = None
         self.slipped_s = 0.0
+        #: The latest windows' factors, oldest first (when it fell behind, not only by how much).
+        self.recent: collections.deque[float] = collections.deque(maxlen=60)
 
     def observe(self, wall_s: float, board_s: float, speed: float) -> None:
         """Close the window once it spans :data:`REALTIME_WINDOW_S` of wall time."""
@@ -464,6 +469,7 @@ class RealtimeMeter:
         self._wall0, self._board0 = wall_s, board_s
         self.windows += 1
         self.factor_last = factor
+        self.recent.append(round(factor, 3))
         self.factor_min = factor if self.factor_min is None else min(self.factor_min, factor)
         if factor < 0.99:
             self.behind_windows += 1
@@ -484,4 +490,5 @@ class RealtimeMeter:
             "factor_last": self.factor_last,
             "factor_min": self.factor_min,
             "slipped_s": self.slipped_s,
+            "recent": list(self.recent),
         }

@@ -16,7 +16,7 @@
 //   rxq <hex>                          queue bytes without a poll (a main-loop stall)
 //   advance <us> [<step_us>]           move the clock, polling every step (default 100)
 //   adc <v0..v5> / adc2 <v0..v5>       10-bit conversion values (adc2: odd rounds)
-//   adctime <us>                       conversion time per conversion (default 104)
+//   adctime <us>                       conversion time per conversion (default 120: 15 ADC clocks)
 //   txroom <n>                         free TX space the fake reports (default 255)
 //   overflow                           make hal_rx_take_overflow() report a loss
 //   state                              {"state": ..., "applied": [...], ...}
@@ -26,8 +26,11 @@
 // one tick after the compare match, and frozen while disconnected; the pin is the latch when
 // connected, the PORT bit (0) when not, and floats (read low: the pull-down) as an input)
 // runs under the PWM sequencer (pwm_seq.cpp), without the board:
-//   pwminit <phase0> <phase1> <phase2> [naive]   reset the timers (TCNT0..2 at t = 0) and the
-//                                      sequencer; `naive`: the pre-fix sequence instead
+//   pwminit <phase0> <phase1> <phase2> [naive|delay <ticks>]   reset the timers (TCNT0..2 at
+//                                      t = 0) and the sequencer; `naive`: the pre-fix sequence
+//                                      instead; `delay`: the timers run on this many ticks
+//                                      after every pin read (the chip's instructions between
+//                                      reading PINx and writing TCCRxA)
 //   pwmset <ch> <duty>                 request a duty now
 //   pwmrun <us> [<service_us>]         run the model tick by tick, calling the sequencer's
 //                                      service every service_us (default 20); prints
@@ -379,7 +382,7 @@ static Decoder g_tx_decoder(BOARD_TO_HOST);  // checks every byte the board send
 
 static uint16_t g_adc_value[CHANNELS];
 static uint16_t g_adc_value_odd[CHANNELS];
-static uint32_t g_adc_conv_us = 104;
+static uint32_t g_adc_conv_us = 120;
 static bool g_adc_busy = false;
 static uint8_t g_adc_k = 0;
 static uint32_t g_adc_start_us = 0;
@@ -395,20 +398,36 @@ static bool g_adc_conv_set = false;  // `adctime` given: use it whatever the ADC
 
 void hal_output_service(uint32_t now_us) { (void)now_us; }
 
-void hal_adc_start(uint8_t oversample, bool fast) {
-    if (g_adc_busy) abort();  // the board must never restart a running acquisition
+// The fake pins switch at once (the sequencer's timing is test_firmware_pwm's): a channel
+// drives whenever its duty gives a non-zero compare value.
+bool hal_output_driving(uint8_t ch) { return pwm::compare_value(g_output[ch]) != 0; }
+
+uint32_t hal_clock_us() { return g_now_us; }
+
+void hal_adc_arm(uint32_t start_us, uint8_t oversample, bool fast) {
+    if (g_adc_busy) abort();  // the board must never re-arm a running acquisition
+    if ((int32_t)(start_us - g_now_us) < 0) abort();  // nor arm one to start in the past
     g_adc_busy = true;
     g_adc_k = oversample;
     g_adc_fast = fast;
-    g_adc_start_us = g_now_us;
-    printf("{\"t\":%u,\"adc_start\":%u,\"fast\":%d}\n", g_now_us, oversample, fast ? 1 : 0);
+    g_adc_start_us = start_us;  // the chip's interrupt starts it then, whatever the loop does
+    printf("{\"t\":%u,\"adc_start\":%u,\"fast\":%d}\n", start_us, oversample, fast ? 1 : 0);
+}
+
+bool hal_adc_disarm() {
+    if (!g_adc_busy || (int32_t)(g_now_us - g_adc_start_us) >= 0) return false;
+    g_adc_busy = false;
+    return true;
 }
 
 bool hal_adc_poll(uint16_t sums[6]) {
     if (!g_adc_busy) return false;
     // one thrown-away conversion per channel, then k: 6 x (k + 1) conversions
-    const uint32_t conv_us = g_adc_conv_set ? g_adc_conv_us : (g_adc_fast ? 52 : 104);
-    if (g_now_us - g_adc_start_us < conv_us * CHANNELS * (g_adc_k + 1u)) return false;
+    // 15 ADC clocks a conversion (board.cpp's model of the chip)
+    const uint32_t conv_us = g_adc_conv_set ? g_adc_conv_us : (g_adc_fast ? 60 : 120);
+    if ((int32_t)(g_now_us - g_adc_start_us) < (int32_t)(conv_us * CHANNELS * (g_adc_k + 1u))) {
+        return false;
+    }
     for (int ch = 0; ch < CHANNELS; ++ch) {
         uint32_t sum = 0;
         for (int round = 0; round < g_adc_k; ++round) {
@@ -420,7 +439,10 @@ bool hal_adc_poll(uint16_t sums[6]) {
     return true;
 }
 
-bool hal_rx_read(uint8_t* byte) {
+void hal_estop_cut_release() {}
+
+bool hal_rx_read(uint8_t* byte, bool* estop_cut) {
+    *estop_cut = false;  // the harness has no receive interrupt: the board's decoder decides
     if (g_rx.empty()) return false;
     *byte = g_rx.front();
     g_rx.pop_front();
@@ -465,9 +487,13 @@ Chan ch[6];
 uint32_t now_us;
 bool naive;
 bool irq_blocked;
+int read_delay_ticks;
 const uint8_t TIMER_OF[6] = {2, 0, 0, 1, 1, 2};
 
-void init(const uint8_t phase[3], bool use_naive) {
+void tick();
+
+void init(const uint8_t phase[3], bool use_naive, int delay_ticks) {
+    read_delay_ticks = delay_ticks;
     for (int t = 0; t < 3; ++t) tcnt[t] = phase[t];
     for (int c = 0; c < 6; ++c) {
         ch[c] = Chan();
@@ -503,7 +529,11 @@ void tick() {
 
 void pwm_hw_lock() { model::irq_blocked = true; }
 void pwm_hw_unlock() { model::irq_blocked = false; }
-bool pwm_hw_pin_high(uint8_t c) { return model::pin(c) == 1; }
+bool pwm_hw_pin_high(uint8_t c) {
+    const bool high = model::pin(c) == 1;
+    for (int i = 0; i < model::read_delay_ticks; ++i) model::tick();
+    return high;
+}
 void pwm_hw_connect(uint8_t c, bool on) { model::ch[c].com = on; }
 void pwm_hw_pin_output(uint8_t c, bool output) { model::ch[c].ddr = output; }
 void pwm_hw_write_ocr(uint8_t c, uint8_t v) { model::ch[c].ocr_buf = v; }
@@ -697,8 +727,10 @@ static bool run(const std::string& line, std::string& err) {
         }
         std::string mode;
         in >> mode;
+        int delay = 0;
+        if (mode == "delay" && !(in >> delay)) return err = "pwminit: delay <ticks>", false;
         const uint8_t phase[3] = {(uint8_t)ph[0], (uint8_t)ph[1], (uint8_t)ph[2]};
-        model::init(phase, mode == "naive");
+        model::init(phase, mode == "naive", delay);
         return true;
     }
     if (cmd == "pwmset") {

@@ -28,11 +28,24 @@
  *   cli                    clear the I flag (with `jump`: a hang with interrupts blocked)
  *   reset <mcusr>          reset the MCU now with these MCUSR flags (power-on 1, external 2)
  *   boot <none|optiboot44|optiboot6|optiboot8>  what a bootloader does to MCUSR and R2 after
- *                          every reset: optiboot44 clears MCUSR (R2 untouched), optiboot6
- *                          clears it and hands the flags over in R2, optiboot8 leaves MCUSR
- *                          and also sets R2; the application starts at once (no delay)
+ *                          every reset (the application then starts at once, no delay):
+ *                          optiboot44 (4.4, the stock Uno's) clears MCUSR, R2 untouched;
+ *                          optiboot6 (4.6 to 6.x) clears MCUSR and hands the flags over in
+ *                          R2; optiboot8 (7.x, 8) keeps MCUSR and also sets R2. After an
+ *                          external reset each runs and leaves through its own watchdog
+ *                          reset: optiboot6 then hands over WDRF alone, optiboot8 EXTRF|WDRF
+ *                          in R2 with MCUSR = EXTRF (it clears the WDRF it caused)
  *   outlog <0|1>           report pin changes in `step`
  *   sleepstat              {"sleep_cycles": n, "cycles": n}
+ *   adclog                 {"acq_starts": [cycle, ...], "acq_micros": [us, ...], "conv":
+ *                          [[cycle, ch], ...]} since the last call: the start of every
+ *                          acquisition (a conversion of A0 after one of another input), also
+ *                          as the sketch's micros() then (with `microsaddr`), and of every
+ *                          conversion (ch -1: not A0..A5); cycles (16 per us) across resets;
+ *                          at most 4096 of each
+ *   rxlog                  {"rx_us": [us, ...]}: since the last call, when the UART receive
+ *                          interrupt was entered (a byte complete), at most 4096
+ *   microsaddr <addr>      data address of the core's timer0_overflow_count (for adclog)
  *
  * Every reply ends with a line "ok" (or "err <reason>").
  */
@@ -105,6 +118,20 @@ static uint8_t hiz_mask;
 static int last_mux = -1;
 static unsigned last_value_mv = 0;
 static uint64_t rng_state = 0x9E3779B97F4A7C15ull;
+#define MAX_ADCLOG 4096
+static uint64_t acq_start_log[MAX_ADCLOG];
+static uint32_t acq_micros_log[MAX_ADCLOG];
+static unsigned micros_addr;
+static size_t acq_start_len;
+static struct {
+    uint64_t cycle;
+    int ch;
+} conv_log[MAX_ADCLOG];
+static size_t conv_len;
+static int prev_conv_ch = -2;
+#define RX_VECTOR_PC 0x48 /* USART_RX, vector 18, byte address */
+static uint64_t rx_isr_log[MAX_ADCLOG];
+static size_t rx_isr_len;
 
 /* bootloader emulation */
 enum { BOOT_NONE, BOOT_OPTI44, BOOT_OPTI6, BOOT_OPTI8 };
@@ -195,6 +222,23 @@ static void on_xoff(struct avr_irq_t *irq, uint32_t value, void *param) {
     rx_xoff = 1;
 }
 
+/* What the Arduino core's micros() would return now: TCNT0 read the way an IN instruction
+ * reads it (simavr updates the register only in its read callback), the overflow count from
+ * RAM, a pending overflow counted. 0 without `microsaddr`. */
+static uint32_t sketch_micros(void) {
+    if (!micros_addr) return 0;
+    const uint16_t tcnt0 = 0x46, tifr0 = 0x35;
+    uint8_t t = avr->data[tcnt0];
+    if (avr->io[AVR_DATA_TO_IO(tcnt0)].r.c) {
+        t = avr->io[AVR_DATA_TO_IO(tcnt0)].r.c(avr, tcnt0, avr->io[AVR_DATA_TO_IO(tcnt0)].r.param);
+    }
+    uint32_t m = (uint32_t)avr->data[micros_addr] | (uint32_t)avr->data[micros_addr + 1] << 8 |
+                 (uint32_t)avr->data[micros_addr + 2] << 16 |
+                 (uint32_t)avr->data[micros_addr + 3] << 24;
+    if ((avr->data[tifr0] & 1) && t < 255) ++m;
+    return ((m << 8) + t) * 4u;
+}
+
 /* A conversion starts: put the voltage of the selected input on it. */
 static void on_adc_trigger(struct avr_irq_t *irq, uint32_t value, void *param) {
     (void)irq;
@@ -204,7 +248,18 @@ static void on_adc_trigger(struct avr_irq_t *irq, uint32_t value, void *param) {
         uint32_t v;
     } e = {.v = value};
     int ch = (int)e.mux.src;
-    if (e.mux.kind != ADC_MUX_SINGLE || ch < 0 || ch > 5) return;
+    int logged = (e.mux.kind == ADC_MUX_SINGLE && ch >= 0 && ch <= 5) ? ch : -1;
+    if (conv_len < MAX_ADCLOG) {
+        conv_log[conv_len].cycle = now_cycles();
+        conv_log[conv_len].ch = logged;
+        ++conv_len;
+    }
+    if (logged == 0 && prev_conv_ch != 0 && acq_start_len < MAX_ADCLOG) {
+        acq_micros_log[acq_start_len] = sketch_micros();
+        acq_start_log[acq_start_len++] = now_cycles();
+    }
+    prev_conv_ch = logged;
+    if (logged < 0) return;
     unsigned mv;
     if (adc_use_counts) {
         double c = adc_counts[ch] + (adc_sigma > 0 ? adc_sigma * rng_gauss() : 0.0);
@@ -316,19 +371,26 @@ static void check_outputs(void) {
 
 /* After any reset, before the first instruction: what the bootloader does. */
 static void after_reset(void) {
-    uint8_t flags = avr->data[R_MCUSR];
+    const uint8_t flags = avr->data[R_MCUSR];
+    const uint8_t EXTRF = 0x02, WDRF = 0x08;
     switch (boot_mode) {
-        case BOOT_OPTI44: avr->data[R_MCUSR] = 0; break;
+        case BOOT_OPTI44: avr->data[R_MCUSR] = 0; break;  /* its watchdog exit: cleared too */
         case BOOT_OPTI6:
-            avr->data[2] = flags;  /* R2 */
+            avr->data[2] = (flags & EXTRF) ? WDRF : flags;  /* R2: its own watchdog exit */
             avr->data[R_MCUSR] = 0;
             break;
-        case BOOT_OPTI8: avr->data[2] = flags; break;
+        case BOOT_OPTI8:
+            avr->data[2] = (flags & EXTRF) ? (uint8_t)(flags | WDRF) : flags;
+            break;
         default: break;
     }
     hanging = 0;
     last_mux = -1;
     ++resets;
+    /* avr_reset() restores the extint module's strict level-trigger mode: every cycle would
+     * poll D2/D3 again (10x slower after the first reset) */
+    avr_extint_set_strict_lvl_trig(avr, 0, 0);
+    avr_extint_set_strict_lvl_trig(avr, 1, 0);
 }
 
 static void do_reset(uint8_t mcusr) {
@@ -351,21 +413,33 @@ static void on_reset(struct avr_t *a) {
 static int simulate(uint64_t cycles) {
     uint64_t target = now_cycles() + cycles;
     while (now_cycles() < target) {
-        int state = avr_run(avr);
-        if (state == cpu_Done || state == cpu_Crashed) {
-            outf("err cpu stopped (state %d) at pc 0x%x\n", state, avr->pc);
-            return -1;
-        }
-        if (avr->cycle < last_cycle) cycle_base += last_cycle;  /* a reset restarted the count */
-        if (reset_seen) {  /* simavr reset the MCU itself (the watchdog) */
-            reset_seen = 0;
-            after_reset();
-        }
-        last_cycle = avr->cycle;
-        if (hanging && now_cycles() >= hang_until && avr->pc == hang_spin_pc && avr->sreg[S_I]) {
-            avr->pc = hang_saved_pc;
-            hanging = 0;
-        }
+        /* instruction by instruction up to the next microsecond (or a reset); the checks
+         * below (pins, watchdog, UART, RX feed) once a microsecond: their results are
+         * reported in microseconds, and per instruction they cost as much as simavr's own
+         * decoding of it */
+        uint64_t us_end = (now_cycles() / CYCLES_PER_US + 1) * CYCLES_PER_US;
+        if (us_end > target) us_end = target;
+        do {
+            int state = avr_run(avr);
+            if (state == cpu_Done || state == cpu_Crashed) {
+                outf("err cpu stopped (state %d) at pc 0x%x\n", state, avr->pc);
+                return -1;
+            }
+            if (avr->cycle < last_cycle) cycle_base += last_cycle;  /* a reset restarted it */
+            if (reset_seen) {  /* simavr reset the MCU itself (the watchdog) */
+                reset_seen = 0;
+                after_reset();
+            }
+            last_cycle = avr->cycle;
+            if (avr->pc == RX_VECTOR_PC && rx_isr_len < MAX_ADCLOG) {
+                rx_isr_log[rx_isr_len++] = now_cycles();
+            }
+            if (hanging && now_cycles() >= hang_until && avr->pc == hang_spin_pc &&
+                avr->sreg[S_I]) {
+                avr->pc = hang_saved_pc;
+                hanging = 0;
+            }
+        } while (now_cycles() < us_end);
         if (rx_tail != rx_head) feed();
         check_outputs();
         fix_watchdog();
@@ -542,6 +616,43 @@ static int command(char *line) {
         outlog = atoi(arg);
         return 1;
     }
+    if (!strcmp(cmd, "adclog")) {
+        outf("{\"acq_starts\":[");
+        for (size_t i = 0; i < acq_start_len; ++i) {
+            outf("%s%llu", i ? "," : "", (unsigned long long)acq_start_log[i]);
+        }
+        outf("],\"acq_micros\":[");
+        for (size_t i = 0; i < acq_start_len; ++i) {
+            outf("%s%lu", i ? "," : "", (unsigned long)acq_micros_log[i]);
+        }
+        outf("],\"conv\":[");
+        for (size_t i = 0; i < conv_len; ++i) {
+            outf("%s[%llu,%d]", i ? "," : "", (unsigned long long)conv_log[i].cycle, conv_log[i].ch);
+        }
+        outf("]}\n");
+        acq_start_len = conv_len = 0;
+        return 1;
+    }
+    if (!strcmp(cmd, "rxlog")) {
+        outf("{\"rx_us\":[");
+        for (size_t i = 0; i < rx_isr_len; ++i) {
+            outf("%s%.4f", i ? "," : "", (double)rx_isr_log[i] / CYCLES_PER_US);
+        }
+        outf("]}\n");
+        rx_isr_len = 0;
+        return 1;
+    }
+    if (!strcmp(cmd, "uartstat")) {
+        outf("{\"cycles_per_byte\":%llu}\n",
+             (unsigned long long)(uart0 ? uart0->cycles_per_byte : 0));
+        return 1;
+    }
+    if (!strcmp(cmd, "microsaddr")) {
+        char *arg = next_arg();
+        if (!arg) return 0;
+        micros_addr = (unsigned)strtoul(arg, NULL, 0) & 0xFFFF;
+        return 1;
+    }
     if (!strcmp(cmd, "sleepstat")) {
         outf("{\"sleep_cycles\":%llu,\"cycles\":%llu}\n", (unsigned long long)sleep_cycles,
                (unsigned long long)now_cycles());
@@ -608,6 +719,10 @@ int simrun_open(const char *elf) {
     rx_xoff = 0;
     tx_len = 0;
     sleep_cycles = 0;
+    acq_start_len = conv_len = 0;
+    prev_conv_ch = -2;
+    micros_addr = 0;
+    rx_isr_len = 0;
     adc_use_counts = 0;
     adc_sigma = 0;
     hiz_mask = 0;

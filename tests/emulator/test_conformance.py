@@ -288,7 +288,8 @@ def test_rail_latched_channel_has_no_soft_limit(board: BoardModel) -> None:
     host.run(0.05, duty=[0] * 6)
     assert [(f.code, f.channel) for f in host.of(Fault)] == [(FaultCode.SENSOR_RAIL, 0)]
     assert all(t.limit_mask == 0 for t in host.telemetry())
-    assert all(t.rail_mask == 1 for t in host.telemetry()[1:])
+    # R-RAIL-CONFIRM: latched by the sample that confirms the low rail (one after it is seen)
+    assert all(t.rail_mask == 1 for t in host.telemetry()[2:])
 
 
 def test_sample_grid_survives_hello_and_stalls(board: BoardModel) -> None:
@@ -364,3 +365,102 @@ def test_outputs_wait_for_the_first_sample(board: BoardModel) -> None:
     assert board.positions_mm == (75.0,) * 6
     host.run(0.1, duty=[1000] * 6)
     assert all(p > 75.0 for p in board.positions_mm)
+
+
+def test_estop_button_latches_reports_and_holds_until_released_and_cleared(
+    board: BoardModel,
+) -> None:
+    """R-ESTOP-BUTTON: the button (its contact opens the SoftPots' supply) latches the stop."""
+    from cablectl.emulator.faults import FaultKind, FaultSpec, apply_board_fault
+
+    host = armed(board)
+    host.run(0.03, duty=[300] * 6)
+    assert host.telemetry()[-1].duty == (300,) * 6
+    host.clear()
+    host.deliver(apply_board_fault(board, FaultSpec(kind=FaultKind.ESTOP_BUTTON), host.t))
+    host.run(0.03, duty=[300] * 6)
+    faults = host.of(Fault)
+    assert [f.code for f in faults] == [FaultCode.ESTOP_BUTTON]  # no SENSOR_RAIL, no ESTOP
+    assert faults[0].channel == 255
+    pressed = [t for t in host.telemetry() if t.state_flags & StateFlag.ESTOP_BUTTON]
+    assert pressed, "TELEMETRY shows the button"
+    assert all(t.state_flags & StateFlag.ESTOP for t in pressed)
+    assert all(t.duty == (0,) * 6 for t in pressed)
+    assert {t.rail_mask for t in host.telemetry()} == {0}
+    # a CLEAR while the button is down releases nothing
+    host.send(Clear())
+    host.run(0.02, duty=[300] * 6)
+    assert (MsgType.CLEAR, NackCode.ESTOP_LATCHED) in nacks(host)
+    assert host.telemetry()[-1].state_flags & StateFlag.ESTOP
+    # released: the latch holds until a CLEAR
+    board.clear_faults()
+    host.clear()
+    host.run(0.03, duty=[300] * 6)
+    last = host.telemetry()[-1]
+    assert last.state_flags & StateFlag.ESTOP
+    assert not last.state_flags & StateFlag.ESTOP_BUTTON
+    assert last.duty == (0,) * 6
+    host.send(Clear())
+    host.run(0.02)
+    assert any(a.acked_type == MsgType.CLEAR for a in host.of(Ack))
+    host.clear()
+    host.run(0.03, duty=[300] * 6)
+    assert host.telemetry()[-1].duty == (300,) * 6
+    assert not host.of(Fault)
+
+
+def test_telemetry_reports_the_duty_the_pins_drive(board: BoardModel) -> None:
+    """R-TELEMETRY-DUTY: 1..3 per mille give compare value 0: the pins drive 0, and say so."""
+    host = armed(board)
+    host.run(0.03, duty=[3, -3, 4, -4, 1000, 0])
+    assert host.telemetry()[-1].duty == (0, 0, 4, -4, 1000, 0)
+
+
+def test_clear_zeroes_every_channel_and_keeps_the_watchdog_flag(board: BoardModel) -> None:
+    """R-CLEAR: all outputs 0 until the next MOTOR; WATCHDOG untouched by CLEAR."""
+    host = armed(board)
+    host.run(0.03, duty=[300] * 6)
+    host.run(0.15)  # a silent host: the watchdog trips
+    assert host.telemetry()[-1].state_flags & StateFlag.WATCHDOG
+    host.clear()
+    host.send(Clear())
+    host.run(0.02)
+    assert any(a.acked_type == MsgType.CLEAR for a in host.of(Ack))
+    assert all(t.state_flags & StateFlag.WATCHDOG for t in host.telemetry())
+    assert all(t.duty == (0,) * 6 for t in host.telemetry())
+    host.run(0.03, duty=[300] * 6)  # a MOTOR clears the flag and applies
+    assert host.telemetry()[-1].duty == (300,) * 6
+    assert not host.telemetry()[-1].state_flags & StateFlag.WATCHDOG
+    host.run(0.01)
+    host.send(Clear())  # while driving: every channel to 0, not only released ones
+    host.clear()
+    host.run(0.02)
+    assert host.telemetry()[-1].duty == (0,) * 6
+
+
+def test_a_duty_held_by_a_soft_limit_applies_again_when_it_releases(board: BoardModel) -> None:
+    """R-LIMIT-RESUME, R-CONFIG-APPLY: no new MOTOR needed once the limit lets go."""
+    host = armed(board)
+    host.send(dataclasses.replace(BoardConfig(), soft_max=(1000,) * 6))  # mid-stroke is past it
+    host.run(0.02)
+    host.send(MotorCommand(duty=(300,) * 6))  # raises the reading: held back
+    host.run(0.02)
+    assert host.telemetry()[-1].duty == (0,) * 6
+    assert host.telemetry()[-1].limit_mask == 0b111111
+    host.send(BoardConfig())  # the window back to the whole track
+    host.clear()
+    host.run(0.02)
+    assert host.telemetry()[-1].limit_mask == 0
+    assert host.telemetry()[-1].duty == (300,) * 6
+
+
+def test_telemetry_comes_in_the_order_of_its_instants(board: BoardModel) -> None:
+    """R-TELEMETRY-TIME: each instant's TELEMETRY before any later one's, whatever the delay."""
+    host = armed(board)
+    host.send(dataclasses.replace(BoardConfig(), sample_rate_hz=500, oversample=3))
+    host.run(0.01)
+    host.clear()
+    host.run(0.2, duty=[100] * 6, step_s=0.002)
+    stamps = [t.board_time_us for t in host.telemetry()]
+    assert len(stamps) >= 95
+    assert all(b - a == 2000 for a, b in itertools.pairwise(stamps))

@@ -21,8 +21,7 @@ import pytest
 from cablectl import protocol
 
 SIMAVR_HEADER = Path("/usr/include/simavr/sim_avr.h")
-# simavr's UART model runs at about 88 us per byte here (it ignores U2X), so waits below are
-# sized for that rather than the real link's 40 us.
+# simrun makes simavr's UART 40 us a byte, as on the wire (10 bits at 250000 baud).
 ADC_FULL_MV = 5000
 
 
@@ -153,8 +152,8 @@ def test_boot_configures_the_hardware_and_sends_identify(board: SimAvr) -> None:
     assert identify.adc_max == 16368
     assert (identify.sample_rate_hz, identify.oversample, identify.watchdog_ms) == (200, 4, 100)
     regs = board.regs()
-    assert regs["UBRR0L"] == 7
-    assert regs["UCSR0A"] & 0x02  # U2X: 250000 baud exactly
+    assert regs["UBRR0L"] == 3  # 250000 baud exactly at 16 samples a bit
+    assert not regs["UCSR0A"] & 0x02  # no U2X: not needed
     assert regs["UCSR0B"] & 0x98 == 0x98  # RXCIE, RXEN, TXEN
     assert regs["TCCR0A"] & 0x03 == 0x03  # Timer0 fast PWM, as the core set it
     assert regs["TCCR0B"] & 0x07 == 0x03  # /64: millis()/micros() untouched
@@ -313,7 +312,8 @@ def test_hung_main_loop_is_caught_by_the_hardware_watchdog(
     [
         ("none", "blocked", True),  # MCUSR survives: no bootloader
         ("optiboot8", "blocked", True),  # leaves MCUSR
-        ("optiboot6", "blocked", True),  # clears MCUSR, hands it over in R2
+        ("optiboot6", "enabled", True),  # the watchdog interrupt's marker
+        ("optiboot6", "blocked", False),  # R2's WDRF is also its own exit's: not trusted
         ("optiboot44", "enabled", True),  # clears MCUSR; the watchdog interrupt's marker
         ("optiboot44", "blocked", False),  # stock Uno: nothing left to tell (documented)
     ],
@@ -337,17 +337,23 @@ def test_watchdog_reset_cause_survives_the_bootloader(
     assert faults == ([protocol.FaultCode.HW_RESET] if reported else [])
 
 
-def test_power_on_and_external_resets_are_not_taken_for_the_watchdog(board: SimAvr) -> None:
-    board.do("boot optiboot6")
-    (identify,) = messages(board.run(20_000), protocol.Identify)
-    assert identify.reset_cause == 0  # power-on: MCUSR cleared, R2 = 0 (cold RAM not trusted)
+@pytest.mark.parametrize(
+    ("bootloader", "external_cause"),
+    [("none", 2), ("optiboot44", 0), ("optiboot6", 0), ("optiboot8", 2)],
+)
+def test_power_on_and_external_resets_are_not_taken_for_the_watchdog(
+    board: SimAvr, bootloader: str, external_cause: int
+) -> None:
+    """R-RESET-CAUSE: no HW_RESET after a DTR reset, though the bootloader left by its watchdog."""
+    board.do(f"boot {bootloader}")
+    frames = board.run(20_000)
+    (identify,) = messages(frames, protocol.Identify)
+    assert identify.reset_cause == (1 if bootloader in ("none", "optiboot8") else 0)
     board.do("reset 2")  # DTR: external reset
-    (identify,) = messages(board.run(20_000), protocol.Identify)
-    assert identify.reset_cause == 2  # warm start: the flags Optiboot handed over in R2
-    board.do("boot none")
-    board.do("reset 2")
-    (identify,) = messages(board.run(20_000), protocol.Identify)
-    assert identify.reset_cause == 2
+    frames = board.run(20_000)
+    (identify,) = messages(frames, protocol.Identify)
+    assert identify.reset_cause == external_cause
+    assert not messages(frames, protocol.Fault)
 
 
 def test_throw_away_conversion_after_a_channel_switch(board: SimAvr) -> None:
@@ -396,3 +402,49 @@ def test_a_stalled_loop_trips_the_watchdog_before_a_buffered_motor(
     assert faults[0].detail >= 150
     frames = board.run(20_000)
     assert messages(frames, protocol.Telemetry)[-1].duty == (200,) * 6
+
+
+def test_estop_switches_the_outputs_off_from_the_receive_interrupt(
+    board: SimAvr, built: tuple[Path, Path]
+) -> None:
+    """R-ESTOP-ISR: outputs off within one byte time of the frame's end, the main loop stalled."""
+    board.adc([2500] * 6)
+    _armed(board)
+    board.do("outlog 1")
+    board.send(fw.motor(board.seq(), [600] * 6))
+    board.run(5_000)
+    assert all(_pwm_on(board.regs()).values())
+    board.do(f"hang 50000 {_symbol(built[1], '__stop_program')} {_symbol(built[1], 'loop')}")
+    board.run(1_000)
+    sent_at = board.now_us
+    board.send(fw.estop(board.seq()))
+    (result,) = board.do("run 2000")  # the loop is still parked: only interrupts run
+    assert not any(_pwm_on(board.regs()).values())
+    last_byte = sent_at + 6 * 40
+    offs = [t for t, _, duty in result["outs"] if duty == 0]
+    assert offs, "the pins went off during the stall"
+    assert max(offs) - last_byte <= 40  # one byte time
+    frames = board.run(60_000)  # the stall ends: the decoder latches it, ACK, FAULT
+    assert [m.acked_type for m in messages(frames, protocol.Ack)] == [protocol.MsgType.ESTOP]
+    assert [f.code for f in messages(frames, protocol.Fault)] == [protocol.FaultCode.ESTOP]
+    board.send(fw.motor(board.seq(), [600] * 6))  # refused: latched
+    board.run(5_000)
+    assert not any(_pwm_on(board.regs()).values())
+
+
+def test_an_estop_look_alike_inside_another_frame_stops_nothing_for_long(board: SimAvr) -> None:
+    """R-ESTOP-ISR: ESTOP-like bytes inside a MOTOR's payload: cut at once, then resumed."""
+    board.adc([2500] * 6)
+    _armed(board)
+    board.send(fw.motor(board.seq(), [600] * 6))
+    board.run(5_000)
+    payload = bytes.fromhex(fw.estop(7)) + bytes(6)  # duty 0x0706 > 1000: refused, harmless
+    board.send(fw.frame(0x02, board.seq(), payload))
+    board.run(18 * 40 - 6 * 40 + 20)  # up to the look-alike's last byte (mid-frame)
+    assert not any(_pwm_on(board.regs()).values())  # the interrupt cut them at once
+    frames = board.run(10_000)  # the decoder took the bytes for a MOTOR: the outputs resume
+    assert not messages(frames, protocol.Ack)
+    assert [n.code for n in messages(frames, protocol.Nack)] == [protocol.NackCode.BAD_VALUE]
+    assert all(_pwm_on(board.regs()).values())
+    assert messages(frames, protocol.Telemetry)[-1].duty == (600,) * 6
+    assert not messages(frames, protocol.Telemetry)[-1].state_flags & protocol.StateFlag.ESTOP

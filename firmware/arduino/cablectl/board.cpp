@@ -9,8 +9,14 @@ using namespace proto;
 
 namespace {
 const uint8_t MAX_RX_BYTES_PER_POLL = 64;  // keeps one pass short even under a byte flood
-// One 10-bit conversion: 13 ADC clocks, 104 us at 125 kHz (52 us at 250 kHz).
-const uint32_t CONVERSION_US_SLOW = 104;
+// One conversion as the acquisition runs them (single conversions, each started from the
+// previous one's interrupt): 13 ADC clocks, plus the wait for the next ADC clock edge after
+// ADSC is set and the interrupt's latency: 15 ADC clocks at most, 120 us at 125 kHz (60 us at
+// 250 kHz). (The ADC stays enabled, so the 25-clock first conversion comes once, at boot.)
+const uint32_t CONVERSION_US_SLOW = 120;
+// The next acquisition is armed only for an instant at least this far ahead: nearer ones are
+// skipped (a stall, a rate change), so an acquisition never starts late.
+const int32_t ARM_LEAD_US = 20;
 }
 
 Board::Board() : decoder_(HOST_TO_BOARD) {
@@ -24,6 +30,12 @@ Board::Board() : decoder_(HOST_TO_BOARD) {
     memset(raw_, 0, sizeof raw_);
     have_raw_ = false;
     estop_ = false;
+    estop_cut_ = false;
+    estop_frames_ = 0;
+    estop_frames_at_cut_ = 0;
+    estop_button_ = false;
+    low_seen_mask_ = 0;
+    suspect_mask_ = 0;
     watchdog_tripped_ = false;
     rail_mask_ = 0;
     limit_mask_ = 0;
@@ -67,6 +79,7 @@ uint8_t Board::state_flags() const {
     if (watchdog_tripped_) flags |= FLAG_WATCHDOG;
     if (state_ == ARMED) flags |= FLAG_ARMED;
     if (rx_overflow_since_telemetry_) flags |= FLAG_RX_OVERFLOW;
+    if (estop_button_) flags |= FLAG_ESTOP_BUTTON;
     return flags;
 }
 
@@ -97,10 +110,16 @@ void Board::poll(uint32_t now_us) {
 void Board::poll_input(uint32_t now_us) {
     check_watchdog(now_us);
     uint8_t byte;
-    for (uint8_t n = 0; n < MAX_RX_BYTES_PER_POLL && hal_rx_read(&byte); ++n) {
+    bool cut;
+    for (uint8_t n = 0; n < MAX_RX_BYTES_PER_POLL && hal_rx_read(&byte, &cut); ++n) {
+        if (cut) {
+            estop_cut_ = true;
+            estop_frames_at_cut_ = estop_frames_;
+        }
         decoder_.push(byte);
         last_rx_us_ = now_us;
         drain_decoder(now_us);
+        release_estop_cut();
     }
     // A LEN-like byte left by garbage makes step 2 wait for bytes that may never come, and
     // holds back the frames queued behind it (an ESTOP!). Once the line has been idle for
@@ -109,6 +128,7 @@ void Board::poll_input(uint32_t now_us) {
         decoder_.drop_head();
         drain_decoder(now_us);
     }
+    release_estop_cut();
 
     if (hal_rx_take_overflow()) {
         rx_overflow_since_telemetry_ = true;
@@ -121,8 +141,8 @@ void Board::poll_input(uint32_t now_us) {
 }
 
 uint32_t Board::quiet_us(uint32_t now_us) const {
-    if (state_ == BOOT) return 0;
-    int32_t until = (int32_t)(next_sample_us_ - now_us);
+    if (state_ == BOOT || !sampling_) return 0;  // the next acquisition is to be armed
+    int32_t until = 0x7FFFFFFF;  // the armed acquisition wakes the loop when it is done
     if (state_ == ARMED && !watchdog_tripped_) {
         const int32_t dog = watchdog_due_us(now_us);
         if (dog < until) until = dog;
@@ -144,6 +164,17 @@ void Board::drain_decoder(uint32_t now_us) {
             send_nack(f, NACK_UNKNOWN_TYPE);
         }
     }
+}
+
+// R-ESTOP-ISR: the outputs the receive interrupt switched off stay off until the decoder has
+// decided on that frame: accepted as an ESTOP (latched: they stay 0), or not a frame at all
+// once the decoder has let go of its bytes (they lay inside another frame, or garbage): then
+// the sequencer drives the commanded duties again, glitch-free (pwm_seq forced_off).
+void Board::release_estop_cut() {
+    if (!estop_cut_) return;
+    if (estop_frames_ == estop_frames_at_cut_ && decoder_.pending()) return;  // undecided
+    estop_cut_ = false;
+    hal_estop_cut_release();
 }
 
 // ---------------------------------------------------------------- messages
@@ -208,11 +239,15 @@ void Board::handle_frame(const FrameView& f, uint32_t now_us) {
             const bool rate_changed = c.sample_rate_hz != cfg_.sample_rate_hz;
             cfg_ = c;  // applies at once; soft limits and rails from the next sample
             choose_adc_clock();
-            if (rate_changed) restart_sample_grid(now_us);  // next instant: one new period on
+            if (rate_changed) {  // next instant: one new period on (an armed one is dropped)
+                restart_sample_grid(now_us);
+                if (sampling_ && hal_adc_disarm()) sampling_ = false;
+            }
             send_ack(f);
             break;
         }
         case ESTOP: {
+            ++estop_frames_;
             zero_outputs_now();  // before anything else, the ACK included
             memset(commanded_, 0, sizeof commanded_);
             const bool newly = !estop_;
@@ -222,6 +257,10 @@ void Board::handle_frame(const FrameView& f, uint32_t now_us) {
             break;
         }
         case CLEAR: {
+            if (estop_button_) {  // R-ESTOP-BUTTON: released only with the button up
+                send_nack(f, NACK_ESTOP_LATCHED);
+                break;
+            }
             estop_ = false;
             rail_mask_ = 0;
             estop_nack_blocked_ = false;
@@ -235,7 +274,7 @@ void Board::handle_frame(const FrameView& f, uint32_t now_us) {
             unpack_ping(f.payload, m);
             Pong r;
             r.token = m.token;
-            r.board_time_us = now_us;
+            r.board_time_us = hal_clock_us();  // now, not the start of this pass
             uint8_t p[PONG_SIZE];
             send(PONG, p, pack_pong(r, p), false);
             break;
@@ -276,7 +315,8 @@ void Board::apply_outputs() {
     for (uint8_t ch = 0; ch < CHANNELS; ++ch) {
         const uint8_t bit = (uint8_t)(1u << ch);
         int16_t duty = commanded_[ch];
-        if (state_ != ARMED || estop_ || watchdog_tripped_ || !have_raw_ || (rail_mask_ & bit)) {
+        if (state_ != ARMED || estop_ || watchdog_tripped_ || !have_raw_ ||
+            ((rail_mask_ | suspect_mask_) & bit)) {
             duty = 0;
         } else if (duty != 0) {
             const bool inverted = (cfg_.invert_mask & bit) != 0;
@@ -327,23 +367,17 @@ void Board::choose_adc_clock() {
 }
 
 void Board::schedule_sample(uint32_t now_us) {
-    if ((int32_t)(now_us - next_sample_us_) < 0) return;
-    // An instant that comes due while the previous acquisition is still running is skipped
-    // rather than served late, so every sample stays on the t0 + k / rate grid (the host
-    // sees a board_time_us step of two periods).
-    uint32_t instant;
-    do {
-        instant = next_sample_us_;  // the latest instant due: a stall skips the older ones
-        advance_sample_time();
-    } while ((int32_t)(now_us - next_sample_us_) >= 0);
-    if (!sampling_) {
-        // TELEMETRY's board_time_us is this instant on the grid; the conversions start now,
-        // one main-loop pass after it at most (when the loop is not stalled)
-        sample_time_us_ = instant;
-        acq_oversample_ = cfg_.oversample;
-        sampling_ = true;
-        hal_adc_start(acq_oversample_, adc_fast_);
-    }
+    if (sampling_) return;
+    // The acquisition starts by interrupt at its instant (hal_adc_arm), not at a pass of this
+    // loop. The next one is armed once the previous one is done: an instant that came due
+    // while it ran (or during a stall) is skipped, so every sample stays on the t0 + k / rate
+    // grid (the host sees a board_time_us step of two periods).
+    while ((int32_t)(next_sample_us_ - now_us) < ARM_LEAD_US) advance_sample_time();
+    sample_time_us_ = next_sample_us_;  // TELEMETRY's board_time_us: the instant on the grid
+    advance_sample_time();
+    acq_oversample_ = cfg_.oversample;
+    sampling_ = true;
+    hal_adc_arm(sample_time_us_, acq_oversample_, adc_fast_);
 }
 
 void Board::on_sample(const uint16_t sums[CHANNELS], uint8_t k, uint32_t time_us) {
@@ -355,19 +389,48 @@ void Board::on_sample(const uint16_t sums[CHANNELS], uint8_t k, uint32_t time_us
     }
     have_raw_ = true;
 
-    uint8_t new_rail = 0;
+    // R-ESTOP-BUTTON: the hardware e-stop's normally-closed contact feeds the six SoftPots, so
+    // every channel at the low rail at once is the button pressed (or its wire cut), not six
+    // sensor faults: latch the emergency stop, and judge no rail or limit on this sample.
+    bool pressed = true;
+    for (uint8_t ch = 0; ch < CHANNELS; ++ch) pressed = pressed && raw_[ch] <= cfg_.rail_low;
+    if (pressed) {
+        const bool newly = !estop_button_;
+        estop_button_ = true;
+        low_seen_mask_ = 0;  // the button's samples confirm no sensor fault
+        suspect_mask_ = 0;
+        estop_ = true;
+        memset(commanded_, 0, sizeof commanded_);
+        apply_outputs();
+        if (newly) send_fault(FAULT_ESTOP_BUTTON, FAULT_CHANNEL_BOARD, 0, time_us);
+        if (state_ == ARMED) send_telemetry(time_us);
+        return;
+    }
+    estop_button_ = false;
+
+    // R-RAIL-CONFIRM: the channels are converted one after the other, so a press (or release)
+    // of the button during an acquisition reads some channels at the low rail and not the
+    // others. A channel newly at the low rail is therefore held at 0 at once but latched (and
+    // reported) only when the next sample confirms it; the high rail latches at once.
+    uint8_t low = 0;
+    uint8_t high = 0;
+    for (uint8_t ch = 0; ch < CHANNELS; ++ch) {
+        if (raw_[ch] <= cfg_.rail_low) low |= (uint8_t)(1u << ch);
+        if (raw_[ch] >= cfg_.rail_high) high |= (uint8_t)(1u << ch);
+    }
+    const uint8_t new_rail = (uint8_t)((high | (low & low_seen_mask_)) & ~rail_mask_);
+    suspect_mask_ = (uint8_t)(low & ~low_seen_mask_ & ~rail_mask_);
+    low_seen_mask_ = low;
+
     uint8_t new_limit = 0;
     uint8_t limit = 0;
     for (uint8_t ch = 0; ch < CHANNELS; ++ch) {
         const uint8_t bit = (uint8_t)(1u << ch);
         const uint16_t raw = raw_[ch];
-        if (!(rail_mask_ & bit) && (raw <= cfg_.rail_low || raw >= cfg_.rail_high)) {
-            new_rail |= bit;
-        }
         // A limit is held from the reading reaching it until it is back inside by the
         // hysteresis (protocol.md §1.5), so noise at the boundary neither chatters the drive
-        // nor repeats the FAULT. A rail-latched channel's reading is not trusted for them.
-        if ((rail_mask_ | new_rail) & bit) {
+        // nor repeats the FAULT. A rail-latched (or suspect) channel's reading is not trusted.
+        if ((rail_mask_ | new_rail | suspect_mask_) & bit) {
             at_max_mask_ = (uint8_t)(at_max_mask_ & ~bit);
             at_min_mask_ = (uint8_t)(at_min_mask_ & ~bit);
             continue;
@@ -458,7 +521,9 @@ void Board::send_telemetry(uint32_t time_us) {
     m.board_time_us = time_us;
     for (uint8_t ch = 0; ch < CHANNELS; ++ch) {
         m.raw[ch] = raw_[ch];
-        m.duty[ch] = applied_[ch];
+        // R-TELEMETRY-DUTY: what the pins drive, not what was asked (0 while the sequencer
+        // holds a reversal low, and for 1..3 per mille, whose compare value is 0)
+        m.duty[ch] = hal_output_driving(ch) ? applied_[ch] : 0;
     }
     m.state_flags = state_flags();
     m.rail_mask = rail_mask_;

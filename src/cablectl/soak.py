@@ -17,11 +17,12 @@ import numpy as np
 
 from cablectl.calibration.emulated import EmulatedRig, emulated_rig
 from cablectl.calibration.procedures import model_poses
-from cablectl.control.calibration import RAW_FULL_SCALE, AxisCalibration, Calibration
+from cablectl.control.calibration import Calibration
 from cablectl.emulator import ClockMode, EmulatorParams
 from cablectl.emulator.plant import Plant
 from cablectl.errors import ApiError, LinkTimeoutError
 from cablectl.kinematics import RobotGeometry, arcs_to_actuator_lengths, tip_transform
+from cablectl.motion.simulate import bench_calibration as track_calibration
 
 __all__ = [
     "KINDS",
@@ -39,18 +40,7 @@ WAIT_EXTRA_S = 30.0
 
 def bench_calibration(seed: int) -> Calibration:
     """Each SoftPot track of the seed's built robot, fitted noise-free (a bench calibration)."""
-    sensors = Plant(EmulatorParams(seed=seed)).sensors
-    ref = np.linspace(0.0, 150.0, 301)
-    return Calibration(
-        axes=tuple(
-            AxisCalibration.fit(
-                [sensors.wiper_fraction(i, float(p)) * RAW_FULL_SCALE for p in ref],
-                ref,
-                segments=60,
-            )
-            for i in range(6)
-        )
-    )
+    return track_calibration(Plant(EmulatorParams(seed=seed)).sensors)
 
 
 def random_shape(

@@ -29,6 +29,8 @@ __all__ = [
     "MoveFigures",
     "SimPlant",
     "SimRun",
+    "WiperTrack",
+    "bench_calibration",
     "measure_move",
     "run_closed_loop",
 ]
@@ -112,21 +114,7 @@ class EmulatedPlant:
         if calibrated:
             # As a bench calibration that averages many dithered readings would: fit each
             # axis to the track's noise-free, unquantised response.
-            from cablectl.emulator.params import ADC_COUNTS_MAX, RAW_PER_COUNT
-
-            sensors = self.plant.sensors
-            ref = np.linspace(0.0, 150.0, 301)
-            full = ADC_COUNTS_MAX * RAW_PER_COUNT
-            self.calibration = Calibration(
-                axes=tuple(
-                    AxisCalibration.fit(
-                        [sensors.wiper_fraction(i, float(p)) * full for p in ref],
-                        ref,
-                        segments=60,
-                    )
-                    for i in range(6)
-                )
-            )
+            self.calibration = bench_calibration(self.plant.sensors)
         else:
             self.calibration = Calibration.nominal()
 
@@ -145,6 +133,33 @@ class EmulatedPlant:
     def true_mm(self) -> tuple[float, ...]:
         """True rod positions."""
         return self.plant.actuators.positions_mm
+
+
+def bench_calibration(sensors: WiperTrack) -> Calibration:
+    """Each SoftPot track fitted to its noise-free, unquantised response (0…150 mm).
+
+    What a bench calibration that averages many dithered readings would give.
+    """
+    from cablectl.emulator.params import ADC_COUNTS_MAX, RAW_PER_COUNT
+
+    ref = np.linspace(0.0, 150.0, 301)
+    full = ADC_COUNTS_MAX * RAW_PER_COUNT
+    return Calibration(
+        axes=tuple(
+            AxisCalibration.fit(
+                [sensors.wiper_fraction(i, float(p)) * full for p in ref], ref, segments=60
+            )
+            for i in range(6)
+        )
+    )
+
+
+class WiperTrack(Protocol):
+    """Sensors whose noise-free wiper fraction at a position is known."""
+
+    def wiper_fraction(self, channel: int, position_mm: float) -> float:
+        """Wiper voltage as a fraction of the supply at ``position_mm``."""
+        ...
 
 
 @dataclass(slots=True)

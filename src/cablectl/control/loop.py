@@ -188,16 +188,17 @@ class ControlConfig(BaseModel):
         ),
     )
     park_band_mm: float = Field(
-        default=0.05,
+        default=0.015,
         ge=0.0,
         description=(
             "After a move has arrived, an axis whose filtered error (park_filter_s) is within"
             " this, mm, is parked: duty 0, its PID paused (the actuators are self-locking, so"
-            " it stays put; 0: never park, hold with the PID)."
+            " it stays put; 0: never park, hold with the PID). Small: a cable 0.05 mm off moves"
+            " the tip by over half a millimetre."
         ),
     )
     unpark_band_mm: float = Field(
-        default=0.1,
+        default=0.05,
         gt=0.0,
         description="A parked axis whose filtered error exceeds this, mm, is driven again.",
     )

@@ -25,9 +25,12 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
+import ctypes
 import json
 import multiprocessing
 import os
+import signal
 import sys
 import tempfile
 import time
@@ -49,7 +52,18 @@ def _worker(args: tuple[int, int, str, bool, int]) -> dict[str, Any]:
         return {"seed": seed, "calibrated": calibrated, "error": repr(exc), "moves": []}
 
 
+def _die_with_parent() -> None:
+    """Pool initializer: a worker ends when the benchmark does (Linux PR_SET_PDEATHSIG).
+
+    A killed benchmark would otherwise leave its workers running rigs, orphaned, loading the
+    machine and writing into the same log.
+    """
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
 def _spin() -> None:
+    _die_with_parent()
     while True:
         pass
 
@@ -116,7 +130,9 @@ def main() -> None:
             p.start()
         wall = time.monotonic()
         try:
-            with ProcessPoolExecutor(args.workers, mp_context=ctx) as pool:
+            with ProcessPoolExecutor(
+                args.workers, mp_context=ctx, initializer=_die_with_parent
+            ) as pool:
                 jobs = [(s, args.targets, args.clock, s % 2 == 1, args.rng_seed) for s in seeds]
                 results = list(pool.map(_worker, jobs))
             load = os.getloadavg()[0]

@@ -10,8 +10,9 @@ from dataclasses import dataclass
 import pytest
 from test_link import FakeClock, ScriptedBoard, _settle, _wait_for
 
+from cablectl.control.calibration import Calibration
 from cablectl.daemon.config import DaemonConfig
-from cablectl.daemon.ipc import EStop, Event, LoopState, MoveTo, Reset, Stop
+from cablectl.daemon.ipc import EStop, Event, LoadCalibration, LoopState, MoveTo, Reset, Stop
 from cablectl.daemon.link import BoardLink, LinkState, LinkTiming
 from cablectl.daemon.rtcore import CommandRefusedError, LoopDriver
 from cablectl.protocol import Fault, FaultCode, Telemetry
@@ -189,3 +190,13 @@ async def test_a_board_of_another_protocol_version_is_published_refused_at_once(
         task.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await task
+
+
+async def test_a_move_right_after_a_new_calibration_starts_from_the_last_sample(rig: Rig) -> None:
+    # The calibration client loads the SoftPot file and sends its next target at once: the
+    # real-time process may see that target before the next sample (it once refused it).
+    rig.driver.execute(LoadCalibration(Calibration.nominal()))
+    result = rig.driver.execute(MoveTo((76.0,) * 6))
+    assert result["move_id"] >= 1
+    await rig.sample()
+    assert any(rig.board.motors()[-1].duty)

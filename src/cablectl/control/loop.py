@@ -741,14 +741,17 @@ class ControlLoop:
         for pid in self._pids:
             pid.reset()
 
-    def restart_clock(self) -> None:
+    def restart_clock(self, measured_mm: Sequence[float] | None = None) -> None:
         """Forget the last sample's time: the next sample starts a new time base.
 
         For a new connection (a board that reset restarts its clock near 0): without this
         the loop would take the jump back as samples out of order and refuse them.
+        ``measured_mm``: the positions as measured now (e.g. the last sample in a new
+        calibration), so that a target set before the next sample starts from them;
+        omitted, there is no measurement until the next sample.
         """
         self._last_time = None
-        self._measured = None
+        self._measured = None if measured_mm is None else tuple(float(p) for p in measured_mm)
         self._velocity = [0.0] * AXIS_COUNT
 
     def _observe_axes(self, now: float, measured: tuple[float, ...], gap: float) -> None:

@@ -636,7 +636,9 @@ class LoopDriver:
         sample = self.last_sample
         if sample is not None:
             self.positions_mm = _measured_mm(calibration, sample.telemetry)
-        self.loop.restart_clock()  # the next sample is a new measurement in the new mapping
+        # The next sample is a new measurement in the new mapping; until it comes, a move
+        # starts from the last sample seen through the new one.
+        self.loop.restart_clock(self.positions_mm if sample is not None else None)
         if self.link is not None:
             self.link.set_board_config(self.config.board_config(calibration))
         return {"loaded": True}

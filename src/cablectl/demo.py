@@ -58,6 +58,8 @@ class StepResult:
     true_mm: tuple[float, ...]
     target_tip_m: tuple[float, ...]
     true_tip_m: tuple[float, ...]
+    why: str = ""
+    """Why a move did not arrive (the latched fault, or the daemon's last errors)."""
 
     @property
     def tip_error_mm(self) -> float:
@@ -82,7 +84,7 @@ def format_result(result: StepResult) -> str:
     """The per-axis table of one step."""
     lines = [
         f"== {result.step.name}: {'arrived' if result.arrived else 'NOT ARRIVED'} "
-        f"in {result.duration_s:.2f} s",
+        f"in {result.duration_s:.2f} s" + (f" ({result.why})" if result.why else ""),
         "cable  target_mm  measured_mm  true_mm  meas-target  true-target",
     ]
     for i in range(6):
@@ -92,6 +94,14 @@ def format_result(result: StepResult) -> str:
     true = ", ".join(f"{v * 1e3:.1f}" for v in result.true_tip_m)
     lines.append(f"tip target ({tgt}) mm, true ({true}) mm: error {result.tip_error_mm:.2f} mm")
     return "\n".join(lines)
+
+
+def _why_not_arrived(status: dict[str, Any]) -> str:
+    fault = status.get("fault")
+    if fault:
+        return f"{fault['cause']} fault: {fault['message']}"
+    errors = [e["message"] for e in status.get("errors") or [] if e.get("active", True)]
+    return "; ".join(errors[-3:]) or ("still moving" if status.get("moving") else "cancelled")
 
 
 async def _run_steps(
@@ -121,6 +131,7 @@ async def _run_steps(
             true_mm=tuple(truth.cable_lengths_mm),
             target_tip_m=target_tip,
             true_tip_m=tuple(truth.tip_position_m),
+            why="" if done["arrived"] else _why_not_arrived(done["status"]),
         )
         results.append(result)
         if out is not None:

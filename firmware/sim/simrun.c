@@ -49,12 +49,17 @@
  *
  * Every reply ends with a line "ok" (or "err <reason>").
  */
+#include <errno.h>
 #include <math.h>
+#include <pthread.h>
 #include <stdarg.h>
 #include <stdint.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/eventfd.h>
+#include <time.h>
+#include <unistd.h>
 
 #include "avr_adc.h"
 #include "avr_extint.h"
@@ -112,6 +117,9 @@ static uint64_t sleep_cycles;
 /* ADC inputs */
 static double adc_counts[6] = {511.5, 511.5, 511.5, 511.5, 511.5, 511.5};
 static double adc_sigma;
+static double adc_rate[6];          /* counts per us, from adc_ref_cycle on (rt mode) */
+static uint64_t adc_ref_cycle;
+#define ADC_EXTRAPOLATE_MAX_US 20000 /* no further: a host that stopped polling */
 static int adc_use_counts;
 static unsigned adc_mv[6] = {2500, 2500, 2500, 2500, 2500, 2500};
 static uint8_t hiz_mask;
@@ -263,6 +271,10 @@ static void on_adc_trigger(struct avr_irq_t *irq, uint32_t value, void *param) {
     unsigned mv;
     if (adc_use_counts) {
         double c = adc_counts[ch] + (adc_sigma > 0 ? adc_sigma * rng_gauss() : 0.0);
+        if (adc_rate[ch] != 0.0) {
+            double dt = (double)(now_cycles() - adc_ref_cycle) / CYCLES_PER_US;
+            c += adc_rate[ch] * (dt < ADC_EXTRAPOLATE_MAX_US ? dt : ADC_EXTRAPOLATE_MAX_US);
+        }
         double counts = floor(c);
         if (counts < 0) counts = 0;
         if (counts > 1023) counts = 1023;
@@ -448,12 +460,217 @@ static int simulate(uint64_t cycles) {
     return 0;
 }
 
+
+/* ------------------------------------------------------------------ real-time mode
+ * `rt 1`: a thread of this library runs the MCU by itself, paced against CLOCK_MONOTONIC
+ * (board cycle = anchor + 16 per elapsed us): it simulates up to the present in slices of at
+ * most RT_SLICE_US, then sleeps until RT_TICK_US more board time is due (the sketch sleeps when
+ * idle, so most of those cycles are cheap). The host does not step it: it reads what
+ * happened with `poll` (bytes sent, pin changes, resets) and gives the sensor inputs with
+ * their rates of change (each conversion extrapolates them to its own time), woken through
+ * the eventfd of simrun_rt_fd() when the board sent bytes, a pin changed, it reset, or
+ * RT_NOTIFY_US of board time passed since the last poll. A board more than `lag_us` behind
+ * the wall clock lets its time slip (counted) instead of racing to catch up. */
+#define RT_SLICE_US 500
+#define RT_TICK_US 1000
+
+static pthread_mutex_t mu = PTHREAD_MUTEX_INITIALIZER;
+static pthread_cond_t rt_cv;
+static pthread_t rt_thread;
+static int rt_thread_up, rt_quit, rt_on, rt_failed;
+static int rt_waiting; /* commands waiting for the lock (atomic) */
+static int rt_fd = -1;
+static uint64_t rt_anchor_ns, rt_anchor_cycle, rt_slipped_cycles, rt_max_lag_cycles;
+static uint64_t rt_notify_cycles, rt_last_poll_cycle, rt_lag_peak_cycles;
+static uint64_t rt_busy_ns, rt_run_ns0;
+static unsigned rt_slips, rt_resets_seen;
+static int rt_notified;
+static char rt_error[160];
+
+static uint64_t mono_ns(void) {
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return (uint64_t)ts.tv_sec * 1000000000ull + (uint64_t)ts.tv_nsec;
+}
+
+/* the board cycle the wall clock asks for now */
+static uint64_t rt_target(uint64_t ns) {
+    return rt_anchor_cycle + (ns - rt_anchor_ns) * CYCLES_PER_US / 1000u - rt_slipped_cycles;
+}
+
+static void rt_notify(void) {
+    if (rt_notified || rt_fd < 0) return;
+    if (!(tx_len || outlog_len || resets != rt_resets_seen || rt_failed ||
+          now_cycles() - rt_last_poll_cycle >= rt_notify_cycles)) {
+        return;
+    }
+    uint64_t one = 1;
+    if (write(rt_fd, &one, sizeof one) == (ssize_t)sizeof one) rt_notified = 1;
+}
+
+static void *rt_main(void *arg) {
+    (void)arg;
+    pthread_mutex_lock(&mu);
+    while (!rt_quit) {
+        if (__atomic_load_n(&rt_waiting, __ATOMIC_ACQUIRE) > 0 || !rt_on || rt_failed) {
+            pthread_cond_wait(&rt_cv, &mu);  /* a command first, or nothing to run */
+            continue;
+        }
+        uint64_t ns = mono_ns();
+        uint64_t target = rt_target(ns), cur = now_cycles();
+        if (target > cur + rt_max_lag_cycles) {  /* too far behind: time slips */
+            rt_slipped_cycles += target - cur - rt_max_lag_cycles;
+            ++rt_slips;
+            target = cur + rt_max_lag_cycles;
+        }
+        if (target > cur) {
+            if (target - cur > rt_lag_peak_cycles) rt_lag_peak_cycles = target - cur;
+            uint64_t n = target - cur;
+            if (n > RT_SLICE_US * CYCLES_PER_US) n = RT_SLICE_US * CYCLES_PER_US;
+            olen = 0;
+            if (simulate(n) < 0) {
+                snprintf(rt_error, sizeof rt_error, "%s", obuf ? obuf : "err cpu stopped");
+                rt_failed = 1;
+            }
+            rt_busy_ns += mono_ns() - ns;
+            rt_notify();
+            continue;
+        }
+        rt_notify();
+        /* ahead of the wall clock: sleep until RT_TICK_US more board time is due */
+        uint64_t wake = rt_anchor_ns +
+                        (cur + RT_TICK_US * CYCLES_PER_US + rt_slipped_cycles - rt_anchor_cycle) *
+                            1000u / CYCLES_PER_US;
+        struct timespec ts = {(time_t)(wake / 1000000000ull), (long)(wake % 1000000000ull)};
+        pthread_cond_timedwait(&rt_cv, &mu, &ts);
+    }
+    pthread_mutex_unlock(&mu);
+    return NULL;
+}
+
+/* `rt 1 <lag_us> <notify_us>` / `rt 0`; called with the lock held */
+static int rt_command(void) {
+    char *on = strtok(NULL, " \t\r\n");
+    if (!on) return 0;
+    if (!atoi(on)) {
+        rt_on = 0;
+        return 1;
+    }
+    char *lag = strtok(NULL, " \t\r\n");
+    char *notify = strtok(NULL, " \t\r\n");
+    if (!lag || !notify) return 0;
+    if (rt_fd < 0) rt_fd = eventfd(0, EFD_NONBLOCK | EFD_CLOEXEC);
+    if (rt_fd < 0) {
+        outf("err eventfd: %s\n", strerror(errno));
+        return -1;
+    }
+    if (!rt_thread_up) {
+        pthread_condattr_t attr;
+        pthread_condattr_init(&attr);
+        pthread_condattr_setclock(&attr, CLOCK_MONOTONIC);
+        pthread_cond_init(&rt_cv, &attr);
+        pthread_condattr_destroy(&attr);
+        rt_quit = 0;
+        if (pthread_create(&rt_thread, NULL, rt_main, NULL) != 0) {
+            outf("err cannot start the real-time thread\n");
+            return -1;
+        }
+        rt_thread_up = 1;
+    }
+    rt_max_lag_cycles = (uint64_t)strtoull(lag, NULL, 10) * CYCLES_PER_US;
+    rt_notify_cycles = (uint64_t)strtoull(notify, NULL, 10) * CYCLES_PER_US;
+    rt_anchor_ns = rt_run_ns0 = mono_ns();
+    rt_anchor_cycle = rt_last_poll_cycle = now_cycles();
+    rt_slipped_cycles = rt_lag_peak_cycles = rt_busy_ns = 0;
+    rt_slips = 0;
+    rt_resets_seen = resets;
+    rt_failed = 0;
+    rt_notified = 0;
+    tx_len = outlog_len = 0;
+    outlog = 1;
+    rt_on = 1;
+    return 1;
+}
+
+/* `poll`: what the board did since the last poll, as `step` reports it (the "O" lines always),
+ * then "R <lag us> <peak lag us> <slipped us> <slips> <busy us> <wall us>" (since `rt 1`).
+ * `inputs <c0..c5> <sigma> <r0..r5>`: the ADC inputs as `adcc` sets them, from now on changing
+ * at r counts per us (for at most ADC_EXTRAPOLATE_MAX_US). */
+static int poll_command(void) {
+    if (rt_failed) {
+        outf("%s", rt_error[0] ? rt_error : "err cpu stopped\n");
+        return -1;
+    }
+    uint64_t ns = mono_ns(), cur = now_cycles();
+    uint64_t target = rt_on ? rt_target(ns) : cur;
+    outf("S %llu ", (unsigned long long)(cur / CYCLES_PER_US));
+    if (!tx_len) outf("-");
+    for (size_t i = 0; i < tx_len; ++i) outf("%02x", tx_buf[i]);
+    for (int ch = 0; ch < 6; ++ch) outf(" %d", out_duty[ch]);
+    outf(" %u %d\n", resets, hanging);
+    for (size_t i = 0; i < outlog_len; ++i) {
+        outf("O %llu %u %d\n", (unsigned long long)outlog_buf[i].t_us, outlog_buf[i].ch,
+             outlog_buf[i].duty);
+    }
+    outf("R %lld %llu %llu %u %llu %llu\n",
+         (long long)((int64_t)(target - cur) / (int64_t)CYCLES_PER_US),
+         (unsigned long long)(rt_lag_peak_cycles / CYCLES_PER_US),
+         (unsigned long long)(rt_slipped_cycles / CYCLES_PER_US), rt_slips,
+         (unsigned long long)(rt_busy_ns / 1000u), (unsigned long long)((ns - rt_run_ns0) / 1000u));
+    tx_len = outlog_len = 0;
+    rt_resets_seen = resets;
+    rt_last_poll_cycle = cur;
+    rt_notified = 0;
+    if (rt_fd >= 0) {
+        uint64_t drained;
+        if (read(rt_fd, &drained, sizeof drained) < 0) { /* nothing pending */ }
+    }
+    return 1;
+}
+
+static void rt_shutdown(void) {
+    if (!rt_thread_up) return;
+    pthread_mutex_lock(&mu);
+    rt_quit = 1;
+    rt_on = 0;
+    pthread_cond_broadcast(&rt_cv);
+    pthread_mutex_unlock(&mu);
+    pthread_join(rt_thread, NULL);
+    pthread_cond_destroy(&rt_cv);
+    rt_thread_up = 0;
+}
+
 static char *next_arg(void) { return strtok(NULL, " \t\r\n"); }
 
 static int command(char *line) {
     char *cmd = strtok(line, " \t\r\n");
     if (!cmd) return 1;
+    if (!strcmp(cmd, "rt")) return rt_command();
+    if (!strcmp(cmd, "poll")) return poll_command();
+    if (!strcmp(cmd, "inputs")) {  /* inputs <c0..c5> <sigma> <r0..r5>: as poll's */
+        char *c0 = next_arg();
+        if (!c0) return 0;
+        double v[13];
+        v[0] = strtod(c0, NULL);
+        for (int i = 1; i < 13; ++i) {
+            char *a = next_arg();
+            if (!a) return 0;
+            v[i] = strtod(a, NULL);
+        }
+        for (int i = 0; i < 6; ++i) {
+            adc_counts[i] = v[i];
+            adc_rate[i] = v[7 + i];
+        }
+        adc_sigma = v[6];
+        adc_ref_cycle = now_cycles();
+        adc_use_counts = 1;
+        return 1;
+    }
     if (!strcmp(cmd, "run") || !strcmp(cmd, "step")) {
+        if (rt_on) {
+            outf("err the board runs in real time (rt 0 first)\n");
+            return -1;
+        }
         char *arg = next_arg();
         if (!arg) return 0;
         char *c0 = next_arg();
@@ -468,6 +685,7 @@ static int command(char *line) {
             if (!sg) return 0;
             adc_sigma = strtod(sg, NULL);
             adc_use_counts = 1;
+            memset(adc_rate, 0, sizeof adc_rate);
         }
         tx_len = 0;
         outlog_len = 0;
@@ -529,6 +747,7 @@ static int command(char *line) {
         if (!arg) return 0;
         adc_sigma = strtod(arg, NULL);
         adc_use_counts = 1;
+        memset(adc_rate, 0, sizeof adc_rate);
         return 1;
     }
     if (!strcmp(cmd, "seed")) {
@@ -733,6 +952,9 @@ int simrun_open(const char *elf) {
     outlog_len = 0;
     memset(out_duty, 0, sizeof out_duty);
     memset(out_snapshot, 0, sizeof out_snapshot);
+    memset(adc_rate, 0, sizeof adc_rate);
+    rt_on = rt_failed = 0;
+    rt_error[0] = 0;
     return 0;
 }
 
@@ -740,16 +962,43 @@ int simrun_open(const char *elf) {
  * The text stays valid until the next call. */
 const char *simrun_command(const char *line) {
     static char copy[1 << 17];
+    static char *reply;
+    static size_t reply_cap;
+    __atomic_add_fetch(&rt_waiting, 1, __ATOMIC_ACQ_REL);
+    pthread_mutex_lock(&mu);
+    __atomic_sub_fetch(&rt_waiting, 1, __ATOMIC_ACQ_REL);
     snprintf(copy, sizeof copy, "%s", line);
     olen = 0;
     if (obuf) obuf[0] = 0;
     int r = command(copy);
     if (r >= 0) outf(r ? "ok\n" : "err bad command\n");  /* r < 0: already said err */
-    return obuf ? obuf : "";
+    /* the thread reuses obuf: hand out a copy */
+    if (olen + 1 > reply_cap) {
+        reply_cap = olen + 4096;
+        char *grown = realloc(reply, reply_cap);
+        if (!grown) abort();
+        reply = grown;
+    }
+    memcpy(reply, obuf ? obuf : "", olen);
+    reply[olen] = 0;
+    if (rt_thread_up) pthread_cond_broadcast(&rt_cv);
+    pthread_mutex_unlock(&mu);
+    return reply;
+}
+
+/* The eventfd that becomes readable when the real-time board has news (-1 if none can be made). */
+int simrun_rt_fd(void) {
+    pthread_mutex_lock(&mu);
+    if (rt_fd < 0) rt_fd = eventfd(0, EFD_NONBLOCK | EFD_CLOEXEC);
+    pthread_mutex_unlock(&mu);
+    return rt_fd;
 }
 
 /* Free the simulated MCU. */
 void simrun_close(void) {
+    rt_shutdown();
+    if (rt_fd >= 0) close(rt_fd);
+    rt_fd = -1;
     if (avr) avr_terminate(avr);
     avr = NULL;
 }

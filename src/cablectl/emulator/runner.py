@@ -29,7 +29,7 @@ import contextlib
 import enum
 import os
 from collections.abc import Callable
-from typing import Any, Generic, Self, TypeVar
+from typing import Any, Generic, Protocol, Self, TypeVar, runtime_checkable
 
 import structlog
 
@@ -47,6 +47,7 @@ __all__ = [
     "ClockMode",
     "Emulator",
     "FixedStreamPort",
+    "FreeRunningBoard",
     "MemoryPortFactory",
     "PortFactory",
     "PtyPortFactory",
@@ -68,6 +69,16 @@ class ClockMode(enum.StrEnum):
     REALTIME = "realtime"
     PACED = "paced"
     FAST = "fast"
+
+
+@runtime_checkable
+class FreeRunningBoard(Protocol):
+    """A board that can keep real time by itself (the firmware in simavr's own thread)."""
+
+    def run_free(self) -> int:
+        """Run in real time from the next sketch start on; return a file descriptor that is
+        readable when the board has news (read it to clear it, then advance the board)."""
+        ...
 
 
 class PortFactory(Generic[HostT]):
@@ -193,6 +204,7 @@ class Emulator(Generic[HostT]):
         self._main: asyncio.Task[None] | None = None
         self._reader: asyncio.Task[None] | None = None
         self._wake = asyncio.Event()
+        self._board_fd: int | None = None
         self._running = False
         self.plugs = 0
 
@@ -271,6 +283,8 @@ class Emulator(Generic[HostT]):
         self._running = True
         self._wall_origin = asyncio.get_running_loop().time()
         self._fast_now = 0.0
+        if self.clock is ClockMode.REALTIME and isinstance(self.board, FreeRunningBoard):
+            self._board_fd = self.board.run_free()
         host = self._plug()
         self._main = asyncio.create_task(self._run(), name="emulator-clock")
         return host
@@ -354,7 +368,26 @@ class Emulator(Generic[HostT]):
         fw = self.board.firmware
         return fw.counters.telemetry if fw is not None else 0
 
+    def _board_news(self) -> None:
+        fd = self._board_fd
+        if fd is not None:
+            with contextlib.suppress(BlockingIOError):
+                os.read(fd, 8)
+        self._wake.set()
+
     async def _run(self) -> None:
+        fd = self._board_fd
+        if fd is None:
+            await self._serve()
+            return
+        loop = asyncio.get_running_loop()
+        loop.add_reader(fd, self._board_news)
+        try:
+            await self._serve()
+        finally:
+            loop.remove_reader(fd)
+
+    async def _serve(self) -> None:
         advanced_to = self.now()
         # measured from the first pass: what ran between start() and here (the caller's own
         # set-up, in this event loop) held up the clock, not the board
@@ -375,7 +408,9 @@ class Emulator(Generic[HostT]):
             self._send(self.board.advance(now))
             advanced_to = now
             if self.clock is not ClockMode.FAST:
-                self.realtime.observe(asyncio.get_running_loop().time(), now, self.speed)
+                # where the board is: a free-running one may be behind the emulated clock
+                board_s = min(now, self.board.now)
+                self.realtime.observe(asyncio.get_running_loop().time(), board_s, self.speed)
             if self.clock is ClockMode.FAST:
                 if (
                     self.lockstep_timeout_s is not None

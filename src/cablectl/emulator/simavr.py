@@ -25,7 +25,7 @@ import os
 import shutil
 import subprocess
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -52,7 +52,9 @@ from cablectl.protocol import (
 
 __all__ = [
     "BOOTLOADERS",
+    "RT_NOTIFY_US",
     "STEP_US",
+    "RealtimeStats",
     "SimavrBoard",
     "SimavrFirmware",
     "SimrunProcess",
@@ -65,6 +67,9 @@ __all__ = [
 STEP_US = 1000
 """Longest lockstep step: the physics sees the pins and the firmware sees the SoftPots at least
 this often (≤ 6 µm of actuator travel at full speed)."""
+RT_NOTIFY_US = 5000
+"""Real-time mode: the longest stretch of board time between two exchanges with Python (the
+sensor inputs are refreshed, the pins read); bytes sent, pin changes and resets wake it at once."""
 BOOTLOADERS = ("none", "optiboot44", "optiboot6", "optiboot8")
 SIMAVR_HEADER = Path("/usr/include/simavr/sim_avr.h")
 _SPIN_SYMBOL = "__stop_program"  # avr-libc's endless loop after main(): a parking spot
@@ -168,6 +173,24 @@ class StepResult:
     """(t_us, channel, duty) for every change of a channel's pins during the step."""
 
 
+@dataclass(frozen=True, slots=True)
+class RealtimeStats:
+    """How the free-running board keeps up with the wall clock (since real time was switched on)."""
+
+    lag_us: int
+    """Board time behind the wall clock at the poll, µs (negative: ahead, up to one tick)."""
+    peak_lag_us: int
+    """The largest lag the pacing thread saw before simulating, µs."""
+    slipped_us: int
+    """Board time given up because the board fell more than the allowed lag behind, µs."""
+    slips: int
+    """How many times it did."""
+    busy_us: int
+    """Wall time the pacing thread spent simulating, µs."""
+    wall_us: int
+    """Wall time since real time was switched on, µs."""
+
+
 class SimrunProcess:
     """One simulated MCU with the ELF loaded: simrun's command lines (see simrun.c) as methods.
 
@@ -191,6 +214,8 @@ class SimrunProcess:
         lib.simrun_command.restype = ctypes.c_char_p
         lib.simrun_close.argtypes = []
         lib.simrun_close.restype = None
+        lib.simrun_rt_fd.argtypes = []
+        lib.simrun_rt_fd.restype = ctypes.c_int
         with SimrunProcess._lock:
             if SimrunProcess._open is not None:
                 raise UsageError("one firmware board per process: close the other one first")
@@ -220,7 +245,9 @@ class SimrunProcess:
         inputs = ""
         if counts is not None:
             inputs = " " + " ".join(f"{c:.4f}" for c in counts) + f" {sigma_counts:.4f}"
-        lines = self._cmd(f"step {max(int(us), 0)}{inputs}")
+        return self._step_result(self._cmd(f"step {max(int(us), 0)}{inputs}"))
+
+    def _step_result(self, lines: list[str]) -> StepResult:
         head = lines[0].split()
         if head[0] != "S" or len(head) != 11:
             raise LinkError(f"simavr runner: unexpected step reply {lines[0]!r}")
@@ -236,6 +263,43 @@ class SimrunProcess:
             hanging=head[10] == "1",
             changes=changes,
         )
+
+    def realtime(self, on: bool, *, max_lag_us: int = 20000, notify_us: int = RT_NOTIFY_US) -> None:
+        """Let simrun's own thread run the MCU in real time (CLOCK_MONOTONIC), or stop it.
+
+        While on, :meth:`step` and :meth:`run` are refused; read what happened with
+        :meth:`poll`. A board more than ``max_lag_us`` behind the wall clock lets time slip.
+        """
+        if on:
+            self._cmd(f"rt 1 {int(max_lag_us)} {int(notify_us)}")
+        else:
+            self._cmd("rt 0")
+
+    def wake_fd(self) -> int:
+        """An eventfd, readable when the real-time board has news for :meth:`poll`."""
+        lib = self._lib
+        if lib is None:
+            raise LinkError("the simulated board is closed")
+        fd = int(lib.simrun_rt_fd())
+        if fd < 0:
+            raise LinkError("simavr runner: no eventfd")
+        return fd
+
+    def poll(self) -> tuple[StepResult, RealtimeStats]:
+        """What the real-time board did since the last poll (pin changes always listed)."""
+        lines = self._cmd("poll")
+        if len(lines) < 2 or not lines[-1].startswith("R "):
+            raise LinkError(f"simavr runner: unexpected poll reply {lines!r}")
+        rt = [int(v) for v in lines[-1].split()[1:]]
+        return self._step_result(lines[:-1]), RealtimeStats(*rt)
+
+    def set_inputs_moving(
+        self, counts: Sequence[float], sigma_counts: float, rates: Sequence[float]
+    ) -> None:
+        """ADC inputs as :meth:`set_inputs`, from now on changing by ``rates`` counts per µs."""
+        values = " ".join(f"{c:.4f}" for c in counts)
+        slopes = " ".join(f"{r:.7f}" for r in rates)
+        self._cmd(f"inputs {values} {sigma_counts:.4f} {slopes}")
 
     def run(self, us: int) -> tuple[list[tuple[int, int]], list[tuple[int, int, int]]]:
         """Simulate ``us``; return (time µs, byte) sent and (time µs, channel, duty) pin changes."""
@@ -316,8 +380,20 @@ class SimavrFirmware(Firmware):
         *,
         reset_cause: int,
         start_us: int = 0,
+        realtime: bool = False,
+        max_lag_us: int = 20000,
+        advance_plant: Callable[[int], None] | None = None,
     ) -> None:
         super().__init__(plant, build_id=0, reset_cause=reset_cause, start_us=start_us)
+        self.realtime = realtime
+        """The sketch runs by itself in real time (simrun's thread), not stepped in lockstep."""
+        self._max_lag_us = max_lag_us
+        self._advance_plant = advance_plant
+        self._duty: list[int] = [0] * CHANNELS
+        self.board_us = start_us
+        """Real time: the board time simavr had reached at the latest poll."""
+        self.rt_stats: RealtimeStats | None = None
+        """Real time: the pacing thread's figures at the latest poll."""
         self._sim = sim
         self._plant = plant
         self._params = params
@@ -342,15 +418,29 @@ class SimavrFirmware(Firmware):
         self._resets = self._sim.step(0).resets
         self._sim_origin = self._sim.t_us
         self.state = BoardState.WAIT_HELLO
+        if self.realtime:
+            self._duty = [0] * CHANNELS
+            self.board_us = self.now_us
+            self._send_inputs()
+            self._sim.realtime(True, max_lag_us=self._max_lag_us)
 
     # ------------------------------------------------------------------ time
 
     def next_event_us(self) -> int:
-        """The end of the next lockstep step."""
-        return self.now_us + STEP_US
+        """The end of the next lockstep step (real time: none; the board wakes its runner)."""
+        return self.now_us + (10 * RT_NOTIFY_US if self.realtime else STEP_US)
 
     def run_until(self, t_us: int) -> None:
-        """Simulate up to board time ``t_us`` in lockstep steps with the plant."""
+        """Simulate up to board time ``t_us`` in lockstep steps with the plant.
+
+        Real time: take what the free-running board did meanwhile (it is where the wall clock
+        is, or behind it: :attr:`board_us`), drive the plant through its pin changes, and give
+        it the SoftPots' readings with their present rates of change.
+        """
+        if self.realtime:
+            self._exchange()
+            self.now_us = max(self.now_us, t_us)
+            return
         while self.now_us < t_us:
             dt = min(t_us - self.now_us, STEP_US)
             result = self._sim.step(dt, *self._inputs())
@@ -364,6 +454,41 @@ class SimavrFirmware(Firmware):
                 self.reboots += 1
                 self.state = BoardState.BOOT
             self._observe(result.tx)
+
+    def _exchange(self) -> None:
+        result, self.rt_stats = self._sim.poll()
+        base = self._origin_us - self._sim_origin
+        for t, ch, d in result.changes:
+            if self._advance_plant is not None:
+                self._advance_plant(t + base)
+            self._duty[ch] = d
+            self._plant.apply(self._duty)
+        if self.log_pins:
+            self.pin_changes.extend((t + base, ch, d) for t, ch, d in result.changes)
+        self.board_us = max(self.board_us, result.t_us + base)
+        if self._advance_plant is not None:
+            self._advance_plant(self.board_us)
+        if list(result.duty) != self._duty:  # a change the log missed (it holds 4096)
+            self._duty = list(result.duty)
+            self._plant.apply(self._duty)
+        if result.resets != self._resets:
+            self._resets = result.resets
+            self.reboots += 1
+            self.state = BoardState.BOOT
+        self._observe(result.tx)
+        self._send_inputs()
+
+    def _send_inputs(self) -> None:
+        """The SoftPots now, and how fast each reading moves at the actuators' present speeds."""
+        counts, sigma = self._inputs()
+        sensors = self._plant.sensors
+        positions = self._plant.actuators.positions_mm
+        speeds = self._plant.actuators.speeds_mm_s
+        rates = []
+        for ch in range(CHANNELS):
+            ahead = sensors.wiper_fraction(ch, positions[ch] + speeds[ch] * 1e-3)
+            rates.append((ahead * ADC_COUNTS_MAX + 0.5 - counts[ch]) / 1000.0)
+        self._sim.set_inputs_moving(counts, sigma, rates)
 
     def _inputs(self) -> tuple[list[float], float]:
         """The SoftPots' wiper voltages now, in ADC counts (+0.5: conversions round)."""
@@ -436,7 +561,8 @@ class SimavrFirmware(Firmware):
 class SimavrBoard(BoardModel):
     """A :class:`BoardModel` whose sketch is the compiled firmware running in simavr."""
 
-    max_catchup_s = 0.02
+    catchup_s = 0.02
+    """The longest lag behind the runner's clock while the sketch runs (see ``max_catchup_s``)."""
 
     def __init__(
         self,
@@ -451,7 +577,54 @@ class SimavrBoard(BoardModel):
         params = params or EmulatorParams()
         self.sim = SimrunProcess(Path(elf), simrun, seed=params.seed)
         self.sim.bootloader(bootloader)
+        self.realtime = False
+        """The sketch runs in real time by itself (:meth:`run_free`), else in lockstep."""
         super().__init__(params, now, powered=powered)
+
+    def run_free(self) -> int:
+        """From the next sketch start on, let simavr run the sketch in real time by itself.
+
+        For a runner whose clock is the wall clock: simrun's thread paces the MCU against
+        CLOCK_MONOTONIC and Python only exchanges bytes, pins and sensor inputs with it when
+        something happened or every :data:`RT_NOTIFY_US` of board time. Returns the file
+        descriptor that becomes readable then (read it to clear it, then :meth:`advance`).
+        """
+        self.realtime = True
+        return self.sim.wake_fd()
+
+    @property
+    def max_catchup_s(self) -> float | None:
+        """:attr:`catchup_s` while the sketch runs; None while there is nothing to simulate (no
+        power, the bootloader's delay): catching up costs nothing then, and a slip there would
+        show a board behind real time that is not."""
+        return self.catchup_s if self.firmware is not None else None
+
+    @max_catchup_s.setter
+    def max_catchup_s(self, value: float | None) -> None:
+        self.catchup_s = 0.0 if value is None else value
+
+    @property
+    def now(self) -> float:
+        """The latest time the board was advanced to; real time: where simavr actually is."""
+        fw = self.firmware
+        if isinstance(fw, SimavrFirmware) and fw.realtime:
+            return min(self._now, max(self._true_time(fw.board_us), self._sketch_start))
+        return self._now
+
+    def _pause(self) -> None:
+        fw = self.firmware
+        if isinstance(fw, SimavrFirmware) and fw.realtime:
+            self.sim.realtime(False)
+
+    def _do_reset(self, at: float, cause: ResetCause) -> None:
+        self._pause()
+        super()._do_reset(at, cause)
+
+    def power_off(self, now: float) -> None:
+        """Cut the power: simavr stops running the sketch."""
+        self._run_to(now)
+        self._pause()
+        super().power_off(now)
 
     def _start_sketch(self, at: float) -> None:
         self._boot_done_at = None
@@ -463,6 +636,9 @@ class SimavrBoard(BoardModel):
             self.params,
             reset_cause=self._reset_cause,
             start_us=self.params.board.clock_start_us,
+            realtime=self.realtime,
+            max_lag_us=round(self.catchup_s * 1e6),
+            advance_plant=lambda board_us: self._step_plant(self._true_time(board_us)),
         )
         self.firmware = fw
         fw.start()
@@ -485,6 +661,16 @@ class SimavrBoard(BoardModel):
         stats["backend"] = "firmware"
         stats["elf"] = str(self.sim.elf)
         stats["firmware_reboots"] = fw.reboots if isinstance(fw, SimavrFirmware) else 0
+        rt = fw.rt_stats if isinstance(fw, SimavrFirmware) else None
+        stats["simavr_pacing"] = "realtime" if self.realtime else "lockstep"
+        if rt is not None:
+            stats["simavr_realtime"] = {
+                "lag_ms": rt.lag_us / 1e3,
+                "peak_lag_ms": rt.peak_lag_us / 1e3,
+                "slipped_s": rt.slipped_us / 1e6,
+                "slips": rt.slips,
+                "busy": round(rt.busy_us / rt.wall_us, 3) if rt.wall_us else None,
+            }
         return stats
 
     def close(self) -> None:

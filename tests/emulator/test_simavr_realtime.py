@@ -1,0 +1,193 @@
+"""The firmware in simavr running in real time by itself (simrun's pacing thread).
+
+No test here asserts a speed: the machine may be loaded. They check what must hold however fast
+the machine is: the board runs without being stepped, never ahead of the wall clock, its bytes,
+pins and sensors reach the emulator, the sensor inputs move between exchanges, and the
+emulator's real-time meter reports where the board is rather than where its clock is.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import os
+import select
+import time
+
+import pytest
+import structlog
+from emulator_harness import AsyncHost, fast_params
+from test_emulator_memory import handshake
+
+from cablectl.emulator import ClockMode, Emulator
+from cablectl.emulator.board import BoardModel
+from cablectl.emulator.params import ADC_COUNTS_MAX, BoardParams, EmulatorParams, SensorParams
+from cablectl.emulator.runner import REALTIME_WINDOW_S
+from cablectl.emulator.simavr import SimavrBoard, SimrunProcess
+from cablectl.errors import LinkError
+from cablectl.protocol import (
+    CHANNELS,
+    Direction,
+    FrameDecoder,
+    FrameEncoder,
+    Hello,
+    Identify,
+    MotorCommand,
+    Telemetry,
+)
+from fwbuild import firmware_backend
+
+
+def _telemetry(decoder: FrameDecoder, data: bytes) -> list[Telemetry]:
+    return [f.message for f in decoder.feed(data) if isinstance(f.message, Telemetry)]
+
+
+def test_moving_inputs_are_extrapolated_per_conversion_for_at_most_20_ms() -> None:
+    elf, simrun = firmware_backend()
+    sim = SimrunProcess(elf, simrun)
+    try:
+        decoder = FrameDecoder(Direction.BOARD_TO_HOST)
+        sim.set_inputs([100.5] * CHANNELS, 0.0)  # still: the sketch boots and arms
+        sim.step(20_000)
+        sim.send(FrameEncoder().encode(Hello()))
+        tele = _telemetry(decoder, sim.step(30_000).tx)
+        assert tele
+        assert {t.raw[0] for t in tele} == {16 * 100}
+        # 0.02 counts per µs: 100 counts a 5 ms period, for 20 ms from now, then still
+        sim.set_inputs_moving([100.5] * CHANNELS, 0.0, [0.02] * CHANNELS)
+        tele = _telemetry(decoder, sim.step(60_000).tx)
+        assert len(tele) >= 11
+        steps = [b.raw[0] - a.raw[0] for a, b in itertools.pairwise(tele)]
+        moving, still = steps[1:4], steps[-6:]  # (the first was acquired before the change)
+        assert all(abs(s - 16 * 100) <= 16 for s in moving)  # within one count of the ramp
+        assert still == [0] * 6
+        assert {t.raw[0] for t in tele[-6:]} == {16 * 500}  # 100 + 0.02 x 20000
+    finally:
+        sim.close()
+
+
+def test_the_board_runs_by_itself_never_ahead_of_the_wall_clock() -> None:
+    elf, simrun = firmware_backend()
+    sim = SimrunProcess(elf, simrun)
+    try:
+        fd = sim.wake_fd()
+        sim.set_inputs([511.5] * CHANNELS, 0.0)
+        t0 = sim.step(0).t_us
+        wall0 = time.monotonic()
+        sim.realtime(True, max_lag_us=20_000, notify_us=5_000)
+        decoder = FrameDecoder(Direction.BOARD_TO_HOST)
+        identified = False
+        while not identified:  # woken: nothing steps it, the sketch boots and speaks
+            readable, _, _ = select.select([fd], [], [], 30.0)
+            assert readable == [fd]
+            frames = decoder.feed(sim.poll()[0].tx)
+            identified = any(isinstance(f.message, Identify) for f in frames)
+        time.sleep(0.2)
+        result, stats = sim.poll()
+        elapsed_us = (time.monotonic() - wall0) * 1e6
+        assert result.t_us - t0 >= 100_000  # it ran on while Python slept
+        # paced: never more than a tick (and the sleep that ends it) ahead of the wall clock
+        assert result.t_us - t0 <= elapsed_us + 2_000
+        assert 0 < stats.busy_us <= stats.wall_us <= elapsed_us
+        with pytest.raises(LinkError, match="real time"):
+            sim.step(1000)
+        sim.realtime(False)
+        stopped = sim.poll()[0].t_us
+        time.sleep(0.05)
+        assert sim.poll()[0].t_us == stopped  # off: the MCU stands still
+        sim.step(1000)  # and lockstep works again
+        assert stopped + 1000 <= sim.poll()[0].t_us < stopped + 1500
+    finally:
+        sim.close()
+
+
+def _quiet_params(seed: int) -> EmulatorParams:
+    base = fast_params(seed=seed)
+    return EmulatorParams(
+        seed=seed, board=base.board, sensor=SensorParams(noise_counts=0.0, nonlinearity_mm=0.0)
+    )
+
+
+async def test_real_time_emulator_moves_the_robot_and_reads_it_back() -> None:
+    elf, simrun = firmware_backend()
+    board = SimavrBoard(elf, _quiet_params(3), powered=False, simrun=simrun)
+    async with Emulator.memory(board=board, clock=ClockMode.REALTIME) as emu:
+        assert board.realtime
+        host = AsyncHost.on_stream(emu.host)
+        await handshake(host)
+        start = emu.truth().positions_mm
+        duty = (800, -800, 800, -800, 800, -800)
+        for _ in range(60):  # ~0.3 s of driving, a MOTOR per TELEMETRY like a control loop
+            await host.wait_type(Telemetry, limit_s=10)
+            host.send(MotorCommand(duty=duty))
+        for _ in range(40):  # then at rest (a reversal or stop is held low by the sequencer)
+            await host.wait_type(Telemetry, limit_s=10)
+            host.send(MotorCommand(duty=(0,) * CHANNELS))
+        tele = await host.wait_type(Telemetry, limit_s=10, fresh=True)
+        moved = [b - a for a, b in zip(start, emu.truth().positions_mm, strict=True)]
+        assert all(m > 1.0 if d > 0 else m < -1.0 for m, d in zip(moved, duty, strict=True))
+        sensors = board.plant.sensors
+        positions = emu.truth().positions_mm
+        for ch in range(CHANNELS):
+            expected = sensors.wiper_fraction(ch, positions[ch]) * ADC_COUNTS_MAX * 16
+            assert abs(tele.raw[ch] - expected) <= 32, ch  # two counts: the board saw the robot
+        seen = host.of(Telemetry)
+        assert all(
+            (b.board_time_us - a.board_time_us) % 5000 == 0 for a, b in itertools.pairwise(seen)
+        )
+        stats = emu.stats()
+        assert stats["simavr_pacing"] == "realtime"
+        assert stats["simavr_realtime"]["peak_lag_ms"] >= 0
+        assert stats["realtime"]["windows"] >= 0
+        await host.stop()
+
+
+def test_nothing_to_catch_up_while_the_board_is_off_or_in_its_bootloader() -> None:
+    elf, simrun = firmware_backend()
+    params = EmulatorParams(seed=1, board=BoardParams(boot_delay_s=0.5))
+    board = SimavrBoard(elf, params, powered=False, simrun=simrun)
+    try:
+        assert board.max_catchup_s is None
+        board.reset(0.0)
+        board.advance(0.4)
+        assert board.max_catchup_s is None  # the bootloader: no slip, no "behind" windows
+        board.advance(0.6)
+        assert board.max_catchup_s == board.catchup_s == 0.02
+    finally:
+        board.close()
+
+
+class _HalfSpeedBoard(BoardModel):
+    """A free-running board that manages half of real time."""
+
+    def __init__(self) -> None:
+        super().__init__(fast_params(), powered=False)
+        self.fd = os.eventfd(0, os.EFD_NONBLOCK)
+        self.free = False
+
+    def run_free(self) -> int:
+        self.free = True
+        return self.fd
+
+    @property
+    def now(self) -> float:
+        return self._now / 2
+
+    def close(self) -> None:
+        os.close(self.fd)
+
+
+async def test_meter_reports_where_a_free_running_board_is_not_the_clock() -> None:
+    board = _HalfSpeedBoard()
+    with structlog.testing.capture_logs() as logs:
+        async with Emulator.memory(board=board, clock=ClockMode.REALTIME) as emu:
+            assert board.free
+            os.eventfd_write(board.fd, 1)  # news: the runner reads it (and so clears it)
+            await asyncio.sleep(1.5 * REALTIME_WINDOW_S)
+            with pytest.raises(BlockingIOError):
+                os.read(board.fd, 8)
+            assert emu.realtime.windows >= 1
+            factor = emu.realtime.factor_last
+    assert factor is not None
+    assert factor < 0.75  # the board's half, not the emulated clock's full speed
+    assert "board_behind_real_time" in [e["event"] for e in logs]

@@ -10,6 +10,10 @@ the end the emulator's own real-time factor of its board (board time over wall t
 ``get_stats.realtime``: last, minimum, seconds behind).
 
     .venv/bin/python benchmarks/bench_firmware_realtime.py --burn 1 --moves 4
+
+With ``--alone S`` no daemon is attached: the emulator runs the sketch alone for S seconds of
+wall time (the board samples at 200 Hz from boot on) and only its real-time figures are printed.
+Every figure comes with the load average: other work on the machine moves them.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
+from typing import Any
 
 from cablectl.daemon.app import Daemon
 from cablectl.daemon.config import ApiConfig, DaemonConfig, LinkConfig
@@ -46,7 +51,22 @@ def min_time_s(params: EmulatorParams, start: list[float], goal: list[float]) ->
     return worst
 
 
-async def run(elf: Path, moves: int, burn: int, seed: int) -> None:
+def print_realtime(stats: dict[str, Any]) -> None:
+    """The emulator's real-time meter of its board, and simavr's own pacing figures."""
+    rt = stats["realtime"]
+    print(
+        f"  emulator's real-time factor of the board: last {rt['factor_last']:.3f}, "
+        f"minimum {rt['factor_min']:.3f} over {rt['windows']} s, {rt['behind_windows']} s "
+        f"behind, {rt['slipped_s']:.3f} s slipped in all"
+    )
+    print(f"  per second (oldest first): {rt['recent']}")
+    print(f"  simavr pacing: {stats.get('simavr_pacing', 'lockstep')}")
+    if "simavr_realtime" in stats:
+        print(f"  simavr's pacing thread: {stats['simavr_realtime']}")
+    print(f"  load average: {os.getloadavg()}")
+
+
+async def run(elf: Path, moves: int, burn: int, seed: int, alone_s: float | None) -> None:
     workdir = tempfile.mkdtemp(prefix="cbl-", dir="/tmp")
     link, control = os.path.join(workdir, "board"), os.path.join(workdir, "ctl")
     emulator = await asyncio.create_subprocess_exec(
@@ -61,6 +81,13 @@ async def run(elf: Path, moves: int, burn: int, seed: int) -> None:
         assert emulator.stdout is not None
         json.loads(await emulator.stdout.readline())  # the emulator is up
         ctl = await RpcClient.connect_unix(control)
+        if alone_s is not None:
+            print(f"the firmware in simavr alone (no host), real time, {burn} CPU-bound beside:")
+            print(f"  load average at start: {os.getloadavg()}")
+            await asyncio.sleep(alone_s)
+            print_realtime(await ctl.call("get_stats"))
+            await ctl.close()
+            return
         config = DaemonConfig(
             link=LinkConfig(port=link),
             api=ApiConfig(socket=os.path.join(workdir, "api.sock")),
@@ -71,6 +98,7 @@ async def run(elf: Path, moves: int, burn: int, seed: int) -> None:
         await daemon.wait_ready(30.0)
         controller = daemon.controller
         print(f"daemon against the firmware in simavr, real time, {burn} CPU-bound beside:")
+        print(f"  load average at start: {os.getloadavg()}")
         for i in range(moves):
             start = (await ctl.call("get_truth"))["positions_mm"]
             await controller.set_arcs(SHAPES[i % len(SHAPES)])
@@ -84,15 +112,7 @@ async def run(elf: Path, moves: int, burn: int, seed: int) -> None:
                 f"  move {SHAPES[i % len(SHAPES)]}: {took:.3f} s on the board clock vs minimum "
                 f"{minimum:.3f} s ({took / minimum:.3f}x)"
             )
-        stats = await ctl.call("get_stats")
-        rt = stats["realtime"]
-        print(
-            f"  emulator's real-time factor of the board: last {rt['factor_last']:.3f}, "
-            f"minimum {rt['factor_min']:.3f} over {rt['windows']} s, {rt['behind_windows']} s "
-            f"behind, {rt['slipped_s']:.3f} s slipped in all"
-        )
-        print(f"  per second (oldest first): {rt['recent']}")
-        print(f"  load average: {os.getloadavg()}")
+        print_realtime(await ctl.call("get_stats"))
         await ctl.close()
         daemon.request_stop()
         await served
@@ -107,6 +127,9 @@ def main() -> None:
     parser.add_argument("--moves", type=int, default=3)
     parser.add_argument("--burn", type=int, default=1, help="CPU-bound processes beside (yes)")
     parser.add_argument("--seed", type=int, default=11)
+    parser.add_argument(
+        "--alone", type=float, default=None, metavar="S", help="no daemon: the emulator alone, S s"
+    )
     args = parser.parse_args()
     configure_logging(level="error")
     build = Path(tempfile.mkdtemp(prefix="cablectl-bench-fwrt-"))
@@ -117,7 +140,7 @@ def main() -> None:
     )
     burners = [subprocess.Popen(["yes"], stdout=subprocess.DEVNULL) for _ in range(args.burn)]
     try:
-        asyncio.run(run(build / "cablectl.elf", args.moves, args.burn, args.seed))
+        asyncio.run(run(build / "cablectl.elf", args.moves, args.burn, args.seed, args.alone))
     finally:
         for b in burners:
             b.terminate()

@@ -1,8 +1,11 @@
 /* Runs the real cablectl ELF in simavr (ATmega328P, 16 MHz) behind a line protocol on
  * stdin/stdout: tests/firmware/test_firmware_simavr.py and the emulator's firmware backend
- * (cablectl.emulator.simavr) drive it. Simulated time advances only inside `run`/`step`, so
- * results do not depend on the host's speed. Time is counted across resets (simavr restarts
- * its cycle counter at every reset).
+ * (cablectl.emulator.simavr) drive it. Lockstep (the default): simulated time advances only
+ * inside `run`/`step`, so results do not depend on the host's speed. Real time (`rt 1`, the
+ * library build's emulator with a wall clock): a thread of its own runs the MCU paced against
+ * CLOCK_MONOTONIC and the host exchanges with it through `poll`/`inputs`/`rx` (see "real-time
+ * mode" below). Time is counted across resets (simavr restarts its cycle counter at every
+ * reset). Commands are serialised with the pacing thread by one lock.
  *
  *   run <us>               simulate; {"t_us": now, "tx": hex, "tx_us": [per-byte times],
  *                          "resets": n, "outs": [[t_us, ch, duty], ...] (with `outlog 1`)}
@@ -46,9 +49,18 @@
  *   rxlog                  {"rx_us": [us, ...]}: since the last call, when the UART receive
  *                          interrupt was entered (a byte complete), at most 4096
  *   microsaddr <addr>      data address of the core's timer0_overflow_count (for adclog)
+ *   inputs <c0..c5> <sigma> <r0..r5>  as `adcc`, and each input then moves at r counts per us
+ *                          from now on (for at most 20 ms): each conversion reads its own time
+ *   rt 1 <lag_us> <notify_us> | rt 0   run the MCU in real time by itself (run/step refused
+ *                          meanwhile; pin changes are logged), or stop it where it is
+ *   poll                   what the real-time board did since the last poll: the `step` reply
+ *                          (S and O lines), then "R <lag> <peak lag> <slipped> <slips> <busy>
+ *                          <wall> <nice>" (us; busy: wall time spent simulating, since
+ *                          `rt 1`; nice: the pacing thread's, -5 where allowed)
  *
  * Every reply ends with a line "ok" (or "err <reason>").
  */
+#define _GNU_SOURCE /* gettid */
 #include <errno.h>
 #include <math.h>
 #include <pthread.h>
@@ -58,6 +70,7 @@
 #include <stdlib.h>
 #include <string.h>
 #include <sys/eventfd.h>
+#include <sys/resource.h>
 #include <time.h>
 #include <unistd.h>
 
@@ -472,6 +485,7 @@ static int simulate(uint64_t cycles) {
  * RT_NOTIFY_US of board time passed since the last poll. A board more than `lag_us` behind
  * the wall clock lets its time slip (counted) instead of racing to catch up. */
 #define RT_SLICE_US 500
+#define RT_NICE (-5)
 #define RT_TICK_US 1000
 
 static pthread_mutex_t mu = PTHREAD_MUTEX_INITIALIZER;
@@ -485,7 +499,9 @@ static uint64_t rt_notify_cycles, rt_last_poll_cycle, rt_lag_peak_cycles;
 static uint64_t rt_busy_ns, rt_run_ns0;
 static unsigned rt_slips, rt_resets_seen;
 static int rt_notified;
+static int rt_nice;
 static char rt_error[160];
+static uint64_t rt_published_cycle; /* now_cycles() for readers without the lock (atomic) */
 
 static uint64_t mono_ns(void) {
     struct timespec ts;
@@ -510,11 +526,24 @@ static void rt_notify(void) {
 
 static void *rt_main(void *arg) {
     (void)arg;
+    /* the board is hardware: ahead of the host's processes where allowed (CAP_SYS_NICE) */
+    const id_t tid = (id_t)gettid();
+    if (setpriority(PRIO_PROCESS, tid, RT_NICE) != 0) { /* not allowed: stays as it was */ }
     pthread_mutex_lock(&mu);
+    errno = 0;
+    rt_nice = getpriority(PRIO_PROCESS, tid);
     while (!rt_quit) {
-        if (__atomic_load_n(&rt_waiting, __ATOMIC_ACQUIRE) > 0 || !rt_on || rt_failed) {
-            pthread_cond_wait(&rt_cv, &mu);  /* a command first, or nothing to run */
+        if (!rt_on || rt_failed) {
+            pthread_cond_wait(&rt_cv, &mu);  /* nothing to run */
             continue;
+        }
+        if (__atomic_load_n(&rt_waiting, __ATOMIC_ACQUIRE) > 0) {
+            /* a command first, but not for longer than a tick: its thread may not even be
+             * scheduled yet (a loaded machine), and the board must not wait for it */
+            uint64_t until = mono_ns() + RT_TICK_US * 1000u;
+            struct timespec ts = {(time_t)(until / 1000000000ull), (long)(until % 1000000000ull)};
+            pthread_cond_timedwait(&rt_cv, &mu, &ts);
+            if (__atomic_load_n(&rt_waiting, __ATOMIC_ACQUIRE) == 0) continue;
         }
         uint64_t ns = mono_ns();
         uint64_t target = rt_target(ns), cur = now_cycles();
@@ -533,6 +562,7 @@ static void *rt_main(void *arg) {
                 rt_failed = 1;
             }
             rt_busy_ns += mono_ns() - ns;
+            __atomic_store_n(&rt_published_cycle, now_cycles(), __ATOMIC_RELEASE);
             rt_notify();
             continue;
         }
@@ -588,6 +618,7 @@ static int rt_command(void) {
     rt_notified = 0;
     tx_len = outlog_len = 0;
     outlog = 1;
+    __atomic_store_n(&rt_published_cycle, now_cycles(), __ATOMIC_RELEASE);
     rt_on = 1;
     return 1;
 }
@@ -612,11 +643,11 @@ static int poll_command(void) {
         outf("O %llu %u %d\n", (unsigned long long)outlog_buf[i].t_us, outlog_buf[i].ch,
              outlog_buf[i].duty);
     }
-    outf("R %lld %llu %llu %u %llu %llu\n",
+    outf("R %lld %llu %llu %u %llu %llu %d\n",
          (long long)((int64_t)(target - cur) / (int64_t)CYCLES_PER_US),
          (unsigned long long)(rt_lag_peak_cycles / CYCLES_PER_US),
          (unsigned long long)(rt_slipped_cycles / CYCLES_PER_US), rt_slips,
-         (unsigned long long)(rt_busy_ns / 1000u), (unsigned long long)((ns - rt_run_ns0) / 1000u));
+         (unsigned long long)(rt_busy_ns / 1000u), (unsigned long long)((ns - rt_run_ns0) / 1000u), rt_nice);
     tx_len = outlog_len = 0;
     rt_resets_seen = resets;
     rt_last_poll_cycle = cur;
@@ -984,6 +1015,13 @@ const char *simrun_command(const char *line) {
     if (rt_thread_up) pthread_cond_broadcast(&rt_cv);
     pthread_mutex_unlock(&mu);
     return reply;
+}
+
+/* Where the board is, in us since the process started (as `poll`'s t_us), without waiting for
+ * the lock: as of the pacing thread's latest slice (real time) or the latest `rt 1`. */
+unsigned long long simrun_rt_now_us(void) {
+    return (unsigned long long)(__atomic_load_n(&rt_published_cycle, __ATOMIC_ACQUIRE) /
+                                CYCLES_PER_US);
 }
 
 /* The eventfd that becomes readable when the real-time board has news (-1 if none can be made). */

@@ -392,7 +392,9 @@ class Emulator(Generic[HostT]):
         # measured from the first pass: what ran between start() and here (the caller's own
         # set-up, in this event loop) held up the clock, not the board
         self.realtime = RealtimeMeter(asyncio.get_running_loop().time(), advanced_to)
-        while True:
+        # not `while True`: in Python 3.11 `wait_for` swallows a cancellation that lands as its
+        # inner wait completes, and a free-running board wakes this loop every few ms
+        while self._running:
             now = self.now()
             sent_before = self._telemetry_sent()
             stream = self._stream

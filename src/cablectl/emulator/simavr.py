@@ -13,7 +13,17 @@ the board model advances the simulated MCU in steps of at most :data:`STEP_US` o
 before each step the six ADC inputs are set from the SoftPots at the present actuator
 positions (each conversion in simavr adds the sensor noise), after it the PWM and direction
 pins' duties drive the actuators. The sketch's own clock is simavr's cycle count: no wall
-time is involved anywhere, so a run is deterministic for a seed.
+time is involved anywhere, so a run is deterministic for a seed (the FAST clock, the tests).
+
+Real time (a runner whose clock is the wall clock calls :meth:`SimavrBoard.run_free`): no
+lockstep; simrun's own thread runs the MCU paced against CLOCK_MONOTONIC, sleeping when ahead,
+and Python exchanges with it only when the board sent bytes, a pin changed or it reset (an
+eventfd wakes the runner), and at least every :data:`RT_NOTIFY_US` of board time: it takes
+the bytes, drives the plant through the pin changes at their board times, and gives the ADC
+inputs with their rates of change at the actuators' present speeds (each conversion
+extrapolates to its own time). Python's scheduling then no longer holds the board back; a
+board more than ``catchup_s`` behind the wall clock lets time slip, and the runner's meter
+reports where simavr actually is.
 """
 
 from __future__ import annotations
@@ -189,6 +199,8 @@ class RealtimeStats:
     """Wall time the pacing thread spent simulating, µs."""
     wall_us: int
     """Wall time since real time was switched on, µs."""
+    nice: int
+    """The pacing thread's nice value (-5 where the process may raise priorities, else its own)."""
 
 
 class SimrunProcess:
@@ -216,6 +228,8 @@ class SimrunProcess:
         lib.simrun_close.restype = None
         lib.simrun_rt_fd.argtypes = []
         lib.simrun_rt_fd.restype = ctypes.c_int
+        lib.simrun_rt_now_us.argtypes = []
+        lib.simrun_rt_now_us.restype = ctypes.c_ulonglong
         with SimrunProcess._lock:
             if SimrunProcess._open is not None:
                 raise UsageError("one firmware board per process: close the other one first")
@@ -284,6 +298,13 @@ class SimrunProcess:
         if fd < 0:
             raise LinkError("simavr runner: no eventfd")
         return fd
+
+    def live_us(self) -> int:
+        """Real time: where the board is now (µs, as :attr:`t_us`), without taking its lock."""
+        lib = self._lib
+        if lib is None:
+            raise LinkError("the simulated board is closed")
+        return int(lib.simrun_rt_now_us())
 
     def poll(self) -> tuple[StepResult, RealtimeStats]:
         """What the real-time board did since the last poll (pin changes always listed)."""
@@ -455,6 +476,10 @@ class SimavrFirmware(Firmware):
                 self.state = BoardState.BOOT
             self._observe(result.tx)
 
+    def live_board_us(self) -> int:
+        """Real time: the board time simavr has reached right now."""
+        return self._sim.live_us() + self._origin_us - self._sim_origin
+
     def _exchange(self) -> None:
         result, self.rt_stats = self._sim.poll()
         base = self._origin_us - self._sim_origin
@@ -605,10 +630,11 @@ class SimavrBoard(BoardModel):
 
     @property
     def now(self) -> float:
-        """The latest time the board was advanced to; real time: where simavr actually is."""
+        """The latest time the board was advanced to; real time: where simavr is right now
+        (which the runner compares with its clock: the board's lag, not the runner's)."""
         fw = self.firmware
         if isinstance(fw, SimavrFirmware) and fw.realtime:
-            return min(self._now, max(self._true_time(fw.board_us), self._sketch_start))
+            return max(self._true_time(fw.live_board_us()), self._sketch_start)
         return self._now
 
     def _pause(self) -> None:
@@ -670,6 +696,7 @@ class SimavrBoard(BoardModel):
                 "slipped_s": rt.slipped_us / 1e6,
                 "slips": rt.slips,
                 "busy": round(rt.busy_us / rt.wall_us, 3) if rt.wall_us else None,
+                "thread_nice": rt.nice,
             }
         return stats
 

@@ -191,3 +191,16 @@ async def test_meter_reports_where_a_free_running_board_is_not_the_clock() -> No
     assert factor is not None
     assert factor < 0.75  # the board's half, not the emulated clock's full speed
     assert "board_behind_real_time" in [e["event"] for e in logs]
+
+
+async def test_the_clock_loop_ends_on_stop_even_if_its_cancel_is_swallowed() -> None:
+    """Python 3.11's ``wait_for`` can swallow a cancel that lands as its wait completes (a
+    free-running board wakes the loop every few ms): the loop must end on stop regardless."""
+    emu = Emulator.memory(fast_params(), clock=ClockMode.REALTIME)
+    await emu.start()
+    main = emu._main
+    assert main is not None
+    emu._running = False  # what stop() does first; no cancel follows here
+    emu._wake.set()
+    await asyncio.wait_for(main, 5.0)
+    await emu.stop()

@@ -144,3 +144,28 @@ def test_path_moves_keep_every_commanded_shape_constant_curvature() -> None:
     arrived = run.time_s[np.nonzero(run.moving)[0][-1] + 1] - 1.195
     assert arrived <= 1.05 * travel / RATED
     assert plan.lead_axis == int(np.argmax(np.abs(path[-1] - path[0])))
+
+
+def test_parking_zeroes_an_arrived_axis_and_a_load_that_back_drives_it_unparks_it() -> None:
+    from cablectl.control.loop import ControlConfig
+
+    plant = ControlPlant(start_mm=[60.0] * 6, seed=4)
+    loop = ControlLoop(ControlConfig(park_band_mm=0.015, unpark_band_mm=0.05))
+    run_closed_loop(loop, plant, 0.2, start_time_s=1.0)
+    loop.set_target([70.0] * 6, 1.195)
+    run = run_closed_loop(loop, plant, 6.0, start_time_s=1.2)
+    assert not loop.moving
+    # Axes that reached the band are parked: duty 0 for the last second, and still there.
+    parked = [i for i in range(6) if np.all(run.duty[-200:, i] == 0.0)]
+    assert len(parked) >= 2, run.duty[-5:]
+    assert np.abs(run.true_mm[-1, parked] - 70.0).max() < 0.03
+    # A load back-drives a parked axis (as duty): past the unpark band the PID holds it again.
+    axis = parked[0]
+    load = [0.0] * 6
+    load[axis] = 150.0
+    plant.bank.disturbance_duty = load
+    held = run_closed_loop(loop, plant, 3.0, start_time_s=7.2)
+    assert np.any(held.duty[:, axis] != 0.0)
+    assert abs(held.true_mm[-1, axis] - 70.0) < 0.1
+    others = [i for i in parked if i != axis]
+    assert np.all(held.duty[:, others] == 0.0)  # the other parked axes stay parked

@@ -188,13 +188,15 @@ class ControlConfig(BaseModel):
         ),
     )
     park_band_mm: float = Field(
-        default=0.015,
+        default=0.0,
         ge=0.0,
         description=(
             "After a move has arrived, an axis whose filtered error (park_filter_s) is within"
             " this, mm, is parked: duty 0, its PID paused (the actuators are self-locking, so"
-            " it stays put; 0: never park, hold with the PID). Small: a cable 0.05 mm off moves"
-            " the tip by over half a millimetre."
+            " it stays put; 0, the default: never park, hold with the PID). A parked cable stays"
+            " up to this far off, and 0.015 mm of cable moves the tip by ~0.2 mm: the calibrated"
+            " demo's tip error went from 0.1 to 0.3 mm with it; the measurement observer alone"
+            " keeps the holding duty below the actuators' deadband."
         ),
     )
     unpark_band_mm: float = Field(

@@ -117,20 +117,15 @@ def test_measurement_observer_cuts_noise_and_tracks_a_ramp_without_lag() -> None
     rng = np.random.default_rng(11)
     noise = 0.05 * rng.standard_normal(4000)
 
-    def p_term_std(gain: float, speed: float) -> float:
+    def p_term_std(gain: float) -> float:
         pid = PidController(bare(kp=1.0, measurement_gain=gain))
-        outs = [
-            pid.step(50.0 + speed * k * DT, 50.0 + speed * k * DT + n, k * DT, velocity_ff=speed)
-            for k, n in enumerate(noise)
-        ]
+        outs = [pid.step(50.0, 50.0 + n, k * DT) for k, n in enumerate(noise)]
         return float(np.std(outs[100:]))
 
-    raw = p_term_std(1.0, 2.0)
+    raw = p_term_std(1.0)
     assert raw == pytest.approx(0.05, rel=0.1)
-    # While the profile moves, α = 0.3 with β = α²/(2 − α): the P term sees ~0.45 σ...
-    assert p_term_std(0.3, 2.0) < 0.5 * raw
-    # ...and at standstill the raw reading (the hold's accuracy comes first).
-    assert p_term_std(0.3, 0.0) == pytest.approx(raw, rel=0.05)
+    # α = 0.3 with β = α²/(2 − α): the position the P term sees is ~0.45 σ.
+    assert p_term_std(0.3) < 0.5 * raw
     # A steady motion (5 mm/s, the actuator's speed) is tracked with no lag at all: the P
     # term sees the true error, and the D term the true rate.
     pid = PidController(bare(kp=1.0, kd=1.0, measurement_gain=0.3))

@@ -136,12 +136,10 @@ class PidGains(BaseModel):
         gt=0.0,
         le=1.0,
         description=(
-            "Gain of the α–β observer that filters the measurement the P and D terms see while"
-            " the profile moves (1: the raw reading). Below 1 the position is predicted with the"
-            " filtered rate and corrected by this fraction of the innovation: sensor noise"
-            " shrinks, a steady motion is tracked without lag. At standstill the raw reading is"
-            " used: held through the observer, the calibrated demo's tip landed 0.4 mm off"
-            " instead of 0.1 mm."
+            "Gain of the α–β observer that filters the measurement the P and D terms see (1:"
+            " the raw reading). Below 1 the position is predicted with the filtered rate and"
+            " corrected by this fraction of the innovation: sensor noise shrinks, a steady"
+            " motion is tracked without lag."
         ),
     )
     ff_gain: float = Field(
@@ -307,7 +305,7 @@ class PidController:
             if not dt > 0.0:
                 self._guarded += 1
                 return self._output
-            if self._mgain < 1.0 and velocity_ff != 0.0:
+            if self._mgain < 1.0:
                 predicted = self._last_meas + self._rate * dt
                 innovation = measurement - predicted
                 measurement = predicted + self._mgain * innovation

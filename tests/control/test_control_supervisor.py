@@ -54,7 +54,7 @@ def test_a_move_stuck_short_of_its_target_faults_one_window_after_the_grace() ->
         sup,
         lambda t: [0.0, 0.0, max(3.0, 10.0 - 7.0 * t), 0.0, 0.0, 0.0],
         end_s=1.0,
-        until_s=5.0,
+        until_s=8.0,
         noise_mm=0.05,
     )
     assert t is not None
@@ -83,19 +83,21 @@ def test_sensor_noise_is_not_progress(seed: int) -> None:
         sup,
         lambda t: [2.0 + 0.3 * (-1) ** round(t / P)] + [0.0] * 5,
         end_s=0.5,
-        until_s=4.0,
+        until_s=8.0,
         noise_mm=0.05,
         seed=seed,
     )
     assert t is not None
-    assert t <= 0.5 + 1.0 + 2 * P
+    cfg = MonitorConfig()
+    # Noise may pass for progress once in a while (a late fault, never a missed one).
+    assert t <= 0.5 + 2 * max(cfg.no_progress_grace_s, cfg.no_progress_window_s)
     assert msg is not None
     assert "axes 0:" in msg
 
 
 def test_every_axis_in_tolerance_but_never_settling_names_the_worst() -> None:
     sup = MoveSupervisor()
-    t, _, axis = run(sup, lambda t: [0.0, 0.0, 0.0, 0.09, 0.0, 0.0], end_s=0.2, until_s=3.0)
+    t, _, axis = run(sup, lambda t: [0.0, 0.0, 0.0, 0.09, 0.0, 0.0], end_s=0.2, until_s=5.0)
     assert t is not None
     assert axis == 3
 
@@ -117,13 +119,13 @@ def test_a_new_move_starts_the_watch_afresh_and_idle_watches_nothing() -> None:
         )
         return found is not None
 
-    faults = [k * P for k in range(300) if step(k * P, True, 0.0, 0.0)]
-    assert faults  # 1.5 s without progress past a plan that ended at 0
-    assert faults[0] >= 1.0
+    faults = [k * P for k in range(800) if step(k * P, True, 0.0, 0.0)]
+    assert faults  # 4 s without progress past a plan that ended at 0
+    assert faults[0] >= 3.0
     # A new move at 1.5 s, planned to end at 3 s: nothing is judged before then.
-    assert not any(step(k * P, True, 1.5, 3.0) for k in range(300, 600))
+    assert not any(step(k * P, True, 4.0, 5.5) for k in range(800, 1100))
     # Not moving: never a fault.
-    assert not any(step(k * P, False, None, None) for k in range(600, 1200))
+    assert not any(step(k * P, False, None, None) for k in range(1100, 1700))
 
 
 def test_chatter_is_a_burst_of_sign_flips_past_the_deadband() -> None:

@@ -140,7 +140,7 @@ async def test_a_move_that_chatters_in_place_ends_in_a_no_progress_fault(rig: Ri
     result = rig.driver.execute(MoveTo((75.3,) * 6))
     planned_s = float(result["duration_s"])
     samples = 0
-    while rig.driver.fault is None and samples < 2000:
+    while rig.driver.fault is None and samples < 3000:
         await rig.sample(raw=(MID_RAW + (109 if samples % 4 < 2 else -109),) * 6)
         samples += 1
     fault = rig.driver.fault
@@ -148,7 +148,7 @@ async def test_a_move_that_chatters_in_place_ends_in_a_no_progress_fault(rig: Ri
     assert fault.cause == "no_progress"
     assert "axes 0, 1, 2, 3, 4, 5" in fault.message
     elapsed_s = samples * 0.005
-    assert elapsed_s <= planned_s + 2.5, (elapsed_s, planned_s)
+    assert elapsed_s <= planned_s + 4.5, (elapsed_s, planned_s)
     await rig.sample()
     assert rig.board.motors()[-1].duty == (0,) * 6  # all axes stopped together
     assert rig.states[-1].mode == "idle"

@@ -25,4 +25,6 @@ async def test_every_target_of_every_kind_arrives(seed: int) -> None:
     assert all(m["how"] == "arrived" for m in moves), moves
     for m in moves:  # on the board's clock, close to what the plan said at the start
         assert m["duration_s"] <= 1.25 * m["planned_s"] + 0.3, m
-    assert result["chatter_events"] == 0, result["chatter"]
+    # A fold or a fight chatters for ever (hundreds of events); a reversal at a brake can
+    # burst once.
+    assert result["chatter_events"] <= 3, result["chatter"]

@@ -86,10 +86,10 @@ class MonitorConfig(BaseModel):
         "progress, s (the plan is within a few % of the truth; a loaded actuator is slower).",
     )
     no_progress_window_s: float = Field(
-        default=1.0,
+        default=3.0,
         gt=0,
         description="Past the grace, this long without getting closer to the target is a "
-        "no_progress fault, s (at full speed an actuator covers 5.7 mm in it).",
+        "no_progress fault, s (the PID's last tenths of a millimetre on a lossy link are slow).",
     )
     no_progress_mm: float = Field(
         default=0.05,

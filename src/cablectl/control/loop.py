@@ -899,7 +899,8 @@ class ControlLoop:
         tau = self._config.settle_filter_s
         alpha = gap / (tau + gap) if gap < math.inf else 1.0
         # Parking: only once the move has arrived, never while a move or trajectory runs.
-        park = self._mode == "holding" and not self._moving and self._config.park_band_mm > 0.0
+        parking = self._config.park_band_mm > 0.0  # off: no park filter in the hot path
+        park = parking and self._mode == "holding" and not self._moving
         if not park and (any(self._parked) or any(self._park_blocked)):
             self._unpark_all()
         ptau = self._config.park_filter_s
@@ -915,8 +916,12 @@ class ControlLoop:
                 in_position = False
                 continue
             sp = setpoints[i]
-            pe = park_err[i] = park_err[i] + park_alpha * ((sp - m) - park_err[i])
-            out = 0.0 if park and self._park(i, pe) else self._pids[i].step(sp, m, now, vff[i])
+            if parking:
+                pe = park_err[i] = park_err[i] + park_alpha * ((sp - m) - park_err[i])
+                parked = park and self._park(i, pe)
+                out = 0.0 if parked else self._pids[i].step(sp, m, now, vff[i])
+            else:
+                out = self._pids[i].step(sp, m, now, vff[i])
             if i == bang_axis:
                 # The lead runs (and brakes) at full duty: bang-bang, not the PID's estimate.
                 out = 1000.0 if vff[i] > 0.0 else -1000.0

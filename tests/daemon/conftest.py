@@ -13,7 +13,8 @@ from daemon_rig import Rig
 
 from cablectl.client import CablectlClient
 from cablectl.daemon.app import Daemon
-from cablectl.daemon.config import ApiConfig, DaemonConfig, LinkConfig
+from cablectl.calibration.emulated import link_config_for
+from cablectl.daemon.config import ApiConfig, DaemonConfig
 from cablectl.emulator import BoardModel, BoardParams, ClockMode, Emulator, EmulatorParams
 
 #: The board behind the pty: the Python model of the firmware, or the compiled firmware in
@@ -63,13 +64,6 @@ async def fast_rig(backend: str) -> AsyncIterator[Rig]:
     async for r in _rig(ClockMode.FAST, lockstep_timeout_s=LOCKSTEP_PATIENCE_S, backend=backend):
         yield r
 
-
-# Emulated time in FAST mode runs many times faster than the host's clock and pauses while
-# it waits for the host, and the firmware under simavr lets emulated time slip when the
-# machine cannot keep up: the board clock is not physical time there, so a sample's age on
-# the host clock means nothing and the stale-sample filter is off (it is tested in real
-# time on the model board, and on a scripted board in test_link.py).
-_FAST_MAX_AGE_MS = 1e9
 
 
 @pytest.fixture
@@ -127,15 +121,18 @@ async def _rig(
         tick_s=tick_s,
     )
     await emulator.start()
+    # On the FAST clock emulated time is not physical time (link_config_for), and the firmware
+    # under simavr lets emulated time slip when the machine cannot keep up: a sample's age on
+    # the host clock means nothing there and the stale-sample filter is off (it is tested in
+    # real time on the model board, and on a scripted board in test_link.py).
     config = DaemonConfig(
-        link=LinkConfig(
+        link=link_config_for(
+            clock,
             port=link,
             handshake_timeout_s=handshake_timeout_s,
             backoff_min_s=0.1,
             backoff_max_s=0.5,
-            max_sample_age_ms=_FAST_MAX_AGE_MS
-            if clock is ClockMode.FAST or backend == "firmware"
-            else None,
+            **({"max_sample_age_ms": 1e9} if backend == "firmware" else {}),
         ),
         api=ApiConfig(socket=os.path.join(workdir, "api.sock")),
     )

@@ -24,7 +24,14 @@ from cablectl.daemon.config import ApiConfig, BoardSettings, DaemonConfig, LinkC
 from cablectl.emulator import ClockMode, Emulator, EmulatorParams
 from cablectl.emulator.control import serve_control
 
-__all__ = ["EmulatedRig", "emulated_rig"]
+__all__ = ["EmulatedRig", "emulated_rig", "link_config_for"]
+
+#: How long the daemon hears nothing from a board on the FAST clock before it calls the link
+#: lost, s. That board is this process's emulator, not a real-time device: a busy machine keeps
+#: it off the CPU for a second or more at a time (two CPU-bound processes and three rigs on two
+#: cores: 0.5 s silences cancelled moves), and emulated time then just waits. A hung board is
+#: still seen (after this long, or at once when its watchdog reboots it and it says so).
+FAST_TELEMETRY_TIMEOUT_S = 10.0
 
 
 @dataclass(slots=True)
@@ -36,6 +43,19 @@ class EmulatedRig:
     client: CablectlClient
     control_socket: str
     workdir: str
+
+
+def link_config_for(clock: ClockMode, **fields: Any) -> LinkConfig:
+    """The daemon's link settings for an emulator on ``clock`` (``fields``: the rest).
+
+    On the FAST clock emulated time is not physical time: a sample's age on the host clock
+    means nothing (the stale-sample filter is off) and a silence on the host clock is the
+    machine being busy rather than the board (:data:`FAST_TELEMETRY_TIMEOUT_S`).
+    """
+    if clock is ClockMode.FAST:
+        fields.setdefault("max_sample_age_ms", 1e9)
+        fields.setdefault("telemetry_timeout_s", FAST_TELEMETRY_TIMEOUT_S)
+    return LinkConfig(**fields)
 
 
 @contextlib.asynccontextmanager
@@ -50,8 +70,7 @@ async def emulated_rig(
     The board's soft limits sit ``soft_limit_margin_mm`` inside the stroke (negative:
     outside); they are set in raw units from the calibration in force at connect time. The
     sweeps keep every rod 6.5 mm inside the nominal stroke, which covers what an
-    uncalibrated SoftPot misreads. With the FAST clock, emulated time is not physical time:
-    the daemon's stale-sample filter is off (as in the test rigs).
+    uncalibrated SoftPot misreads. The daemon's link settings are :func:`link_config_for`'s.
     """
     workdir = tempfile.mkdtemp(prefix="cbl-", dir="/tmp")  # AF_UNIX paths are short
     link = os.path.join(workdir, "board")
@@ -61,7 +80,7 @@ async def emulated_rig(
     await emulator.start()
     server = await serve_control(control, emulator)
     config = DaemonConfig(
-        link=LinkConfig(port=link, max_sample_age_ms=1e9 if clock is ClockMode.FAST else None),
+        link=link_config_for(clock, port=link),
         api=ApiConfig(socket=os.path.join(workdir, "api.sock")),
         board=BoardSettings(soft_limit_margin_mm=soft_limit_margin_mm),
     )

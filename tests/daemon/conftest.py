@@ -11,9 +11,9 @@ from collections.abc import AsyncIterator
 import pytest
 from daemon_rig import Rig
 
+from cablectl.calibration.emulated import link_config_for
 from cablectl.client import CablectlClient
 from cablectl.daemon.app import Daemon
-from cablectl.calibration.emulated import link_config_for
 from cablectl.daemon.config import ApiConfig, DaemonConfig
 from cablectl.emulator import BoardModel, BoardParams, ClockMode, Emulator, EmulatorParams
 

@@ -65,7 +65,6 @@ async def fast_rig(backend: str) -> AsyncIterator[Rig]:
         yield r
 
 
-
 @pytest.fixture
 async def short_handshake_rig() -> AsyncIterator[Rig]:
     """As ``fast_rig`` on the model board, with a 1 s handshake timeout (a connection soon

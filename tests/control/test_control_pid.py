@@ -136,6 +136,31 @@ def test_measurement_observer_cuts_noise_and_tracks_a_ramp_without_lag() -> None
     assert out == pytest.approx(0.2, abs=1e-3)
 
 
+@pytest.mark.parametrize("gap_s", [0.002, 0.035, 0.1])
+def test_measurement_observer_follows_in_the_same_time_whatever_the_sample_gaps(
+    gap_s: float,
+) -> None:
+    """A lossy link lets one sample in seven through (35 ms gaps); 500 Hz gives 2 ms ones.
+
+    The observer's gains are per 5 ms of board time, compounded over each gap: the rate it
+    sees (here the D term, kd = 1) reaches a new speed in the same time. With per-sample
+    gains, 35 ms gaps made it 7x slower (0.84 mm/s of 2 after 0.35 s): the lossy-link moves
+    overshot and limit-cycled at the target.
+    """
+
+    def rate_after(dt: float, t_end: float) -> float:
+        pid = PidController(bare(kd=1.0, measurement_gain=0.3))
+        out, t = 0.0, 0.0
+        while t <= t_end + 1e-9:
+            out = pid.step(0.0, 2.0 * t, t)  # the axis starts to move at 2 mm/s
+            t += dt
+        return -out  # kd · (0 − rate)
+
+    dense = rate_after(0.005, 0.35)
+    assert dense == pytest.approx(2.0, rel=0.05)
+    assert rate_after(gap_s, 0.35) == pytest.approx(dense, rel=0.08)
+
+
 def test_feed_forward_is_gain_times_velocity() -> None:
     pid = PidController(bare(ff_gain=175.0))
     assert pid.step(10.0, 10.0, 0.0, velocity_ff=2.0) == pytest.approx(350.0)

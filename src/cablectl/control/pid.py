@@ -51,6 +51,8 @@ __all__ = ["AntiWindup", "PidController", "PidGains"]
 AntiWindup = Literal["back_calculation", "conditional"]
 
 _CRAWL_MM_S = 0.2  # profile speeds below this get the deadband offset only as at standstill
+#: The time step the observer's ``measurement_gain`` is stated for, s (one sample at 200 Hz).
+OBSERVER_STEP_S = 0.005
 
 
 class PidGains(BaseModel):
@@ -137,9 +139,11 @@ class PidGains(BaseModel):
         le=1.0,
         description=(
             "Gain of the α–β observer that filters the measurement the P and D terms see (1:"
-            " the raw reading). Below 1 the position is predicted with the filtered rate and"
-            " corrected by this fraction of the innovation: sensor noise shrinks, a steady"
-            " motion is tracked without lag."
+            " the raw reading), per 5 ms of board time. Below 1 the position is predicted"
+            " with the filtered rate and corrected by this fraction of the innovation: sensor"
+            " noise shrinks, a steady motion is tracked without lag. A longer gap between"
+            " samples (a lossy link, another rate) compounds it, so that the observer's time"
+            " constants are the same in seconds whatever gets through."
         ),
     )
     ff_gain: float = Field(
@@ -184,6 +188,8 @@ class PidController:
         "_imotion",
         "_integral",
         "_kd",
+        "_keep_pos",
+        "_keep_rate",
         "_ki",
         "_kp",
         "_last_error",
@@ -220,6 +226,10 @@ class PidController:
         self._db_err = g.deadband_error_mm
         self._ff = g.ff_gain
         self._mgain = g.measurement_gain
+        # What the α–β observer keeps of its prediction per OBSERVER_STEP_S: 1 − α, and 1 − β
+        # with the steady-state α–β relation β = α²/(2 − α).
+        self._keep_pos = 1.0 - g.measurement_gain
+        self._keep_rate = 1.0 - g.measurement_gain**2 / (2.0 - g.measurement_gain)
 
     @property
     def gains(self) -> PidGains:
@@ -306,11 +316,17 @@ class PidController:
                 self._guarded += 1
                 return self._output
             if self._mgain < 1.0:
+                # Gains per OBSERVER_STEP_S compounded over dt: with per-sample gains, a link
+                # that lets one sample in seven through made the rate 7x slower to follow
+                # (0.7 s): the axes overshot and limit-cycled by ±1.7 mm at the target.
+                steps = dt * (1.0 / OBSERVER_STEP_S)
+                alpha = 1.0 - self._keep_pos**steps
+                beta = 1.0 - self._keep_rate**steps
                 predicted = self._last_meas + self._rate * dt
                 innovation = measurement - predicted
-                measurement = predicted + self._mgain * innovation
+                measurement = predicted + alpha * innovation
                 error = setpoint - measurement
-                self._rate += (self._mgain * self._mgain / (2.0 - self._mgain)) * innovation / dt
+                self._rate += beta * innovation / dt
             else:
                 raw_rate = (measurement - self._last_meas) / dt
                 self._rate += (dt / (self._d_alpha_tf + dt)) * (raw_rate - self._rate)

@@ -158,3 +158,30 @@ async def test_a_trajectory_longer_than_the_limit_is_refused_naming_the_first_po
     assert isinstance(info.value.data, dict)
     assert info.value.data["point_index"] == 41
     assert "limit" in info.value.data["reason"]
+
+
+async def test_get_status_after_a_reply_shows_what_it_replied(ideal_fast_rig: Rig) -> None:
+    """protocol.md §2.4, read-your-writes: no retry loop needed after a command's reply.
+
+    ``follow_trajectory`` replies on the real-time process's "started" event, which comes
+    before the state that shows the trajectory: the status read next lacked it (seen on a
+    busy machine) until get_status waited for that state.
+    """
+    rig = ideal_fast_rig
+    for k in range(3):
+        points = [
+            {"t_s": 0.0, "arcs": [[0.0, 0.0], [0.0, 0.0]]},
+            {"t_s": 4.0, "arcs": [[0.3 + 0.1 * k, 0.5], [0.0, 0.0]]},
+        ]
+        reply = await rig.client.follow_trajectory({"points": points})
+        status = await rig.client.get_status()
+        progress = status["trajectory"]
+        assert progress is not None, f"try {k}: follow_trajectory started, status shows none"
+        assert progress["duration_s"] == pytest.approx(reply["duration_s"])
+        assert not progress["done"]
+        assert (await rig.client.wait_until_arrived(60))["arrived"] is True
+        await rig.client.set_arcs([(0.0, 0.0), (0.0, 0.0)])
+        targets = [a["target_mm"] for a in (await rig.client.get_status())["axes"]]
+        done = await rig.client.wait_until_arrived(60)
+        assert done["arrived"] is True
+        assert targets == pytest.approx([a["target_mm"] for a in done["status"]["axes"]])

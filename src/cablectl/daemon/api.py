@@ -259,6 +259,7 @@ def build_dispatcher(
     @rpc.method("get_status")
     async def get_status(params: NoParams, ctx: ClientContext) -> dict[str, Any]:
         """Link, board, axes, errors and loop statistics."""
+        await controller.caught_up()
         return status_cache.get(len(subs))
 
     @rpc.method("get_config")

@@ -78,6 +78,8 @@ _log = structlog.get_logger("cablectl.controller")
 ERROR_HISTORY = 20
 AXIS_COUNT = 6
 _IN_FLIGHT = 1 << 62
+#: How long get_status waits for the real-time process's state to show what it replied, s.
+STATE_CATCH_UP_S = 0.5
 
 
 @dataclass(frozen=True, slots=True)
@@ -111,6 +113,10 @@ class Controller:
         #: Set once telemetry flows on a ready link (cleared when the link goes down).
         self.sampling = asyncio.Event()
         self._event_waiters: dict[str, list[asyncio.Future[Event]]] = {}
+        #: The oldest state seq that shows every event received so far (see :meth:`caught_up`).
+        self._needed_seq = 0
+        self._current = asyncio.Event()
+        self._current.set()
 
     # -- the real-time side's reports -------------------------------------------------------
 
@@ -126,8 +132,36 @@ class Controller:
             self.sampling.clear()
         if state.command_id >= self._awaited_command and not state.moving:
             self.idle.set()
+        if self._shows_everything(state):
+            self._current.set()
+
+    def _shows_everything(self, state: LoopState) -> bool:
+        # _IN_FLIGHT: a command's reply is still to come, and then counts only from its id on
+        awaited = self._awaited_command
+        return state.seq >= self._needed_seq and (
+            awaited == _IN_FLIGHT or state.command_id >= awaited
+        )
+
+    async def caught_up(self, timeout_s: float = STATE_CATCH_UP_S) -> None:
+        """Wait (at most ``timeout_s``) for a state that shows every reply and event seen.
+
+        A client that had a command's reply (or ``follow_trajectory``'s start) then reads a
+        status that includes it. The state carrying it follows within a loop period, and
+        one dropped for a busy API process is replaced by the next; a real-time process
+        that went away (its seq starts again) costs the timeout once.
+        """
+        state = self.rt.state
+        if state is not None and self._shows_everything(state):
+            return
+        self._current.clear()
+        try:
+            async with asyncio.timeout(timeout_s):
+                await self._current.wait()
+        except TimeoutError:
+            self._needed_seq = 0
 
     def _on_event(self, event: Event) -> None:
+        self._needed_seq = max(self._needed_seq, event.after_seq + 1)
         for waiter in self._event_waiters.pop(event.kind, []):
             if not waiter.done():
                 waiter.set_result(event)

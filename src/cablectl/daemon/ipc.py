@@ -177,6 +177,8 @@ class Event:
     source: str
     message: str
     fields: dict[str, Any] = field(default_factory=dict)
+    #: The seq of the newest state published before it: a later state shows its effect.
+    after_seq: int = 0
 
 
 @dataclass(frozen=True, slots=True)

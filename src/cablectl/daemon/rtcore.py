@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import structlog
@@ -125,7 +125,8 @@ class LoopDriver:
         self.positions_mm: tuple[float, ...] | None = None
         self.last_move: MoveRecord | None = None
         self._publish = publish
-        self._emit = emit
+        self._emit_to = emit
+        self._emit = None if emit is None else self._emit_stamped
         self._period_s = 1.0 / config.board.sample_rate_hz
         self._seq = 0
         self._command_id = 0
@@ -188,6 +189,10 @@ class LoopDriver:
             fault=self.fault,
             trajectory=None if st.trajectory is None else _progress_json(st.trajectory),
         )
+
+    def _emit_stamped(self, event: Event) -> None:
+        if self._emit_to is not None:
+            self._emit_to(replace(event, after_seq=self._seq))
 
     def _published(self, status: ControlStatus | None = None) -> None:
         if self._publish is not None:

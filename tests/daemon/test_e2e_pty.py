@@ -256,6 +256,7 @@ async def test_unplug_mid_move_stops_motors_and_daemon_reconnects(rig: Rig) -> N
     assert status["moving"] is False  # the interrupted move is cancelled, not resumed blindly
     # The rebooted board's clock started again near 0: the loop takes the new time base.
     before, timing0 = status["loop"], status["timing"]
+    board0 = rig.emulator.stats()["sent"] or {}
     await rig.client.set_arcs([(0.5, 1.0), (0.0, 0.0)])
     done = await rig.client.wait_until_arrived(30)
     assert done["arrived"] is True
@@ -267,7 +268,11 @@ async def test_unplug_mid_move_stops_motors_and_daemon_reconnects(rig: Rig) -> N
     # Frames lost on the wire (a busy machine kept the daemon from reading, and the pty
     # overflowed) are counted by their SEQ gaps: not a time-base error either.
     lost = done["status"]["link"]["frames_lost"] - status["link"]["frames_lost"]
-    assert after["missed_samples"] - before["missed_samples"] - skipped - lost < 20
+    # Instants the board itself passed over, late (the in-process model board when a busy
+    # machine kept this process off the CPU; the firmware does not count them).
+    board1 = rig.emulator.stats()["sent"] or {}
+    unsent = board1.get("instants_skipped", 0) - board0.get("instants_skipped", 0)
+    assert after["missed_samples"] - before["missed_samples"] - skipped - lost - unsent < 20
     assert after["samples"] > before["samples"] + 50
 
 

@@ -17,7 +17,7 @@ from cablectl.emulator import ClockMode, Emulator
 from cablectl.emulator.control import serve_control
 from cablectl.errors import ApiError
 from cablectl.kinematics import RobotGeometry
-from cablectl.protocol import Fault, FaultCode, Hello, Identify, MotorCommand, Telemetry
+from cablectl.protocol import Fault, FaultCode, Hello, Identify, MotorCommand, ResetCause, Telemetry
 from cablectl.rpc import ErrorCode, RpcClient
 from fwbuild import firmware_backend
 
@@ -139,8 +139,13 @@ async def _drive_cli_emulator(link: str, control: str) -> None:
     host, writer = await AsyncHost.on_serial(link)
     client = await RpcClient.connect_unix(control)
     try:
+        # The open resets the board (external). The power-on IDENTIFY may come first: it left
+        # the board before the open and can be on its way still (the firmware in simavr, read
+        # late on a busy machine; on an Uno, the USB chip's buffer).
         ident = await host.wait_type(Identify, limit_s=5)
-        assert ident.reset_cause == 2  # external: the open reset it
+        if ident.reset_cause == ResetCause.POWER_ON:
+            ident = await host.wait_type(Identify, limit_s=5)
+        assert ident.reset_cause == ResetCause.EXTERNAL
         host.send(Hello())
         await host.wait_type(Telemetry, limit_s=5)
         truth = await client.call("get_truth")

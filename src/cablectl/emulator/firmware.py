@@ -77,7 +77,7 @@ class BoardPins(Protocol):
 class FirmwareCounters:
     """Frames the firmware sent, by kind."""
 
-    __slots__ = ("faults", "frames", "nacks", "telemetry", "watchdog_trips")
+    __slots__ = ("faults", "frames", "instants_skipped", "nacks", "telemetry", "watchdog_trips")
 
     def __init__(self) -> None:
         self.frames = 0
@@ -85,6 +85,8 @@ class FirmwareCounters:
         self.nacks = 0
         self.faults = 0
         self.watchdog_trips = 0
+        #: Sample instants passed over because the board was late (a stall): never sent.
+        self.instants_skipped = 0
 
     def as_dict(self) -> dict[str, int]:
         """Plain-int snapshot."""
@@ -94,6 +96,7 @@ class FirmwareCounters:
             "nacks": self.nacks,
             "faults": self.faults,
             "watchdog_trips": self.watchdog_trips,
+            "instants_skipped": self.instants_skipped,
         }
 
 
@@ -214,6 +217,7 @@ class Firmware:
             # older ones are skipped; the grid keeps its phase (protocol.md §1.5)
             while self._sample_time(self._sample_index + 1) <= self.now_us:
                 self._sample_index += 1
+                self.counters.instants_skipped += 1
             self._sample(self._sample_time(self._sample_index))
             self._sample_index += 1
             self._next_sample_us = self._sample_time(self._sample_index)

@@ -337,6 +337,7 @@ def build_dispatcher(
         """
         with contextlib.suppress(TimeoutError):
             await asyncio.wait_for(controller.idle.wait(), params.timeout_s)
+        await controller.caught_up()  # the events of the move's end (a fault) are in it too
         status = controller.status(subscribers=len(subs)).model_dump(mode="json")
         return {"arrived": controller.move_arrived(), "status": status}
 

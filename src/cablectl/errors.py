@@ -42,6 +42,19 @@ class VersionMismatchError(RemoteProtocolError):
         self.theirs = theirs
 
 
+class ChannelCountMismatchError(RemoteProtocolError):
+    """The board has another number of channels than the robot description drives."""
+
+    def __init__(self, expected: int, reported: int) -> None:
+        super().__init__(
+            f"the board reports {reported} channels (IDENTIFY.channel_count) but the robot "
+            f"description drives {expected}: connect the board the robot file names, or fix "
+            "the actuator maps"
+        )
+        self.expected = expected
+        self.reported = reported
+
+
 class LinkError(CablectlError):
     """The transport to the board failed: port gone, I/O error, no answer."""
 

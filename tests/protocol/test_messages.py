@@ -165,15 +165,17 @@ def test_motor_duty_beyond_1000_is_encodable_but_invalid() -> None:
         lambda: Hello(-1),
         lambda: MotorCommand((0, 0, 0, 0, 0, 32768)),
         lambda: MotorCommand((0, 0, 0, 0, 0, -32769)),
-        lambda: MotorCommand((0, 0, 0, 0, 0)),
-        lambda: MotorCommand((0,) * 7),
+        lambda: MotorCommand(()),
+        lambda: MotorCommand((0,) * 17),  # more channels than a mask holds
         lambda: MotorCommand(5),  # type: ignore[arg-type]
         lambda: MotorCommand("abcdef"),  # type: ignore[arg-type]
         lambda: MotorCommand((0.5, 0, 0, 0, 0, 0)),  # type: ignore[arg-type]
         lambda: Ping(1 << 32),
         lambda: Ping(1.0),  # type: ignore[arg-type]
         lambda: BoardConfig(sample_rate_hz=65536),
-        lambda: BoardConfig(soft_max=(1, 2, 3)),
+        lambda: BoardConfig(soft_max=(1, 2, 3)),  # 3 values beside soft_min's 6
+        lambda: Telemetry(0, (0,) * 9, (0,) * 8, 0, 0, 0, 0),
+        lambda: Telemetry(0, (0,) * 8, (0,) * 8, 0, 256, 0, 0),  # 8 channels: u8 masks
         lambda: Telemetry(0, (0,) * 6, (0,) * 6, 256, 0, 0, 0),
         lambda: Fault(1, 0, 0, -1),
     ],

@@ -18,7 +18,7 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass, field
 
-from cablectl.errors import LocalProtocolError, VersionMismatchError
+from cablectl.errors import ChannelCountMismatchError, LocalProtocolError, VersionMismatchError
 from cablectl.protocol import (
     PROTOCOL_VERSION,
     Ack,
@@ -135,7 +135,7 @@ class BoardRefused:
     """The board speaks a protocol version this host does not: the session is over."""
 
     identify: Identify
-    error: VersionMismatchError
+    error: VersionMismatchError | ChannelCountMismatchError
 
 
 @dataclass(frozen=True, slots=True)
@@ -213,6 +213,9 @@ class HostSession:
     _handshake_since: float | None = field(init=False, default=None)
 
     # -- outgoing -------------------------------------------------------------------------
+
+    def __post_init__(self) -> None:
+        self._decoder.channels = self.board_config.channels()
 
     def _send(self, message: Message) -> bytes:
         self.stats.frames_sent += 1
@@ -349,6 +352,16 @@ class HostSession:
                     self.identify = msg
                     error = VersionMismatchError(PROTOCOL_VERSION, msg.protocol_version)
                     events.append(BoardRefused(msg, error))
+                    continue
+                expected = self.board_config.channels()
+                if msg.channel_count != expected:
+                    # the frames' LEN follows the channel count: never drive such a board
+                    self.state = LinkState.REFUSED
+                    self._pending.clear()
+                    self.identify = msg
+                    events.append(
+                        BoardRefused(msg, ChannelCountMismatchError(expected, msg.channel_count))
+                    )
                     continue
                 events.extend(self._identified(msg, now, reply))
             elif isinstance(msg, Ack):

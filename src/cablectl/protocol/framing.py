@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 from cablectl.errors import LocalProtocolError
 from cablectl.protocol.crc import crc16_mcrf4xx
-from cablectl.protocol.messages import MESSAGE_CLASSES, Direction, Message, MsgType
+from cablectl.protocol.messages import CHANNELS, MESSAGE_CLASSES, Direction, Message, MsgType
 
 __all__ = [
     "DEFAULT_BAUD",
@@ -122,6 +122,7 @@ class FrameDecoder:
 
     __slots__ = (
         "_buf",
+        "_channels",
         "_classes",
         "_crc_errors",
         "_direction",
@@ -132,14 +133,11 @@ class FrameDecoder:
         "_skipped",
     )
 
-    def __init__(self, direction: Direction) -> None:
+    def __init__(self, direction: Direction, channels: int = CHANNELS) -> None:
         self._direction = Direction(direction)
-        # TYPE byte -> (class, expected frame LEN)
-        self._classes = {
-            int(kind): (cls, cls.PAYLOAD_SIZE + FRAME_OVERHEAD)
-            for kind, cls in MESSAGE_CLASSES.items()
-            if kind.direction is self._direction
-        }
+        self._channels = CHANNELS
+        self._classes: dict[int, tuple[type[Message], int]] = {}
+        self.channels = channels
         self._buf = b""
         self._in_drop_run = False
         self._frames = self._crc_errors = self._malformed = self._skipped = self._resyncs = 0
@@ -148,6 +146,21 @@ class FrameDecoder:
     def direction(self) -> Direction:
         """The direction whose message types this decoder accepts."""
         return self._direction
+
+    @property
+    def channels(self) -> int:
+        """The board's channel count, which fixes the LEN of the per-channel frames."""
+        return self._channels
+
+    @channels.setter
+    def channels(self, channels: int) -> None:
+        # TYPE byte -> (class, expected frame LEN)
+        self._classes = {
+            int(kind): (cls, cls.payload_size(channels) + FRAME_OVERHEAD)
+            for kind, cls in MESSAGE_CLASSES.items()
+            if kind.direction is self._direction
+        }
+        self._channels = channels
 
     @property
     def counters(self) -> DecoderCounters:
@@ -206,7 +219,7 @@ class FrameDecoder:
                 if entry is None or entry[1] != length:  # step 5
                     malformed += 1
                 else:  # step 6
-                    message = entry[0].decode_payload(buf[at + 3 : stop - 3])
+                    message = entry[0].decode_payload(buf[at + 3 : stop - 3], self._channels)
                     frames.append(Frame(buf[at + 1], message))
                     in_run = False
                     at = stop

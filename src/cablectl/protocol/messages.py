@@ -2,8 +2,12 @@
 
 Every message is a frozen, slotted dataclass whose fields are named exactly as in
 protocol.md. Construction checks *encodability* only: every field must fit its
-wire width (u8/u16/u32/i16) and every "×6" field must hold exactly six values,
-else :class:`~cablectl.errors.LocalProtocolError`. *Application* ranges
+wire width (u8/u16/u32/i16) and every "×C" field must hold one value per channel (the
+same count C in every such field of a message, 1 to :data:`MAX_CHANNELS`; ``LAYOUT`` shows
+the six-channel layout of the Uno), else :class:`~cablectl.errors.LocalProtocolError`. The
+channel count is the board's ``IDENTIFY.channel_count``: the per-channel fields hold C values
+and the channel bit masks are u8 up to 8 channels, u16 from 9 (protocol.md §1.4); with six
+channels every frame is the protocol's original one. *Application* ranges
 (``|duty| <= 1000``, the CONFIG ranges) are the receiver's business: the board
 answers them with NACK ``BAD_VALUE``, and :meth:`MotorCommand.validation_error`
 and :meth:`BoardConfig.validation_error` implement that check for the emulator
@@ -32,6 +36,7 @@ __all__ = [
     "ADC_MAX",
     "CHANNELS",
     "DUTY_MAX",
+    "MAX_CHANNELS",
     "MESSAGE_CLASSES",
     "PROTOCOL_VERSION",
     "Ack",
@@ -60,6 +65,9 @@ __all__ = [
 
 PROTOCOL_VERSION = 1
 CHANNELS = 6
+"""The Uno's channel count: the default of every per-channel field."""
+MAX_CHANNELS = 16
+"""The most channels a board may report (a channel mask is at most u16)."""
 ADC_MAX = 16368  # 1023 × 16: raw units are 1/16 of an ADC count
 DUTY_MAX = 1000  # ‰ of full scale
 
@@ -177,70 +185,143 @@ def _check_int(owner: str, name: str, code: str, value: object) -> int:
     return number
 
 
+def _layout_for(
+    layout: tuple[tuple[str, str, int], ...], channels: int
+) -> tuple[tuple[str, str, int], ...]:
+    """``layout`` (written for :data:`CHANNELS`) for a board of ``channels`` channels."""
+    wide = channels > 8
+    return tuple(
+        (
+            name,
+            "H" if wide and name.endswith("_mask") else code,
+            channels if count == CHANNELS else count,
+        )
+        for name, code, count in layout
+    )
+
+
 class _Message:
     """Shared machinery of every message dataclass (layout, checks, payload codec)."""
 
     __slots__ = ()
 
     TYPE: ClassVar[MsgType]
-    # (field name, struct code, count): count is 1 or CHANNELS
+    # (field name, struct code, count): count is 1 or CHANNELS (one value per channel)
     LAYOUT: ClassVar[tuple[tuple[str, str, int], ...]] = ()
     ENUMS: ClassVar[Mapping[str, type[enum.IntEnum] | type[enum.IntFlag]]] = {}
     PAYLOAD_SIZE: ClassVar[int] = 0
+    """Payload bytes with :data:`CHANNELS` channels (:meth:`payload_size` for others)."""
+    PER_CHANNEL: ClassVar[bool] = False
+    """Whether the layout has per-channel fields (its size depends on the channel count)."""
     _STRUCT: ClassVar[struct.Struct] = struct.Struct("<")
+    _LAYOUTS: ClassVar[dict[int, tuple[tuple[tuple[str, str, int], ...], struct.Struct]]] = {}
+    _ARRAYS: ClassVar[frozenset[str]] = frozenset()
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         codes = "".join(code * count for _, code, count in cls.LAYOUT)
         cls._STRUCT = struct.Struct("<" + codes)
         cls.PAYLOAD_SIZE = cls._STRUCT.size
+        cls._ARRAYS = frozenset(name for name, _, count in cls.LAYOUT if count == CHANNELS)
+        cls.PER_CHANNEL = bool(cls._ARRAYS)
+        cls._LAYOUTS = {}
+
+    @classmethod
+    def _layout(cls, channels: int) -> tuple[tuple[tuple[str, str, int], ...], struct.Struct]:
+        """The layout and struct for ``channels`` channels (cached per class)."""
+        entry = cls._LAYOUTS.get(channels)
+        if entry is None:
+            if not 1 <= channels <= MAX_CHANNELS:
+                raise LocalProtocolError(f"channel count {channels} is outside 1…{MAX_CHANNELS}")
+            layout = _layout_for(cls.LAYOUT, channels) if cls.PER_CHANNEL else cls.LAYOUT
+            codes = "".join(code * count for _, code, count in layout)
+            entry = cls._LAYOUTS[channels] = (layout, struct.Struct("<" + codes))
+        return entry
+
+    @classmethod
+    def payload_size(cls, channels: int = CHANNELS) -> int:
+        """Payload bytes of this message type on a board of ``channels`` channels."""
+        return cls._layout(channels)[1].size
+
+    def channels(self) -> int:
+        """How many channels the per-channel fields hold (:data:`CHANNELS` if none)."""
+        for name, _, count in self.LAYOUT:
+            if count == CHANNELS:
+                return len(getattr(self, name))
+        return CHANNELS
 
     def __post_init__(self) -> None:
         owner = type(self).__name__
-        for name, code, count in self.LAYOUT:
+        channels: int | None = None
+        for name, _, count in self.LAYOUT:
+            if count != CHANNELS:
+                continue
+            value = getattr(self, name)
+            if isinstance(value, str | bytes | bytearray) or not isinstance(value, Sequence):
+                raise LocalProtocolError(
+                    f"{owner}.{name} must be a sequence of integers (one per channel), not "
+                    f"{type(value).__name__}"
+                )
+            if channels is None:
+                channels = len(value)
+                if not 1 <= channels <= MAX_CHANNELS:
+                    raise LocalProtocolError(
+                        f"{owner}.{name} must hold 1…{MAX_CHANNELS} values (one per channel), "
+                        f"not {channels}"
+                    )
+            elif len(value) != channels:
+                raise LocalProtocolError(
+                    f"{owner}.{name} must hold {channels} values (one per channel, as the "
+                    f"message's other per-channel fields), not {len(value)}"
+                )
+        layout = self._layout(channels or CHANNELS)[0]
+        arrays = self._ARRAYS
+        for name, code, _ in layout:
             value = getattr(self, name)
             enum_type = self.ENUMS.get(name)
-            if count == 1:
+            if name not in arrays:
                 number = _check_int(owner, name, code, value)
                 if enum_type is not None:
                     number = _enum_or_int(enum_type, number)
                 object.__setattr__(self, name, number)
                 continue
-            if isinstance(value, str | bytes | bytearray) or not isinstance(value, Sequence):
-                raise LocalProtocolError(
-                    f"{owner}.{name} must be a sequence of {count} integers, not "
-                    f"{type(value).__name__}"
-                )
-            if len(value) != count:
-                raise LocalProtocolError(
-                    f"{owner}.{name} must hold {count} values (one per channel), not {len(value)}"
-                )
             checked = tuple(_check_int(owner, f"{name}[{i}]", code, v) for i, v in enumerate(value))
             object.__setattr__(self, name, checked)
 
     def encode_payload(self) -> bytes:
         """Return this message's payload bytes (the frame minus LEN/SEQ/TYPE and CRC/SYNC)."""
+        layout, packer = (
+            self._layout(self.channels())
+            if self.PER_CHANNEL
+            else (
+                self.LAYOUT,
+                self._STRUCT,
+            )
+        )
         flat: list[int] = []
-        for name, _, count in self.LAYOUT:
+        arrays = self._ARRAYS
+        for name, _, _ in layout:
             value = getattr(self, name)
-            if count == 1:
+            if name not in arrays:
                 flat.append(value)
             else:
                 flat.extend(value)
-        return self._STRUCT.pack(*flat)
+        return packer.pack(*flat)
 
     @classmethod
-    def decode_payload(cls, payload: bytes) -> Self:
-        """Build the message from exactly :attr:`PAYLOAD_SIZE` payload bytes."""
-        if len(payload) != cls.PAYLOAD_SIZE:
+    def decode_payload(cls, payload: bytes, channels: int = CHANNELS) -> Self:
+        """Build the message from exactly :meth:`payload_size` payload bytes."""
+        layout, unpacker = cls._layout(channels) if cls.PER_CHANNEL else (cls.LAYOUT, cls._STRUCT)
+        if len(payload) != unpacker.size:
             raise RemoteProtocolError(
-                f"{cls.TYPE.name} payload must be {cls.PAYLOAD_SIZE} bytes, got {len(payload)}"
+                f"{cls.TYPE.name} payload must be {unpacker.size} bytes, got {len(payload)}"
             )
-        flat = cls._STRUCT.unpack(payload)
+        flat = unpacker.unpack(payload)
         # The struct codes guarantee the widths, so skip __post_init__'s checks (decoder hot path).
         message = object.__new__(cls)
         at = 0
-        for name, _, count in cls.LAYOUT:
-            if count == 1:
+        arrays = cls._ARRAYS
+        for name, _, count in layout:
+            if name not in arrays:
                 value = flat[at]
                 enum_type = cls.ENUMS.get(name)
                 if enum_type is not None:
@@ -252,7 +333,7 @@ class _Message:
         return message
 
     def as_fields(self) -> dict[str, FieldValue]:
-        """Return the fields as JSON-ready plain ints (×6 fields as lists), in wire order."""
+        """Return the fields as JSON-ready plain ints (×C fields as lists), in wire order."""
         out: dict[str, FieldValue] = {}
         for name, _, count in self.LAYOUT:
             value = getattr(self, name)
@@ -554,13 +635,13 @@ def encode_payload(message: Message) -> bytes:
     return message.encode_payload()
 
 
-def decode_payload(msg_type: int, payload: bytes) -> Message:
+def decode_payload(msg_type: int, payload: bytes, channels: int = CHANNELS) -> Message:
     """Decode a payload of TYPE ``msg_type``; raise RemoteProtocolError if unknown or mis-sized."""
     try:
         cls = MESSAGE_CLASSES[MsgType(msg_type)]
     except ValueError:
         raise RemoteProtocolError(f"unknown message type 0x{msg_type:02X}") from None
-    return cls.decode_payload(payload)
+    return cls.decode_payload(payload, channels)
 
 
 def message_from_fields(msg_type: int | str, values: Mapping[str, object]) -> Message:

@@ -35,7 +35,9 @@ from cablectl.emulator.params import (
     SensorParams,
 )
 from cablectl.emulator.runner import ClockMode, Emulator
-from cablectl.errors import UsageError
+from cablectl.errors import ConfigError, UsageError
+from cablectl.protocol import CHANNELS
+from cablectl.robot.description import RobotDescription
 from cablectl.service.logging import configure_logging
 
 __all__ = ["params_from_args", "register"]
@@ -63,6 +65,12 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         action="store_true",
         help="the robot as drawn: no SoftPot offset, gain error or nonlinearity, no cable "
         "length or hole errors (default: an imperfect robot seeded by --seed)",
+    )
+    p.add_argument(
+        "--robot-file",
+        metavar="ROBOT.toml",
+        help="emulate this robot description (examples/robots/): its segments, cables and "
+        "one board channel per cable (default: today's two-segment, six-cable robot)",
     )
     p.add_argument(
         "--firmware",
@@ -118,8 +126,10 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
 def params_from_args(args: argparse.Namespace) -> EmulatorParams:
     """The emulator parameters the command line asks for."""
     ideal = bool(getattr(args, "ideal", False))
+    robot_file = getattr(args, "robot_file", None)
     return EmulatorParams(
         seed=args.seed,
+        robot=None if robot_file is None else RobotDescription.from_toml(robot_file),
         build_errors=BuildErrorParams.none() if ideal else BuildErrorParams(),
         actuator=ActuatorParams(
             full_speed_mm_s=args.full_speed,
@@ -151,6 +161,11 @@ async def _serve(args: argparse.Namespace) -> int:
     else:
         clock, speed = ClockMode(args.clock or "realtime"), 1.0
     board = None
+    if args.firmware and params.channels != CHANNELS:
+        raise ConfigError(
+            f"--firmware runs the Uno's sketch ({CHANNELS} channels); the robot needs "
+            f"{params.channels}: use the model board"
+        )
     if args.firmware:
         from cablectl.emulator.simavr import SimavrBoard  # only with --firmware: ctypes, cc
 

@@ -33,17 +33,17 @@ class SlipFault:
 
 
 class ActuatorBank:
-    """Six actuators sharing :class:`ActuatorParams`."""
+    """The actuators (six by default, one per channel) sharing :class:`ActuatorParams`."""
 
     __slots__ = ("_drive_mm", "_drive_u", "_params", "_rod_mm", "_speed_mm_s", "slips", "stalled")
 
-    def __init__(self, params: ActuatorParams | None = None) -> None:
+    def __init__(self, params: ActuatorParams | None = None, channels: int = CHANNELS) -> None:
         self._params = params or ActuatorParams()
         start = self._params.start_mm
-        self._rod_mm = [start] * CHANNELS
-        self._drive_mm = [start] * CHANNELS  # drive centred in its backlash at start
-        self._speed_mm_s = [0.0] * CHANNELS
-        self._drive_u = [0.0] * CHANNELS
+        self._rod_mm = [start] * channels
+        self._drive_mm = [start] * channels  # drive centred in its backlash at start
+        self._speed_mm_s = [0.0] * channels
+        self._drive_u = [0.0] * channels
         self.stalled: set[int] = set()
         """Channels whose motor is blocked (stall fault): they do not move at any duty."""
         self.slips: dict[int, SlipFault] = {}
@@ -66,8 +66,8 @@ class ActuatorBank:
 
     def set_positions_mm(self, positions_mm: Sequence[float]) -> None:
         """Teleport the rods (and drives) to ``positions_mm`` at rest: for test setup."""
-        if len(positions_mm) != CHANNELS:
-            raise UsageError(f"need {CHANNELS} positions")
+        if len(positions_mm) != len(self._rod_mm):
+            raise UsageError(f"need {len(self._rod_mm)} positions")
         stroke = self._params.stroke_mm
         for i, p in enumerate(positions_mm):
             if not 0 <= p <= stroke:
@@ -122,7 +122,7 @@ class ActuatorBank:
             self._drive_u,
         )
         stalled, slips = self.stalled, self.slips
-        for i in range(CHANNELS):
+        for i in range(len(rods)):
             v0 = speeds[i]
             u = drive_u[i]
             slip = slips.get(i) if slips else None

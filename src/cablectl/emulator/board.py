@@ -27,7 +27,7 @@ from cablectl.emulator.plant import Plant
 from cablectl.emulator.sensors import SensorMode
 from cablectl.emulator.truth import Truth, compute_truth
 from cablectl.errors import UsageError
-from cablectl.protocol import CHANNELS, ResetCause
+from cablectl.protocol import ResetCause
 
 __all__ = [
     "HW_WATCHDOG_S",
@@ -156,13 +156,13 @@ class BoardModel:
         self.firmware = None
         self._boot_done_at = None
         self._hang_until = None
-        self.plant.apply((0,) * CHANNELS)
+        self.plant.apply((0,) * self.plant.channels)
 
     def _do_reset(self, at: float, cause: ResetCause) -> None:
         self._step_plant(at)
         self.firmware = None
         self._hang_until = None
-        self.plant.apply((0,) * CHANNELS)
+        self.plant.apply((0,) * self.plant.channels)
         self._reset_cause = int(cause)
         self._boot_done_at = at + self.params.board.boot_delay_s
         key = {
@@ -253,6 +253,7 @@ class BoardModel:
             build_id=self.params.board.build_id,
             reset_cause=self._reset_cause,
             start_us=self.params.board.clock_start_us,
+            channels=self.plant.channels,
         )
         self.firmware.start()
         self._collect()
@@ -356,11 +357,11 @@ class BoardModel:
 
     def set_sensor_mode(self, channel: int, mode: SensorMode) -> None:
         """Open (wiper loss, reads 0) or short (reads full scale) a SoftPot, or repair it."""
-        self.plant.sensors.modes[_channel(channel)] = SensorMode(mode)
+        self.plant.sensors.modes[_channel(channel, self.plant.channels)] = SensorMode(mode)
 
     def set_stall(self, channel: int, stalled: bool = True) -> None:
         """Block (or free) an actuator: it does not move whatever the duty."""
-        ch = _channel(channel)
+        ch = _channel(channel, self.plant.channels)
         self._sync_plant()
         if stalled:
             self.plant.actuators.stalled.add(ch)
@@ -369,7 +370,7 @@ class BoardModel:
 
     def set_slip(self, channel: int, slip: SlipFault | None) -> None:
         """Make an actuator slip (moves less than commanded, may creep), or stop it slipping."""
-        ch = _channel(channel)
+        ch = _channel(channel, self.plant.channels)
         self._sync_plant()
         if slip is None:
             self.plant.actuators.slips.pop(ch, None)
@@ -414,11 +415,11 @@ class BoardModel:
 
     def clear_faults(self) -> None:
         """Repair every injected fault (sensors, actuators, link, silence, hang)."""
-        self.plant.sensors.modes[:] = [SensorMode.OK] * CHANNELS
+        self.plant.sensors.modes[:] = [SensorMode.OK] * self.plant.channels
         self.plant.sensors.supply_open = False  # the hardware e-stop button released
         self.plant.actuators.stalled.clear()
         self.plant.actuators.slips.clear()
-        self.plant.motor_from_pin = list(range(CHANNELS))
+        self.plant.motor_from_pin = list(range(self.plant.channels))
         self.plant.reversed_wiring_mask = 0
         self.set_link_noise(LinkDirection.BOTH)
         self.silent = False
@@ -446,7 +447,7 @@ class BoardModel:
             "hung": self._hang_until is not None,
             "motor_from_pin": list(self.plant.motor_from_pin),
             "reversed_motors": [
-                ch for ch in range(CHANNELS) if self.plant.reversed_wiring_mask >> ch & 1
+                ch for ch in range(self.plant.channels) if self.plant.reversed_wiring_mask >> ch & 1
             ],
         }
 
@@ -491,7 +492,7 @@ class BoardModel:
         }
 
 
-def _channel(channel: int) -> int:
-    if not 0 <= channel < CHANNELS:
-        raise UsageError(f"channel must be 0…{CHANNELS - 1}, got {channel}")
+def _channel(channel: int, count: int) -> int:
+    if not 0 <= channel < count:
+        raise UsageError(f"channel must be 0…{count - 1}, got {channel}")
     return channel

@@ -2,7 +2,7 @@
 
 Methods (params → result):
 
-* ``get_truth`` → ``{"positions_mm": [6], "cable_lengths_mm": [6], "arcs": [[s, kappa, phi]×2],
+* ``get_truth`` → ``{"positions_mm": [C], "cable_lengths_mm": [C], "arcs": [[s, kappa, phi]×N],
   "tip_transform": 4×4 (m), "tip_position_m": [3], "board_time_us": int|null, "time_s": float}``
 * ``inject_fault`` :class:`~cablectl.emulator.faults.FaultSpec` (``{"kind": ..., "channel"?,
   "rate"?, "direction"?, "count"?, "loss_fraction"?, "drift_mm_s"?, "duration_s"?}``)
@@ -10,7 +10,7 @@ Methods (params → result):
 * ``clear_faults`` → ``{"faults": active faults}`` (a pulled cable stays pulled: use ``replug``)
 * ``unplug`` / ``replug`` → port info ``{"plugged", "pty", "link", "plugs"}``
 * ``reset`` → port info (press the board's reset button: it reboots, cause EXTERNAL)
-* ``set_positions`` ``{"positions_mm": [6]}`` → truth (teleport the rods, for test set-up)
+* ``set_positions`` ``{"positions_mm": [C]}`` → truth (teleport the rods, for test set-up)
 * ``get_stats`` → board, decoder and link counters (see :meth:`BoardModel.stats`)
 """
 
@@ -24,7 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from cablectl.emulator.faults import FaultSpec
 from cablectl.emulator.runner import Emulator
 from cablectl.errors import UsageError
-from cablectl.protocol import CHANNELS, ResetCause
+from cablectl.protocol import MAX_CHANNELS, ResetCause
 from cablectl.rpc import ClientContext, Dispatcher, ErrorCode, NoParams, RpcServer, serve_unix
 
 __all__ = ["SetPositions", "build_control_dispatcher", "port_info", "serve_control"]
@@ -35,7 +35,9 @@ class SetPositions(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    positions_mm: list[float] = Field(min_length=CHANNELS, max_length=CHANNELS)
+    positions_mm: list[float] = Field(
+        min_length=1, max_length=MAX_CHANNELS, description="one per channel"
+    )
 
 
 def port_info(emu: Emulator[Any]) -> dict[str, Any]:

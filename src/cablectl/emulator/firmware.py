@@ -51,7 +51,6 @@ SOFT_LIMIT_HYSTERESIS_RAW = 32  # a held soft limit releases 2 ADC counts (0.4 m
 #: R-WATCHDOG: with bytes still arriving (a garbled line) the command watchdog waits this many
 #: times ``watchdog_ms`` for a valid MOTOR before it trips.
 WATCHDOG_HARD_FACTOR = 3
-_ZERO = (0,) * CHANNELS
 
 
 class BoardState(enum.StrEnum):
@@ -107,20 +106,23 @@ class Firmware:
         build_id: int,
         reset_cause: int,
         start_us: int = 0,
+        channels: int = CHANNELS,
     ) -> None:
         self._pins = pins
+        self.channels = channels
+        self._zero = (0,) * channels
         self._build_id = build_id
         self.reset_cause = reset_cause
         self.now_us = start_us
         self.state = BoardState.BOOT
-        self.config = BoardConfig()
-        self.decoder = FrameDecoder(Direction.HOST_TO_BOARD)
+        self.config = BoardConfig(soft_min=(0,) * channels, soft_max=(ADC_MAX,) * channels)
+        self.decoder = FrameDecoder(Direction.HOST_TO_BOARD, channels)
         self._encoder = FrameEncoder()
         self._tx = bytearray()
         self.counters = FirmwareCounters()
-        self.commanded: tuple[int, ...] = _ZERO
-        self.applied: tuple[int, ...] = _ZERO
-        self.raw: tuple[int, ...] = _ZERO
+        self.commanded: tuple[int, ...] = self._zero
+        self.applied: tuple[int, ...] = self._zero
+        self.raw: tuple[int, ...] = self._zero
         self.estop_latched = False
         #: The hardware e-stop is pressed: the latest sample read every channel at the low rail.
         self.estop_button = False
@@ -147,7 +149,7 @@ class Firmware:
 
     def start(self) -> None:
         """The sketch's setup(): outputs 0, IDENTIFY unsolicited, HW_RESET if the dog bit."""
-        self._pins.apply(_ZERO)
+        self._pins.apply(self._zero)
         self._send(self._identify())
         if self.reset_cause & 0x08:
             self._fault(FaultCode.HW_RESET, BOARD_CHANNEL, self.reset_cause)
@@ -239,7 +241,7 @@ class Firmware:
     def _trip_watchdog(self) -> None:
         self.counters.watchdog_trips += 1
         self.watchdog_tripped = True
-        self.commanded = _ZERO
+        self.commanded = self._zero
         self._update_outputs()
         since_ms = min((self.now_us - self._last_motor_us) // 1000, 0xFFFF)
         self._fault(FaultCode.WATCHDOG, BOARD_CHANNEL, since_ms)
@@ -255,7 +257,7 @@ class Firmware:
             # R-ESTOP-BUTTON: the button's contact feeds the SoftPots; all six at the low rail
             # at once is the button, not six sensor faults: latch the emergency stop
             self.estop_latched = True
-            self.commanded = _ZERO
+            self.commanded = self._zero
             self._update_outputs()
             self._fault(FaultCode.ESTOP_BUTTON, BOARD_CHANNEL, 0, instant_us)
         self.estop_button = pressed
@@ -324,7 +326,7 @@ class Firmware:
             or self.watchdog_tripped
             or not self._have_sample  # the limits cannot be checked before a first reading
         ):
-            applied = _ZERO
+            applied = self._zero
         else:
             # R-TELEMETRY-DUTY: 1..3 per mille give PWM compare value 0: the pins drive nothing
             applied = tuple(
@@ -369,7 +371,7 @@ class Firmware:
                 return
             self.estop_latched = False
             self.rail_mask = 0
-            self.commanded = _ZERO
+            self.commanded = self._zero
             self._update_outputs()
             self._send(Ack(acked_seq=seq, acked_type=MsgType.CLEAR))
         elif isinstance(msg, Ping):
@@ -381,7 +383,7 @@ class Firmware:
         """ESTOP: outputs to 0 first, then ACK, then FAULT ESTOP (once per latch)."""
         already = self.estop_latched
         self.estop_latched = True
-        self.commanded = _ZERO
+        self.commanded = self._zero
         self._update_outputs()
         self._send(Ack(acked_seq=seq, acked_type=MsgType.ESTOP))
         if not already:
@@ -392,11 +394,11 @@ class Firmware:
         if msg.protocol_version != PROTOCOL_VERSION:
             self._nack(seq, MsgType.HELLO, NackCode.VERSION)
             self.state = BoardState.WAIT_HELLO
-            self.commanded = _ZERO
+            self.commanded = self._zero
             self._update_outputs()
             return
         self.state = BoardState.ARMED
-        self.commanded = _ZERO
+        self.commanded = self._zero
         self.watchdog_tripped = False
         self._last_motor_us = self.now_us
         self._update_outputs()
@@ -442,7 +444,7 @@ class Firmware:
         return Identify(
             protocol_version=PROTOCOL_VERSION,
             build_id=self._build_id,
-            channel_count=CHANNELS,
+            channel_count=self.channels,
             adc_max=ADC_MAX,
             sample_rate_hz=cfg.sample_rate_hz,
             oversample=cfg.oversample,

@@ -14,6 +14,8 @@ from typing import Any
 
 from cablectl.errors import ConfigError
 from cablectl.kinematics import RobotGeometry
+from cablectl.protocol import CHANNELS, MAX_CHANNELS
+from cablectl.robot.description import RobotDescription
 
 __all__ = [
     "ADC_COUNTS_MAX",
@@ -185,6 +187,9 @@ class EmulatorParams:
     build_errors: BuildErrorParams = field(default_factory=BuildErrorParams)
     geometry: RobotGeometry = field(default_factory=RobotGeometry)
     """The drawing the robot is built to (the build errors are applied to it)."""
+    robot: RobotDescription | None = None
+    """A robot description to build instead of ``geometry`` (any segments and cables: one
+    board channel per cable, its actuator map's channel); None: today's two-segment robot."""
     max_physics_step_s: float = 0.005
     """Longest physics integration step (the speed lag is integrated exactly within a step;
     the step bounds the error of the load model, end stops and backlash)."""
@@ -192,6 +197,13 @@ class EmulatorParams:
     def __post_init__(self) -> None:
         if not 0 < self.max_physics_step_s <= 0.01:
             raise ConfigError("max_physics_step_s must be in (0, 0.01] s")
+        if self.robot is not None:
+            _check_emulated_actuators(self.robot, self.actuator.stroke_mm)
+
+    @property
+    def channels(self) -> int:
+        """The board's channel count: one per cable of ``robot``, else the Uno's six."""
+        return CHANNELS if self.robot is None else self.robot.cable_count
 
     @classmethod
     def ideal(cls, seed: int = 0, **fields: Any) -> EmulatorParams:
@@ -219,6 +231,8 @@ class RobotModel:
     """Per SoftPot: track millimetres per rod millimetre."""
     geometry: RobotGeometry
     """The geometry as built (hole radii and angles, cable length offsets)."""
+    description: RobotDescription | None = None
+    """The description as built, for a robot given by one (None: ``geometry`` is the robot)."""
 
     @classmethod
     def build(cls, params: EmulatorParams) -> RobotModel:
@@ -229,9 +243,18 @@ class RobotModel:
         def spread(width: float, count: int) -> tuple[float, ...]:
             return tuple(rng.uniform(-width, width) for _ in range(count))
 
-        offsets = spread(e.softpot_offset_mm, 6)
-        gains = tuple(1.0 + g for g in spread(e.softpot_gain_fraction, 6))
-        lengths_m = tuple(v * 1e-3 for v in spread(e.cable_length_mm, 6))
+        n = params.channels
+        offsets = spread(e.softpot_offset_mm, n)
+        gains = tuple(1.0 + g for g in spread(e.softpot_gain_fraction, n))
+        lengths_m = tuple(v * 1e-3 for v in spread(e.cable_length_mm, n))
+        if params.robot is not None:
+            built = _built_description(params.robot, rng, e, lengths_m)
+            return cls(
+                softpot_offset_mm=offsets,
+                softpot_gain=gains,
+                geometry=params.geometry,
+                description=built,
+            )
         geometry = params.geometry
         if e.hole_radius_fraction or e.hole_angle_deg:
             geometry = _built_holes(geometry, rng, e)
@@ -242,6 +265,14 @@ class RobotModel:
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready form (for tests: no calibration may read it)."""
+        if self.description is not None:
+            d = self.description
+            return {
+                "softpot_offset_mm": list(self.softpot_offset_mm),
+                "softpot_gain": list(self.softpot_gain),
+                "cable_length_offsets_mm": [c.length_offset_m * 1e3 for c in d.cables],
+                "robot_toml": d.to_toml_str(),
+            }
         g = self.geometry
         return {
             "softpot_offset_mm": list(self.softpot_offset_mm),
@@ -270,3 +301,40 @@ def _built_holes(geometry: RobotGeometry, rng: random.Random, e: BuildErrorParam
             geometry.d2_in_1_m, geometry.segment2.cable_angles_rad
         )
     return RobotGeometry.model_validate(data)
+
+
+def _check_emulated_actuators(robot: RobotDescription, stroke_mm: float) -> None:
+    """The emulated board has one channel per cable, 0 … C-1, and the emulator's stroke."""
+    channels = sorted((c.actuator.board, c.actuator.channel) for c in robot.cables)
+    if channels != [(0, i) for i in range(robot.cable_count)]:
+        raise ConfigError(
+            f"the emulator drives one board with channels 0…{robot.cable_count - 1}, one per "
+            f"cable; {robot.name!r} maps its cables to (board, channel) {channels}"
+        )
+    for c in robot.cables:
+        a = c.actuator
+        if a.min_mm != 0.0 or a.stroke_mm != stroke_mm:
+            raise ConfigError(
+                f"cable {c.name!r}: the emulator's actuators travel 0…{stroke_mm:g} mm, its "
+                f"actuator map {a.min_mm:g}…{a.min_mm + a.stroke_mm:g} mm"
+            )
+    if len(channels) > MAX_CHANNELS:
+        raise ConfigError(f"a board has at most {MAX_CHANNELS} channels")
+
+
+def _built_description(
+    robot: RobotDescription,
+    rng: random.Random,
+    e: BuildErrorParams,
+    length_offsets_m: tuple[float, ...],
+) -> RobotDescription:
+    """``robot`` with its holes drawn off the drawing and its cables crimped long or short."""
+    data = robot.model_dump()
+    for cable, offset in zip(data["cables"], length_offsets_m, strict=True):
+        if e.hole_radius_fraction or e.hole_angle_deg:
+            for hole in cable["route"]:
+                hole["radius_m"] *= 1.0 + rng.uniform(-1, 1) * e.hole_radius_fraction
+                hole["angle_rad"] += math.radians(rng.uniform(-1, 1) * e.hole_angle_deg)
+        if e.cable_length_mm:
+            cable["length_offset_m"] = cable["length_offset_m"] + offset
+    return RobotDescription.model_validate(data)

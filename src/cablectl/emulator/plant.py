@@ -1,4 +1,4 @@
-"""The plant: six actuators with their SoftPots, as the board's pins see them."""
+"""The plant: the actuators with their SoftPots (one per channel), as the board's pins see them."""
 
 from __future__ import annotations
 
@@ -8,7 +8,6 @@ from collections.abc import Sequence
 from cablectl.emulator.actuators import ActuatorBank
 from cablectl.emulator.params import EmulatorParams, RobotModel
 from cablectl.emulator.sensors import SoftPotBank
-from cablectl.protocol import CHANNELS
 
 __all__ = ["Plant"]
 
@@ -23,6 +22,7 @@ class Plant:
     __slots__ = (
         "_max_step_s",
         "actuators",
+        "channels",
         "model",
         "motor_from_pin",
         "reversed_wiring_mask",
@@ -32,26 +32,25 @@ class Plant:
     def __init__(self, params: EmulatorParams | None = None) -> None:
         params = params or EmulatorParams()
         self.model = RobotModel.build(params)
-        self.actuators = ActuatorBank(params.actuator)
+        self.channels = params.channels
+        self.actuators = ActuatorBank(params.actuator, self.channels)
         self.sensors = SoftPotBank(
             params.sensor,
             seed=params.seed,
             mount_offsets_mm=self.model.softpot_offset_mm,
             gains=self.model.softpot_gain,
+            channels=self.channels,
         )
         self.reversed_wiring_mask = 0
         """Bit i: channel i's motor is wired reversed (positive drive lowers its reading)."""
-        self.motor_from_pin: list[int] = list(range(CHANNELS))
+        self.motor_from_pin: list[int] = list(range(self.channels))
         """Entry i: the output (pin) channel whose drive reaches motor i (identity: as wired)."""
         self._max_step_s = params.max_physics_step_s
 
     def apply(self, motor_duty: Sequence[int]) -> None:
         """Set the duty on the motor pins (after the firmware's direction mapping)."""
         routed = [motor_duty[pin] for pin in self.motor_from_pin]
-        wired = [
-            -d if self.reversed_wiring_mask >> i & 1 else d
-            for i, d in zip(range(CHANNELS), routed, strict=True)
-        ]
+        wired = [-d if self.reversed_wiring_mask >> i & 1 else d for i, d in enumerate(routed)]
         self.actuators.set_drive(wired)
 
     def read(self, oversample: int) -> tuple[int, ...]:

@@ -59,21 +59,22 @@ class SoftPotBank:
         *,
         mount_offsets_mm: Sequence[float] | None = None,
         gains: Sequence[float] | None = None,
+        channels: int = CHANNELS,
     ) -> None:
         self._params = params or SensorParams()
-        self._mount_mm = np.asarray(mount_offsets_mm or (0.0,) * CHANNELS, dtype=np.float64)
-        self._gains = np.asarray(gains or (1.0,) * CHANNELS, dtype=np.float64)
-        if self._mount_mm.shape != (CHANNELS,) or self._gains.shape != (CHANNELS,):
-            raise UsageError(f"need {CHANNELS} mounting offsets and gains")
+        self._mount_mm = np.asarray(mount_offsets_mm or (0.0,) * channels, dtype=np.float64)
+        self._gains = np.asarray(gains or (1.0,) * channels, dtype=np.float64)
+        if self._mount_mm.shape != (channels,) or self._gains.shape != (channels,):
+            raise UsageError(f"need {channels} mounting offsets and gains")
         self._rng = random.Random(f"softpot-noise-{seed}")
         shape_rng = random.Random(f"softpot-shape-{seed}")
         self._amplitudes = [
-            self._shape(shape_rng, self._params.nonlinearity_mm) for _ in range(CHANNELS)
+            self._shape(shape_rng, self._params.nonlinearity_mm) for _ in range(channels)
         ]
         self._amp_matrix = np.array(self._amplitudes)  # (6, terms)
         self._harmonics = np.pi * np.arange(1, self._params.nonlinearity_terms + 1)
         self._np_rng = np.random.default_rng(self._rng.getrandbits(64))
-        self.modes: list[SensorMode] = [SensorMode.OK] * CHANNELS
+        self.modes: list[SensorMode] = [SensorMode.OK] * channels
         #: The hardware e-stop's normally-closed contact is open (the button is pressed): it
         #: feeds the six SoftPots, so every wiper reads 0 (protocol.md §1.5 rule 6).
         self.supply_open = False

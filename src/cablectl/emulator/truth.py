@@ -20,6 +20,7 @@ from cablectl.kinematics import (
     positions_to_lengths,
     tip_transform,
 )
+from cablectl.robot import kinematics as rk
 
 if TYPE_CHECKING:
     from cablectl.emulator.params import RobotModel
@@ -35,7 +36,7 @@ class Truth:
 
     positions_mm: tuple[float, ...]
     cable_lengths_mm: tuple[float, ...]
-    arcs: tuple[tuple[float, float, float], tuple[float, float, float]]
+    arcs: tuple[tuple[float, float, float], ...]
     """(s [m], kappa [1/m], phi [rad]) of each segment, base first."""
     tip_transform: tuple[tuple[float, ...], ...]
     """4×4 homogeneous transform of the tip in the base frame, metres."""
@@ -77,16 +78,21 @@ def compute_truth(
     ``model`` (the built robot) gives the geometry and the reported true parameters;
     otherwise ``geometry`` (default: the drawing).
     """
-    geom = model.geometry if model is not None else (geometry or _DEFAULT_GEOMETRY)
-    positions_m = np.asarray(positions_mm, dtype=np.float64) / 1000.0
-    lengths_m = positions_to_lengths(positions_m, geom)
-    arcs = actuator_lengths_to_arcs(lengths_m, geom)
-    transform = tip_transform(arcs, geom)
-    a = [tuple(float(v) for v in row) for row in arcs]
+    if model is not None and model.description is not None:
+        robot = model.description
+        lengths_m = rk.positions_mm_to_lengths(positions_mm, robot)
+        arcs = rk.lengths_to_arcs(lengths_m, robot)
+        transform = rk.tip_transform(arcs)
+    else:
+        geom = model.geometry if model is not None else (geometry or _DEFAULT_GEOMETRY)
+        positions_m = np.asarray(positions_mm, dtype=np.float64) / 1000.0
+        lengths_m = positions_to_lengths(positions_m, geom)
+        arcs = actuator_lengths_to_arcs(lengths_m, geom)
+        transform = tip_transform(arcs, geom)
     return Truth(
         positions_mm=tuple(float(p) for p in positions_mm),
         cable_lengths_mm=tuple(float(v) * 1000.0 for v in lengths_m),
-        arcs=((a[0][0], a[0][1], a[0][2]), (a[1][0], a[1][1], a[1][2])),
+        arcs=tuple((float(r[0]), float(r[1]), float(r[2])) for r in arcs),
         tip_transform=tuple(tuple(float(v) for v in row) for row in transform),
         board_time_us=board_time_us,
         time_s=time_s,

@@ -73,4 +73,5 @@ def test_narrower_stroke_and_validation() -> None:
     with pytest.raises(ValidationError):
         AxisGeometry(rest_length_mm=200.0, sign=2)
     with pytest.raises(ValidationError):
-        AxisMap(axes=(geo,) * 5)
+        AxisMap(axes=())
+    assert len(AxisMap(axes=(geo,) * 9).lengths_to_positions([200.0] * 9)) == 9  # N cables

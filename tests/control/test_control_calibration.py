@@ -139,7 +139,8 @@ def test_six_axis_helpers() -> None:
     with pytest.raises(ConfigError):
         cal.raw_to_mm([0] * 5)
     with pytest.raises(ConfigError):
-        Calibration(axes=(AxisCalibration.nominal(),))
+        Calibration(axes=())
+    assert len(Calibration.nominal(9).raw_to_mm([2046] * 9)) == 9  # a nine-cable robot
 
 
 GOOD_AXIS = "[[axis]]\nraw = [0.0, 16368.0]\nmm = [-25.0, 175.0]\n"
@@ -152,7 +153,7 @@ HEADER = 'format = "cablectl-calibration"\nversion = 1\n'
         ("format = [", "not valid TOML"),
         ('format = "other"\nversion = 1\n' + GOOD_AXIS * 6, "format"),
         ('format = "cablectl-calibration"\nversion = 2\n' + GOOD_AXIS * 6, "version"),
-        (HEADER + GOOD_AXIS * 5, "exactly 6"),
+        (HEADER, "one \\[\\[axis\\]\\] table per axis"),
         (HEADER + "extra = 1\n" + GOOD_AXIS * 6, "unknown keys"),
         (HEADER + GOOD_AXIS * 5 + '[[axis]]\nraw = [0, 1]\nmm = ["a", "b"]\n', "numbers"),
         (HEADER + GOOD_AXIS * 5 + "[[axis]]\nraw = [0, 1]\nmm = [1, 1]\n", "axis 5"),

@@ -7,6 +7,7 @@ import os
 import shutil
 import tempfile
 from collections.abc import AsyncIterator
+from pathlib import Path
 
 import pytest
 from daemon_rig import Rig
@@ -15,6 +16,7 @@ from cablectl.client import CablectlClient
 from cablectl.daemon.app import Daemon
 from cablectl.daemon.config import ApiConfig, DaemonConfig, LinkConfig
 from cablectl.emulator import BoardModel, BoardParams, ClockMode, Emulator, EmulatorParams
+from cablectl.robot.description import RobotDescription
 
 #: The board behind the pty: the Python model of the firmware, or the compiled firmware in
 #: simavr (tests/fwbuild.py: skipped locally without avr-gcc/libsimavr, required in CI). Its
@@ -87,6 +89,21 @@ async def ideal_fast_rig() -> AsyncIterator[Rig]:
         yield r
 
 
+THREE_SEGMENTS = str(Path(__file__).resolve().parents[2] / "examples/robots/cablectl-3seg.toml")
+
+
+@pytest.fixture
+async def three_segment_rig() -> AsyncIterator[Rig]:
+    """As ``ideal_fast_rig``, on the three-segment, nine-cable robot (a nine-channel board)."""
+    async for r in _rig(
+        ClockMode.FAST,
+        lockstep_timeout_s=LOCKSTEP_PATIENCE_S,
+        ideal=True,
+        robot_file=THREE_SEGMENTS,
+    ):
+        yield r
+
+
 async def _require_real_time(emulator: Emulator[str]) -> None:
     """A real-time test on the firmware needs simavr to keep up: measure that first (one
     second of the emulator's own real-time factor) and skip, saying so, when it does not."""
@@ -111,12 +128,14 @@ async def _rig(
     ideal: bool = False,
     tick_s: float = 0.001,
     handshake_timeout_s: float = 5.0,
+    robot_file: str | None = None,
 ) -> AsyncIterator[Rig]:
     # AF_UNIX paths are limited to 107 bytes: keep the directory short.
     workdir = tempfile.mkdtemp(prefix="cbl-", dir="/tmp")
     link = os.path.join(workdir, "board")
     make = EmulatorParams.ideal if ideal else EmulatorParams
-    params = make(seed=11, board=BoardParams(boot_delay_s=0.3))
+    robot = None if robot_file is None else RobotDescription.from_toml(robot_file)
+    params = make(seed=11, board=BoardParams(boot_delay_s=0.3), robot=robot)
     board = make_board(backend, params)
     emulator = Emulator.pty(
         params,
@@ -128,6 +147,7 @@ async def _rig(
     )
     await emulator.start()
     config = DaemonConfig(
+        robot_file=robot_file,
         link=LinkConfig(
             port=link,
             handshake_timeout_s=handshake_timeout_s,

@@ -90,19 +90,19 @@ def default_axis_geometries() -> tuple[AxisGeometry, ...]:
 
 
 class AxisMap(BaseModel):
-    """The six cables' geometries, channel 0 first."""
+    """Every cable's geometry, axis 0 (cable 1) first (six by default: today's robot)."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     axes: tuple[AxisGeometry, ...] = Field(
         default_factory=default_axis_geometries,
-        min_length=6,
-        max_length=6,
-        description="One geometry per channel, channel 0 (cable 1) first.",
+        min_length=1,
+        max_length=64,
+        description="One geometry per axis, axis 0 (cable 1) first.",
     )
 
     def lengths_to_positions(self, lengths_mm: Sequence[float]) -> tuple[float, ...]:
-        """Actuator positions for six cable lengths; :class:`StrokeLimitError` if out of stroke."""
+        """Actuator positions for one length per cable; :class:`StrokeLimitError` if outside."""
         if len(lengths_mm) != len(self.axes):
             raise UsageError(f"expected {len(self.axes)} cable lengths, got {len(lengths_mm)}")
         out = []
@@ -116,7 +116,7 @@ class AxisMap(BaseModel):
         return tuple(out)
 
     def positions_to_lengths(self, positions_mm: Sequence[float]) -> tuple[float, ...]:
-        """Cable lengths for six actuator positions (no stroke check: report what is)."""
+        """Cable lengths for one actuator position per axis (no stroke check: report what is)."""
         if len(positions_mm) != len(self.axes):
             raise UsageError(f"expected {len(self.axes)} positions, got {len(positions_mm)}")
         return tuple(g.length_mm(float(p)) for g, p in zip(self.axes, positions_mm, strict=True))

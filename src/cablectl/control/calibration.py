@@ -78,6 +78,7 @@ __all__ = [
 ]
 
 AXIS_COUNT = 6
+MAX_AXES = 64
 RAW_FULL_SCALE = 16368
 """Largest raw reading: 1023 ADC counts × 16."""
 NOMINAL_ACTIVE_LENGTH_MM = 200.0
@@ -247,7 +248,7 @@ def _default_axes() -> tuple[AxisCalibration, ...]:
 
 @dataclass(frozen=True, slots=True)
 class Calibration:
-    """The six axes' calibrations, channel 0 first."""
+    """Every axis's calibration, axis 0 first (six by default, today's robot)."""
 
     axes: tuple[AxisCalibration, ...] = field(default_factory=_default_axes)
     note: str = ""
@@ -255,27 +256,27 @@ class Calibration:
 
     def __post_init__(self) -> None:
         axes = tuple(self.axes)
-        if len(axes) != AXIS_COUNT:
-            raise ConfigError(f"a calibration has {AXIS_COUNT} axes, got {len(axes)}")
+        if not 1 <= len(axes) <= MAX_AXES:
+            raise ConfigError(f"a calibration has 1…{MAX_AXES} axes, got {len(axes)}")
         if not all(isinstance(a, AxisCalibration) for a in axes):
             raise ConfigError("every calibration axis must be an AxisCalibration")
         object.__setattr__(self, "axes", axes)
 
     @classmethod
-    def nominal(cls) -> Calibration:
-        """Six nominal axes (see :meth:`AxisCalibration.nominal`)."""
-        return cls()
+    def nominal(cls, axes: int = AXIS_COUNT) -> Calibration:
+        """``axes`` nominal axes (see :meth:`AxisCalibration.nominal`)."""
+        return cls(tuple(AxisCalibration.nominal() for _ in range(axes)))
 
     def raw_to_mm(self, raw: Sequence[float]) -> tuple[float, ...]:
         """Positions, mm, for one raw reading per axis."""
-        if len(raw) != AXIS_COUNT:
-            raise ConfigError(f"expected {AXIS_COUNT} raw readings, got {len(raw)}")
+        if len(raw) != len(self.axes):
+            raise ConfigError(f"expected {len(self.axes)} raw readings, got {len(raw)}")
         return tuple(a.raw_to_mm(r) for a, r in zip(self.axes, raw, strict=True))
 
     def mm_to_raw(self, positions_mm: Sequence[float]) -> tuple[float, ...]:
         """Raw readings (floats) for one position per axis, mm."""
-        if len(positions_mm) != AXIS_COUNT:
-            raise ConfigError(f"expected {AXIS_COUNT} positions, got {len(positions_mm)}")
+        if len(positions_mm) != len(self.axes):
+            raise ConfigError(f"expected {len(self.axes)} positions, got {len(positions_mm)}")
         return tuple(a.mm_to_raw(p) for a, p in zip(self.axes, positions_mm, strict=True))
 
     def to_toml(self) -> str:
@@ -309,8 +310,8 @@ class Calibration:
         if not isinstance(note, str):
             raise ConfigError(f"{source}: note must be a string")
         tables = doc.get("axis")
-        if not isinstance(tables, list) or len(tables) != AXIS_COUNT:
-            raise ConfigError(f"{source}: need exactly {AXIS_COUNT} [[axis]] tables")
+        if not isinstance(tables, list) or not 1 <= len(tables) <= MAX_AXES:
+            raise ConfigError(f"{source}: need one [[axis]] table per axis (1…{MAX_AXES})")
         axes = []
         for i, table in enumerate(tables):
             if not isinstance(table, dict) or set(table) != {"raw", "mm"}:

@@ -73,6 +73,8 @@ __all__ = [
 ]
 
 AXIS_COUNT = 6
+"""Today's robot's axis count: the default length of ``duty_sign``, which sets the loop's."""
+MAX_AXES = 64
 LoopMode = Literal["idle", "moving", "holding"]
 STALLED_TIME_SCALE = 0.05
 """A move slowed to or below this fraction of its top rate is 'stalled'."""
@@ -163,10 +165,11 @@ class ControlConfig(BaseModel):
     )
     duty_sign: tuple[int, ...] = Field(
         default=(1,) * AXIS_COUNT,
-        min_length=AXIS_COUNT,
-        max_length=AXIS_COUNT,
+        min_length=1,
+        max_length=MAX_AXES,
         description=(
-            "Per channel +1 if positive duty raises the calibrated position, -1 if it lowers it."
+            "Per axis +1 if positive duty raises the calibrated position, -1 if it lowers it "
+            "(one entry per cable of the robot; omitted: +1 for every axis)."
         ),
     )
     velocity_lead_s: float | None = Field(
@@ -246,16 +249,11 @@ class ControlConfig(BaseModel):
             raise ValueError("duty_sign entries must be +1 or -1")
         return v
 
-    @field_validator("axis_gains")
-    @classmethod
-    def _check_axis_keys(cls, v: dict[int, PidGains]) -> dict[int, PidGains]:
-        bad = [k for k in v if not 0 <= k < AXIS_COUNT]
-        if bad:
-            raise ValueError(f"axis_gains keys must be channels 0-{AXIS_COUNT - 1}, got {bad}")
-        return v
-
     @model_validator(mode="after")
     def _check_range(self) -> ControlConfig:
+        bad = [k for k in self.axis_gains if not 0 <= k < len(self.duty_sign)]
+        if bad:
+            raise ValueError(f"axis_gains keys must be axes 0-{len(self.duty_sign) - 1}, got {bad}")
         if not self.position_min_mm < self.position_max_mm:
             raise ValueError("position_min_mm must be below position_max_mm")
         if self.park_band_mm >= self.unpark_band_mm:
@@ -406,23 +404,24 @@ class _Trajectory:
     n: int = 0
     done: bool = False
     cancelled: bool = False
-    last_error: tuple[float, ...] = (0.0,) * AXIS_COUNT
+    last_error: tuple[float, ...] = ()
     elapsed_s: float = 0.0
 
 
 class ControlLoop:
-    """Six PIDs following a time-optimal move or a timed trajectory (see the module doc)."""
+    """One PID per axis (``len(duty_sign)``) following a time-optimal move or a timed trajectory."""
 
     def __init__(
         self, config: ControlConfig | None = None, monitors: Sequence[AxisMonitor] = ()
     ) -> None:
         self._config = config if config is not None else ControlConfig()
         cfg = self._config
-        self._pids = [PidController(cfg.gains_for(i)) for i in range(AXIS_COUNT)]
+        self._n = n = len(cfg.duty_sign)
+        self._pids = [PidController(cfg.gains_for(i)) for i in range(n)]
         self._signs = tuple(float(s) for s in cfg.duty_sign)
         self._period = 1.0 / cfg.sample_rate_hz
         self._monitors = list(monitors)
-        self._speeds = [TopSpeedEstimator(cfg.nominal_speed_mm_s) for _ in range(AXIS_COUNT)]
+        self._speeds = [TopSpeedEstimator(cfg.nominal_speed_mm_s) for _ in range(self._n)]
         self._tau = cfg.time_constant_s
         self._mode: LoopMode = "idle"
         self._move: PathMove | None = None
@@ -431,12 +430,12 @@ class ControlLoop:
         self._last_traj: _Trajectory | None = None
         self._targets: tuple[float, ...] | None = None
         self._setpoints: tuple[float, ...] | None = None
-        self._vff: tuple[float, ...] = (0.0,) * AXIS_COUNT
+        self._vff: tuple[float, ...] = (0.0,) * self._n
         self._measured: tuple[float, ...] | None = None
-        self._velocity = [0.0] * AXIS_COUNT
-        self._raw_out = [0.0] * AXIS_COUNT  # PID outputs before duty_sign
-        self._duties: tuple[int, ...] = (0,) * AXIS_COUNT
-        self._errors: tuple[float, ...] = (0.0,) * AXIS_COUNT
+        self._velocity = [0.0] * self._n
+        self._raw_out = [0.0] * self._n  # PID outputs before duty_sign
+        self._duties: tuple[int, ...] = (0,) * self._n
+        self._errors: tuple[float, ...] = (0.0,) * self._n
         self._last_time: float | None = None
         self._last_dt = 0.0
         self._rate = 1.0
@@ -447,17 +446,17 @@ class ControlLoop:
         self._settle_count = 0
         self._settle_err: list[float] | None = None
         self._in_position = False
-        self._parked = [False] * AXIS_COUNT
-        self._park_blocked = [False] * AXIS_COUNT  # drifted while parked: a load back-drives it
-        self._park_err = [0.0] * AXIS_COUNT
+        self._parked = [False] * self._n
+        self._park_blocked = [False] * self._n  # drifted while parked: a load back-drives it
+        self._park_err = [0.0] * self._n
         self._samples = 0
         self._missed = 0
         self._overruns = 0
         self._refused = 0
         self._invalid = 0
         self._replans = 0
-        self._err_max = [0.0] * AXIS_COUNT
-        self._err_sq = [0.0] * AXIS_COUNT
+        self._err_max = [0.0] * self._n
+        self._err_sq = [0.0] * self._n
         self._err_n = 0
 
     @property
@@ -504,8 +503,8 @@ class ControlLoop:
         self._overruns += count
 
     def _reset_error_stats(self) -> None:
-        self._err_max = [0.0] * AXIS_COUNT
-        self._err_sq = [0.0] * AXIS_COUNT
+        self._err_max = [0.0] * self._n
+        self._err_sq = [0.0] * self._n
         self._err_n = 0
 
     def check_position(self, positions_mm: Sequence[float], what: str = "target") -> None:
@@ -518,8 +517,8 @@ class ControlLoop:
                 )
 
     def _check_targets(self, positions_mm: Sequence[float]) -> tuple[float, ...]:
-        if len(positions_mm) != AXIS_COUNT:
-            raise UsageError(f"expected {AXIS_COUNT} target positions, got {len(positions_mm)}")
+        if len(positions_mm) != self._n:
+            raise UsageError(f"expected {self._n} target positions, got {len(positions_mm)}")
         out = tuple(float(p) for p in positions_mm)
         if not all(math.isfinite(p) for p in out):
             raise UsageError("target positions must be finite")
@@ -604,8 +603,8 @@ class ControlLoop:
         within the position range.
         """
         path = SampledPath(path_mm)
-        if path.axes != AXIS_COUNT:
-            raise UsageError(f"a path needs {AXIS_COUNT} axes, got {path.axes}")
+        if path.axes != self._n:
+            raise UsageError(f"a path needs {self._n} axes, got {path.axes}")
         pts = path.points()
         for k, row in enumerate(pts):
             self.check_position([float(x) for x in row], f"path sample {k}")
@@ -635,8 +634,8 @@ class ControlLoop:
         """
         start = self._require_measurement()
         p0, _ = reference.sample(0.0)
-        if len(p0) != AXIS_COUNT:
-            raise UsageError(f"a reference needs {AXIS_COUNT} axes, got {len(p0)}")
+        if len(p0) != self._n:
+            raise UsageError(f"a reference needs {self._n} axes, got {len(p0)}")
         self.check_position(p0, "trajectory start")
         self.check_position(reference.sample(reference.duration_s)[0], "trajectory end")
         far = max(abs(a - b) for a, b in zip(start, p0, strict=True))
@@ -655,8 +654,9 @@ class ControlLoop:
             reference=reference,
             start_time_s=start_time_s,
             settle_in_s=settle_in_s,
-            err_max=[0.0] * AXIS_COUNT,
-            err_sq=[0.0] * AXIS_COUNT,
+            err_max=[0.0] * self._n,
+            err_sq=[0.0] * self._n,
+            last_error=(0.0,) * self._n,
         )
         self._targets = tuple(reference.sample(reference.duration_s)[0])
         self._rate = 1.0
@@ -738,8 +738,8 @@ class ControlLoop:
         self._settle_count = 0
         self._settle_err = None
         self._in_position = False
-        self._duties = (0,) * AXIS_COUNT
-        self._raw_out = [0.0] * AXIS_COUNT
+        self._duties = (0,) * self._n
+        self._raw_out = [0.0] * self._n
         for pid in self._pids:
             pid.reset()
 
@@ -754,14 +754,14 @@ class ControlLoop:
         """
         self._last_time = None
         self._measured = None if measured_mm is None else tuple(float(p) for p in measured_mm)
-        self._velocity = [0.0] * AXIS_COUNT
+        self._velocity = [0.0] * self._n
 
     def _observe_axes(self, now: float, measured: tuple[float, ...], gap: float) -> None:
         """Velocity estimate and top-speed learning from the previous command."""
         prev = self._measured
         vel = self._velocity
         alpha = gap / (0.02 + gap)
-        for i in range(AXIS_COUNT):
+        for i in range(self._n):
             m = measured[i]
             if prev is not None and m - m == 0.0 and prev[i] - prev[i] == 0.0:
                 vel[i] += alpha * ((m - prev[i]) / gap - vel[i])
@@ -812,11 +812,11 @@ class ControlLoop:
             t = now - tr.start_time_s
             tr.elapsed_s = max(t, 0.0)
             if t < 0.0:
-                return tuple(ref.sample(0.0)[0]), (0.0,) * AXIS_COUNT
+                return tuple(ref.sample(0.0)[0]), (0.0,) * self._n
             pos, _ = ref.sample(t)
             if t >= ref.duration_s:
                 self._mode = "holding"
-                return tuple(pos), (0.0,) * AXIS_COUNT
+                return tuple(pos), (0.0,) * self._n
             lead_cfg = self._config.velocity_lead_s
             lead_s = self._tau + 0.5 * gap if lead_cfg is None else lead_cfg
             _, vel = ref.sample(min(t + lead_s, ref.duration_s))
@@ -826,14 +826,14 @@ class ControlLoop:
             )
             return tuple(pos), ff
         targets = self._targets if self._targets is not None else measured
-        return targets, (0.0,) * AXIS_COUNT
+        return targets, (0.0,) * self._n
 
     def step(
         self, now: float, positions_mm: Sequence[float], *, lost_samples: int = 0
     ) -> tuple[int, ...]:
         """Process one telemetry sample; return the six duties (‰) to send in MOTOR."""
-        if len(positions_mm) != AXIS_COUNT:
-            raise UsageError(f"expected {AXIS_COUNT} positions, got {len(positions_mm)}")
+        if len(positions_mm) != self._n:
+            raise UsageError(f"expected {self._n} positions, got {len(positions_mm)}")
         last = self._last_time
         gap = self._period
         replan = False
@@ -856,8 +856,8 @@ class ControlLoop:
             self._missed += lost_samples
         measured = tuple(float(p) for p in positions_mm)
         if replan:
-            self._velocity = [0.0] * AXIS_COUNT
-            self._raw_out = [0.0] * AXIS_COUNT
+            self._velocity = [0.0] * self._n
+            self._raw_out = [0.0] * self._n
         elif last is not None:
             self._observe_axes(now, measured, gap)
         self._last_time = now
@@ -868,8 +868,8 @@ class ControlLoop:
             self._replan_after_gap(now, measured)
 
         if self._mode == "idle":
-            self._duties = (0,) * AXIS_COUNT
-            self._raw_out = [0.0] * AXIS_COUNT
+            self._duties = (0,) * self._n
+            self._raw_out = [0.0] * self._n
             return self._duties
 
         setpoints, vff = self._reference(now, gap, measured)
@@ -895,7 +895,7 @@ class ControlLoop:
         err_sq = self._err_sq
         settle = self._settle_err
         if settle is None:
-            settle = self._settle_err = [math.inf] * AXIS_COUNT
+            settle = self._settle_err = [math.inf] * self._n
         tau = self._config.settle_filter_s
         alpha = gap / (tau + gap) if gap < math.inf else 1.0
         # Parking: only once the move has arrived, never while a move or trajectory runs.
@@ -906,7 +906,7 @@ class ControlLoop:
         ptau = self._config.park_filter_s
         park_alpha = gap / (ptau + gap) if gap < math.inf else 1.0
         park_err = self._park_err
-        for i in range(AXIS_COUNT):
+        for i in range(self._n):
             m = measured[i]
             if m - m != 0.0:  # NaN or inf: no drive on this axis
                 self._invalid += 1
@@ -983,7 +983,7 @@ class ControlLoop:
 
     def _unpark_all(self) -> None:
         """A move or trajectory runs: every axis is driven, and may park again after it."""
-        self._park_blocked = [False] * AXIS_COUNT
+        self._park_blocked = [False] * self._n
         for i, parked in enumerate(self._parked):
             if parked:
                 self._parked[i] = False
@@ -1053,7 +1053,7 @@ class ControlLoop:
     def last_step(self) -> StepSample:
         """The per-axis values of the last accepted step (for monitors and tests)."""
         move = self._move
-        measured = self._measured if self._measured is not None else (math.nan,) * AXIS_COUNT
+        measured = self._measured if self._measured is not None else (math.nan,) * self._n
         return StepSample(
             time_s=self._last_time if self._last_time is not None else math.nan,
             dt_s=self._last_dt,

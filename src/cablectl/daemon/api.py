@@ -40,10 +40,10 @@ FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 
 
 class SetCableLengthsParams(BaseModel):
-    """``set_cable_lengths``: six actuator-side cable lengths, cable 1 first."""
+    """``set_cable_lengths``: one actuator-side length per cable (C of them), cable 1 first."""
 
     model_config = _STRICT
-    lengths_mm: list[FiniteFloat] = Field(min_length=6, max_length=6)
+    lengths_mm: list[FiniteFloat] = Field(min_length=1, max_length=64)
 
 
 class SegmentArc(BaseModel):
@@ -55,10 +55,10 @@ class SegmentArc(BaseModel):
 
 
 class SetArcsParams(BaseModel):
-    """``set_arcs``: both segments' arc parameters, segment 1 first."""
+    """``set_arcs``: every segment's arc parameters (N of them), segment 1 first."""
 
     model_config = _STRICT
-    segments: list[SegmentArc] = Field(min_length=2, max_length=2)
+    segments: list[SegmentArc] = Field(min_length=1, max_length=5)
 
 
 class SetTipParams(BaseModel):
@@ -275,7 +275,7 @@ def build_dispatcher(
 
     @rpc.method("set_arcs")
     async def set_arcs(params: SetArcsParams, ctx: ClientContext) -> dict[str, Any]:
-        """Bend both segments to the given curvatures and directions."""
+        """Bend every segment to the given curvatures and directions."""
         return await controller.set_arcs([(s.kappa_per_m, s.phi_rad) for s in params.segments])
 
     @rpc.method("set_tip", timeout_s=5.0)

@@ -14,6 +14,13 @@ Example (every table and field is optional; omitted ones take the defaults shown
 
     [axes]
     zero_mm = [75.0, 75.0, 75.0, 75.0, 75.0, 75.0]
+
+The robot is either ``robot_file`` (a robot description, ``examples/robots/*.toml``: any
+number of segments and cables, each cable's actuator map) or, without it, today's
+two-segment, six-cable robot of the ``[geometry]`` table with ``[axes]`` and
+``safety.end_stop_margin_mm`` (converted by :func:`cablectl.robot.description_from_geometry`;
+old files keep working). :meth:`DaemonConfig.robot` is that one description: the axis
+count, the actuator map, the board's channels and the target checks all come from it.
 """
 
 from __future__ import annotations
@@ -39,6 +46,9 @@ from cablectl.control.monitor import MonitorConfig
 from cablectl.errors import ConfigError
 from cablectl.kinematics import DEFAULT_ARC_LENGTH_TOLERANCE_M, RobotGeometry
 from cablectl.protocol import ADC_MAX, DEFAULT_BAUD, BoardConfig
+from cablectl.robot.description import RobotDescription
+from cablectl.robot.kinematics import routed_model
+from cablectl.robot.legacy import description_from_geometry
 
 _FROZEN = ConfigDict(frozen=True, extra="forbid")
 AXES = 6
@@ -270,6 +280,11 @@ class DaemonConfig(BaseModel):
 
     model_config = _FROZEN
 
+    robot_file: str | None = Field(
+        default=None,
+        description="Robot description (TOML, examples/robots/): segments, cables and their "
+        "actuator maps; omitted: today's two-segment robot from [geometry] and [axes].",
+    )
     link: LinkConfig = Field(default_factory=LinkConfig, description="Serial link.")
     realtime: RealtimeConfig = Field(
         default_factory=RealtimeConfig, description="The real-time process."
@@ -313,21 +328,60 @@ class DaemonConfig(BaseModel):
                 f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors()
             )
             raise ConfigError(f"{source}: invalid config: {problems}") from exc
+        if config.robot_file is not None:
+            clash = [k for k in ("geometry",) if k in data] + [
+                f"axes.{k}" for k in ("zero_mm", "sign") if k in data.get("axes", {})
+            ]
+            if clash:
+                raise ConfigError(
+                    f"{source}: robot_file describes the robot; {', '.join(clash)} would "
+                    "describe it a second time: move them into the robot file (its segments "
+                    "and its cables' actuator maps) and leave them out here"
+                )
+            if config.robot_file and not Path(config.robot_file).is_absolute():
+                base = Path(source).parent if source != "<string>" else Path.cwd()
+                config = config.model_copy(update={"robot_file": str(base / config.robot_file)})
         return config.synced()
 
     def synced(self) -> DaemonConfig:
-        """Make the loop's rate match the board's, and its target range the stroke's margins."""
-        rate = float(self.board.sample_rate_hz)
-        margin = self.safety.end_stop_margin_mm
-        update = {
-            "sample_rate_hz": rate,
-            "position_min_mm": margin,
-            "position_max_mm": self.stroke_mm - margin,
+        """Make the loop's rate match the board's, its axes the robot's cables, and its target
+        range the actuators' usable travel."""
+        robot = self.robot()
+        usable = [c.actuator.usable_mm for c in robot.cables]
+        update: dict[str, Any] = {
+            "sample_rate_hz": float(self.board.sample_rate_hz),
+            "position_min_mm": min(lo for lo, _ in usable),
+            "position_max_mm": max(hi for _, hi in usable),
         }
+        if len(self.control.duty_sign) != robot.cable_count:
+            if "duty_sign" in self.control.model_fields_set:
+                raise ConfigError(
+                    f"control.duty_sign has {len(self.control.duty_sign)} entries but the robot "
+                    f"{robot.name!r} has {robot.cable_count} cables: give one per cable"
+                )
+            update["duty_sign"] = (1,) * robot.cable_count
         if all(getattr(self.control, k) == v for k, v in update.items()):
             return self
-        control = self.control.model_copy(update=update)
+        control = ControlConfig.model_validate({**self.control.model_dump(), **update})
         return self.model_copy(update={"control": control})
+
+    def robot(self) -> RobotDescription:
+        """The robot this daemon drives: ``robot_file``, or the legacy tables converted.
+
+        The legacy conversion takes the ``[geometry]`` table's segments, holes and offsets,
+        ``axes.zero_mm``/``axes.sign`` per cable, the geometry's stroke and
+        ``safety.end_stop_margin_mm`` as every actuator's end-stop margin.
+        """
+        if self.robot_file is not None:
+            return RobotDescription.from_toml(self.robot_file)
+        return _legacy_robot(
+            self.geometry, self.axes.zero_mm, self.axes.sign, self.safety.end_stop_margin_mm
+        )
+
+    @property
+    def axis_count(self) -> int:
+        """How many axes (cables, actuators) the loops drive."""
+        return len(self.control.duty_sign)
 
     def to_toml(self) -> str:
         """Serialise; an unset (None) field, which TOML cannot hold, as a commented-out line.
@@ -375,42 +429,35 @@ class DaemonConfig(BaseModel):
 
     @property
     def stroke_mm(self) -> float:
-        """Actuator stroke, mm (from the geometry)."""
-        return self.geometry.stroke_m * 1e3
+        """The longest actuator travel's end, mm (from the robot's actuator maps)."""
+        return max(c.actuator.min_mm + c.actuator.stroke_mm for c in self.robot().cables)
 
-    def axis_map(self) -> AxisMap:
-        """Cable length ↔ actuator position per axis, rest lengths from the geometry."""
-        ga = self.geometry.arrays
-        rest_mm = ((ga.rest_lengths_m + ga.length_offsets_m) * 1e3).tolist()
-        zero_mm = self.axes.zero_mm or (self.geometry.zero_position_m * 1e3,) * AXES
-        margin = self.safety.end_stop_margin_mm
-        return AxisMap(
-            axes=tuple(
-                AxisGeometry(
-                    rest_length_mm=rest_mm[i],
-                    zero_mm=zero_mm[i],
-                    sign=self.axes.sign[i],
-                    stroke_min_mm=margin,
-                    stroke_max_mm=self.stroke_mm - margin,
-                )
-                for i in range(AXES)
-            )
-        )
+    def axis_map(self, robot: RobotDescription | None = None) -> AxisMap:
+        """Cable length ↔ actuator position per axis, from the robot's actuator maps."""
+        return axis_map_of(robot or self.robot())
 
     def calibration(self) -> Calibration:
         """The SoftPot calibration: from the file if configured, else nominal."""
         if self.axes.calibration_file is None:
-            return Calibration.nominal()
-        return Calibration.load(self.axes.calibration_file)
+            return Calibration.nominal(self.axis_count)
+        calibration = Calibration.load(self.axes.calibration_file)
+        if len(calibration.axes) != self.axis_count:
+            raise ConfigError(
+                f"{self.axes.calibration_file}: a calibration of {len(calibration.axes)} axes, "
+                f"but the robot has {self.axis_count}"
+            )
+        return calibration
 
     def board_config(self, calibration: Calibration) -> BoardConfig:
         """The CONFIG message for the board, soft limits converted to raw units."""
         b = self.board
-        lo_mm = b.soft_limit_margin_mm
-        hi_mm = self.stroke_mm - b.soft_limit_margin_mm
         soft_min: list[int] = []
         soft_max: list[int] = []
-        for axis in calibration.axes:
+        cables = self.robot().cables
+        for axis, cable in zip(calibration.axes, cables, strict=True):
+            travel = cable.actuator
+            lo_mm = travel.min_mm + b.soft_limit_margin_mm
+            hi_mm = travel.min_mm + travel.stroke_mm - b.soft_limit_margin_mm
             a, z = axis.mm_to_raw(lo_mm), axis.mm_to_raw(hi_mm)
             low, high = sorted((a, z))
             soft_min.append(max(0, min(ADC_MAX - 1, math.floor(low))))
@@ -432,6 +479,46 @@ class DaemonConfig(BaseModel):
             soft_max=tuple(soft_max),
             invert_mask=invert,
         )
+
+
+def axis_map_of(robot: RobotDescription) -> AxisMap:
+    """The control core's :class:`AxisMap` of a robot: its actuator maps, nothing else."""
+    zero_lengths_mm = (routed_model(robot).zero_lengths_m * 1e3).tolist()
+    axes = []
+    for cable, rest_mm in zip(robot.cables, zero_lengths_mm, strict=True):
+        a = cable.actuator
+        lo, hi = a.usable_mm
+        axes.append(
+            AxisGeometry(
+                rest_length_mm=rest_mm,
+                zero_mm=a.zero_mm,
+                sign=a.sign,
+                stroke_min_mm=lo,
+                stroke_max_mm=hi,
+            )
+        )
+    return AxisMap(axes=tuple(axes))
+
+
+def _legacy_robot(
+    geometry: RobotGeometry,
+    zero_mm: tuple[float, ...] | None,
+    sign: tuple[Literal[1, -1], ...],
+    end_stop_margin_mm: float,
+) -> RobotDescription:
+    """Today's robot from the ``[geometry]``/``[axes]`` tables (old configs keep working)."""
+    robot = description_from_geometry(geometry, end_stop_margin_mm=end_stop_margin_mm)
+    if zero_mm is None and all(s == 1 for s in sign):
+        return robot
+    data = robot.model_dump()
+    for i, cable in enumerate(data["cables"]):
+        if zero_mm is not None:
+            cable["actuator"]["zero_mm"] = zero_mm[i]
+        cable["actuator"]["sign"] = sign[i]
+    try:
+        return RobotDescription.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(f"[axes] does not fit the geometry's stroke: {exc}") from exc
 
 
 def _unset_fields(model: BaseModel, table: str, out: dict[str, list[str]]) -> None:

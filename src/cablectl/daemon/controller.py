@@ -36,6 +36,7 @@ from cablectl.daemon.ipc import (
     Reset,
     Stop,
 )
+from cablectl.daemon.refusals import motion_refusal
 from cablectl.daemon.rtclient import RealtimeProcess
 from cablectl.daemon.status import (
     ArcStatus,
@@ -56,27 +57,26 @@ from cablectl.daemon.status import (
 from cablectl.errors import (
     ConfigError,
     InvalidLengthsError,
+    KinematicsError,
     RpcError,
     UnreachableError,
     UsageError,
 )
-from cablectl.kinematics import (
-    actuator_lengths_to_arcs,
-    arcs_to_actuator_lengths,
-    check_lengths,
-    tip_transform,
-)
+from cablectl.kinematics import RobotGeometry
 from cablectl.kinematics.ik import solve_ik
 from cablectl.motion.paths import arc_space_path, measured_curvatures
 from cablectl.motion.trajectory import FollowTrajectoryParams, TrajectoryError, build_trajectory
 from cablectl.protocol import StateFlag
-from cablectl.rpc import NOT_READY, OUT_OF_RANGE, REJECTED, UNREACHABLE
+from cablectl.robot import checks
+from cablectl.robot import kinematics as rk
+from cablectl.robot.description import RobotDescription
+from cablectl.robot.ik import solve_tip_position
+from cablectl.rpc import INVALID_PARAMS, NOT_READY, OUT_OF_RANGE, REJECTED, UNREACHABLE
 
 _log = structlog.get_logger("cablectl.controller")
 
 #: How many recent errors get_status reports.
 ERROR_HISTORY = 20
-AXIS_COUNT = 6
 _IN_FLIGHT = 1 << 62
 
 
@@ -94,13 +94,12 @@ class Controller:
 
     def __init__(self, config: DaemonConfig) -> None:
         self.config = config
-        self.axis_map = config.axis_map()
         self.geometry = config.geometry
+        self._use_robot(config.robot())
         self.rt = RealtimeProcess(config, on_state=self._on_state, on_event=self._on_event)
         self.errors: deque[ErrorRecord] = deque(maxlen=ERROR_HISTORY)
         self.errors_total = 0
         """Errors noted so far (the history keeps the last ERROR_HISTORY)."""
-        self._rest_m = np.asarray(self.geometry.arrays.rest_length_m)
         self._last_reset_unix_s = 0.0
         self._awaited_command = 0
         self._awaited_move: int | None = None
@@ -111,6 +110,15 @@ class Controller:
         #: Set once telemetry flows on a ready link (cleared when the link goes down).
         self.sampling = asyncio.Event()
         self._event_waiters: dict[str, list[asyncio.Future[Event]]] = {}
+
+    def _use_robot(self, robot: RobotDescription) -> None:
+        """Take ``robot`` as the one description every check, path, IK and view uses."""
+        self.robot = robot
+        self.axes = robot.cable_count
+        self.segments = robot.segment_count
+        self.axis_map = self.config.axis_map(robot)
+        self._rest_m = rk.routed_model(robot).rest_length_m
+        self._ik_geometry = _legacy_ik_geometry(self.config, robot)
 
     # -- the real-time side's reports -------------------------------------------------------
 
@@ -188,34 +196,32 @@ class Controller:
 
     def _require_link(self) -> None:
         state = self.rt.state
-        if state is not None and state.estopped:
-            raise RpcError(REJECTED, "emergency stop is latched; send reset first")
-        if state is not None and state.fault is not None:
-            f = state.fault
-            raise RpcError(
-                REJECTED,
-                f"{f.cause} fault latched on axis {f.axis}: {f.message}; fix it and send reset",
-                {"axis": f.axis, "cause": f.cause},
-            )
-        if not self.link_ready or self.positions_mm is None:
-            name = state.link_state if state else "starting"
-            raise RpcError(NOT_READY, f"board link is not ready (state: {name})")
-        if state is not None and state.rail_mask:
-            bad = [i for i in range(AXIS_COUNT) if state.rail_mask & (1 << i)]
-            raise RpcError(
-                REJECTED,
-                f"sensor fault latched on channel(s) {bad}; fix the wiring and send reset",
-                {"channels": bad},
-            )
+        refusal = motion_refusal(
+            estopped=state is not None and state.estopped,
+            fault=state.fault if state is not None else None,
+            link_ready=self.link_ready and self.positions_mm is not None,
+            link_state=state.link_state if state else "starting",
+            rail_mask=state.rail_mask if state is not None else 0,
+            axes=self.axes,
+        )
+        if refusal is not None:
+            raise RpcError(refusal.code, refusal.message, refusal.data)
 
     def check_lengths(self, lengths_mm: Sequence[float]) -> tuple[float, ...]:
-        """Validate six cable lengths; return the actuator positions (mm) they need.
+        """Validate one length per cable; return the actuator positions (mm) they need.
 
-        The stroke is checked through the daemon's actuator map (OUT_OF_RANGE), then the
-        shape by :func:`cablectl.kinematics.check_lengths`, the one definition of a valid
-        configuration that ``within_limits`` and the IK use too: lengths no n-section arc
-        fits and a stretched backbone are UNREACHABLE, the bend limit is OUT_OF_RANGE.
+        The stroke is checked through the robot's actuator maps (OUT_OF_RANGE), then the
+        shape by :func:`cablectl.robot.checks.check_lengths`, the one definition of a valid
+        shape: lengths no n-section arc fits and a stretched backbone are UNREACHABLE, the
+        bend limit is OUT_OF_RANGE.
         """
+        if len(lengths_mm) != self.axes:
+            raise RpcError(
+                INVALID_PARAMS,
+                f"the robot {self.robot.name!r} has {self.axes} cables: give {self.axes} "
+                f"lengths, not {len(lengths_mm)}",
+                {"expected": self.axes, "got": len(lengths_mm)},
+            )
         try:
             positions = self.axis_map.lengths_to_positions(lengths_mm)
         except StrokeLimitError as exc:
@@ -229,12 +235,10 @@ class Controller:
                 },
             ) from None
         try:
-            check_lengths(
+            checks.check_lengths(
                 np.asarray(lengths_mm, dtype=float) * 1e-3,
-                self.geometry,
+                self.robot,
                 self.config.limits.arc_length_tolerance_mm * 1e-3,
-                stroke=False,
-                tol=1e-9,
             )
         except InvalidLengthsError as exc:
             code = OUT_OF_RANGE if exc.kind == "bend" else UNREACHABLE
@@ -267,9 +271,12 @@ class Controller:
         assert positions is not None  # _require_link
         if not all(math.isfinite(p) for p in positions):
             raise RpcError(NOT_READY, "an axis has no valid measurement")
-        start = measured_curvatures(positions, self.geometry, self.axis_map)
         try:
-            path = arc_space_path(start, goal_arcs, self.geometry, self.axis_map)
+            start = measured_curvatures(positions, self.robot, self.axis_map)
+        except KinematicsError as exc:
+            raise RpcError(NOT_READY, f"the measured lengths are no shape: {exc}") from None
+        try:
+            path = arc_space_path(start, goal_arcs, self.robot, self.axis_map)
         except UsageError as exc:
             raise RpcError(OUT_OF_RANGE, str(exc)) from None
         goal = [float(v) for v in path[-1]]
@@ -302,37 +309,47 @@ class Controller:
             self.idle.set()
 
     async def set_cable_lengths(self, lengths_mm: Sequence[float]) -> dict[str, Any]:
-        """Move to six actuator-side cable lengths (mm)."""
+        """Move to one actuator-side cable length (mm) per cable."""
         self._require_link()
         positions = self.check_lengths(lengths_mm)
         return await self._move_to_positions(positions)
 
-    def lengths_for_arcs(self, kappa_phi: Sequence[tuple[float, float]]) -> list[float]:
-        """Cable lengths (mm) of the inextensible robot bent to per-segment (kappa, phi)."""
-        arcs = np.zeros((2, 3))
-        arcs[:, 0] = self._rest_m
-        for seg, (kappa, phi) in enumerate(kappa_phi):
-            max_bend = self.geometry.segments[seg].max_bend_rad
-            if abs(kappa) * self._rest_m[seg] > max_bend + 1e-12:
+    def arcs_for(self, kappa_phi: Sequence[tuple[float, float]]) -> np.ndarray:
+        """Arcs (N, 3) of the inextensible robot bent to per-segment (kappa, phi), checked.
+
+        Wrong count: INVALID_PARAMS; a bend over its segment's limit: OUT_OF_RANGE.
+        """
+        if len(kappa_phi) != self.segments:
+            raise RpcError(
+                INVALID_PARAMS,
+                f"the robot {self.robot.name!r} has {self.segments} segments: give "
+                f"{self.segments} (kappa, phi), not {len(kappa_phi)}",
+                {"expected": self.segments, "got": len(kappa_phi)},
+            )
+        arcs = checks.arcs_from_kappa_phi(kappa_phi, self.robot)
+        limits = checks.bend_limits_rad(self.robot)
+        for seg, (kappa, _) in enumerate(kappa_phi):
+            bend = abs(kappa) * float(self._rest_m[seg])
+            if bend > limits[seg] + checks.BEND_TOLERANCE_RAD:
                 raise RpcError(
                     OUT_OF_RANGE,
                     f"segment {seg + 1}: kappa {kappa:g} 1/m bends it "
-                    f"{math.degrees(abs(kappa) * self._rest_m[seg]):.1f}°, over the limit "
-                    f"{math.degrees(max_bend):.1f}°",
+                    f"{math.degrees(bend):.1f}°, over the limit "
+                    f"{math.degrees(limits[seg]):.1f}°",
                     {"segment": seg + 1},
                 )
-            arcs[seg, 1], arcs[seg, 2] = kappa, phi
-        return (arcs_to_actuator_lengths(arcs, self.geometry) * 1e3).tolist()  # type: ignore[no-any-return]
+        return arcs
+
+    def lengths_for_arcs(self, kappa_phi: Sequence[tuple[float, float]]) -> list[float]:
+        """Cable lengths (mm) of the inextensible robot bent to per-segment (kappa, phi)."""
+        arcs = self.arcs_for(kappa_phi)
+        return (rk.cable_lengths(arcs, self.robot) * 1e3).tolist()  # type: ignore[no-any-return]
 
     async def set_arcs(self, kappa_phi: Sequence[tuple[float, float]]) -> dict[str, Any]:
-        """Bend both segments to (kappa [1/m], phi [rad]) each, along constant-curvature shapes."""
+        """Bend every segment to (kappa [1/m], phi [rad]), along constant-curvature shapes."""
         self._require_link()
-        lengths = self.lengths_for_arcs(kappa_phi)
-        self.check_lengths(lengths)
-        goal = np.zeros((2, 3))
-        goal[:, 0] = self._rest_m
-        for seg, (kappa, phi) in enumerate(kappa_phi):
-            goal[seg, 1], goal[seg, 2] = kappa, phi
+        goal = self.arcs_for(kappa_phi)
+        self.check_lengths((rk.cable_lengths(goal, self.robot) * 1e3).tolist())
         return await self._move_along_arcs(goal)
 
     def measured_arcs(self) -> np.ndarray | None:
@@ -341,7 +358,59 @@ class Controller:
         if positions is None or not all(math.isfinite(p) for p in positions):
             return None
         lengths = np.asarray(self.axis_map.positions_to_lengths(positions)) * 1e-3
-        return actuator_lengths_to_arcs(lengths, self.geometry)
+        try:
+            return rk.lengths_to_arcs(lengths, self.robot)
+        except KinematicsError:
+            return None
+
+    def tip_of(self, arcs: np.ndarray) -> list[float]:
+        """Tip position (m) of a shape (N, 3)."""
+        return [float(v) for v in rk.tip_transform(arcs)[:3, 3]]
+
+    def solve_tip(
+        self,
+        position_m: Sequence[float],
+        direction: Sequence[float] | None,
+        initial_arcs: np.ndarray | None,
+    ) -> tuple[np.ndarray, float]:
+        """A shape (N, 3) whose tip reaches ``position_m``, within the actuators' usable travel.
+
+        Today's robot (the ``[geometry]`` table) uses the two-segment IK with its limits set
+        to the actuator maps' usable travel, so that an answer is never refused by
+        :meth:`check_lengths`; any other robot the N-segment IK (tip position only).
+        Raises :class:`UnreachableError` with the nearest tip found.
+        """
+        target = np.asarray(position_m, dtype=float)
+        if self._ik_geometry is not None:
+            result = solve_ik(
+                target,
+                self._ik_geometry,
+                initial_arcs=initial_arcs,
+                target_direction=None if direction is None else np.asarray(direction, float),
+                tolerance_m=1e-6,
+            )
+            return np.asarray(result.arcs, dtype=float), float(result.tip_error_m)
+        if direction is not None:
+            raise RpcError(
+                OUT_OF_RANGE,
+                f"set_tip with a direction needs the two-segment robot; {self.robot.name!r} "
+                "takes a position only",
+            )
+        solved = solve_tip_position(
+            target[None, :],
+            self.robot,
+            initial_arcs=None if initial_arcs is None else initial_arcs[None],
+            tolerance_m=1e-6,
+            within_travel=True,
+        )
+        arcs = solved.arcs[0]
+        if not solved.converged[0]:
+            raise UnreachableError(
+                "no shape within the bend limits and the actuators' travel reaches the target "
+                f"(nearest found {solved.error_m[0] * 1e3:.3f} mm away)",
+                nearest_position_m=self.tip_of(arcs),
+            )
+        return arcs, float(solved.error_m[0])
 
     async def set_tip(
         self, position_m: Sequence[float], direction: Sequence[float] | None
@@ -354,13 +423,8 @@ class Controller:
         self._require_link()
         current = self.measured_arcs()
         try:
-            result = await asyncio.to_thread(
-                solve_ik,
-                np.asarray(position_m, dtype=float),
-                self.geometry,
-                initial_arcs=current,
-                target_direction=None if direction is None else np.asarray(direction, float),
-                tolerance_m=1e-6,
+            arcs, tip_error_m = await asyncio.to_thread(
+                self.solve_tip, position_m, direction, current
             )
         except UnreachableError as exc:
             raise RpcError(
@@ -369,11 +433,10 @@ class Controller:
                 {"nearest_position_m": list(exc.nearest_position_m or ())},
             ) from None
         self._require_link()  # the state may have changed while solving
-        lengths = (np.asarray(result.lengths_m) * 1e3).tolist()
-        self.check_lengths(lengths)
-        reply = await self._move_along_arcs(np.asarray(result.arcs, dtype=float))
-        reply["tip_error_m"] = result.tip_error_m
-        reply["arcs"] = _arcs_json(result.arcs)
+        self.check_lengths((rk.cable_lengths(arcs, self.robot) * 1e3).tolist())
+        reply = await self._move_along_arcs(arcs)
+        reply["tip_error_m"] = tip_error_m
+        reply["arcs"] = _arcs_json(arcs)
         return reply
 
     # -- calibration in force (load_calibration / load_geometry) ----------------------------
@@ -400,6 +463,13 @@ class Controller:
             calibration = await asyncio.to_thread(load_calibration_file, path, board_id=board)
         except ConfigError as exc:
             raise RpcError(REJECTED, str(exc), {"path": path}) from None
+        if len(calibration.axes) != self.axes:
+            raise RpcError(
+                REJECTED,
+                f"{path}: a calibration of {len(calibration.axes)} axes; the robot "
+                f"{self.robot.name!r} has {self.axes}",
+                {"path": path},
+            )
         state = self.rt.state
         if state is not None and state.raw is not None:
             positions = calibration.raw_to_mm(state.raw)
@@ -429,6 +499,13 @@ class Controller:
         board or fits badly, or while the robot moves. Cable lengths, checks, IK and status
         use the new geometry from now on (the actuators keep their positions).
         """
+        if self.config.robot_file is not None:
+            raise RpcError(
+                REJECTED,
+                f"this daemon's robot is {self.config.robot_file}: a [geometry] file describes "
+                "today's two-segment robot only; put the calibrated values in the robot file",
+                {"path": path},
+            )
         board = self._require_still("geometry")
         try:
             geometry, info = await asyncio.to_thread(load_geometry_file, path, board_id=board)
@@ -436,9 +513,9 @@ class Controller:
             raise RpcError(REJECTED, str(exc), {"path": path}) from None
         if geometry.stroke_m != self.geometry.stroke_m:
             raise RpcError(REJECTED, f"{path}: the stroke differs from the robot's", {"path": path})
-        config = self.config.model_copy(update={"geometry": geometry})
-        self.config, self.geometry, self.axis_map = config, geometry, config.axis_map()
-        self._rest_m = np.asarray(geometry.arrays.rest_length_m)
+        self.config = self.config.model_copy(update={"geometry": geometry})
+        self.geometry = geometry
+        self._use_robot(self.config.robot())
         _log.info("geometry_loaded", path=path)
         return {
             "loaded": True,
@@ -452,6 +529,13 @@ class Controller:
         Returns once it has started: ``start_board_time_us`` is its t_s = 0.
         """
         self._require_link()
+        if self._ik_geometry is None:
+            raise RpcError(
+                REJECTED,
+                "follow_trajectory takes today's two-segment robot (the [geometry] table) "
+                f"only so far; {self.robot.name!r} moves by set_cable_lengths, set_arcs and "
+                "set_tip",
+            )
         current = self.measured_arcs()
         try:
             trajectory = await asyncio.to_thread(
@@ -536,12 +620,10 @@ class Controller:
             estopped=bool(state and state.estopped),
             estop_button=bool(state and state.state_flags & StateFlag.ESTOP_BUTTON),
             link_state=state.link_state if state else "starting",
-            measured_mm=[_finite(v) for v in lengths] if lengths else [None] * AXIS_COUNT,
-            target_mm=list(targets) if targets else [None] * AXIS_COUNT,
-            duty=list(state.duty) if state and state.duty else [None] * AXIS_COUNT,
-            tip_position_m=None
-            if arcs is None
-            else [float(v) for v in tip_transform(arcs, self.geometry)[:3, 3]],
+            measured_mm=[_finite(v) for v in lengths] if lengths else [None] * self.axes,
+            target_mm=list(targets) if targets else [None] * self.axes,
+            duty=list(state.duty) if state and state.duty else [None] * self.axes,
+            tip_position_m=None if arcs is None else self.tip_of(arcs),
             fault=None if state is None or state.fault is None else state.fault.cause,
             fault_axis=None if state is None or state.fault is None else state.fault.axis,
             trajectory=state.trajectory if state is not None else None,
@@ -570,7 +652,7 @@ class Controller:
         lengths = self.axis_map.positions_to_lengths(positions) if positions else None
         target_lengths = self.axis_map.positions_to_lengths(targets) if targets else None
         axes = []
-        for i in range(AXIS_COUNT):
+        for i in range(self.axes):
             fault = None
             if state is not None:
                 if state.fault is not None and state.fault.axis == i:
@@ -592,9 +674,7 @@ class Controller:
                 )
             )
         arcs = self.measured_arcs()
-        tip = (
-            None if arcs is None else [float(v) for v in tip_transform(arcs, self.geometry)[:3, 3]]
-        )
+        tip = None if arcs is None else self.tip_of(arcs)
         ident = state.identify if state else None
         flags = StateFlag(state.state_flags) if state else StateFlag(0)
         link_stats: dict[str, Any] = dict(slow.link) if slow else {}
@@ -655,8 +735,8 @@ class Controller:
                 overruns=s.overruns if s else 0,
                 refused_samples=s.refused_samples if s else 0,
                 replans=s.replans if s else 0,
-                max_abs_error_mm=list(s.max_abs_error_mm) if s else [0.0] * AXIS_COUNT,
-                rms_error_mm=list(s.rms_error_mm) if s else [0.0] * AXIS_COUNT,
+                max_abs_error_mm=list(s.max_abs_error_mm) if s else [0.0] * self.axes,
+                rms_error_mm=list(s.rms_error_mm) if s else [0.0] * self.axes,
                 compute_time_max_us=float(timing.get("compute_time_max_us", 0.0)),
             ),
             timing=TimingStatus(**timing),
@@ -683,6 +763,25 @@ class Controller:
             motion=MotionStatus(**slow.motion) if slow is not None and slow.motion else None,
             trajectory=state.trajectory if state is not None else None,
         )
+
+
+def _legacy_ik_geometry(config: DaemonConfig, robot: RobotDescription) -> RobotGeometry | None:
+    """The two-segment IK's geometry for today's robot, its limits the actuator maps' travel.
+
+    None unless the robot is the ``[geometry]`` table's with one zero and sign +1 for every
+    actuator (what the two-segment IK can represent): then its positions are limited to
+    ``[lowest usable, highest usable]``, exactly the range :meth:`Controller.check_lengths`
+    allows, so the IK never answers with a shape the check refuses.
+    """
+    if config.robot_file is not None:
+        return None
+    maps = [c.actuator for c in robot.cables]
+    zero = maps[0].zero_mm
+    if any(a.zero_mm != zero or a.sign != 1 or a.min_mm != 0.0 for a in maps):
+        return None
+    lo = max(a.usable_mm[0] for a in maps)
+    hi = min(a.usable_mm[1] for a in maps)
+    return config.geometry.model_copy(update={"slack_margin_m": lo * 1e-3, "stroke_m": hi * 1e-3})
 
 
 def _finite(value: float) -> float | None:

@@ -67,9 +67,8 @@ _log = structlog.get_logger("cablectl.link")
 #: A gap this much longer than the tick between two ticks of the link is a host stall, s.
 HOST_STALL_THRESHOLD_S = 0.05
 
-_ZERO = (0, 0, 0, 0, 0, 0)
 #: A read longer than two telemetry frames is a backlog: drain the port before acting.
-_BACKLOG_BYTES = 2 * (Telemetry.PAYLOAD_SIZE + FRAME_OVERHEAD)
+_BACKLOG_FRAMES = 2
 #: At most this many event-loop passes to drain a backlog.
 _DRAIN_PASSES = 8
 
@@ -159,7 +158,11 @@ class BoardLink:
         self._totals: dict[str, int] = {}
         self._reached_ready = False
         self._period_s = 1.0 / self._board_config.sample_rate_hz
-        wire_s = (Telemetry.PAYLOAD_SIZE + FRAME_OVERHEAD) * 10 / baudrate
+        channels = self._board_config.channels()
+        self._zero = (0,) * channels
+        frame_bytes = Telemetry.payload_size(channels) + FRAME_OVERHEAD
+        self._backlog_bytes = _BACKLOG_FRAMES * frame_bytes
+        wire_s = frame_bytes * 10 / baudrate
         self.board_clock = BoardClock(self._timing.clock_window_s, wire_s)
         self.timing = CycleTiming()
         #: Age of each acted-on sample when its MOTOR was written (board instant → write).
@@ -207,8 +210,8 @@ class BoardLink:
         """Send one all-zero MOTOR command now; False if the link is not READY."""
         if self._session is None or self._session.state is not LinkState.READY:
             return False
-        self._last_cmd = _ZERO
-        return self._write_with(lambda s, _now: s.motor(_ZERO))
+        self._last_cmd = self._zero
+        return self._write_with(lambda s, _now: s.motor(self._zero))
 
     def stats(self) -> dict[str, object]:
         """Link counters summed over every connection, plus the state."""
@@ -299,7 +302,7 @@ class BoardLink:
         if was_up and not stream.is_closed:
             # Every exit from driving zeroes the duties first, while the port is still open.
             with contextlib.suppress(CablectlError, OSError):
-                stream.write(session.motor(_ZERO))  # type: ignore[union-attr]
+                stream.write(session.motor(self._zero))  # type: ignore[union-attr]
         if session is not None:
             for key, value in session.stats_dict().items():
                 if isinstance(value, int):
@@ -349,7 +352,7 @@ class BoardLink:
         max_age = self._timing.max_sample_age_s
         while True:
             data = await stream.read()
-            if len(data) > _BACKLOG_BYTES:
+            if len(data) > self._backlog_bytes:
                 # More than one frame at once: a backlog (the host was held up). Take all of
                 # it, up to what the port has right now, so that only the newest counts.
                 # (A pass's own wake-up runs before the port's read callback of the same
@@ -490,7 +493,7 @@ class BoardLink:
         same port sees a board that rebooted (its watchdog ended a hang) say so.
         """
         with contextlib.suppress(CablectlError, OSError):
-            stream.write(session.motor(_ZERO))
+            stream.write(session.motor(self._zero))
         message = f"no telemetry from the board for {self._timing.telemetry_timeout_s} s"
         self._note_error(message)
         self.board_clock.reset()

@@ -40,6 +40,7 @@ from cablectl.daemon.ipc import (
     TuneAxis,
 )
 from cablectl.daemon.link import BoardLink, LinkState
+from cablectl.daemon.refusals import motion_refusal
 from cablectl.daemon.session import BoardFault, LinkEvent, TelemetrySample
 from cablectl.errors import UsageError
 from cablectl.protocol import FaultCode, Identify, StateFlag, Telemetry
@@ -47,7 +48,6 @@ from cablectl.rpc import NOT_READY, OUT_OF_RANGE, REJECTED
 
 _log = structlog.get_logger("cablectl.rt")
 
-AXIS_COUNT = 6
 #: After ``reset``, a sensor-rail bit within this much board time is the old latch, µs.
 RAIL_CLEAR_GRACE_US = 100_000
 #: A trajectory starts this long after the cycle that finds the axes at its first point, µs.
@@ -71,7 +71,7 @@ class MoveRecord:
     start_mm: tuple[float, ...]
     goal_mm: tuple[float, ...]
     arrived_board_time_us: int | None = None
-    overshoot_mm: list[float] = field(default_factory=lambda: [0.0] * AXIS_COUNT)
+    overshoot_mm: list[float] = field(default_factory=list)
     cancelled: bool = False
     """Ended by stop, estop, a fault or a link loss before it arrived."""
     planned_duration_s: float | None = None
@@ -79,7 +79,9 @@ class MoveRecord:
 
     def observe(self, board_time_us: int, positions_mm: Sequence[float], moving: bool) -> bool:
         """Update with one sample; return True when this sample completes the move."""
-        for i in range(AXIS_COUNT):
+        if not self.overshoot_mm:
+            self.overshoot_mm = [0.0] * len(self.goal_mm)
+        for i in range(len(self.goal_mm)):
             travel = self.goal_mm[i] - self.start_mm[i]
             if -0.5 < travel < 0.5:
                 continue  # an axis that barely moves has no direction to overshoot in
@@ -106,7 +108,7 @@ class MoveRecord:
 
 
 class LoopDriver:
-    """The six loops on the board's clock, and the commands that steer them."""
+    """The loops (one per axis) on the board's clock, and the commands that steer them."""
 
     def __init__(
         self,
@@ -116,6 +118,7 @@ class LoopDriver:
         emit: Callable[[Event], object] | None = None,
     ) -> None:
         self.config = config
+        self.axes = config.axis_count
         self.loop = ControlLoop(config.control)
         self.calibration = config.calibration()
         self.link: BoardLink | None = None
@@ -133,13 +136,13 @@ class LoopDriver:
         self.compute_time_max_s = 0.0
         #: Set when the process is shutting down: closing the link then is no error.
         self.stopping = False
-        self.monitor = FaultMonitor(config.safety.monitor)
-        self.supervisor = MoveSupervisor(config.safety.monitor)
-        self.chatter = ChatterDetector(config.safety.monitor)
+        self.monitor = FaultMonitor(config.safety.monitor, self.axes)
+        self.supervisor = MoveSupervisor(config.safety.monitor, self.axes)
+        self.chatter = ChatterDetector(config.safety.monitor, self.axes)
         self._chatter_reported_s = -math.inf
         #: The latched safety fault: every axis stays at zero duty until ``reset``.
         self.fault: FaultInfo | None = None
-        self._last_duty: Sequence[int] = (0,) * AXIS_COUNT
+        self._last_duty: Sequence[int] = (0,) * self.axes
         self._pending_trajectory: tuple[int, Any] | None = None
         self._pulse: dict[str, Any] | None = None
         self._tune: tuple[int, Any] | None = None
@@ -217,7 +220,7 @@ class LoopDriver:
         self.positions_mm = positions = _measured_mm(self.calibration, tel)
         self.last_sample = sample
         if rail and self.fault is None and sample.board_time_us >= self._rail_grace_until_us:
-            bad = [i for i in range(AXIS_COUNT) if rail & (1 << i)]
+            bad = [i for i in range(self.axes) if rail & (1 << i)]
             self._latch(
                 AxisFinding(
                     bad[0],
@@ -437,28 +440,20 @@ class LoopDriver:
         return result
 
     def _require_motion_allowed(self) -> TelemetrySample:
-        if self.estopped:
-            raise CommandRefusedError(REJECTED, "emergency stop is latched; send reset first")
-        fault = self.fault
-        if fault is not None:
-            raise CommandRefusedError(
-                REJECTED,
-                f"{fault.cause} fault latched on axis {fault.axis}: {fault.message}; "
-                "fix it and send reset",
-                {"axis": fault.axis, "cause": fault.cause},
-            )
         link = self.link
         sample = self.last_sample
-        if link is None or link.state is not LinkState.READY or sample is None:
-            state = link.state.value if link is not None else "none"
-            raise CommandRefusedError(NOT_READY, f"board link is not ready (state: {state})")
-        if sample.telemetry.rail_mask:
-            bad = [i for i in range(AXIS_COUNT) if sample.telemetry.rail_mask & (1 << i)]
-            raise CommandRefusedError(
-                REJECTED,
-                f"sensor fault latched on channel(s) {bad}; fix the wiring and send reset",
-                {"channels": bad},
-            )
+        ready = link is not None and link.state is LinkState.READY and sample is not None
+        refusal = motion_refusal(
+            estopped=self.estopped,
+            fault=self.fault,
+            link_ready=ready,
+            link_state=link.state.value if link is not None else "none",
+            rail_mask=sample.telemetry.rail_mask if sample is not None else 0,
+            axes=self.axes,
+        )
+        if refusal is not None:
+            raise CommandRefusedError(refusal.code, refusal.message, refusal.data)
+        assert sample is not None
         return sample
 
     def _move_to(self, positions_mm: Sequence[float]) -> dict[str, Any]:
@@ -594,9 +589,9 @@ class LoopDriver:
         elapsed = sample.board_time_us - pulse["start_us"]
         if elapsed >= pulse["end_us"]:
             self._end_pulse("completed")
-            return (0,) * AXIS_COUNT
+            return (0,) * self.axes
         if elapsed >= pulse["duty_us"]:
-            return (0,) * AXIS_COUNT
+            return (0,) * self.axes
         return tuple(command.duty_permille if i == command.channel else 0 for i in range(6))
 
     def _end_pulse(self, why: str) -> None:
@@ -610,7 +605,7 @@ class LoopDriver:
         def delta(key: str) -> list[Any]:
             a, b = before[key], after[key]
             if a is None or b is None:
-                return [None] * AXIS_COUNT
+                return [None] * self.axes
             return [None if x is None or y is None else y - x for x, y in zip(a, b, strict=True)]
 
         result = {
@@ -661,13 +656,13 @@ class LoopDriver:
         position = self.positions_mm[axis] if self.positions_mm else math.nan
         if not math.isfinite(position):
             self._end_tune("sensor")
-            return (0,) * AXIS_COUNT
+            return (0,) * self.axes
         duty = experiment.step(sample.board_time_us * 1e-6, position)
         if experiment.done:
             self._end_tune("completed")
-            return (0,) * AXIS_COUNT
+            return (0,) * self.axes
         signed = round(duty * self.config.control.duty_sign[axis])
-        return tuple(signed if i == axis else 0 for i in range(AXIS_COUNT))
+        return tuple(signed if i == axis else 0 for i in range(self.axes))
 
     def _end_tune(self, why: str) -> None:
         tune, self._tune = self._tune, None
@@ -761,7 +756,7 @@ def _measured_mm(calibration: Calibration, telemetry: Telemetry) -> tuple[float,
     positions = list(calibration.raw_to_mm(telemetry.raw))
     rail = telemetry.rail_mask
     if rail:
-        for i in range(AXIS_COUNT):
+        for i in range(len(positions)):
             if rail & (1 << i):
                 positions[i] = math.nan
     return tuple(positions)

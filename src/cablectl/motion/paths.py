@@ -3,9 +3,12 @@
 A move between two shapes is interpolated per segment in the curvature-vector plane,
 ``(kx, ky) = κ (cos φ, sin φ)``, linearly in the path parameter ``u``; each sample is
 an inextensible constant-curvature shape (backbones at their rest lengths), mapped to
-the six actuator-side cable lengths (:func:`cablectl.kinematics.arcs_to_actuator_lengths`,
-with the segment-2 coupling) and to actuator positions (:class:`cablectl.control.axes.
-AxisMap`). :meth:`ControlLoop.move_along` then runs it time-optimally.
+every cable's actuator-side length (:func:`cablectl.robot.kinematics.cable_lengths`: a
+cable's length sums its path through every segment it passes) and to actuator positions
+(:class:`cablectl.control.axes.AxisMap`). :meth:`ControlLoop.move_along` then runs it
+time-optimally. Every function takes the robot as a :class:`RobotDescription` (any number
+of segments N) or today's :class:`RobotGeometry` (converted by
+:func:`cablectl.robot.description_from_geometry`).
 
 Interpolating ``(kx, ky)`` rather than ``(κ, φ)`` passes through the straight shape
 instead of swinging around it, and has no 2π wrap of ``φ``.
@@ -21,22 +24,25 @@ even for bends near the limits (see
 from __future__ import annotations
 
 from collections.abc import Sequence
+from functools import lru_cache
+from typing import TypeAlias
 
 import numpy as np
 import numpy.typing as npt
 
 from cablectl.control.axes import AxisMap
-from cablectl.errors import UsageError
-from cablectl.kinematics import (
-    RobotGeometry,
-    actuator_lengths_to_arcs,
-    arcs_to_actuator_lengths,
-    curvature_vectors_to_arcs,
-)
+from cablectl.errors import InvalidLengthsError, UsageError
+from cablectl.kinematics import RobotGeometry
+from cablectl.robot import checks
+from cablectl.robot import kinematics as rk
+from cablectl.robot.description import RobotDescription
+from cablectl.robot.legacy import description_from_geometry
 
 __all__ = [
+    "Robot",
     "arc_space_path",
     "arcs_from_kappa_phi",
+    "as_description",
     "curvature_path",
     "manifold_deviation_mm",
     "measured_curvatures",
@@ -44,30 +50,35 @@ __all__ = [
 ]
 
 FloatArray = npt.NDArray[np.float64]
+Robot: TypeAlias = RobotDescription | RobotGeometry
+"""A robot as the motion code takes it: a description, or today's two-segment geometry."""
 
 
-def arcs_from_kappa_phi(
-    kappa_phi: Sequence[Sequence[float]], geometry: RobotGeometry
-) -> FloatArray:
-    """Arcs (2, 3) ``(s, κ, φ)`` of the inextensible robot for per-segment (κ 1/m, φ rad)."""
-    if len(kappa_phi) != 2 or any(len(kp) != 2 for kp in kappa_phi):
-        raise UsageError("need (kappa_per_m, phi_rad) for each of the two segments")
-    arcs = np.zeros((2, 3))
-    arcs[:, 0] = geometry.arrays.rest_length_m
-    for seg, (kappa, phi) in enumerate(kappa_phi):
-        arcs[seg, 1], arcs[seg, 2] = float(kappa), float(phi)
-    return arcs
+@lru_cache(maxsize=32)
+def _from_geometry(geometry: RobotGeometry) -> RobotDescription:
+    return description_from_geometry(geometry)
+
+
+def as_description(robot: Robot) -> RobotDescription:
+    """``robot`` as a description (a geometry converted once, cached)."""
+    return robot if isinstance(robot, RobotDescription) else _from_geometry(robot)
+
+
+def arcs_from_kappa_phi(kappa_phi: Sequence[Sequence[float]], robot: Robot) -> FloatArray:
+    """Arcs (N, 3) ``(s, κ, φ)`` of the inextensible robot for per-segment (κ 1/m, φ rad)."""
+    return checks.arcs_from_kappa_phi(kappa_phi, as_description(robot))
 
 
 def curvature_vectors(arcs: npt.ArrayLike) -> FloatArray:
-    """``(kx1, ky1, kx2, ky2)`` (..., 4) of arcs (..., 2, 3)."""
+    """``(kx1, ky1, …, kxN, kyN)`` (..., 2N) of arcs (..., N, 3)."""
     a = np.asarray(arcs, dtype=np.float64)
-    k = a[..., 1] * np.cos(a[..., 2]), a[..., 1] * np.sin(a[..., 2])
-    return np.stack([k[0][..., 0], k[1][..., 0], k[0][..., 1], k[1][..., 1]], axis=-1)
+    k = np.stack([a[..., 1] * np.cos(a[..., 2]), a[..., 1] * np.sin(a[..., 2])], axis=-1)
+    result: FloatArray = k.reshape(*a.shape[:-2], 2 * a.shape[-2])
+    return result
 
 
 def curvature_path(start_arcs: npt.ArrayLike, goal_arcs: npt.ArrayLike, samples: int) -> FloatArray:
-    """``samples`` curvature vectors (N, 4) linear in ``u`` from ``start_arcs`` to ``goal_arcs``."""
+    """``samples`` curvature vectors (M, 2N), linear in ``u`` from ``start_arcs`` to the goal."""
     if samples < 2:
         raise UsageError("a path needs at least 2 samples")
     q0 = curvature_vectors(start_arcs)
@@ -78,73 +89,78 @@ def curvature_path(start_arcs: npt.ArrayLike, goal_arcs: npt.ArrayLike, samples:
 
 
 def positions_for_curvatures(
-    q: npt.ArrayLike, geometry: RobotGeometry, axis_map: AxisMap | None = None
+    q: npt.ArrayLike, robot: Robot, axis_map: AxisMap | None = None
 ) -> FloatArray:
-    """Actuator positions (N, 6) mm of inextensible shapes with curvature vectors ``q`` (N, 4).
+    """Actuator positions (M, C) mm of inextensible shapes with curvature vectors ``q`` (M, 2N).
 
     Raises :class:`~cablectl.control.axes.StrokeLimitError` naming the axis of the first
     sample outside its stroke.
     """
+    d = as_description(robot)
+    m = rk.routed_model(d)
     qa = np.atleast_2d(np.asarray(q, dtype=np.float64))
     amap = axis_map or AxisMap()
-    u = np.zeros((qa.shape[0], 2, 3))
-    u[:, :, 0] = geometry.arrays.rest_length_m
-    u[:, 0, 1], u[:, 0, 2], u[:, 1, 1], u[:, 1, 2] = qa[:, 0], qa[:, 1], qa[:, 2], qa[:, 3]
-    lengths_mm = arcs_to_actuator_lengths(curvature_vectors_to_arcs(u), geometry) * 1e3
+    u = np.zeros((qa.shape[0], m.segment_count, 3))
+    u[:, :, 0] = m.rest_length_m
+    u[:, :, 1] = qa[:, 0::2]
+    u[:, :, 2] = qa[:, 1::2]
+    lengths_mm = rk.cable_lengths(rk.u_to_arcs(u), m) * 1e3
     return np.array([amap.lengths_to_positions(row.tolist()) for row in lengths_mm])
 
 
 def arc_space_path(
     start_arcs: npt.ArrayLike,
     goal_arcs: npt.ArrayLike,
-    geometry: RobotGeometry,
+    robot: Robot,
     axis_map: AxisMap | None = None,
     *,
     samples: int = 65,
 ) -> FloatArray:
-    """The path (N, 6) mm for :meth:`ControlLoop.move_along` between two shapes.
+    """The path (M, C) mm for :meth:`ControlLoop.move_along` between two shapes.
 
     ``start_arcs`` is the present shape (e.g. :func:`measured_curvatures` of the measured
-    lengths), ``goal_arcs`` the target of ``set_arcs`` or the IK solution of ``set_tip``.
-    Backbones are taken at their rest lengths. Checks every sample's stroke and the
-    bend limits of both ends (the bend angle along the way is at most the larger end's).
+    lengths), ``goal_arcs`` the target of ``set_arcs`` or the IK solution of ``set_tip``,
+    both (N, 3). Backbones are taken at their rest lengths. Checks every sample's stroke and
+    the bend limits of both ends (the bend angle along the way is at most the larger end's).
     """
+    d = as_description(robot)
+    n = d.segment_count
     for name, arcs in (("start", start_arcs), ("goal", goal_arcs)):
         a = np.asarray(arcs, dtype=np.float64)
-        if a.shape != (2, 3) or not np.all(np.isfinite(a)):
-            raise UsageError(f"{name} arcs must be finite, shape (2, 3)")
-        for seg, g in enumerate(geometry.segments):
-            bend = abs(a[seg, 1]) * g.rest_length_m
-            if bend > g.max_bend_rad + 1e-9:
-                raise UsageError(
-                    f"{name}: segment {seg + 1} bends {np.degrees(bend):.1f}°, over its limit"
-                    f" {np.degrees(g.max_bend_rad):.1f}°"
-                )
+        if a.shape != (n, 3) or not np.all(np.isfinite(a)):
+            raise UsageError(f"{name} arcs must be finite, shape ({n}, 3)")
+        try:
+            checks.check_bends(a, d)
+        except InvalidLengthsError as exc:
+            raise UsageError(f"{name}: {exc}") from None
     q = curvature_path(start_arcs, goal_arcs, samples)
-    return positions_for_curvatures(q, geometry, axis_map)
+    return positions_for_curvatures(q, d, axis_map)
 
 
 def measured_curvatures(
-    positions_mm: Sequence[float], geometry: RobotGeometry, axis_map: AxisMap | None = None
+    positions_mm: Sequence[float], robot: Robot, axis_map: AxisMap | None = None
 ) -> FloatArray:
-    """Arcs (2, 3) of measured actuator positions, backbones set to their rest lengths."""
+    """Arcs (N, 3) of measured actuator positions, backbones set to their rest lengths."""
+    d = as_description(robot)
     amap = axis_map or AxisMap()
     lengths_m = np.asarray(amap.positions_to_lengths(positions_mm)) * 1e-3
-    arcs = actuator_lengths_to_arcs(lengths_m, geometry)
-    arcs[:, 0] = geometry.arrays.rest_length_m
+    arcs = rk.lengths_to_arcs(lengths_m, d)
+    arcs[:, 0] = rk.routed_model(d).rest_length_m
     return arcs
 
 
 def manifold_deviation_mm(
-    positions_mm: npt.ArrayLike, geometry: RobotGeometry, axis_map: AxisMap | None = None
+    positions_mm: npt.ArrayLike, robot: Robot, axis_map: AxisMap | None = None
 ) -> FloatArray:
-    """Per sample (N,) the largest |backbone length − rest length| (mm) the positions imply.
+    """Per sample (M,) the largest |backbone length − rest length| (mm) the positions imply.
 
     Zero on the inextensible constant-curvature manifold.
     """
+    d = as_description(robot)
     amap = axis_map or AxisMap()
     p = np.atleast_2d(np.asarray(positions_mm, dtype=np.float64))
     lengths_m = np.array([amap.positions_to_lengths(row.tolist()) for row in p]) * 1e-3
-    arcs = actuator_lengths_to_arcs(lengths_m, geometry)
-    result: FloatArray = np.abs(arcs[:, :, 0] - geometry.arrays.rest_length_m).max(axis=1) * 1e3
+    arcs = rk.lengths_to_arcs(lengths_m, d)
+    rest = rk.routed_model(d).rest_length_m
+    result: FloatArray = np.abs(arcs[..., 0] - rest).max(axis=-1) * 1e3
     return result

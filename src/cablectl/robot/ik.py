@@ -20,9 +20,13 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cablectl.errors import UnreachableError
+from cablectl.robot.checks import within_travel as checks_within_travel
 from cablectl.robot.description import RobotDescription
 from cablectl.robot.kinematics import (
     RoutedModel,
+    cable_lengths,
+    cable_lengths_jacobian_u,
+    lengths_to_positions_mm,
     routed_model,
     sample_arcs,
     segment_frames,
@@ -153,6 +157,67 @@ def _iterate(
     return q, err, used
 
 
+_TRAVEL_MARGIN_MM = 0.5  # the travel step aims this far inside the usable travel
+_TRAVEL_STEPS = 40
+_MAX_TRAVEL_STEP = 0.5  # [1/m] largest curvature change of one travel step
+
+
+def _positions_and_jacobian(q: FloatArray, m: RoutedModel) -> tuple[FloatArray, FloatArray]:
+    """Actuator positions (B, C) mm and their derivatives (B, C, 2N) w.r.t. ``q``."""
+    u = _u(q, m)
+    positions = lengths_to_positions_mm(cable_lengths(u_to_arcs(u), m), m)
+    dl = cable_lengths_jacobian_u(u, m)[..., 1:].reshape(*q.shape[:-1], m.cable_count, -1)
+    dp: FloatArray = -1e3 * m.sign[:, None] * dl
+    return positions, dp
+
+
+def _into_travel(
+    q: FloatArray, target: FloatArray, m: RoutedModel, tolerance_m: float
+) -> FloatArray:
+    """Move solved rows whose actuators leave their travel along the tip's null space.
+
+    Each step asks the cables outside ``usable_mm`` (less a small margin) back in through
+    the null space of the tip Jacobian (damped least squares: the tip stays put to first
+    order), projects the bend limits, and re-converges the tip; rows inside stop.
+    """
+    lo = m.usable_mm[:, 0] + _TRAVEL_MARGIN_MM
+    hi = m.usable_mm[:, 1] - _TRAVEL_MARGIN_MM
+    eye3 = np.eye(3)
+    eye_q = np.eye(q.shape[-1])
+    for _ in range(_TRAVEL_STEPS):
+        positions, dp = _positions_and_jacobian(q, m)
+        want = np.clip(positions, lo, hi) - positions  # (B, C) mm
+        idx = np.flatnonzero(np.any(np.abs(want) > 1e-9, axis=-1))
+        if idx.size == 0:
+            break
+        _, jac = _tip_and_jacobian(q[idx], m)
+        jt = np.swapaxes(jac, -1, -2)
+        null = eye_q - jt @ np.linalg.solve(jac @ jt + 1e-12 * eye3, jac)
+        a = dp[idx] @ null  # (b, C, 2N)
+        w = want[idx]
+        live = (np.abs(w) > 1e-9)[..., None]
+        a = a * live  # only the cables outside ask for a change
+        at = np.swapaxes(a, -1, -2)
+        damping = 1e-3 * np.max(np.abs(a), axis=(-1, -2), keepdims=True) ** 2 + 1e-12
+        step = (at @ np.linalg.solve(a @ at + damping * np.eye(m.cable_count), w[..., None]))[
+            ..., 0
+        ]
+        size = np.linalg.norm(step, axis=-1, keepdims=True)
+        step *= np.minimum(1.0, _MAX_TRAVEL_STEP / np.maximum(size, 1e-300))
+        moved = _project(q[idx] + step, m)
+        moved, _, _ = _iterate(
+            moved,
+            target[idx],
+            moved.copy(),
+            m,
+            tolerance_m=tolerance_m,
+            max_iterations=20,
+            nullspace_gain=0.0,
+        )
+        q[idx] = moved
+    return q
+
+
 def solve_tip_position(
     targets_m: ArrayLike,
     robot: RobotDescription | RoutedModel,
@@ -164,6 +229,7 @@ def solve_tip_position(
     restarts: int = 20,
     nullspace_gain: float = 0.05,
     seed: int = 0,
+    within_travel: bool = False,
 ) -> TipIkResult:
     """Configurations whose tips reach ``targets_m``, vectorised over the batch; never raises.
 
@@ -184,6 +250,10 @@ def solve_tip_position(
         Fraction of the way to the comfort posture taken per iteration, in the null space.
     seed : int
         Seed of the restart shapes.
+    within_travel : bool
+        Count a solution as converged only if every actuator is within its usable travel
+        (the actuator maps' ``usable_mm``, what the daemon's target check allows); the
+        restarts then also look for a redundant solution inside the travel.
 
     Returns
     -------
@@ -213,6 +283,18 @@ def solve_tip_position(
         max_iterations=max_iterations,
         nullspace_gain=nullspace_gain,
     )
+
+    def score(q: FloatArray, err: FloatArray) -> FloatArray:
+        if not within_travel:
+            return err
+        ok = checks_within_travel(u_to_arcs(_u(q, m)), m)
+        result: FloatArray = np.where(ok, err, err + 1.0)  # any shape inside beats any outside
+        return result
+
+    if within_travel:
+        q = _into_travel(q, target, m, tolerance_m)
+        err = np.linalg.norm(target - _tip_and_jacobian(q, m)[0], axis=-1)
+    err = score(q, err)
     rng = np.random.default_rng(seed)
     for _ in range(restarts):
         idx = np.flatnonzero(err > tolerance_m)
@@ -229,11 +311,16 @@ def solve_tip_position(
             nullspace_gain=nullspace_gain,
         )
         used[idx] += used2
+        if within_travel:
+            q2 = _into_travel(q2, target[idx], m, tolerance_m)
+            err2 = np.linalg.norm(target[idx] - _tip_and_jacobian(q2, m)[0], axis=-1)
+        err2 = score(q2, err2)
         better = err2 < err[idx]
         q[idx[better]], err[idx[better]] = q2[better], err2[better]
+    arcs = u_to_arcs(_u(q, m))
     return TipIkResult(
-        arcs=u_to_arcs(_u(q, m)),
-        error_m=err,
+        arcs=arcs,
+        error_m=np.linalg.norm(segment_frames(arcs)[:, -1, :3, 3] - target, axis=-1),
         converged=err <= tolerance_m,
         iterations=used.astype(np.int64),
     )

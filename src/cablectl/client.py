@@ -95,14 +95,14 @@ class CablectlClient:
         return result
 
     async def set_cable_lengths(self, lengths_mm: Sequence[float]) -> dict[str, Any]:
-        """Move to six actuator-side cable lengths, mm."""
+        """Move to one actuator-side cable length per cable (six on today's robot), mm."""
         result: dict[str, Any] = await self.rpc.call(
             "set_cable_lengths", {"lengths_mm": [float(v) for v in lengths_mm]}
         )
         return result
 
     async def set_arcs(self, segments: Sequence[tuple[float, float]]) -> dict[str, Any]:
-        """Bend the segments to ``[(kappa_per_m, phi_rad), (kappa_per_m, phi_rad)]``."""
+        """Bend every segment to ``[(kappa_per_m, phi_rad), …]``, one pair per segment."""
         params = {"segments": [{"kappa_per_m": k, "phi_rad": p} for k, p in segments]}
         result: dict[str, Any] = await self.rpc.call("set_arcs", params)
         return result

@@ -7,6 +7,12 @@ straight, first uncalibrated, then after calibrating the SoftPots and the model 
 emulator's instruments (``cablectl calibrate``). After every calibrated move the demo prints
 target vs reached per axis (the daemon's measurement and the emulator's ground truth), then
 the tip error against the truth before vs after.
+
+With a robot description (``cablectl demo --robot-file examples/robots/cablectl-3seg.toml``)
+the emulator builds that robot and its board and the daemon drives it from the same file:
+the sequence (each segment bent in turn, an S-shape over all segments, a tip target,
+straight) runs once with the per-axis report; the calibration procedures are the
+two-segment robot's, so that run is uncalibrated.
 """
 
 from __future__ import annotations
@@ -25,7 +31,8 @@ from cablectl.calibration.references import EmulatorReference
 from cablectl.calibration.run import model_to_file, sensors_to_file
 from cablectl.client import CablectlClient
 from cablectl.emulator import EmulatorParams
-from cablectl.kinematics import RobotGeometry, actuator_lengths_to_arcs, tip_transform
+from cablectl.robot import kinematics as rk
+from cablectl.robot.description import RobotDescription
 
 
 @dataclass(frozen=True, slots=True)
@@ -87,7 +94,7 @@ def format_result(result: StepResult) -> str:
         f"in {result.duration_s:.2f} s" + (f" ({result.why})" if result.why else ""),
         "cable  target_mm  measured_mm  true_mm  meas-target  true-target",
     ]
-    for i in range(6):
+    for i in range(len(result.target_mm)):
         t, m, r = result.target_mm[i], result.measured_mm[i], result.true_mm[i]
         lines.append(f"{i + 1:>5} {t:10.3f} {m:12.3f} {r:8.3f} {m - t:+12.3f} {r - t:+12.3f}")
     tgt = ", ".join(f"{v * 1e3:.1f}" for v in result.target_tip_m)
@@ -108,7 +115,7 @@ async def _run_steps(
     rig: EmulatedRig, steps: tuple[Step, ...], out: Callable[[str], None] | None
 ) -> list[StepResult]:
     client = rig.client
-    geometry = RobotGeometry.model_validate((await client.rpc.call("get_config"))["geometry"])
+    description = rig.daemon.controller.robot
     robot = Robot(client)
     results: list[StepResult] = []
     for step in steps:
@@ -120,8 +127,8 @@ async def _run_steps(
         status = await robot.status()
         truth = rig.emulator.truth()
         target = tuple(float(v) for v in reply["lengths_mm"])
-        arcs = actuator_lengths_to_arcs(np.asarray(target) * 1e-3, geometry)
-        target_tip = tuple(float(v) for v in tip_transform(arcs, geometry)[:3, 3])
+        arcs = rk.lengths_to_arcs(np.asarray(target) * 1e-3, description)
+        target_tip = tuple(float(v) for v in rk.tip_transform(arcs)[:3, 3])
         result = StepResult(
             step=step,
             arrived=bool(done["arrived"]),
@@ -136,6 +143,54 @@ async def _run_steps(
         results.append(result)
         if out is not None:
             out(format_result(result))
+    return results
+
+
+def steps_for(robot: RobotDescription) -> tuple[Step, ...]:
+    """The demo sequence for any number of segments: each bent alone, an S-shape, a tip
+    target (the tip of a moderate bend of every segment), straight."""
+    n = robot.segment_count
+    m = rk.routed_model(robot)
+    straight = [(0.0, 0.0)] * n
+    bends = []
+    for j in range(n):
+        kp = list(straight)
+        kp[j] = (0.3 * float(m.max_curvature_per_m[j]), j * math.pi / 2)
+        bends.append(Step(f"bend segment {j + 1}", "set_arcs", {"segments": kp}))
+    s_shape = [(0.25 * float(k), math.pi * (j % 2)) for j, k in enumerate(m.max_curvature_per_m)]
+    tip_arcs = np.zeros((n, 3))
+    tip_arcs[:, 0] = m.rest_length_m
+    tip_arcs[:, 1] = 0.2 * m.max_curvature_per_m
+    tip_arcs[:, 2] = np.linspace(0.3, 2.0, n)
+    tip = [round(float(v), 4) for v in rk.tip_transform(tip_arcs)[:3, 3]]
+    return (
+        *bends,
+        Step("S-shape", "set_arcs", {"segments": s_shape}),
+        Step("tip target", "set_tip", {"position_m": tip}),
+        Step("straight", "set_arcs", {"segments": straight}),
+    )
+
+
+async def run_robot_file_demo(
+    robot_file: str, *, seed: int = 7, out: Callable[[str], None] = print
+) -> list[StepResult]:
+    """The sequence of :func:`steps_for` on the built robot of a description, uncalibrated."""
+    robot = RobotDescription.from_toml(robot_file)
+    params = EmulatorParams(seed=seed, robot=robot)
+    async with emulated_rig(params, robot_file=robot_file) as rig:
+        out(
+            f"emulator: {robot.name} ({robot.segment_count} segments, {robot.cable_count} "
+            f"cables, a {params.channels}-channel board), built robot of seed {seed}, board on "
+            f"{rig.emulator.host}, fast lockstep clock; daemon on {robot_file}: link ready"
+        )
+        out("== uncalibrated (nominal SoftPot map, the description's geometry)")
+        results = await _run_steps(rig, steps_for(robot), out)
+    worst = max(r.max_axis_error_mm for r in results)
+    out(
+        f"summary: {len(results)} moves, all arrived: {all(r.arrived for r in results)}; "
+        f"worst cable error (measured) {worst:.3f} mm; worst tip error (truth) "
+        f"{max(r.tip_error_mm for r in results):.2f} mm (uncalibrated)"
+    )
     return results
 
 

@@ -44,13 +44,16 @@ async def emulated_rig(
     *,
     clock: ClockMode = ClockMode.FAST,
     soft_limit_margin_mm: float = 1.0,
+    robot_file: str | None = None,
 ) -> AsyncIterator[EmulatedRig]:
     """Start the emulator (pty + control socket) and the daemon on it; stop both after.
 
     The board's soft limits sit ``soft_limit_margin_mm`` inside the stroke (negative:
     outside); they are set in raw units from the calibration in force at connect time. The
     sweeps keep every rod 6.5 mm inside the nominal stroke, which covers what an
-    uncalibrated SoftPot misreads. With the FAST clock, emulated time is not physical time:
+    uncalibrated SoftPot misreads. ``robot_file`` is the daemon's robot description (the
+    emulator's is ``params.robot``: pass the same). With the FAST clock, emulated time is
+    not physical time:
     the daemon's stale-sample filter is off (as in the test rigs).
     """
     workdir = tempfile.mkdtemp(prefix="cbl-", dir="/tmp")  # AF_UNIX paths are short
@@ -61,6 +64,7 @@ async def emulated_rig(
     await emulator.start()
     server = await serve_control(control, emulator)
     config = DaemonConfig(
+        robot_file=robot_file,
         link=LinkConfig(port=link, max_sample_age_ms=1e9 if clock is ClockMode.FAST else None),
         api=ApiConfig(socket=os.path.join(workdir, "api.sock")),
         board=BoardSettings(soft_limit_margin_mm=soft_limit_margin_mm),

@@ -55,14 +55,19 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     add_client_args(p)
     target = p.add_mutually_exclusive_group(required=True)
     target.add_argument(
-        "--lengths-mm", nargs=6, type=finite("mm"), metavar="L", help="six cable lengths, mm"
+        "--lengths-mm",
+        nargs="+",
+        type=finite("mm"),
+        metavar="L",
+        help="one cable length per cable, mm (six on today's robot)",
     )
     target.add_argument(
         "--arc",
-        nargs=4,
+        nargs="+",
         type=finite("1/m or rad"),
-        metavar=("K1", "PHI1", "K2", "PHI2"),
-        help="curvature (1/m) and direction (rad) of segment 1 then segment 2",
+        metavar="K1 PHI1",
+        help="curvature (1/m) and direction (rad) of each segment, segment 1 first: 2×N "
+        "numbers (K1 PHI1 K2 PHI2 on today's robot)",
     )
     target.add_argument(
         "--tip", nargs=3, type=finite("m"), metavar=("X", "Y", "Z"), help="tip position, m"
@@ -274,15 +279,23 @@ def tip_target_m(args: argparse.Namespace) -> list[float] | None:
     return tip
 
 
+def arc_pairs(values: list[float]) -> list[tuple[float, float]]:
+    """``--arc K1 PHI1 … KN PHIN`` as one (kappa, phi) per segment; an odd count is refused."""
+    if len(values) % 2:
+        raise UsageError(
+            f"--arc takes a curvature and a direction per segment (2×N numbers), got {len(values)}"
+        )
+    return [(values[i], values[i + 1]) for i in range(0, len(values), 2)]
+
+
 def describe_target(args: argparse.Namespace) -> str:
     """The requested target in words, with units."""
     if args.lengths_mm is not None:
         return "cable lengths " + ", ".join(f"{v:.3f}" for v in args.lengths_mm) + " mm"
     if args.arc is not None:
-        k1, p1, k2, p2 = args.arc
-        return (
-            f"arcs: segment 1 kappa {k1:g} 1/m, phi {p1:g} rad; "
-            f"segment 2 kappa {k2:g} 1/m, phi {p2:g} rad"
+        return "arcs: " + "; ".join(
+            f"segment {i + 1} kappa {k:g} 1/m, phi {p:g} rad"
+            for i, (k, p) in enumerate(arc_pairs(args.arc))
         )
     tip = tip_target_m(args) or []
     return "tip (" + ", ".join(f"{v * 1e3:.1f}" for v in tip) + ") mm"
@@ -307,13 +320,13 @@ def arrival_verdict(done: dict[str, Any], timeout_s: float) -> tuple[int, str]:
 
 def _move(args: argparse.Namespace) -> int:
     tip = tip_target_m(args)  # checked before connecting: a bad unit moves nothing
+    arcs = None if args.arc is None else arc_pairs(args.arc)
 
     async def body(client: CablectlClient) -> int:
         if args.lengths_mm is not None:
             reply = await client.set_cable_lengths(args.lengths_mm)
-        elif args.arc is not None:
-            k1, p1, k2, p2 = args.arc
-            reply = await client.set_arcs([(k1, p1), (k2, p2)])
+        elif arcs is not None:
+            reply = await client.set_arcs(arcs)
         else:
             assert tip is not None
             reply = await client.set_tip(tip)

@@ -17,14 +17,22 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         "tip error before vs after.",
     )
     p.add_argument("--seed", type=int, default=7, help="emulator seed (noise, built robot)")
+    p.add_argument(
+        "--robot-file",
+        metavar="ROBOT.toml",
+        help="run the sequence on this robot description (examples/robots/), uncalibrated",
+    )
     p.add_argument("--verbose", action="store_true", help="show the daemon's log")
     p.set_defaults(handler=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
-    from cablectl.demo import run_demo
+    from cablectl.demo import run_demo, run_robot_file_demo
     from cablectl.service import configure_logging
 
     configure_logging(json=False, level="info" if args.verbose else "error")
-    results = asyncio.run(run_demo(seed=args.seed))
+    if args.robot_file is not None:
+        results = asyncio.run(run_robot_file_demo(args.robot_file, seed=args.seed))
+    else:
+        results = asyncio.run(run_demo(seed=args.seed))
     return 0 if all(r.arrived for r in results) else 1

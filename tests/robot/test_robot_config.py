@@ -1,0 +1,79 @@
+"""The daemon's configuration takes its robot from one description (robot_file or legacy)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cablectl.cli.client import arc_pairs
+from cablectl.control import AxisGeometry, AxisMap
+from cablectl.daemon.config import DaemonConfig
+from cablectl.errors import ConfigError, UsageError
+from cablectl.kinematics import RobotGeometry, arcs_to_actuator_lengths
+from cablectl.robot import kinematics as rk
+
+ROBOTS = Path(__file__).resolve().parents[2] / "examples" / "robots"
+THREE = ROBOTS / "cablectl-3seg.toml"
+
+
+def test_legacy_tables_give_todays_actuator_map() -> None:
+    config = DaemonConfig.from_toml("[axes]\nzero_mm = [70.0, 75.0, 75.0, 75.0, 75.0, 80.0]\n")
+    robot = config.robot()
+    assert (robot.segment_count, robot.cable_count) == (2, 6)
+    g = RobotGeometry()
+    rest = g.arrays.rest_lengths_m * 1e3
+    expected = AxisMap(
+        axes=tuple(
+            AxisGeometry(
+                rest_length_mm=float(rest[i]),
+                zero_mm=z,
+                sign=1,
+                stroke_min_mm=2.0,
+                stroke_max_mm=148.0,
+            )
+            for i, z in enumerate((70.0, 75.0, 75.0, 75.0, 75.0, 80.0))
+        )
+    )
+    assert config.axis_map() == expected
+    # and the description's kinematics are the geometry's
+    arcs = np.array([[0.2, 3.0, 0.4], [0.22, 5.0, -2.0]])
+    np.testing.assert_allclose(
+        rk.cable_lengths(arcs, robot), arcs_to_actuator_lengths(arcs, g), atol=1e-12
+    )
+
+
+def test_robot_file_sets_the_axis_count_and_the_board_channels() -> None:
+    config = DaemonConfig.from_toml(f'robot_file = "{THREE}"\n')
+    assert config.axis_count == 9
+    assert config.control.duty_sign == (1,) * 9
+    cfg = config.board_config(config.calibration())
+    assert cfg.channels() == 9
+    assert len(config.axis_map().axes) == 9
+
+
+def test_relative_robot_file_is_read_beside_the_config(tmp_path: Path) -> None:
+    (tmp_path / "robot.toml").write_text(THREE.read_text())
+    path = tmp_path / "cablectl.toml"
+    path.write_text('robot_file = "robot.toml"\n')
+    assert DaemonConfig.load(path).robot().name == "cablectl-3seg"
+
+
+@pytest.mark.parametrize(
+    ("extra", "match"),
+    [
+        ("[geometry]\nstroke_m = 0.15\n", "geometry"),
+        ("[axes]\nsign = [1, 1, 1, 1, 1, 1]\n", "axes.sign"),
+        ("[control]\nduty_sign = [1, 1, 1, 1, 1, 1]\n", "duty_sign has 6 entries"),
+    ],
+)
+def test_a_robot_described_twice_is_a_clear_error(extra: str, match: str) -> None:
+    with pytest.raises(ConfigError, match=match):
+        DaemonConfig.from_toml(f'robot_file = "{THREE}"\n' + extra)
+
+
+def test_cli_arc_takes_two_numbers_per_segment() -> None:
+    assert arc_pairs([1.0, 0.5, 2.0, -1.0, 3.0, 0.0]) == [(1.0, 0.5), (2.0, -1.0), (3.0, 0.0)]
+    with pytest.raises(UsageError, match="2×N"):
+        arc_pairs([1.0, 0.5, 2.0])

@@ -266,6 +266,11 @@ def build_dispatcher(
         """The configuration in force."""
         return controller.config.model_dump(mode="json")
 
+    @rpc.method("get_robot")
+    async def get_robot(params: NoParams, ctx: ClientContext) -> dict[str, Any]:
+        """The robot description in force (segments, cables, actuator maps), SI units."""
+        return controller.robot.model_dump(mode="json")
+
     @rpc.method("set_cable_lengths")
     async def set_cable_lengths(
         params: SetCableLengthsParams, ctx: ClientContext

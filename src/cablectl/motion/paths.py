@@ -24,19 +24,15 @@ even for bends near the limits (see
 from __future__ import annotations
 
 from collections.abc import Sequence
-from functools import lru_cache
-from typing import TypeAlias
 
 import numpy as np
 import numpy.typing as npt
 
 from cablectl.control.axes import AxisMap
 from cablectl.errors import InvalidLengthsError, UsageError
-from cablectl.kinematics import RobotGeometry
 from cablectl.robot import checks
 from cablectl.robot import kinematics as rk
-from cablectl.robot.description import RobotDescription
-from cablectl.robot.legacy import description_from_geometry
+from cablectl.robot.legacy import Robot, as_description
 
 __all__ = [
     "Robot",
@@ -50,18 +46,6 @@ __all__ = [
 ]
 
 FloatArray = npt.NDArray[np.float64]
-Robot: TypeAlias = RobotDescription | RobotGeometry
-"""A robot as the motion code takes it: a description, or today's two-segment geometry."""
-
-
-@lru_cache(maxsize=32)
-def _from_geometry(geometry: RobotGeometry) -> RobotDescription:
-    return description_from_geometry(geometry)
-
-
-def as_description(robot: Robot) -> RobotDescription:
-    """``robot`` as a description (a geometry converted once, cached)."""
-    return robot if isinstance(robot, RobotDescription) else _from_geometry(robot)
 
 
 def arcs_from_kappa_phi(kappa_phi: Sequence[Sequence[float]], robot: Robot) -> FloatArray:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+from functools import lru_cache
+from typing import TypeAlias
 
 from cablectl.kinematics.geometry import RobotGeometry
 from cablectl.robot.description import (
@@ -13,7 +15,10 @@ from cablectl.robot.description import (
     SegmentSpec,
 )
 
-__all__ = ["description_from_geometry"]
+__all__ = ["Robot", "as_description", "description_from_geometry"]
+
+Robot: TypeAlias = RobotDescription | RobotGeometry
+"""A robot as the code outside ``robot/`` may take it: a description, or today's geometry."""
 
 _MATERIALS = (("polypropylene", 0.14), ("PVC", 0.08))
 
@@ -83,3 +88,13 @@ def description_from_geometry(
             )
         )
     return RobotDescription(name=name, segments=segments, cables=tuple(cables))
+
+
+@lru_cache(maxsize=32)
+def _from_geometry(geometry: RobotGeometry) -> RobotDescription:
+    return description_from_geometry(geometry)
+
+
+def as_description(robot: Robot) -> RobotDescription:
+    """``robot`` as a description (a geometry converted once, cached)."""
+    return robot if isinstance(robot, RobotDescription) else _from_geometry(robot)

@@ -28,6 +28,7 @@ from foxglove.websocket import Capability, WebSocketServer
 
 from cablectl.errors import UsageError
 from cablectl.kinematics import RobotGeometry
+from cablectl.robot.description import RobotDescription
 from cablectl.viz.channels import VizChannels
 from cablectl.viz.feed import DaemonFeed
 from cablectl.viz.recorder import McapSink
@@ -151,7 +152,7 @@ class Bridge:
             sample, time.time_ns(), now, self.feed.status, self.feed.status_age_s(now)
         )
 
-    def _on_connect(self, geometry: RobotGeometry) -> None:
+    def _on_connect(self, geometry: RobotDescription) -> None:
         self.channels.set_geometry(geometry)
         if self.recording is not None:
             self.recording.write_metadata_once(
@@ -161,6 +162,7 @@ class Bridge:
                     "telemetry_hz": f"{self.feed.telemetry_hz:g}",
                     "scene_hz": f"{self.scene_hz:g}",
                 },
+                self.feed.geometry,
             )
 
     def _on_status(self, status: Mapping[str, Any]) -> None:

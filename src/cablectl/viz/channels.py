@@ -22,7 +22,7 @@ import foxglove
 from foxglove.channels import FrameTransformsChannel, LogChannel, SceneUpdateChannel
 from foxglove.messages import Log, LogLevel
 
-from cablectl.kinematics import RobotGeometry
+from cablectl.robot.legacy import Robot
 from cablectl.viz.model import Decimator, TelemetryBuilder
 from cablectl.viz.scene import frame_transforms, scene_update, timestamp
 from cablectl.viz.schemas import STATUS_SCHEMA, TELEMETRY_SCHEMA
@@ -43,7 +43,7 @@ class VizChannels:
     """Creates the channels in ``context`` and logs daemon samples and status to them."""
 
     def __init__(
-        self, context: foxglove.Context, geometry: RobotGeometry, *, scene_hz: float = 20.0
+        self, context: foxglove.Context, geometry: Robot, *, scene_hz: float = 20.0
     ) -> None:
         self.builder = TelemetryBuilder(geometry)
         self.telemetry = foxglove.Channel("/telemetry", schema=TELEMETRY_SCHEMA, context=context)
@@ -56,12 +56,12 @@ class VizChannels:
         self.counts = dict.fromkeys(TOPICS, 0)
 
     @property
-    def geometry(self) -> RobotGeometry:
-        """The geometry the shapes are computed with."""
+    def geometry(self) -> Robot:
+        """The robot (description or geometry) the shapes are computed with."""
         return self.builder.geometry
 
-    def set_geometry(self, geometry: RobotGeometry) -> None:
-        """Use the daemon's geometry (from ``get_config`` on each connection)."""
+    def set_geometry(self, geometry: Robot) -> None:
+        """Use the daemon's robot (from ``get_robot`` on each connection)."""
         if geometry != self.builder.geometry:
             self.builder = TelemetryBuilder(geometry)
 

@@ -22,6 +22,7 @@ from cablectl.client import CablectlClient
 from cablectl.daemon.stopsocket import StopMethod, urgent_call
 from cablectl.errors import ApiError, LinkError, UsageError
 from cablectl.kinematics import RobotGeometry
+from cablectl.robot.description import RobotDescription
 
 __all__ = ["MAX_STATUS_HZ", "DaemonFeed", "FeedStats"]
 
@@ -32,7 +33,7 @@ MAX_STATUS_HZ = 2.0
 
 SampleHandler = Callable[[Mapping[str, Any]], None]
 StatusHandler = Callable[[Mapping[str, Any]], None]
-ConnectHandler = Callable[[RobotGeometry], None]
+ConnectHandler = Callable[[RobotDescription], None]
 
 
 @dataclass
@@ -81,6 +82,8 @@ class DaemonFeed:
         self.connect_timeout_s = connect_timeout_s
         self.backoff_max_s = backoff_max_s
         self.geometry: RobotGeometry | None = None
+        #: The daemon's robot description (``get_robot``), from the latest connection.
+        self.robot: RobotDescription | None = None
         self.status: Mapping[str, Any] | None = None
         self.status_monotonic_s: float | None = None
         self.stats = FeedStats()
@@ -162,10 +165,11 @@ class DaemonFeed:
     ) -> None:
         config = await client.rpc.call("get_config")
         self.geometry = RobotGeometry.model_validate(config["geometry"])
+        self.robot = RobotDescription.model_validate(await client.rpc.call("get_robot"))
         self._client = client
         self.stats.connects += 1
         if on_connect is not None:
-            on_connect(self.geometry)
+            on_connect(self.robot)
         poll = asyncio.create_task(self._poll(client, on_status))
         self.connected.set()
         try:

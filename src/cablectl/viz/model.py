@@ -3,9 +3,10 @@
 Everything here is pure (numpy and the kinematics; no clock, no sockets, no foxglove): the
 bridge and the recorder feed it the daemon's ``telemetry`` notifications (protocol.md §2.5)
 and the latest ``get_status`` answer, and turn what it returns into Foxglove messages.
-Shapes are computed client-side from the cable lengths with :mod:`cablectl.kinematics`, so
-the daemon does no work for the viewers. Lengths arrive in millimetres (the API's unit) and
-are converted to SI here.
+Shapes are computed client-side from the cable lengths with :mod:`cablectl.robot.kinematics`
+on the daemon's robot description (any number of segments and cables; today's
+``RobotGeometry`` is accepted and converted), so the daemon does no work for the viewers.
+Lengths arrive in millimetres (the API's unit) and are converted to SI here.
 """
 
 from __future__ import annotations
@@ -19,13 +20,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cablectl.errors import KinematicsError
-from cablectl.kinematics import (
-    RobotGeometry,
-    actuator_lengths_to_arcs,
-    cable_paths,
-    disc_frames,
-    tip_transform,
-)
+from cablectl.robot import kinematics as rk
+from cablectl.robot.description import RobotDescription
+from cablectl.robot.legacy import Robot, as_description
 
 FloatArray = NDArray[np.float64]
 
@@ -47,6 +44,8 @@ __all__ = [
 ]
 
 AXES = 6
+"""Today's robot's cable count (a described robot has its own)."""
+_DISC_OVER_HOLES = 1.25  # a disc drawn without a diameter: this much larger than its holes
 DUTY_FULL_SCALE_PERMILLE = 1000.0
 #: Link counters copied from ``get_status`` into every telemetry message.
 LINK_COUNTERS = (
@@ -64,9 +63,11 @@ LINK_COUNTERS = (
 )
 
 
-def segment_of_cable(index: int) -> int:
-    """Segment (1 or 2) that cable ``index`` (0-based) ends on: cables 1-3 on 1, 4-6 on 2."""
-    return 1 if index < 3 else 2
+def segment_of_cable(index: int, robot: Robot | None = None) -> int:
+    """Segment (1-based) that cable ``index`` (0-based) ends on (today's: 1-3 on 1, 4-6 on 2)."""
+    if robot is None:
+        return 1 if index < 3 else 2
+    return as_description(robot).cables[index].ends_on_segment
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -74,14 +75,27 @@ class Shape:
     """One configuration of the robot, everything the 3-D view draws, in metres.
 
     ``frames`` (D, 4, 4) are the disc poses in the base frame (base disc first, D = 15 for
-    7 + 7 sections); ``cables`` is a tuple of six (P, 3) polylines through the cable holes;
-    ``tip`` is the tip pose (the last disc).
+    7 + 7 sections); ``cables`` is a tuple of one (P, 3) polyline per cable through its
+    holes; ``tip`` is the tip pose (the last disc). ``disc_segment`` (D,) is the 0-based
+    segment of every disc (a segment's first disc is the previous one's last), and
+    ``disc_radius_m`` (D,) the radius it is drawn with.
     """
 
-    arcs: FloatArray  # (2, 3) rows (s_m, kappa_per_m, phi_rad)
+    arcs: FloatArray  # (N, 3) rows (s_m, kappa_per_m, phi_rad)
     frames: FloatArray
     cables: tuple[FloatArray, ...]
-    sections1: int
+    disc_segment: NDArray[np.int64]
+    disc_radius_m: FloatArray
+
+    @property
+    def sections1(self) -> int:
+        """Discs intervals of segment 1 (its last disc's index)."""
+        return int(np.count_nonzero(self.disc_segment == 0)) - 1
+
+    @property
+    def segment_count(self) -> int:
+        """Number of segments N."""
+        return int(self.arcs.shape[0])
 
     @property
     def tip(self) -> FloatArray:
@@ -96,8 +110,8 @@ class Shape:
         return (float(p[0]), float(p[1]), float(p[2]))
 
 
-def _lengths_m(lengths_mm: Sequence[float | None] | None) -> FloatArray | None:
-    if lengths_mm is None or len(lengths_mm) != AXES:
+def _lengths_m(lengths_mm: Sequence[float | None] | None, count: int) -> FloatArray | None:
+    if lengths_mm is None or len(lengths_mm) != count:
         return None
     if any(v is None for v in lengths_mm):
         return None
@@ -108,32 +122,68 @@ def _lengths_m(lengths_mm: Sequence[float | None] | None) -> FloatArray | None:
 
 
 def arcs_from_lengths_mm(
-    lengths_mm: Sequence[float | None] | None, geometry: RobotGeometry
+    lengths_mm: Sequence[float | None] | None, geometry: Robot
 ) -> FloatArray | None:
-    """Arc parameters (2, 3) for six cable lengths [mm]; ``None`` if unknown or impossible."""
-    lengths = _lengths_m(lengths_mm)
+    """Arc parameters (N, 3) for one cable length per cable [mm]; ``None`` if unknown or
+    impossible."""
+    robot = as_description(geometry)
+    lengths = _lengths_m(lengths_mm, robot.cable_count)
     if lengths is None:
         return None
     try:
-        arcs: FloatArray = actuator_lengths_to_arcs(lengths, geometry)
+        arcs: FloatArray = rk.lengths_to_arcs(lengths, robot)
     except KinematicsError:
         return None
     return arcs
 
 
-def shape_from_arcs(arcs: FloatArray, geometry: RobotGeometry) -> Shape:
-    """Disc frames and cable polylines of one configuration."""
-    frames = disc_frames(arcs, geometry)
-    c1, c2 = cable_paths(arcs, geometry)
-    cables = tuple(c1[i] for i in range(3)) + tuple(c2[i] for i in range(3))
-    n1 = geometry.segment1.sections or (frames.shape[0] - 1) // 2
-    return Shape(arcs=arcs, frames=frames, cables=cables, sections1=n1)
+def _disc_layout(robot: RobotDescription) -> tuple[NDArray[np.int64], FloatArray]:
+    """Segment (D,) and drawn radius (D,) of every disc of :func:`rk.disc_frames`."""
+    segment = [0]
+    for j, seg in enumerate(robot.segments):
+        k = rk.CONTINUOUS_DRAW_INTERVALS if seg.sections is None else seg.sections
+        segment.extend([j] * k)
+    radius = []
+    for j, seg in enumerate(robot.segments):
+        holes = [c.route[j].radius_m for c in robot.cables if len(c.route) > j]
+        radius.append(
+            seg.diameter_m / 2 if seg.diameter_m is not None else _DISC_OVER_HOLES * max(holes)
+        )
+    seg_index = np.array(segment, dtype=np.int64)
+    return seg_index, np.array(radius)[seg_index]
+
+
+def shape_from_arcs(arcs: FloatArray, geometry: Robot) -> Shape:
+    """Disc frames and cable polylines of one configuration (N, 3)."""
+    robot = as_description(geometry)
+    m = rk.routed_model(robot)
+    frames = rk.disc_frames(arcs, m)
+    disc_segment, disc_radius = _disc_layout(robot)
+    cables = []
+    for c in range(m.cable_count):
+        # the cable runs up to the last disc of the segment it ends on; at each disc it
+        # passes the hole of that disc's segment (a shared disc counts as the lower one's)
+        last = int(np.flatnonzero(disc_segment <= m.ends_on[c])[-1])
+        seg = disc_segment[: last + 1]
+        holes = np.stack(
+            [m.hole_x_m[c, seg], m.hole_y_m[c, seg], np.zeros(seg.size), np.ones(seg.size)],
+            axis=-1,
+        )
+        cables.append(np.einsum("dij,dj->di", frames[: last + 1], holes)[:, :3])
+    return Shape(
+        arcs=np.asarray(arcs, dtype=np.float64),
+        frames=frames,
+        cables=tuple(cables),
+        disc_segment=disc_segment,
+        disc_radius_m=disc_radius,
+    )
 
 
 def shape_from_lengths_mm(
-    lengths_mm: Sequence[float | None] | None, geometry: RobotGeometry
+    lengths_mm: Sequence[float | None] | None, geometry: Robot
 ) -> Shape | None:
-    """The :class:`Shape` for six cable lengths [mm]; ``None`` if unknown or impossible."""
+    """The :class:`Shape` for one cable length per cable [mm]; ``None`` if unknown or
+    impossible."""
     arcs = arcs_from_lengths_mm(lengths_mm, geometry)
     return None if arcs is None else shape_from_arcs(arcs, geometry)
 
@@ -227,7 +277,7 @@ def _arcs_json(arcs: FloatArray | None) -> list[dict[str, Any]] | None:
             "phi_rad": float(arcs[i, 2]),
             "bend_deg": math.degrees(float(arcs[i, 0] * arcs[i, 1])),
         }
-        for i in range(2)
+        for i in range(arcs.shape[0])
     ]
 
 
@@ -247,15 +297,17 @@ class TelemetryView:
 
 
 class TelemetryBuilder:
-    """Builds ``/telemetry`` messages and shapes for one geometry.
+    """Builds ``/telemetry`` messages and shapes for one robot (description or geometry).
 
     The measured lengths change every sample; the target's only with a new move, so its arcs,
     tip and shape are kept until the target changes. Shapes (disc frames, cable paths: most of
     the work) are computed only when asked for, i.e. at the scene rate, not per sample.
     """
 
-    def __init__(self, geometry: RobotGeometry) -> None:
+    def __init__(self, geometry: Robot) -> None:
         self.geometry = geometry
+        self.robot = as_description(geometry)
+        self._axes = self.robot.cable_count
         self._target_key: tuple[float | None, ...] | None = None
         self._target_arcs: FloatArray | None = None
         self._target_tip: list[float] | None = None
@@ -300,19 +352,20 @@ class TelemetryBuilder:
         Arcs are computed here from the cable lengths, and the target's tip; the measured tip
         is the snapshot's (the same kinematics of the same lengths) when it has one.
         """
-        measured_mm = snapshot.get("measured_mm") or [None] * AXES
-        target_mm = snapshot.get("target_mm") or [None] * AXES
-        duty = snapshot.get("duty") or [None] * AXES
-        faults: list[str | None] = [None] * AXES
+        n = self._axes
+        measured_mm = snapshot.get("measured_mm") or [None] * n
+        target_mm = snapshot.get("target_mm") or [None] * n
+        duty = snapshot.get("duty") or [None] * n
+        faults: list[str | None] = [None] * n
         for entry in (status or {}).get("axes") or []:
             if isinstance(entry, Mapping) and isinstance(entry.get("index"), int):
                 i = entry["index"]
-                if 0 <= i < AXES:
+                if 0 <= i < n:
                     faults[i] = entry.get("fault")
         axes = []
         measured_list: list[float | None] = []
         target_list: list[float | None] = []
-        for i in range(AXES):
+        for i in range(n):
             m = _num(measured_mm[i]) if i < len(measured_mm) else None
             t = _num(target_mm[i]) if i < len(target_mm) else None
             d = _num(duty[i]) if i < len(duty) else None
@@ -321,7 +374,7 @@ class TelemetryBuilder:
             axes.append(
                 {
                     "cable": i + 1,
-                    "segment": segment_of_cable(i),
+                    "segment": self.robot.cables[i].ends_on_segment,
                     "target_mm": t,
                     "measured_mm": m,
                     "error_mm": None if m is None or t is None else m - t,
@@ -365,13 +418,13 @@ class TelemetryBuilder:
 def _tip(arcs: FloatArray | None) -> list[float] | None:
     if arcs is None:
         return None
-    p = tip_transform(arcs)[:3, 3]
+    p = rk.tip_transform(arcs)[:3, 3]
     return [float(p[0]), float(p[1]), float(p[2])]
 
 
 def telemetry_message(
     snapshot: Mapping[str, Any],
-    geometry: RobotGeometry,
+    geometry: Robot,
     status: Mapping[str, Any] | None = None,
     status_age_s: float | None = None,
 ) -> TelemetryView:

@@ -25,14 +25,20 @@ from numpy.typing import NDArray
 
 from cablectl.errors import UsageError
 from cablectl.kinematics import RobotGeometry
+from cablectl.robot import kinematics as rk
+from cablectl.robot.description import RobotDescription
+from cablectl.robot.legacy import as_description
 
 FloatArray = NDArray[np.float64]
 
 __all__ = ["Recording", "read_recording", "save_run_png"]
 
 TELEMETRY_TOPIC = "/telemetry"
-_CABLE_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown")
-_SEGMENT_COLOURS = ("tab:blue", "tab:orange")
+_CABLE_COLOURS = (
+    "tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink",
+    "tab:gray", "tab:olive", "tab:cyan", "navy", "maroon", "darkgreen", "gold", "black",
+)  # fmt: skip
+_SEGMENT_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:red")
 #: φ is undefined for a straight segment; it is drawn only where the bend exceeds this.
 _PHI_MIN_BEND_DEG = 1.0
 # A torn tail fails in whichever decoder meets it first.
@@ -45,11 +51,11 @@ class Recording:
 
     path: str
     time_s: FloatArray  # (N,) host receive time since the first sample
-    measured_mm: FloatArray  # (N, 6)
-    target_mm: FloatArray  # (N, 6)
-    duty_permille: FloatArray  # (N, 6)
-    arcs: FloatArray  # (N, 2, 3) measured (s_m, kappa_per_m, phi_rad)
-    target_arcs: FloatArray  # (N, 2, 3)
+    measured_mm: FloatArray  # (N, C) one column per cable
+    target_mm: FloatArray  # (N, C)
+    duty_permille: FloatArray  # (N, C)
+    arcs: FloatArray  # (N, S, 3) measured (s_m, kappa_per_m, phi_rad) per segment
+    target_arcs: FloatArray  # (N, S, 3)
     tip_m: FloatArray  # (N, 3) measured
     target_tip_m: FloatArray  # (N, 3)
     estopped: NDArray[np.bool_]  # (N,)
@@ -65,9 +71,24 @@ class Recording:
         return int(self.time_s.shape[0])
 
     def geometry(self) -> RobotGeometry:
-        """The robot geometry stored in the recording (the default one if absent)."""
-        raw = self.metadata.get("cablectl", {}).get("geometry")
-        return RobotGeometry() if raw is None else RobotGeometry.model_validate(json.loads(raw))
+        """The two-segment geometry stored in the recording (the default one if absent)."""
+        return _geometry_of(self.metadata)
+
+    def robot(self) -> RobotDescription:
+        """The robot description stored in the recording (older files: their geometry's)."""
+        return _robot_of(self.metadata)
+
+
+def _geometry_of(metadata: dict[str, dict[str, str]]) -> RobotGeometry:
+    raw = metadata.get("cablectl", {}).get("geometry")
+    return RobotGeometry() if raw is None else RobotGeometry.model_validate(json.loads(raw))
+
+
+def _robot_of(metadata: dict[str, dict[str, str]]) -> RobotDescription:
+    raw = metadata.get("cablectl", {}).get("robot")
+    if raw is None:
+        return as_description(_geometry_of(metadata))
+    return RobotDescription.model_validate(json.loads(raw))
 
 
 def _f(value: Any) -> float:
@@ -76,9 +97,9 @@ def _f(value: Any) -> float:
     return float(value)
 
 
-def _arcs(value: Any) -> list[list[float]]:
-    if not isinstance(value, list) or len(value) != 2:
-        return [[math.nan] * 3, [math.nan] * 3]
+def _arcs(value: Any, segments: int) -> list[list[float]]:
+    if not isinstance(value, list) or len(value) != segments:
+        return [[math.nan] * 3] * segments
     return [[_f(a.get("s_m")), _f(a.get("kappa_per_m")), _f(a.get("phi_rad"))] for a in value]
 
 
@@ -139,23 +160,25 @@ def read_recording(path: str | Path) -> Recording:
     telemetry.sort(key=lambda item: item[0])
     n = len(telemetry)
     t0 = telemetry[0][0] if telemetry else 0
-    measured = np.full((n, 6), math.nan)
-    target = np.full((n, 6), math.nan)
-    duty = np.full((n, 6), math.nan)
-    arcs = np.full((n, 2, 3), math.nan)
-    target_arcs = np.full((n, 2, 3), math.nan)
+    robot = _robot_of(metadata)
+    cables, segments = robot.cable_count, robot.segment_count
+    measured = np.full((n, cables), math.nan)
+    target = np.full((n, cables), math.nan)
+    duty = np.full((n, cables), math.nan)
+    arcs = np.full((n, segments, 3), math.nan)
+    target_arcs = np.full((n, segments, 3), math.nan)
     tip = np.full((n, 3), math.nan)
     target_tip = np.full((n, 3), math.nan)
     estopped = np.zeros(n, dtype=bool)
     times = np.empty(n)
     for i, (t_ns, msg) in enumerate(telemetry):
         times[i] = (t_ns - t0) * 1e-9
-        for j, axis in enumerate((msg.get("axes") or [])[:6]):
+        for j, axis in enumerate((msg.get("axes") or [])[:cables]):
             measured[i, j] = _f(axis.get("measured_mm"))
             target[i, j] = _f(axis.get("target_mm"))
             duty[i, j] = _f(axis.get("duty_permille"))
-        arcs[i] = _arcs(msg.get("arcs"))
-        target_arcs[i] = _arcs(msg.get("target_arcs"))
+        arcs[i] = _arcs(msg.get("arcs"), segments)
+        target_arcs[i] = _arcs(msg.get("target_arcs"), segments)
         tip[i] = _vec3(msg.get("tip_position_m"))
         target_tip[i] = _vec3(msg.get("target_tip_position_m"))
         estopped[i] = bool(msg.get("estopped"))
@@ -179,6 +202,18 @@ def read_recording(path: str | Path) -> Recording:
         metadata=metadata,
         truncated=truncated,
     )
+
+
+def _plot_backbone(ax: Any, arcs: FloatArray, robot: RobotDescription) -> None:
+    """The backbone of a shape (N, 3) through its discs, one colour per segment, mm."""
+    frames = rk.disc_frames(arcs, robot)
+    at = 0
+    for j, seg in enumerate(robot.segments):
+        k = rk.CONTINUOUS_DRAW_INTERVALS if seg.sections is None else seg.sections
+        pts = frames[at : at + k + 1, :3, 3] * 1e3
+        ax.plot(*pts.T, color=_SEGMENT_COLOURS[j % len(_SEGMENT_COLOURS)], lw=2.5, alpha=0.5)
+        ax.scatter(*pts.T, color=_SEGMENT_COLOURS[j % len(_SEGMENT_COLOURS)], s=8, alpha=0.5)
+        at += k
 
 
 def _shade_estops(ax: Any, rec: Recording) -> None:
@@ -236,14 +271,19 @@ def save_run_png(rec: Recording, out: str | Path, *, title: str | None = None) -
     from matplotlib.figure import Figure
     from matplotlib.lines import Line2D
 
-    from cablectl.kinematics.plot import plot_robot
-
     if rec.samples < 2:
         raise UsageError(f"{rec.path} holds {rec.samples} telemetry samples; nothing to plot")
+    robot = rec.robot()
+    n_seg, n_cab = robot.segment_count, robot.cable_count
+    own = [
+        [c for c, cab in enumerate(robot.cables) if cab.ends_on_segment == j + 1]
+        for j in range(n_seg)
+    ]
+    extra_rows = max(0, math.ceil((n_seg - 2) / 2))  # segments 3… below, two per row
     t = rec.time_s
-    fig = Figure(figsize=(17, 11), dpi=110, layout="constrained")
+    fig = Figure(figsize=(17, 11 + 3.5 * extra_rows), dpi=110, layout="constrained")
     FigureCanvasAgg(fig)
-    grid = fig.add_gridspec(3, 3, width_ratios=(1.0, 1.0, 1.1))
+    grid = fig.add_gridspec(3 + extra_rows, 3, width_ratios=(1.0, 1.0, 1.1))
     style = [
         Line2D([], [], color="0.2", lw=1.6, label="measured"),
         Line2D([], [], color="0.2", lw=1.3, ls="--", label="target"),
@@ -257,29 +297,30 @@ def save_run_png(rec: Recording, out: str | Path, *, title: str | None = None) -
         ax.grid(alpha=0.3)
         return ax
 
-    for seg in range(2):
-        ax = time_axes(
-            0, seg, f"Segment {seg + 1}: cables {3 * seg + 1}–{3 * seg + 3}", "cable length [mm]"
-        )
-        for j in range(3 * seg, 3 * seg + 3):
-            ax.plot(t, rec.measured_mm[:, j], color=_CABLE_COLOURS[j], lw=1.6)
-            ax.plot(t, rec.target_mm[:, j], color=_CABLE_COLOURS[j], lw=1.3, ls="--")
+    def colour(j: int) -> str:
+        return _CABLE_COLOURS[j % len(_CABLE_COLOURS)]
+
+    for seg in range(n_seg):
+        row, col = (0, seg) if seg < 2 else (3 + (seg - 2) // 2, (seg - 2) % 2)
+        names = ", ".join(str(j + 1) for j in own[seg])
+        ax = time_axes(row, col, f"Segment {seg + 1}: cables {names}", "cable length [mm]")
+        for j in own[seg]:
+            ax.plot(t, rec.measured_mm[:, j], color=colour(j), lw=1.6)
+            ax.plot(t, rec.target_mm[:, j], color=colour(j), lw=1.3, ls="--")
         _shade_estops(ax, rec)
-        cables = [
-            Line2D([], [], color=_CABLE_COLOURS[j], lw=2, label=f"cable {j + 1}")
-            for j in range(3 * seg, 3 * seg + 3)
-        ]
+        cables = [Line2D([], [], color=colour(j), lw=2, label=f"cable {j + 1}") for j in own[seg]]
         _legend(ax, cables + style, 5)
 
     segments = [
-        Line2D([], [], color=_SEGMENT_COLOURS[s], lw=2, label=f"segment {s + 1}") for s in range(2)
+        Line2D([], [], color=_SEGMENT_COLOURS[s], lw=2, label=f"segment {s + 1}")
+        for s in range(n_seg)
     ]
     for col, name, ylabel, index, scale in (
         (0, "Arc length s", "arc length s [mm]", 0, 1e3),
         (1, "Curvature κ", "curvature κ [1/m]", 1, 1.0),
     ):
         ax = time_axes(1, col, name, ylabel)
-        for s in range(2):
+        for s in range(n_seg):
             ax.plot(t, rec.arcs[:, s, index] * scale, color=_SEGMENT_COLOURS[s], lw=1.6)
             ax.plot(
                 t, rec.target_arcs[:, s, index] * scale, color=_SEGMENT_COLOURS[s], lw=1.3, ls="--"
@@ -290,7 +331,7 @@ def save_run_png(rec: Recording, out: str | Path, *, title: str | None = None) -
     ax = time_axes(
         2, 0, f"Bending direction φ (where the bend > {_PHI_MIN_BEND_DEG:g}°)", "direction φ [deg]"
     )
-    for s in range(2):
+    for s in range(n_seg):
         # Points, not lines: φ near ±180° wraps, and a line would jump across the panel.
         ax.plot(t, _phi_deg(rec.arcs, s), ".", color=_SEGMENT_COLOURS[s], ms=2.0)
         ax.plot(t, _phi_deg(rec.target_arcs, s), ".", color=_SEGMENT_COLOURS[s], ms=0.8, alpha=0.5)
@@ -304,13 +345,11 @@ def save_run_png(rec: Recording, out: str | Path, *, title: str | None = None) -
     _legend(ax, segments + phi_style, 4)
 
     ax = time_axes(2, 1, "Motor duty (applied by the board)", "duty [‰ of full scale]")
-    for j in range(6):
-        ax.plot(t, rec.duty_permille[:, j], color=_CABLE_COLOURS[j], lw=1.1)
+    for j in range(n_cab):
+        ax.plot(t, rec.duty_permille[:, j], color=colour(j), lw=1.1)
     _shade_estops(ax, rec)
     ax.axhline(0.0, color="0.3", lw=0.8)
-    cables = [
-        Line2D([], [], color=_CABLE_COLOURS[j], lw=2, label=f"cable {j + 1}") for j in range(6)
-    ]
+    cables = [Line2D([], [], color=colour(j), lw=2, label=f"cable {j + 1}") for j in range(n_cab)]
     _legend(ax, cables, 6)
 
     tip_mm = rec.tip_m * 1e3
@@ -319,7 +358,7 @@ def save_run_png(rec: Recording, out: str | Path, *, title: str | None = None) -
     ax3 = fig.add_subplot(grid[0:2, 2], projection="3d")
     finite = np.flatnonzero(np.all(np.isfinite(rec.arcs.reshape(rec.samples, -1)), axis=1))
     if finite.size:
-        plot_robot(ax3, rec.arcs[int(finite[-1])], rec.geometry(), alpha=0.3)
+        _plot_backbone(ax3, rec.arcs[int(finite[-1])], robot)
     ax3.plot(*tip_mm.T, color="tab:green", lw=2.0)
     if targets_mm.size:
         ax3.scatter(*targets_mm.T, color="black", marker="x", s=40, depthshade=False)
@@ -340,8 +379,17 @@ def save_run_png(rec: Recording, out: str | Path, *, title: str | None = None) -
     ax3.legend(
         handles=[
             *markers,
-            Line2D([], [], color="tab:blue", lw=2, alpha=0.5, label="final shape, segment 1"),
-            Line2D([], [], color="tab:orange", lw=2, alpha=0.5, label="final shape, segment 2"),
+            *(
+                Line2D(
+                    [],
+                    [],
+                    color=_SEGMENT_COLOURS[s],
+                    lw=2,
+                    alpha=0.5,
+                    label=f"final shape, segment {s + 1}",
+                )
+                for s in range(n_seg)
+            ),
         ],
         fontsize=7.5,
         loc="upper left",

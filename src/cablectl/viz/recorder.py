@@ -25,6 +25,7 @@ from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 from cablectl import __version__
 from cablectl.errors import UsageError
 from cablectl.kinematics import RobotGeometry
+from cablectl.robot.description import RobotDescription
 from cablectl.viz.channels import VizChannels
 from cablectl.viz.feed import DaemonFeed
 
@@ -75,13 +76,21 @@ class McapSink:
             raise UsageError(f"cannot write {self.path}: {exc}") from exc
         self._metadata_written = False
 
-    def write_metadata_once(self, geometry: RobotGeometry, info: Mapping[str, str]) -> None:
-        """Record the geometry and ``info`` (version, socket, rates) once per file."""
+    def write_metadata_once(
+        self,
+        geometry: RobotDescription,
+        info: Mapping[str, str],
+        legacy_geometry: RobotGeometry | None = None,
+    ) -> None:
+        """Record the robot description (``robot``; today's ``geometry`` table beside it when
+        given) and ``info`` (version, socket, rates) once per file."""
         if self._writer is None or self._metadata_written:
             return
         fields = dict(info)
         fields["version"] = __version__
-        fields["geometry"] = json.dumps(geometry.model_dump(mode="json"))
+        fields["robot"] = json.dumps(geometry.model_dump(mode="json"))
+        if legacy_geometry is not None:
+            fields["geometry"] = json.dumps(legacy_geometry.model_dump(mode="json"))
         self._writer.write_metadata("cablectl", fields)
         self._metadata_written = True
 
@@ -137,7 +146,7 @@ class Recorder:
         """End the recording soon (from a signal handler or another task); ``run`` returns."""
         self._stop.set()
 
-    def _on_connect(self, geometry: RobotGeometry) -> None:
+    def _on_connect(self, geometry: RobotDescription) -> None:
         assert self.channels is not None
         self.channels.set_geometry(geometry)
         if self._sink is not None:
@@ -148,6 +157,7 @@ class Recorder:
                     "telemetry_hz": f"{self.feed.telemetry_hz:g}",
                     "scene_hz": f"{self.scene_hz:g}",
                 },
+                self.feed.geometry,
             )
 
     def _on_sample(self, sample: Mapping[str, Any]) -> None:

@@ -10,6 +10,7 @@ given in the ``base`` frame so the scene does not depend on when transforms arri
 
 from __future__ import annotations
 
+import numpy as np
 from foxglove.messages import (
     Color,
     CubePrimitive,
@@ -28,7 +29,8 @@ from foxglove.messages import (
     Vector3,
 )
 
-from cablectl.kinematics import RobotGeometry
+from cablectl.robot.description import RobotDescription
+from cablectl.robot.legacy import Robot, as_description
 from cablectl.viz.model import FloatArray, Shape, duty_rgba, relative_transforms
 from cablectl.viz.model import rotation_to_quaternion as _quat
 
@@ -37,8 +39,13 @@ __all__ = ["BASE_FRAME", "frame_names", "frame_transforms", "scene_update", "tim
 BASE_FRAME = "base"
 TARGET_PREFIX = "target/"
 _DISC_THICKNESS_M = 0.003
-_DISC_MARGIN = 1.25  # disc radius / cable-hole radius (as in the workspace plot)
-_SEGMENT_RGBA = ((0.16, 0.38, 0.62, 0.9), (0.85, 0.45, 0.10, 0.9))
+_SEGMENT_RGBA = (
+    (0.16, 0.38, 0.62, 0.9),
+    (0.85, 0.45, 0.10, 0.9),
+    (0.20, 0.60, 0.30, 0.9),
+    (0.55, 0.30, 0.65, 0.9),
+    (0.70, 0.20, 0.25, 0.9),
+)
 _GHOST_ALPHA = 0.22
 
 
@@ -113,40 +120,38 @@ def _points(p: FloatArray) -> list[Point3]:
 
 def _robot_entity(
     shape: Shape,
-    geometry: RobotGeometry,
     entity_id: str,
     stamp: Timestamp,
     duty_permille: list[float | None] | None,
     ghost: bool,
 ) -> SceneEntity:
     alpha = _GHOST_ALPHA if ghost else None
-    n1 = shape.sections1
-    radii = [geometry.segment1.cable_radius_m] * (n1 + 1) + [geometry.segment2.cable_radius_m] * (
-        shape.frames.shape[0] - n1 - 1
-    )
     cylinders = []
-    for i, (frame, radius) in enumerate(zip(shape.frames, radii, strict=True)):
-        seg = 0 if i <= n1 else 1
-        d = 2.0 * radius * _DISC_MARGIN
+    for frame, radius, seg in zip(
+        shape.frames, shape.disc_radius_m, shape.disc_segment, strict=True
+    ):
+        d = 2.0 * float(radius)
         cylinders.append(
             CylinderPrimitive(
                 pose=_pose(frame),
                 size=Vector3(x=d, y=d, z=_DISC_THICKNESS_M),
                 bottom_scale=1.0,
                 top_scale=1.0,
-                color=_colour(_SEGMENT_RGBA[seg], alpha),
+                color=_colour(_SEGMENT_RGBA[int(seg) % len(_SEGMENT_RGBA)], alpha),
             )
         )
     centres = shape.frames[:, :3, 3]
+    ends = [int(np.flatnonzero(shape.disc_segment == j)[-1]) for j in range(shape.segment_count)]
+    spans = [(0 if j == 0 else ends[j - 1], ends[j] + 1) for j in range(shape.segment_count)]
     lines = [
         LinePrimitive(
             type=LinePrimitiveLineType.LineStrip,
             pose=Pose(position=Vector3(), orientation=Quaternion(w=1.0)),
             thickness=0.004,
             points=_points(centres[lo:hi]),
-            color=_colour(_SEGMENT_RGBA[seg], alpha),
+            color=_colour(_SEGMENT_RGBA[seg % len(_SEGMENT_RGBA)], alpha),
         )
-        for seg, (lo, hi) in enumerate(((0, n1 + 1), (n1, centres.shape[0])))
+        for seg, (lo, hi) in enumerate(spans)
     ]
     for i, cable in enumerate(shape.cables):
         rgba = duty_rgba(None if ghost or duty_permille is None else duty_permille[i])
@@ -180,8 +185,8 @@ def _robot_entity(
     )
 
 
-def _base_entity(geometry: RobotGeometry, stamp: Timestamp) -> SceneEntity:
-    side = 4.0 * geometry.segment1.cable_radius_m
+def _base_entity(robot: RobotDescription, stamp: Timestamp) -> SceneEntity:
+    side = 4.0 * max(c.route[0].radius_m for c in robot.cables)
     return SceneEntity(
         timestamp=stamp,
         frame_id=BASE_FRAME,
@@ -199,15 +204,15 @@ def _base_entity(geometry: RobotGeometry, stamp: Timestamp) -> SceneEntity:
 def scene_update(
     measured: Shape | None,
     target: Shape | None,
-    geometry: RobotGeometry,
+    geometry: Robot,
     time_ns: int,
     duty_permille: list[float | None] | None = None,
 ) -> SceneUpdate:
     """The robot (``robot``), its target ghost (``target``) and the base plate."""
     stamp = timestamp(time_ns)
-    entities = [_base_entity(geometry, stamp)]
+    entities = [_base_entity(as_description(geometry), stamp)]
     if measured is not None:
-        entities.append(_robot_entity(measured, geometry, "robot", stamp, duty_permille, False))
+        entities.append(_robot_entity(measured, "robot", stamp, duty_permille, False))
     if target is not None:
-        entities.append(_robot_entity(target, geometry, "target", stamp, None, True))
+        entities.append(_robot_entity(target, "target", stamp, None, True))
     return SceneUpdate(entities=entities)

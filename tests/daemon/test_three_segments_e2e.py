@@ -93,3 +93,32 @@ async def test_three_segment_moves_arrive_coordinated_near_the_physical_minimum(
     assert np.linalg.norm(planned[:3, 3] - target) < 1e-5
     print(f"3-seg tip target {target * 1e3} mm: true tip {tip * 1e3} mm")
     assert np.linalg.norm(tip - target) < 1e-3
+
+
+@pytest.mark.slow
+async def test_three_segment_trajectory_runs_on_the_board_clock(three_segment_rig: Rig) -> None:
+    rig = three_segment_rig
+    points = [
+        {"t_s": 0.0, "arcs": [[0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]},
+        {"t_s": 6.0, "arcs": [[1.5, 0.0], [2.0, 1.0], [3.0, -2.0]]},
+        {"t_s": 12.0, "arcs": [[0.5, 1.0], [1.0, 0.0], [1.0, 0.0]]},
+    ]
+    reply = await rig.client.rpc.call("follow_trajectory", {"points": points})
+    assert reply["points"] == 3
+    done = await rig.client.wait_until_arrived(120)
+    st = done["status"]
+    assert done["arrived"] is True, (st["fault"], st["errors"], st["trajectory"], st["last_move"])
+    tr = st["trajectory"]
+    assert tr["done"] is True
+    assert len(tr["max_abs_error_mm"]) == 9
+    print(f"3-seg trajectory: max tracking error {max(tr['max_abs_error_mm']):.3f} mm")
+    assert max(tr["max_abs_error_mm"]) < 1.0
+    goal = (
+        rk.cable_lengths(
+            np.array([[0.2, 0.5, 1.0], [0.22, 1.0, 0.0], [0.18, 1.0, 0.0]]),
+            rig.daemon.controller.robot,
+        )
+        * 1e3
+    )
+    true_lengths = await _settled_truth(rig)
+    assert max(abs(t - g) for t, g in zip(true_lengths, goal, strict=True)) <= ARRIVAL_MM

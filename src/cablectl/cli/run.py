@@ -1,16 +1,17 @@
 """``cablectl run FILE``: run a trajectory (CSV or JSON) with a progress bar and a report.
 
 CSV: a header row with ``t_s`` and one set of point columns, one row per point:
-``lengths_mm_1 … lengths_mm_6`` (cable lengths, mm), ``kappa1_per_m phi1_rad kappa2_per_m
-phi2_rad`` (arcs), or ``x_m y_m z_m`` (tip). JSON: the ``follow_trajectory`` params
+``lengths_mm_1 … lengths_mm_C`` (one cable length per cable, mm: C = 6 on today's robot),
+``kappa1_per_m phi1_rad … kappaN_per_m phiN_rad`` (arcs, one pair per segment), or ``x_m
+y_m z_m`` (tip). JSON: the ``follow_trajectory`` params
 (``{"points": [...], "interpolation": ...}``). ``--interpolation`` overrides the file's.
 
-The file is parsed and validated here first (:mod:`cablectl.motion.trajectory`, with the
-default robot geometry and the actuators' speed limit): a bad trajectory is refused
-naming its first bad point before anything moves. ``--dry-run`` stops there and prints
-the plan. Otherwise the daemon runs it (``follow_trajectory``: it first moves to the
-first point, then starts the clock), the progress is shown from the telemetry stream,
-and the daemon's tracking report is printed at the end.
+The file is parsed and validated here first (:mod:`cablectl.motion.trajectory`, with
+``--robot-file``'s robot, default today's, and the actuators' speed limit): a bad
+trajectory is refused naming its first bad point before anything moves. ``--dry-run`` stops
+there and prints the plan. Otherwise the daemon runs it (``follow_trajectory``: it first
+moves to the first point, then starts the clock), the progress is shown from the telemetry
+stream, and the daemon's tracking report is printed at the end.
 """
 
 from __future__ import annotations
@@ -24,24 +25,44 @@ from collections.abc import AsyncIterator, Mapping
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
+import numpy as np
 from pydantic import ValidationError
 
 from cablectl.client import CablectlClient, default_socket
-from cablectl.errors import UsageError
+from cablectl.daemon.config import axis_map_of
+from cablectl.errors import UnreachableError, UsageError
 from cablectl.motion.trajectory import (
     FollowTrajectoryParams,
     Trajectory,
     build_trajectory,
     trajectory_from_rows,
 )
+from cablectl.robot.description import RobotDescription
+from cablectl.robot.ik import solve_tip_position
 
 __all__ = ["format_plan", "load_trajectory_file", "register", "run_on_daemon"]
 
-_COLUMNS: dict[Literal["lengths_mm", "arcs", "tip_m"], tuple[str, ...]] = {
-    "lengths_mm": tuple(f"lengths_mm_{i}" for i in range(1, 7)),
-    "arcs": ("kappa1_per_m", "phi1_rad", "kappa2_per_m", "phi2_rad"),
-    "tip_m": ("x_m", "y_m", "z_m"),
-}
+_TIP_COLUMNS = ("x_m", "y_m", "z_m")
+
+
+def _numbered(header: list[str], names: tuple[str, ...]) -> tuple[str, ...]:
+    """The columns ``names`` formatted with 1, 2, … for as long as all of them are there."""
+    cols: list[str] = []
+    i = 1
+    while all(n.format(i) in header for n in names):
+        cols.extend(n.format(i) for n in names)
+        i += 1
+    return tuple(cols)
+
+
+def _columns(header: list[str]) -> dict[Literal["lengths_mm", "arcs", "tip_m"], tuple[str, ...]]:
+    """Every set of point columns present: lengths of cables 1…C, arcs of segments 1…N, tip."""
+    found: dict[Literal["lengths_mm", "arcs", "tip_m"], tuple[str, ...]] = {
+        "lengths_mm": _numbered(header, ("lengths_mm_{}",)),
+        "arcs": _numbered(header, ("kappa{}_per_m", "phi{}_rad")),
+        "tip_m": _TIP_COLUMNS if all(c in header for c in _TIP_COLUMNS) else (),
+    }
+    return {k: v for k, v in found.items() if v}
 
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -49,6 +70,12 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     p = subparsers.add_parser("run", help="run a trajectory file (CSV or JSON)")
     p.add_argument("file", help="CSV (t_s + lengths, arcs or tip columns) or JSON params")
     p.add_argument("--interpolation", choices=("linear", "cubic"), default=None)
+    p.add_argument(
+        "--robot-file",
+        metavar="ROBOT.toml",
+        help="check the trajectory against this robot description (the daemon's robot_file; "
+        "default: today's two-segment robot)",
+    )
     p.add_argument("--dry-run", action="store_true", help="validate and print the plan only")
     p.add_argument("--json", action="store_true", help="print the plan / report as JSON")
     p.add_argument(
@@ -93,14 +120,13 @@ def load_trajectory_file(path: str | Path, interpolation: str | None = None) -> 
         header = [h.strip() for h in rows[0]]
         if "t_s" not in header:
             raise UsageError(f"{p}: the header needs a t_s column (got {header})")
-        kinds = [k for k, cols in _COLUMNS.items() if all(c in header for c in cols)]
-        if len(kinds) != 1:
+        present = _columns(header)
+        if len(present) != 1:
             raise UsageError(
-                f"{p}: give exactly one set of columns: "
-                + "; ".join(" ".join(c) for c in _COLUMNS.values())
+                f"{p}: give exactly one set of columns: lengths_mm_1 … lengths_mm_C; "
+                "kappa1_per_m phi1_rad … kappaN_per_m phiN_rad; x_m y_m z_m"
             )
-        kind = kinds[0]
-        cols = _COLUMNS[kind]
+        ((kind, cols),) = present.items()
         idx = [header.index(c) for c in cols]
         ti = header.index("t_s")
         times, values = [], []
@@ -115,15 +141,42 @@ def load_trajectory_file(path: str | Path, interpolation: str | None = None) -> 
     return params
 
 
-def validate(params: Mapping[str, Any], max_speed_mm_s: float) -> Trajectory:
-    """Parse and check the params like the daemon will; :class:`UsageError` if refused."""
+def validate(
+    params: Mapping[str, Any], max_speed_mm_s: float, robot: RobotDescription | None = None
+) -> Trajectory:
+    """Parse and check the params like the daemon will; :class:`UsageError` if refused.
+
+    ``robot``: the daemon's robot (default: today's two-segment one); a described robot's
+    tip points are solved by its N-segment IK within the actuators' travel.
+    """
     try:
         model = FollowTrajectoryParams.model_validate(dict(params))
     except ValidationError as exc:
         first = exc.errors()[0]
         loc = ".".join(str(x) for x in first["loc"])
         raise UsageError(f"invalid trajectory: {loc}: {first['msg']}") from None
-    return build_trajectory(model, max_speed_mm_s=max_speed_mm_s)
+    if robot is None:
+        return build_trajectory(model, max_speed_mm_s=max_speed_mm_s)
+    described = robot
+
+    def solve(tip: Any, start: Any) -> Any:
+        result = solve_tip_position(
+            np.asarray(tip, dtype=float)[None, :],
+            described,
+            initial_arcs=None if start is None else np.asarray(start)[None],
+            within_travel=True,
+        )
+        if not result.converged[0]:
+            raise UnreachableError(f"{result.error_m[0] * 1e3:.3f} mm away at best")
+        return result.arcs[0]
+
+    return build_trajectory(
+        model,
+        geometry=described,
+        axis_map=axis_map_of(described),
+        max_speed_mm_s=max_speed_mm_s,
+        solve_tip=solve,
+    )
 
 
 def plan_dict(traj: Trajectory) -> dict[str, Any]:
@@ -232,7 +285,8 @@ async def run_on_daemon(
 
 def _run_cmd(args: argparse.Namespace) -> int:
     params = load_trajectory_file(args.file, args.interpolation)
-    traj = validate(params, args.max_speed_mm_s)
+    robot = None if args.robot_file is None else RobotDescription.from_toml(args.robot_file)
+    traj = validate(params, args.max_speed_mm_s, robot)
     if args.dry_run:
         print(json.dumps(plan_dict(traj)) if args.json else format_plan(traj))
         return 0

@@ -439,6 +439,10 @@ class Controller:
         reply["arcs"] = _arcs_json(arcs)
         return reply
 
+    def _solve_tip_shape(self, position_m: Any, initial_arcs: np.ndarray | None) -> np.ndarray:
+        """:meth:`solve_tip` for a trajectory's tip point (position only)."""
+        return self.solve_tip(np.asarray(position_m, dtype=float).tolist(), None, initial_arcs)[0]
+
     # -- calibration in force (load_calibration / load_geometry) ----------------------------
 
     def _require_still(self, what: str) -> str | None:
@@ -529,20 +533,14 @@ class Controller:
         Returns once it has started: ``start_board_time_us`` is its t_s = 0.
         """
         self._require_link()
-        if self._ik_geometry is None:
-            raise RpcError(
-                REJECTED,
-                "follow_trajectory takes today's two-segment robot (the [geometry] table) "
-                f"only so far; {self.robot.name!r} moves by set_cable_lengths, set_arcs and "
-                "set_tip",
-            )
         current = self.measured_arcs()
         try:
             trajectory = await asyncio.to_thread(
                 build_trajectory,
                 params,
-                geometry=self.geometry,
+                geometry=self.robot,
                 axis_map=self.axis_map,
+                solve_tip=self._solve_tip_shape,
                 max_speed_mm_s=self.config.control.profile.max_speed_mm_s,
                 initial_arcs=current,
                 arc_length_tolerance_m=self.config.limits.arc_length_tolerance_mm * 1e-3,

@@ -1,7 +1,7 @@
 """``follow_trajectory``: params, conversion to actuator positions, interpolation, checks.
 
-Params (JSON-RPC, protocol.md): ``{"points": [{"t_s": T, and one of "lengths_mm": [6] |
-"arcs": [[kappa_per_m, phi_rad], [kappa_per_m, phi_rad]] | "tip_m": [3]}, …],
+Params (JSON-RPC, protocol.md): ``{"points": [{"t_s": T, and one of "lengths_mm": [C] |
+"arcs": [[kappa_per_m, phi_rad], …] (N pairs) | "tip_m": [3]}, …],
 "interpolation": "linear" | "cubic"}`` (cubic by default). Strict: numbers only (no
 strings or booleans), finite, times strictly increasing from 0.
 
@@ -10,9 +10,10 @@ through the points' curvature vectors ``(kx, ky) = κ (cos φ, sin φ)`` per seg
 every intermediate shape is an inextensible constant-curvature shape; otherwise (any
 ``lengths_mm`` point) through the actuator positions. ``cubic`` is a natural cubic
 spline in time through the points (zero second derivative at both ends), ``linear`` is
-piecewise linear. Tip points are solved by the IK (:func:`cablectl.kinematics.ik.
-solve_ik`), each starting from the previous point's shape so the redundancy is resolved
-continuously.
+piecewise linear. Tip points are solved by the IK (the daemon's, which solves within the
+actuators' travel; by default :func:`cablectl.kinematics.ik.solve_ik` on a two-segment
+geometry), each starting from the previous point's shape so the redundancy is resolved
+continuously. The robot is a description (N segments, C cables) or today's geometry.
 
 The result, :class:`Trajectory`, is a dense table (every ``grid_s``) of actuator
 positions and velocities: cheap to sample in the real-time loop (it is a
@@ -27,7 +28,7 @@ from __future__ import annotations
 
 import bisect
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Annotated, Literal
 
@@ -37,14 +38,20 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from cablectl.control.axes import AxisGeometry, AxisMap, StrokeLimitError
 from cablectl.errors import InvalidLengthsError, UnreachableError, UsageError
-from cablectl.kinematics import DEFAULT_ARC_LENGTH_TOLERANCE_M, RobotGeometry, check_lengths
+from cablectl.kinematics import DEFAULT_ARC_LENGTH_TOLERANCE_M, RobotGeometry
 from cablectl.kinematics.ik import solve_ik
 from cablectl.motion.paths import (
-    arcs_from_kappa_phi,
     curvature_vectors,
     manifold_deviation_mm,
     positions_for_curvatures,
 )
+from cablectl.robot import checks
+from cablectl.robot.legacy import Robot, as_description
+
+FloatArray = npt.NDArray[np.float64]
+#: Solves a tip target (3,) from a start shape (N, 3) or None: the shape (N, 3); raises
+#: :class:`UnreachableError`.
+TipSolver = Callable[[npt.ArrayLike, FloatArray | None], FloatArray]
 
 __all__ = [
     "MAX_DURATION_S",
@@ -60,7 +67,6 @@ __all__ = [
 #: second (17 MB at the limit) held by both daemon processes.
 MAX_DURATION_S = 1800.0
 
-FloatArray = npt.NDArray[np.float64]
 StrictFinite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 _STRICT = ConfigDict(extra="forbid", frozen=True, strict=True)
 
@@ -80,13 +86,13 @@ class TrajectoryPoint(BaseModel):
     model_config = _STRICT
     t_s: StrictFinite = Field(ge=0.0, description="Time from the trajectory's start, s.")
     lengths_mm: list[StrictFinite] | None = Field(
-        default=None, min_length=6, max_length=6, description="Six cable lengths, mm."
+        default=None, min_length=1, max_length=64, description="One length per cable, mm."
     )
     arcs: list[Annotated[list[StrictFinite], Field(min_length=2, max_length=2)]] | None = Field(
         default=None,
-        min_length=2,
-        max_length=2,
-        description="[[kappa_per_m, phi_rad], [kappa_per_m, phi_rad]], segment 1 first.",
+        min_length=1,
+        max_length=5,
+        description="[[kappa_per_m, phi_rad], …]: one pair per segment, segment 1 first.",
     )
     tip_m: list[StrictFinite] | None = Field(
         default=None, min_length=3, max_length=3, description="Tip position in the base frame, m."
@@ -174,12 +180,12 @@ class Trajectory:
     point_times_s: tuple[float, ...]
     grid_s: float
     positions_mm: FloatArray
-    """(M, 6) actuator positions every ``grid_s`` from 0 to the duration."""
+    """(M, C) actuator positions every ``grid_s`` from 0 to the duration."""
     velocities_mm_s: FloatArray
     space: Literal["actuator", "arc"]
     interpolation: Literal["linear", "cubic"]
     point_positions_mm: FloatArray
-    """(points, 6) actuator positions of the given points."""
+    """(points, C) actuator positions of the given points."""
 
     @property
     def duration_s(self) -> float:
@@ -214,63 +220,77 @@ class Trajectory:
         result: FloatArray = np.abs(self.velocities_mm_s).max(axis=0)
         return result
 
-    def manifold_deviation_mm(
-        self, geometry: RobotGeometry, axis_map: AxisMap | None = None
-    ) -> float:
+    def manifold_deviation_mm(self, geometry: Robot, axis_map: AxisMap | None = None) -> float:
         """Largest backbone-length error of any table sample (0 on the manifold), mm."""
         return float(manifold_deviation_mm(self.positions_mm, geometry, axis_map).max())
 
 
+def _legacy_solver(geometry: RobotGeometry) -> TipSolver:
+    def solve(tip: npt.ArrayLike, start: FloatArray | None) -> FloatArray:
+        result = solve_ik(np.asarray(tip), geometry, initial_arcs=start, tolerance_m=1e-6)
+        return np.asarray(result.arcs, dtype=np.float64)
+
+    return solve
+
+
 def _point_positions(
     params: FollowTrajectoryParams,
-    geometry: RobotGeometry,
+    robot: Robot,
     axis_map: AxisMap,
     initial_arcs: npt.ArrayLike | None,
     arc_length_tolerance_m: float,
+    solve_tip: TipSolver | None,
 ) -> tuple[FloatArray, FloatArray | None]:
-    """Positions (P, 6) mm of the points, and their curvature vectors (P, 4) if all have one."""
+    """Positions (P, C) mm of the points, and their curvature vectors (P, 2N) if all have one."""
+    d = as_description(robot)
+    n, c = d.segment_count, d.cable_count
+    if solve_tip is None and isinstance(robot, RobotGeometry):
+        solve_tip = _legacy_solver(robot)
     positions = []
     qs: list[FloatArray] = []
     prev_arcs = None if initial_arcs is None else np.asarray(initial_arcs, dtype=np.float64)
-    rest = geometry.arrays.rest_length_m
+    rest = np.array([seg.rest_length_m for seg in d.segments])
+    limits = checks.bend_limits_rad(d)
     for k, pt in enumerate(params.points):
         try:
             if pt.lengths_mm is not None:
+                if len(pt.lengths_mm) != c:
+                    raise TrajectoryError(k, f"the robot has {c} cables, the point gives "
+                                             f"{len(pt.lengths_mm)} lengths")  # fmt: skip
                 positions.append(axis_map.lengths_to_positions(pt.lengths_mm))
                 try:
-                    check_lengths(
-                        np.asarray(pt.lengths_mm) * 1e-3,
-                        geometry,
-                        arc_length_tolerance_m,
-                        stroke=False,
-                        tol=1e-9,
+                    checks.check_lengths(
+                        np.asarray(pt.lengths_mm) * 1e-3, d, arc_length_tolerance_m
                     )
                 except InvalidLengthsError as exc:
                     raise TrajectoryError(k, str(exc)) from None
                 continue
             if pt.arcs is not None:
-                arcs = arcs_from_kappa_phi(pt.arcs, geometry)
-                for seg, g in enumerate(geometry.segments):
+                if len(pt.arcs) != n:
+                    raise TrajectoryError(
+                        k, f"the robot has {n} segments, the point gives {len(pt.arcs)} arcs"
+                    )
+                arcs = checks.arcs_from_kappa_phi(pt.arcs, d)
+                for seg in range(n):
                     bend = abs(arcs[seg, 1]) * rest[seg]
-                    if bend > g.max_bend_rad + 1e-12:
+                    if bend > limits[seg] + checks.BEND_TOLERANCE_RAD:
                         raise TrajectoryError(
                             k,
                             f"segment {seg + 1} bends {math.degrees(bend):.1f}°, over its limit"
-                            f" {math.degrees(g.max_bend_rad):.1f}°",
+                            f" {math.degrees(limits[seg]):.1f}°",
                         )
             else:
                 assert pt.tip_m is not None
+                if solve_tip is None:
+                    raise TrajectoryError(k, "tip points need an IK for this robot (solve_tip)")
                 try:
-                    result = solve_ik(
-                        np.asarray(pt.tip_m), geometry, initial_arcs=prev_arcs, tolerance_m=1e-6
-                    )
+                    arcs = solve_tip(np.asarray(pt.tip_m), prev_arcs)
                 except UnreachableError as exc:
                     raise TrajectoryError(k, f"unreachable: {exc}") from None
-                arcs = np.asarray(result.arcs, dtype=np.float64)
             prev_arcs = arcs
             q = curvature_vectors(arcs)
             qs.append(q)
-            positions.append(tuple(positions_for_curvatures(q[None, :], geometry, axis_map)[0]))
+            positions.append(tuple(positions_for_curvatures(q[None, :], d, axis_map)[0]))
         except StrokeLimitError as exc:
             raise TrajectoryError(k, f"out of stroke: {exc}") from None
     q_all = np.array(qs) if len(qs) == len(params.points) else None
@@ -280,12 +300,13 @@ def _point_positions(
 def build_trajectory(
     params: FollowTrajectoryParams,
     *,
-    geometry: RobotGeometry | None = None,
+    geometry: Robot | None = None,
     axis_map: AxisMap | None = None,
     max_speed_mm_s: float = 5.4,
     grid_s: float = 0.01,
     initial_arcs: npt.ArrayLike | None = None,
     arc_length_tolerance_m: float = DEFAULT_ARC_LENGTH_TOLERANCE_M,
+    solve_tip: TipSolver | None = None,
 ) -> Trajectory:
     """Convert, interpolate and validate (see the module doc); raise :class:`TrajectoryError`.
 
@@ -296,9 +317,11 @@ def build_trajectory(
     ``arc_length_tolerance_m`` of its rest length, the bend limits), as for
     ``set_cable_lengths``. Between such points the curve stays on those shapes: a segment's
     backbone length is (for constant curvature exactly) the mean of its cables' lengths, and
-    the spline's weights sum to one.
+    the spline's weights sum to one. ``geometry`` is the robot (a description or today's
+    geometry); ``solve_tip`` the IK of tip points (default: the two-segment IK).
     """
-    geom = geometry or RobotGeometry()
+    geom: Robot = geometry or RobotGeometry()
+    desc = as_description(geom)
     amap = axis_map or AxisMap()
     times = np.array([p.t_s for p in params.points])
     if times[-1] > MAX_DURATION_S:
@@ -308,7 +331,9 @@ def build_trajectory(
             f"the trajectory lasts {times[-1]:g} s, longer than the limit of"
             f" {MAX_DURATION_S:g} s: split it",
         )
-    point_pos, q = _point_positions(params, geom, amap, initial_arcs, arc_length_tolerance_m)
+    point_pos, q = _point_positions(
+        params, geom, amap, initial_arcs, arc_length_tolerance_m, solve_tip
+    )
     n_grid = math.ceil(times[-1] / grid_s - 1e-9) + 1
     tq = np.minimum(np.arange(n_grid) * grid_s, times[-1])
     interp = natural_cubic if params.interpolation == "cubic" else _linear
@@ -329,14 +354,16 @@ def build_trajectory(
         ahead = positions_for_curvatures(qv + eps * qd, geom, AxisMap(axes=_unbounded(amap)))
         behind = positions_for_curvatures(qv - eps * qd, geom, AxisMap(axes=_unbounded(amap)))
         vel = (ahead - behind) / (2.0 * eps)
-        for seg, g in enumerate(geom.segments):
+        limits = checks.bend_limits_rad(desc)
+        for seg, segment in enumerate(desc.segments):
             kappa = np.hypot(qv[:, 2 * seg], qv[:, 2 * seg + 1])
-            over = np.nonzero(kappa * geom.arrays.rest_length_m[seg] > g.max_bend_rad + 1e-9)[0]
+            bend = kappa * segment.rest_length_m
+            over = np.nonzero(bend > limits[seg] + checks.BEND_TOLERANCE_RAD)[0]
             if over.size:
                 raise TrajectoryError(
                     bad_point(int(over[0])),
                     f"between points: segment {seg + 1} exceeds its bend limit"
-                    f" {math.degrees(g.max_bend_rad):.1f}° at t = {tq[over[0]]:.3f} s",
+                    f" {math.degrees(limits[seg]):.1f}° at t = {tq[over[0]]:.3f} s",
                 )
         space: Literal["actuator", "arc"] = "arc"
     else:
@@ -379,7 +406,7 @@ def _unbounded(amap: AxisMap) -> tuple[AxisGeometry, ...]:
     )
 
 
-def _first_out_of_stroke(qv: FloatArray, geom: RobotGeometry, amap: AxisMap) -> int:
+def _first_out_of_stroke(qv: FloatArray, geom: Robot, amap: AxisMap) -> int:
     for i in range(qv.shape[0]):
         try:
             positions_for_curvatures(qv[i : i + 1], geom, amap)
@@ -398,7 +425,8 @@ def trajectory_from_rows(
     for t, row in zip(times_s, rows, strict=True):
         vals = [float(v) for v in row]
         if kind == "arcs":
-            points.append({"t_s": float(t), "arcs": [vals[0:2], vals[2:4]]})
+            pairs = [vals[i : i + 2] for i in range(0, len(vals), 2)]
+            points.append({"t_s": float(t), "arcs": pairs})
         else:
             points.append({"t_s": float(t), kind: vals})
     return {"points": points}

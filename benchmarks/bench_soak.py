@@ -97,7 +97,13 @@ def _summary(level: int, results: list[dict[str, Any]], wall_s: float, load: flo
             f"  move time / planned (board clock, arrived): p50 {np.percentile(ratios, 50):.3f}"
             f"  p99 {np.percentile(ratios, 99):.3f}  max {ratios.max():.3f}"
         )
-    lines.append(f"  chatter events {chatter}; refused targets {refused}")
+    latched = [x for r in results for x in r.get("latched_between_moves", [])]
+    lines.append(
+        f"  chatter events {chatter}; refused targets {refused}; "
+        f"faults latched between moves {len(latched)}"
+    )
+    for m in (m for m in moves if m["how"] != "arrived"):
+        lines.append(f"    {m['kind']:<14} {m['how']:<18} {m.get('why', '')[:150]}")
     for r in errors:
         lines.append(f"  seed {r['seed']}: rig failed: {r['error']}")
     return "\n".join(lines)

@@ -95,7 +95,10 @@ async def soak_seed(
 
     Each record: ``kind``, ``how`` (``arrived``, ``fault:CAUSE``, ``cancelled``, ``ended``,
     ``hang`` — not ended within the plan + 30 s — or ``no_answer``), ``planned_s`` and
-    ``duration_s`` (board clock), ``wall_s``. Refused targets are listed apart.
+    ``duration_s`` (board clock), ``wall_s``, and ``why`` for a move that did not arrive (the
+    fault's message, or the daemon's last errors). Refused targets are listed apart, and so
+    are faults found latched before a target (raised after the previous move ended): those
+    are reset first, so that one does not refuse every target after it.
     """
     rng = np.random.default_rng([rng_seed, seed])
     geometry = RobotGeometry()
@@ -106,8 +109,13 @@ async def soak_seed(
             path = os.path.join(rig.workdir, "softpots.toml")
             bench_calibration(seed).save(path)
             await rig.client.rpc.call("load_calibration", {"path": path})
+        latched: list[str] = []
         for n in range(targets):
             kind = KINDS[n % len(KINDS)] if n < len(KINDS) else KINDS[int(rng.integers(6))]
+            fault = (await rig.client.get_status()).get("fault")
+            if fault is not None:  # latched after the last move ended (e.g. while holding)
+                latched.append(f"before {kind}: {fault['cause']} on axis {fault['axis']}")
+                await rig.client.reset()
             try:
                 reply = await send_random_target(rig, kind, rng, geometry)
             except ApiError as exc:
@@ -143,15 +151,17 @@ async def soak_seed(
                 how = "hang"
             duration = last.get("duration_s")
             planned_s = last.get("planned_duration_s") or planned
-            moves.append(
-                {
-                    "kind": kind,
-                    "how": how,
-                    "planned_s": planned_s,
-                    "duration_s": duration,
-                    "wall_s": time.monotonic() - wall,
-                }
-            )
+            record: dict[str, Any] = {
+                "kind": kind,
+                "how": how,
+                "planned_s": planned_s,
+                "duration_s": duration,
+                "wall_s": time.monotonic() - wall,
+            }
+            if how != "arrived":
+                active = [e["message"] for e in status.get("errors") or [] if e.get("active")]
+                record["why"] = fault["message"] if fault else "; ".join(active[-3:])
+            moves.append(record)
             if how != "arrived":
                 await rig.client.stop()
                 await rig.client.reset()
@@ -164,6 +174,7 @@ async def soak_seed(
         "calibrated": calibrated,
         "moves": moves,
         "refused": refused,
+        "latched_between_moves": latched,
         "chatter_events": int(sum(chatter)),
         "chatter": chatter_status,
     }

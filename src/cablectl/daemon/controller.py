@@ -11,6 +11,7 @@ nothing here runs on the loops' path.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import time
 from collections import deque
@@ -78,6 +79,8 @@ _log = structlog.get_logger("cablectl.controller")
 #: How many recent errors get_status reports.
 ERROR_HISTORY = 20
 _IN_FLIGHT = 1 << 62
+#: How long a target waits for the first sample of a link just ready, s.
+FIRST_SAMPLE_WAIT_S = 1.0
 #: How long get_status waits for the real-time process's state to show what it replied, s.
 STATE_CATCH_UP_S = 0.5
 
@@ -224,6 +227,18 @@ class Controller:
         if not future.done():
             future.cancel()
 
+    async def _first_sample(self, timeout_s: float = FIRST_SAMPLE_WAIT_S) -> None:
+        """On a link just ready, wait (at most ``timeout_s``) for the first telemetry.
+
+        ``link.state`` turns ``ready`` one state before the first sample's positions: a
+        client that saw "ready" and sent a target at once was refused NOT_READY (seen on a
+        busy machine); the first sample follows within a period.
+        """
+        if self.link_ready and self.positions_mm is None:
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(timeout_s):
+                    await self.sampling.wait()
+
     def require_link(self) -> None:
         """Refuse (RpcError) unless the board link is up, nothing latched, telemetry flowing."""
         self._require_link()
@@ -234,7 +249,8 @@ class Controller:
             estopped=state is not None and state.estopped,
             fault=state.fault if state is not None else None,
             link_ready=self.link_ready and self.positions_mm is not None,
-            link_state=state.link_state if state else "starting",
+            link_state=(state.link_state if state else "starting")
+            + (", no telemetry yet" if self.link_ready and self.positions_mm is None else ""),
             rail_mask=state.rail_mask if state is not None else 0,
             axes=self.axes,
         )
@@ -344,6 +360,7 @@ class Controller:
 
     async def set_cable_lengths(self, lengths_mm: Sequence[float]) -> dict[str, Any]:
         """Move to one actuator-side cable length (mm) per cable."""
+        await self._first_sample()
         self._require_link()
         positions = self.check_lengths(lengths_mm)
         return await self._move_to_positions(positions)
@@ -381,6 +398,7 @@ class Controller:
 
     async def set_arcs(self, kappa_phi: Sequence[tuple[float, float]]) -> dict[str, Any]:
         """Bend every segment to (kappa [1/m], phi [rad]), along constant-curvature shapes."""
+        await self._first_sample()
         self._require_link()
         goal = self.arcs_for(kappa_phi)
         self.check_lengths((rk.cable_lengths(goal, self.robot) * 1e3).tolist())
@@ -454,6 +472,7 @@ class Controller:
         The inverse kinematics runs in a worker thread of this (the API) process: the loops
         run in the real-time process and never wait for it.
         """
+        await self._first_sample()
         self._require_link()
         current = self.measured_arcs()
         try:
@@ -566,6 +585,7 @@ class Controller:
 
         Returns once it has started: ``start_board_time_us`` is its t_s = 0.
         """
+        await self._first_sample()
         self._require_link()
         current = self.measured_arcs()
         try:

@@ -166,3 +166,28 @@ async def test_a_lossy_link_rides_through_a_move(rig: Rig, kind: str) -> None:
     assert trips == 0, f"{trips} board watchdog trips at 5 % byte {kind}"
     assert done["status"]["link"]["command_repeats"] > 0
     assert done["status"]["loop"]["replans"] <= 1  # no stop-and-go
+
+
+async def test_a_board_unheard_for_2s_trips_no_watchdog_while_the_daemon_says_hello(
+    rig: Rig,
+) -> None:
+    """protocol.md R-HELLO-DISARMS with the daemon: the board hears the host but is not heard
+    for 2 s; the daemon zeroes its command and repeats HELLO every 250 ms (R-HELLO-REPEAT), and
+    the board, driving nothing, trips no watchdog (it tripped after each HELLO before).
+
+    Real time: the deterministic clock's lockstep waits for the host after every frame the
+    board sends, and a host that hears none answers only every 250 ms.
+    """
+    trips0 = rig.emulator.stats()["sent"]["watchdog_trips"]
+    silences0 = (await rig.client.get_status())["link"]["board_silences"]
+    await rig.emulator.inject_fault("drop", rate=1.0, direction="to_host")
+    await advance(rig, 2.0)
+    rig.emulator.clear_faults()
+    await advance(rig, 1.0)
+    status = await rig.client.get_status()
+    assert status["link"]["state"] == "ready"
+    assert status["link"]["board_silences"] == silences0 + 1
+    # The HELLOs trip nothing (6 trips before); one trip may come from the drive's own end, if
+    # the loaded host let more than 100 ms pass between its last commands before the silence
+    # was noticed (R-WATCHDOG doing its job).
+    assert rig.emulator.stats()["sent"]["watchdog_trips"] - trips0 <= 1

@@ -241,6 +241,7 @@ def test_watchdog_stops_outputs_in_time_and_faults_once() -> None:
 def test_watchdog_trip_is_not_latched() -> None:
     host = Host()
     host.arm()
+    host.run(0.05, duty=HALF)
     host.run(0.3)
     assert len(faults(host, FaultCode.WATCHDOG)) == 1
     host.run(0.1, duty=HALF)

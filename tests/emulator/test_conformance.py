@@ -203,6 +203,30 @@ def test_a_valid_motor_restarts_both_watchdog_clocks(board: BoardModel) -> None:
     assert watchdog_faults(host) == [100]
 
 
+def test_hello_disarms_the_watchdog_until_a_motor(board: BoardModel) -> None:
+    """R-HELLO-DISARMS: HELLO every 250 ms for 2 s after driving (a host that cannot hear the
+    board, R-HELLO-REPEAT): outputs 0, no trip, no FAULT; the next MOTOR arms it again."""
+    host = armed(board)
+    host.run(0.02, duty=[300] * 6)
+    host.arm()
+    host.run(0.01)  # the HELLO's time on the wire
+    host.clear()
+    for _ in range(8):
+        host.run(0.25)
+        host.arm()
+    host.run(0.25)
+    telemetry = host.telemetry()
+    assert len(telemetry) > 300
+    assert all(t.duty == (0,) * 6 for t in telemetry)
+    assert not any(t.state_flags & StateFlag.WATCHDOG for t in telemetry)
+    assert watchdog_faults(host) == []
+    host.send(MotorCommand(duty=(0,) * 6))
+    host.run(0.095)
+    assert watchdog_faults(host) == []
+    host.run(0.01)
+    assert watchdog_faults(host) == [100]
+
+
 def test_bytes_after_a_watchdog_trip_do_not_resume(board: BoardModel) -> None:
     """R-WATCHDOG: after a trip, garbage, PINGs and refused MOTORs re-arm nothing."""
     host = armed(board)

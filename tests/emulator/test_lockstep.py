@@ -27,7 +27,8 @@ async def slow_host(lockstep_timeout_s: float | None) -> tuple[int, list[Telemet
     async with emulator:
         host = emulator.host
         tx, rx = FrameEncoder(), FrameDecoder(Direction.BOARD_TO_HOST)
-        host.write(tx.encode(Hello()))
+        # the first MOTOR right behind the HELLO arms the command watchdog (R-HELLO-DISARMS)
+        host.write(tx.encode(Hello()) + tx.encode(MotorCommand((300, 0, 0, 0, 0, 0))))
         trips = 0
         telemetry: list[Telemetry] = []
         while len(telemetry) < 40:

@@ -201,7 +201,7 @@ def test_hello_with_other_version_disarms_an_armed_board(sim: Sim) -> None:
     assert st["applied"] == [0] * 6
 
 
-def test_hello_while_armed_zeroes_outputs_and_restarts_watchdog(sim: Sim) -> None:
+def test_hello_while_armed_zeroes_outputs_and_disarms_the_watchdog(sim: Sim) -> None:
     sim.armed()
     sim.motor([400, -400, 0, 0, 0, 0])
     assert sim.state()["outputs"][:2] == [400, -400]
@@ -209,10 +209,26 @@ def test_hello_while_armed_zeroes_outputs_and_restarts_watchdog(sim: Sim) -> Non
     out = sim.hello()
     assert [f["type"] for f in tx(out)] == ["IDENTIFY"]
     assert sim.state()["outputs"] == [0] * 6
-    # the watchdog now counts from this HELLO: no trip 99 ms later, a trip at 100 ms
+    # R-HELLO-DISARMS: nothing drives, so a silent host trips nothing after a HELLO ...
+    assert fields(sim.advance(1_000_000), "FAULT") == []
+    # ... until a MOTOR arms it again: a trip 100 ms after that MOTOR
+    sim.motor([0] * 6)
     assert fields(sim.advance(99_000), "FAULT") == []
     faults = fields(sim.advance(1_000), "FAULT")
-    assert [f["code"] for f in faults] == [F_WATCHDOG]
+    assert [(f["code"], f["detail"]) for f in faults] == [(F_WATCHDOG, 100)]
+
+
+def test_hello_every_250ms_to_a_board_the_host_cannot_hear_trips_no_watchdog(sim: Sim) -> None:
+    """R-HELLO-DISARMS: 2 s of R-HELLO-REPEAT after driving, as a host does during a silence."""
+    sim.armed()
+    sim.motor([300] * 6)
+    sim.advance(20_000)
+    out = sim.hello()
+    for _ in range(8):
+        out += sim.advance(250_000)
+        out += sim.hello()
+    assert fields(out, "FAULT") == []
+    assert sim.state()["outputs"] == [0] * 6
 
 
 # ---------------------------------------------------------------- command watchdog

@@ -37,6 +37,7 @@ Board::Board() : decoder_(HOST_TO_BOARD) {
     low_seen_mask_ = 0;
     suspect_mask_ = 0;
     watchdog_tripped_ = false;
+    watchdog_armed_ = false;
     rail_mask_ = 0;
     limit_mask_ = 0;
     at_max_mask_ = 0;
@@ -143,7 +144,7 @@ void Board::poll_input(uint32_t now_us) {
 uint32_t Board::quiet_us(uint32_t now_us) const {
     if (state_ == BOOT || !sampling_) return 0;  // the next acquisition is to be armed
     int32_t until = 0x7FFFFFFF;  // the armed acquisition wakes the loop when it is done
-    if (state_ == ARMED && !watchdog_tripped_) {
+    if (state_ == ARMED && watchdog_armed_ && !watchdog_tripped_) {
         const int32_t dog = watchdog_due_us(now_us);
         if (dog < until) until = dog;
     }
@@ -186,7 +187,9 @@ void Board::handle_frame(const FrameView& f, uint32_t now_us) {
             unpack_hello(f.payload, m);
             memset(commanded_, 0, sizeof commanded_);
             watchdog_tripped_ = false;
-            last_motor_us_ = now_us;
+            // R-WATCHDOG: nothing drives until a MOTOR, so nothing to stop: a host repeating
+            // HELLO to a board it cannot hear (R-HELLO-REPEAT) trips nothing
+            watchdog_armed_ = false;
             if (m.protocol_version == PROTOCOL_VERSION) {
                 state_ = ARMED;  // the sample grid runs on: HELLO does not re-phase it
                 apply_outputs();
@@ -222,6 +225,7 @@ void Board::handle_frame(const FrameView& f, uint32_t now_us) {
             last_motor_seq_ = f.seq;
             last_motor_us_ = now_us;
             watchdog_tripped_ = false;
+            watchdog_armed_ = true;
             apply_outputs();
             break;
         }
@@ -301,7 +305,7 @@ int32_t Board::watchdog_due_us(uint32_t now_us) const {
 }
 
 void Board::check_watchdog(uint32_t now_us) {
-    if (state_ != ARMED || watchdog_tripped_) return;
+    if (state_ != ARMED || !watchdog_armed_ || watchdog_tripped_) return;
     if (watchdog_due_us(now_us) > 0) return;
     const uint32_t elapsed_us = now_us - last_motor_us_;
     watchdog_tripped_ = true;

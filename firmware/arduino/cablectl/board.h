@@ -94,6 +94,7 @@ class Board {
     uint8_t low_seen_mask_;  // channels at the low rail in the latest sample (R-RAIL-CONFIRM)
     uint8_t suspect_mask_;   // newly at the low rail, unconfirmed: held at 0, not latched
     bool watchdog_tripped_;
+    bool watchdog_armed_;  // a valid MOTOR since the latest HELLO: only then can it trip
     uint8_t rail_mask_;
     uint8_t limit_mask_;
     uint8_t at_max_mask_;  // held at soft_max until back inside by SOFT_LIMIT_HYSTERESIS

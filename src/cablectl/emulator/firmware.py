@@ -125,6 +125,9 @@ class Firmware:
         #: The hardware e-stop is pressed: the latest sample read every channel at the low rail.
         self.estop_button = False
         self.watchdog_tripped = False
+        #: A valid MOTOR came since the latest HELLO: only then can the command watchdog trip
+        #: (R-WATCHDOG: nothing drives before one).
+        self.watchdog_armed = False
         self.rx_overflow_seen = False
         self.rail_mask = 0
         self.limit_mask = 0
@@ -191,7 +194,7 @@ class Firmware:
     def next_event_us(self) -> int:
         """The board time of the next timed event (sample instant or watchdog deadline)."""
         event = self._next_sample_us
-        if self.state is BoardState.ARMED and not self.watchdog_tripped:
+        if self._watchdog_runs():
             event = min(event, self._watchdog_deadline_us())
         return event
 
@@ -203,11 +206,7 @@ class Firmware:
         self.now_us = max(self.now_us, t_us)
         if self.state is BoardState.BOOT:
             return
-        if (
-            self.state is BoardState.ARMED
-            and not self.watchdog_tripped
-            and self.now_us >= self._watchdog_deadline_us()
-        ):
+        if self._watchdog_runs() and self.now_us >= self._watchdog_deadline_us():
             self._trip_watchdog()
         if self.now_us >= self._next_sample_us:
             # a stall: the latest instant due is served (stamped with its own time), the
@@ -226,6 +225,9 @@ class Firmware:
         self._sample_origin_us = t_us
         self._sample_index = 1
         self._next_sample_us = self._sample_time(1)
+
+    def _watchdog_runs(self) -> bool:
+        return self.state is BoardState.ARMED and self.watchdog_armed and not self.watchdog_tripped
 
     def _watchdog_deadline_us(self) -> int:
         # R-WATCHDOG: timeout after the later of the last MOTOR and the last byte (a silent
@@ -398,7 +400,7 @@ class Firmware:
         self.state = BoardState.ARMED
         self.commanded = _ZERO
         self.watchdog_tripped = False
-        self._last_motor_us = self.now_us
+        self.watchdog_armed = False  # R-WATCHDOG: armed by the next valid MOTOR
         self._update_outputs()
 
     def _on_motor(self, seq: int, msg: MotorCommand) -> None:
@@ -419,6 +421,7 @@ class Firmware:
         self.last_motor_seq = seq
         self._last_motor_us = self.now_us
         self.watchdog_tripped = False
+        self.watchdog_armed = True
         self._update_outputs()
 
     def _on_config(self, seq: int, msg: BoardConfig) -> None:

@@ -55,9 +55,14 @@ def print_realtime(stats: dict[str, Any]) -> None:
     """The emulator's real-time meter of its board, and simavr's own pacing figures."""
     rt = stats["realtime"]
     print(
-        f"  emulator's real-time factor of the board: last {rt['factor_last']:.3f}, "
-        f"minimum {rt['factor_min']:.3f} over {rt['windows']} s, {rt['behind_windows']} s "
+        f"  the board's worst lag behind the wall clock: {rt['lag_max_ms']:.2f} ms "
+        f"(bound {rt['lag_bound_ms']:.1f} ms); {rt['behind_windows']} of {rt['windows']} s "
         f"behind, {rt['slipped_s']:.3f} s slipped in all"
+    )
+    print(f"  worst lag per second, ms (oldest first): {rt['recent_lag_ms']}")
+    print(
+        f"  real-time factor (board time / wall time per second): last {rt['factor_last']:.4f}, "
+        f"minimum {rt['factor_min']:.4f}"
     )
     print(f"  per second (oldest first): {rt['recent']}")
     print(f"  simavr pacing: {stats.get('simavr_pacing', 'lockstep')}")
@@ -101,16 +106,34 @@ async def run(elf: Path, moves: int, burn: int, seed: int, alone_s: float | None
         print(f"  load average at start: {os.getloadavg()}")
         for i in range(moves):
             start = (await ctl.call("get_truth"))["positions_mm"]
+            before = controller.status()
+            lag0 = len((await ctl.call("get_stats"))["realtime"]["recent_lag_ms"])
             await controller.set_arcs(SHAPES[i % len(SHAPES)])
             await asyncio.wait_for(controller.idle.wait(), 60)
             await asyncio.sleep(0.3)
             goal = (await ctl.call("get_truth"))["positions_mm"]
-            move = controller.status().last_move
+            after = controller.status()
+            move = after.last_move
             minimum = min_time_s(params, start, goal)
             took = move.duration_s if move is not None and move.duration_s else float("nan")
+            planned = move.planned_duration_s if move is not None else None
+            lags = (await ctl.call("get_stats"))["realtime"]["recent_lag_ms"][lag0:]
+            t0, t1 = before.timing, after.timing
             print(
                 f"  move {SHAPES[i % len(SHAPES)]}: {took:.3f} s on the board clock vs minimum "
-                f"{minimum:.3f} s ({took / minimum:.3f}x)"
+                f"{minimum:.3f} s ({took / minimum:.3f}x; plan {planned or float('nan'):.3f} s)"
+            )
+            # what a slow move would come from: samples the loop did not act on, host gaps
+            # that made it re-plan, the board falling behind the wall clock
+            print(
+                f"    stale {t1.stale_samples - t0.stale_samples}, "
+                f"missed {after.loop.missed_samples - before.loop.missed_samples}, "
+                f"backlog {t1.backlog_samples - t0.backlog_samples}, "
+                f"late cycles {t1.late_cycles - t0.late_cycles}, "
+                f"host stalls {t1.host_stalls - t0.host_stalls} (max {t1.host_stall_max_ms:.0f} ms "
+                f"so far), replans {after.loop.replans - before.loop.replans}, frames lost "
+                f"{after.link.frames_lost - before.link.frames_lost}; board's worst lag "
+                f"{max(lags, default=0.0):.2f} ms; load {os.getloadavg()[0]:.1f}"
             )
         print_realtime(await ctl.call("get_stats"))
         await ctl.close()

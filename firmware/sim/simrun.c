@@ -5,7 +5,8 @@
  * library build's emulator with a wall clock): a thread of its own runs the MCU paced against
  * CLOCK_MONOTONIC and the host exchanges with it through `poll`/`inputs`/`rx` (see "real-time
  * mode" below). Time is counted across resets (simavr restarts its cycle counter at every
- * reset). Commands are serialised with the pacing thread by one lock.
+ * reset). Commands are serialised with the pacing thread by the MCU's lock, but for the
+ * real-time exchanges (`poll`, `rx`, `inputs`), which go through a mailbox.
  *
  *   run <us>               simulate; {"t_us": now, "tx": hex, "tx_us": [per-byte times],
  *                          "resets": n, "outs": [[t_us, ch, duty], ...] (with `outlog 1`)}
@@ -51,12 +52,18 @@
  *   microsaddr <addr>      data address of the core's timer0_overflow_count (for adclog)
  *   inputs <c0..c5> <sigma> <r0..r5>  as `adcc`, and each input then moves at r counts per us
  *                          from now on (for at most 20 ms): each conversion reads its own time
- *   rt 1 <lag_us> <notify_us> | rt 0   run the MCU in real time by itself (run/step refused
- *                          meanwhile; pin changes are logged), or stop it where it is
+ *   rt 1 <lag_us> <notify_us> [<priority>] | rt 0   run the MCU in real time by itself
+ *                          (run/step refused meanwhile; pin changes are logged), or stop it
+ *                          where it is; priority of the pacing thread: 0 as the process's,
+ *                          1 (default) nice -5, 2 SCHED_FIFO 10 (each where allowed, else the
+ *                          next lower); `rx` and `inputs` then go through a mailbox
  *   poll                   what the real-time board did since the last poll: the `step` reply
  *                          (S and O lines), then "R <lag> <peak lag> <slipped> <slips> <busy>
- *                          <wall> <nice>" (us; busy: wall time spent simulating, since
- *                          `rt 1`; nice: the pacing thread's, -5 where allowed)
+ *                          <wall> <nice> <window peak lag> <fifo> <late wake>" (us; busy: wall time spent
+ *                          simulating, since `rt 1`; peak lag: the most the board was behind
+ *                          the wall clock since `rt 1`, window peak lag: since the last poll;
+ *                          nice and SCHED_FIFO priority (0: none) of the pacing thread;
+ *                          late wake: the most the OS ran it late after a sleep, since `rt 1`)
  *
  * Every reply ends with a line "ok" (or "err <reason>").
  */
@@ -88,8 +95,8 @@
 static avr_t *avr;
 
 /* Replies are collected here: main() prints them; the library build returns them. */
-static char *obuf;
-static size_t olen, ocap;
+static __thread char *obuf; /* per thread: the pacing thread's messages stay its own */
+static __thread size_t olen, ocap;
 
 static void outf(const char *fmt, ...) {
     for (;;) {
@@ -478,30 +485,61 @@ static int simulate(uint64_t cycles) {
  * `rt 1`: a thread of this library runs the MCU by itself, paced against CLOCK_MONOTONIC
  * (board cycle = anchor + 16 per elapsed us): it simulates up to the present in slices of at
  * most RT_SLICE_US, then sleeps until RT_TICK_US more board time is due (the sketch sleeps when
- * idle, so most of those cycles are cheap). The host does not step it: it reads what
- * happened with `poll` (bytes sent, pin changes, resets) and gives the sensor inputs with
- * their rates of change (each conversion extrapolates them to its own time), woken through
- * the eventfd of simrun_rt_fd() when the board sent bytes, a pin changed, it reset, or
- * RT_NOTIFY_US of board time passed since the last poll. A board more than `lag_us` behind
- * the wall clock lets its time slip (counted) instead of racing to catch up. */
+ * idle, so most of those cycles are cheap). A board behind the wall clock (the thread was not
+ * scheduled, or simulating took long) catches up by simulating without sleeping, faster than
+ * real time; only beyond `lag_us` does its time slip (counted).
+ *
+ * The host does not step it. It exchanges with it through a mailbox under its own lock (`xmu`):
+ * `rx` and `inputs` leave bytes and sensor inputs there, `poll` takes what happened (bytes
+ * sent, pin changes, resets, the pacing figures). The thread takes that lock only with
+ * trylock, at slice boundaries: a host thread preempted while it holds it (a loaded machine)
+ * costs the board nothing, the exchange waits for the next slice. The other commands take the
+ * MCU's lock (`mu`), which the thread holds while it simulates and gives up while it sleeps
+ * (and for at most RT_YIELD_US per slice while such a command waits). The host is woken
+ * through the eventfd of simrun_rt_fd() when the board sent bytes, a pin changed, it reset, or
+ * `notify_us` of board time passed since the last poll. */
 #define RT_SLICE_US 500
+#define RT_TICK_US 250
+#define RT_YIELD_US 200
 #define RT_NICE (-5)
-#define RT_TICK_US 1000
+#define RT_FIFO_PRIO 10
 
-static pthread_mutex_t mu = PTHREAD_MUTEX_INITIALIZER;
+static pthread_mutex_t mu = PTHREAD_MUTEX_INITIALIZER;  /* the MCU */
+static pthread_mutex_t cmu = PTHREAD_MUTEX_INITIALIZER; /* one command at a time */
+static pthread_mutex_t xmu = PTHREAD_MUTEX_INITIALIZER; /* the mailbox */
 static pthread_cond_t rt_cv;
 static pthread_t rt_thread;
 static int rt_thread_up, rt_quit, rt_on, rt_failed;
-static int rt_waiting; /* commands waiting for the lock (atomic) */
+static int rt_waiting; /* commands waiting for the MCU's lock (atomic) */
 static int rt_fd = -1;
 static uint64_t rt_anchor_ns, rt_anchor_cycle, rt_slipped_cycles, rt_max_lag_cycles;
-static uint64_t rt_notify_cycles, rt_last_poll_cycle, rt_lag_peak_cycles;
-static uint64_t rt_busy_ns, rt_run_ns0;
-static unsigned rt_slips, rt_resets_seen;
-static int rt_notified;
-static int rt_nice;
+static uint64_t rt_notify_cycles, rt_lag_peak_cycles;
+static uint64_t rt_busy_ns, rt_run_ns0, rt_wake_late_ns;
+static unsigned rt_slips;
+static int rt_nice, rt_fifo, rt_prio_wanted, rt_prio_applied = -1;
 static char rt_error[160];
-static uint64_t rt_published_cycle; /* now_cycles() for readers without the lock (atomic) */
+static uint64_t rt_published_cycle; /* now_cycles() for readers without a lock (atomic) */
+
+/* the mailbox (xmu) */
+static uint8_t x_rx[QUEUE];
+static size_t x_rx_len;
+static int x_in_pending;
+static double x_in_counts[6], x_in_sigma, x_in_rates[6];
+static uint8_t x_tx[QUEUE];
+static size_t x_tx_len;
+static struct {
+    uint64_t t_us;
+    uint8_t ch;
+    int16_t duty;
+} x_out[MAX_OUTLOG];
+static size_t x_out_len;
+static int16_t x_duty[6];
+static unsigned x_resets, x_resets_seen;
+static int x_hanging, x_failed, x_notified;
+static uint64_t x_cycle, x_poll_cycle, x_slipped, x_lag_peak, x_window_peak, x_busy_ns;
+static uint64_t x_wake_late_ns;
+static unsigned x_slips;
+static char x_error[160];
 
 static uint64_t mono_ns(void) {
     struct timespec ts;
@@ -509,76 +547,167 @@ static uint64_t mono_ns(void) {
     return (uint64_t)ts.tv_sec * 1000000000ull + (uint64_t)ts.tv_nsec;
 }
 
-/* the board cycle the wall clock asks for now */
-static uint64_t rt_target(uint64_t ns) {
-    return rt_anchor_cycle + (ns - rt_anchor_ns) * CYCLES_PER_US / 1000u - rt_slipped_cycles;
+static struct timespec ts_of(uint64_t ns) {
+    struct timespec ts = {(time_t)(ns / 1000000000ull), (long)(ns % 1000000000ull)};
+    return ts;
 }
 
-static void rt_notify(void) {
-    if (rt_notified || rt_fd < 0) return;
-    if (!(tx_len || outlog_len || resets != rt_resets_seen || rt_failed ||
-          now_cycles() - rt_last_poll_cycle >= rt_notify_cycles)) {
-        return;
+/* the board cycle the wall clock asks for at `ns` */
+static uint64_t rt_target(uint64_t ns, uint64_t slipped) {
+    return rt_anchor_cycle + (ns - rt_anchor_ns) * CYCLES_PER_US / 1000u - slipped;
+}
+
+/* The pacing thread's priority: 0 leave it, 1 nice -5, 2 SCHED_FIFO (each where allowed,
+ * falling back to the next lower). Run by the thread itself. */
+static void rt_apply_priority(void) {
+    if (rt_prio_wanted == rt_prio_applied) return;
+    rt_prio_applied = rt_prio_wanted;
+    const id_t tid = (id_t)gettid();
+    struct sched_param sp = {.sched_priority = 0};
+    rt_fifo = 0;
+    if (rt_prio_wanted >= 2) {
+        sp.sched_priority = RT_FIFO_PRIO;
+        if (pthread_setschedparam(pthread_self(), SCHED_FIFO, &sp) == 0) rt_fifo = RT_FIFO_PRIO;
+    } else {
+        pthread_setschedparam(pthread_self(), SCHED_OTHER, &sp);
     }
-    uint64_t one = 1;
-    if (write(rt_fd, &one, sizeof one) == (ssize_t)sizeof one) rt_notified = 1;
+    if (setpriority(PRIO_PROCESS, tid, rt_prio_wanted >= 1 ? RT_NICE : 0) != 0) {
+        /* not allowed: stays as it was */
+    }
+    errno = 0;
+    rt_nice = getpriority(PRIO_PROCESS, tid);
+}
+
+/* Take the host's bytes and inputs from the mailbox, if it is free now. */
+static void rt_exchange_in(void) {
+    if (pthread_mutex_trylock(&xmu) != 0) return;
+    for (size_t i = 0; i < x_rx_len; ++i) {
+        rx_q[rx_head] = x_rx[i];
+        rx_head = (rx_head + 1) % QUEUE;
+    }
+    x_rx_len = 0;
+    if (x_in_pending) {
+        for (int i = 0; i < 6; ++i) {
+            adc_counts[i] = x_in_counts[i];
+            adc_rate[i] = x_in_rates[i];
+        }
+        adc_sigma = x_in_sigma;
+        adc_ref_cycle = x_poll_cycle;  /* the host computed them for the board time it polled */
+        adc_use_counts = 1;
+        x_in_pending = 0;
+    }
+    pthread_mutex_unlock(&xmu);
+    if (rx_tail != rx_head) feed();
+}
+
+/* Leave what happened in the mailbox and wake the host if it has news; 0 if the mailbox was
+ * busy (try again later). */
+static int rt_exchange_out(uint64_t window_peak, int wait) {
+    if (wait) {
+        pthread_mutex_lock(&xmu);
+    } else if (pthread_mutex_trylock(&xmu) != 0) {
+        return 0;
+    }
+    for (size_t i = 0; i < tx_len && x_tx_len < QUEUE; ++i) x_tx[x_tx_len++] = tx_buf[i];
+    tx_len = 0;
+    for (size_t i = 0; i < outlog_len && x_out_len < MAX_OUTLOG; ++i) {
+        x_out[x_out_len].t_us = outlog_buf[i].t_us;
+        x_out[x_out_len].ch = outlog_buf[i].ch;
+        x_out[x_out_len].duty = outlog_buf[i].duty;
+        ++x_out_len;
+    }
+    outlog_len = 0;
+    memcpy(x_duty, out_duty, sizeof x_duty);
+    x_resets = resets;
+    x_hanging = hanging;
+    x_cycle = now_cycles();
+    x_slipped = rt_slipped_cycles;
+    x_slips = rt_slips;
+    x_lag_peak = rt_lag_peak_cycles;
+    if (window_peak > x_window_peak) x_window_peak = window_peak;
+    x_busy_ns = rt_busy_ns;
+    x_wake_late_ns = rt_wake_late_ns;
+    if (rt_failed && !x_failed) {
+        snprintf(x_error, sizeof x_error, "%s", rt_error[0] ? rt_error : "err cpu stopped\n");
+        x_failed = 1;
+    }
+    int news = x_tx_len || x_out_len || x_resets != x_resets_seen || x_failed ||
+               x_cycle - x_poll_cycle >= rt_notify_cycles;
+    if (news && !x_notified && rt_fd >= 0) {
+        uint64_t one = 1;
+        if (write(rt_fd, &one, sizeof one) == (ssize_t)sizeof one) x_notified = 1;
+    }
+    pthread_mutex_unlock(&xmu);
+    return 1;
 }
 
 static void *rt_main(void *arg) {
     (void)arg;
-    /* the board is hardware: ahead of the host's processes where allowed (CAP_SYS_NICE) */
-    const id_t tid = (id_t)gettid();
-    if (setpriority(PRIO_PROCESS, tid, RT_NICE) != 0) { /* not allowed: stays as it was */ }
     pthread_mutex_lock(&mu);
-    errno = 0;
-    rt_nice = getpriority(PRIO_PROCESS, tid);
+    uint64_t window_peak = 0; /* the largest lag since the last hand-over to the mailbox */
     while (!rt_quit) {
+        rt_apply_priority();
         if (!rt_on || rt_failed) {
+            if (rt_failed) rt_exchange_out(window_peak, 1);
             pthread_cond_wait(&rt_cv, &mu);  /* nothing to run */
             continue;
         }
         if (__atomic_load_n(&rt_waiting, __ATOMIC_ACQUIRE) > 0) {
-            /* a command first, but not for longer than a tick: its thread may not even be
-             * scheduled yet (a loaded machine), and the board must not wait for it */
-            uint64_t until = mono_ns() + RT_TICK_US * 1000u;
-            struct timespec ts = {(time_t)(until / 1000000000ull), (long)(until % 1000000000ull)};
+            /* a command that needs the MCU (rare while running: faults, `rt 0`): let it in,
+             * but not for longer than RT_YIELD_US, whether or not its thread gets to run */
+            struct timespec ts = ts_of(mono_ns() + RT_YIELD_US * 1000u);
             pthread_cond_timedwait(&rt_cv, &mu, &ts);
-            if (__atomic_load_n(&rt_waiting, __ATOMIC_ACQUIRE) == 0) continue;
+            if (!rt_on || rt_quit) continue;
         }
+        rt_exchange_in();
         uint64_t ns = mono_ns();
-        uint64_t target = rt_target(ns), cur = now_cycles();
+        uint64_t target = rt_target(ns, rt_slipped_cycles), cur = now_cycles();
+        if (target > cur) {
+            uint64_t lag = target - cur;
+            if (lag > rt_lag_peak_cycles) rt_lag_peak_cycles = lag;
+            if (lag > window_peak) window_peak = lag;
+        }
         if (target > cur + rt_max_lag_cycles) {  /* too far behind: time slips */
             rt_slipped_cycles += target - cur - rt_max_lag_cycles;
             ++rt_slips;
             target = cur + rt_max_lag_cycles;
         }
         if (target > cur) {
-            if (target - cur > rt_lag_peak_cycles) rt_lag_peak_cycles = target - cur;
             uint64_t n = target - cur;
             if (n > RT_SLICE_US * CYCLES_PER_US) n = RT_SLICE_US * CYCLES_PER_US;
             olen = 0;
             if (simulate(n) < 0) {
-                snprintf(rt_error, sizeof rt_error, "%s", obuf ? obuf : "err cpu stopped");
+                snprintf(rt_error, sizeof rt_error, "%s", obuf ? obuf : "err cpu stopped\n");
                 rt_failed = 1;
             }
             rt_busy_ns += mono_ns() - ns;
             __atomic_store_n(&rt_published_cycle, now_cycles(), __ATOMIC_RELEASE);
-            rt_notify();
+            if (rt_exchange_out(window_peak, 0)) window_peak = 0;
             continue;
         }
-        rt_notify();
-        /* ahead of the wall clock: sleep until RT_TICK_US more board time is due */
-        uint64_t wake = rt_anchor_ns +
-                        (cur + RT_TICK_US * CYCLES_PER_US + rt_slipped_cycles - rt_anchor_cycle) *
-                            1000u / CYCLES_PER_US;
-        struct timespec ts = {(time_t)(wake / 1000000000ull), (long)(wake % 1000000000ull)};
-        pthread_cond_timedwait(&rt_cv, &mu, &ts);
+        /* caught up: hand over, then sleep until RT_TICK_US more board time is due (sooner,
+         * to retry, if the mailbox was busy) */
+        uint64_t wake;
+        if (rt_exchange_out(window_peak, 0)) {
+            window_peak = 0;
+            wake = rt_anchor_ns + (cur + RT_TICK_US * CYCLES_PER_US + rt_slipped_cycles -
+                                   rt_anchor_cycle) * 1000u / CYCLES_PER_US;
+        } else {
+            wake = ns + 50000u;
+        }
+        struct timespec ts = ts_of(wake);
+        if (pthread_cond_timedwait(&rt_cv, &mu, &ts) == ETIMEDOUT) {
+            /* how late the OS ran the thread again (and gave it the lock): the part of the
+             * lag that is the machine's, not the simulation's */
+            uint64_t late = mono_ns() - wake;
+            if (late > rt_wake_late_ns) rt_wake_late_ns = late;
+        }
     }
     pthread_mutex_unlock(&mu);
     return NULL;
 }
 
-/* `rt 1 <lag_us> <notify_us>` / `rt 0`; called with the lock held */
+/* `rt 1 <lag_us> <notify_us> [<priority 0|1|2>]` / `rt 0`; called with the MCU's lock held */
 static int rt_command(void) {
     char *on = strtok(NULL, " \t\r\n");
     if (!on) return 0;
@@ -588,7 +717,9 @@ static int rt_command(void) {
     }
     char *lag = strtok(NULL, " \t\r\n");
     char *notify = strtok(NULL, " \t\r\n");
+    char *prio = strtok(NULL, " \t\r\n");
     if (!lag || !notify) return 0;
+    rt_prio_wanted = prio ? atoi(prio) : 1;
     if (rt_fd < 0) rt_fd = eventfd(0, EFD_NONBLOCK | EFD_CLOEXEC);
     if (rt_fd < 0) {
         outf("err eventfd: %s\n", strerror(errno));
@@ -601,6 +732,7 @@ static int rt_command(void) {
         pthread_cond_init(&rt_cv, &attr);
         pthread_condattr_destroy(&attr);
         rt_quit = 0;
+        rt_prio_applied = -1;
         if (pthread_create(&rt_thread, NULL, rt_main, NULL) != 0) {
             outf("err cannot start the real-time thread\n");
             return -1;
@@ -610,48 +742,65 @@ static int rt_command(void) {
     rt_max_lag_cycles = (uint64_t)strtoull(lag, NULL, 10) * CYCLES_PER_US;
     rt_notify_cycles = (uint64_t)strtoull(notify, NULL, 10) * CYCLES_PER_US;
     rt_anchor_ns = rt_run_ns0 = mono_ns();
-    rt_anchor_cycle = rt_last_poll_cycle = now_cycles();
-    rt_slipped_cycles = rt_lag_peak_cycles = rt_busy_ns = 0;
+    rt_anchor_cycle = now_cycles();
+    rt_slipped_cycles = rt_lag_peak_cycles = rt_busy_ns = rt_wake_late_ns = 0;
     rt_slips = 0;
-    rt_resets_seen = resets;
     rt_failed = 0;
-    rt_notified = 0;
+    rt_error[0] = 0;
     tx_len = outlog_len = 0;
     outlog = 1;
+    pthread_mutex_lock(&xmu);
+    x_rx_len = x_tx_len = x_out_len = 0;
+    x_in_pending = x_failed = x_notified = 0;
+    memcpy(x_duty, out_duty, sizeof x_duty);
+    x_resets = x_resets_seen = resets;
+    x_hanging = hanging;
+    x_cycle = x_poll_cycle = rt_anchor_cycle;
+    x_slipped = x_lag_peak = x_window_peak = x_busy_ns = x_wake_late_ns = 0;
+    x_slips = 0;
+    pthread_mutex_unlock(&xmu);
     __atomic_store_n(&rt_published_cycle, now_cycles(), __ATOMIC_RELEASE);
     rt_on = 1;
     return 1;
 }
 
-/* `poll`: what the board did since the last poll, as `step` reports it (the "O" lines always),
- * then "R <lag us> <peak lag us> <slipped us> <slips> <busy us> <wall us>" (since `rt 1`).
- * `inputs <c0..c5> <sigma> <r0..r5>`: the ADC inputs as `adcc` sets them, from now on changing
- * at r counts per us (for at most ADC_EXTRAPOLATE_MAX_US). */
+/* `poll` (real time, from the mailbox): what the board did since the last poll, as `step`
+ * reports it (the "O" lines always), then "R <lag us> <peak lag us> <slipped us> <slips>
+ * <busy us> <wall us> <nice> <window peak lag us> <fifo priority> <late wake us>": the lag at the board's
+ * latest hand-over, the largest the pacing thread saw since `rt 1` and since the last poll
+ * (measured each time before it simulates: the board is never further behind than that). */
 static int poll_command(void) {
-    if (rt_failed) {
-        outf("%s", rt_error[0] ? rt_error : "err cpu stopped\n");
+    const int live = rt_on;
+    if (!live) rt_exchange_out(0, 1);  /* stopped (the MCU's lock held): as it is now */
+    pthread_mutex_lock(&xmu);
+    if (x_failed) {
+        outf("%s", x_error);
+        pthread_mutex_unlock(&xmu);
         return -1;
     }
-    uint64_t ns = mono_ns(), cur = now_cycles();
-    uint64_t target = rt_on ? rt_target(ns) : cur;
+    uint64_t ns = mono_ns(), cur = x_cycle;
+    uint64_t target = live ? rt_target(ns, x_slipped) : cur;
     outf("S %llu ", (unsigned long long)(cur / CYCLES_PER_US));
-    if (!tx_len) outf("-");
-    for (size_t i = 0; i < tx_len; ++i) outf("%02x", tx_buf[i]);
-    for (int ch = 0; ch < 6; ++ch) outf(" %d", out_duty[ch]);
-    outf(" %u %d\n", resets, hanging);
-    for (size_t i = 0; i < outlog_len; ++i) {
-        outf("O %llu %u %d\n", (unsigned long long)outlog_buf[i].t_us, outlog_buf[i].ch,
-             outlog_buf[i].duty);
+    if (!x_tx_len) outf("-");
+    for (size_t i = 0; i < x_tx_len; ++i) outf("%02x", x_tx[i]);
+    for (int ch = 0; ch < 6; ++ch) outf(" %d", x_duty[ch]);
+    outf(" %u %d\n", x_resets, x_hanging);
+    for (size_t i = 0; i < x_out_len; ++i) {
+        outf("O %llu %u %d\n", (unsigned long long)x_out[i].t_us, x_out[i].ch, x_out[i].duty);
     }
-    outf("R %lld %llu %llu %u %llu %llu %d\n",
+    outf("R %lld %llu %llu %u %llu %llu %d %llu %d %llu\n",
          (long long)((int64_t)(target - cur) / (int64_t)CYCLES_PER_US),
-         (unsigned long long)(rt_lag_peak_cycles / CYCLES_PER_US),
-         (unsigned long long)(rt_slipped_cycles / CYCLES_PER_US), rt_slips,
-         (unsigned long long)(rt_busy_ns / 1000u), (unsigned long long)((ns - rt_run_ns0) / 1000u), rt_nice);
-    tx_len = outlog_len = 0;
-    rt_resets_seen = resets;
-    rt_last_poll_cycle = cur;
-    rt_notified = 0;
+         (unsigned long long)(x_lag_peak / CYCLES_PER_US),
+         (unsigned long long)(x_slipped / CYCLES_PER_US), x_slips,
+         (unsigned long long)(x_busy_ns / 1000u), (unsigned long long)((ns - rt_run_ns0) / 1000u),
+         rt_nice, (unsigned long long)(x_window_peak / CYCLES_PER_US), rt_fifo,
+         (unsigned long long)(x_wake_late_ns / 1000u));
+    x_tx_len = x_out_len = 0;
+    x_resets_seen = x_resets;
+    x_poll_cycle = cur;
+    x_window_peak = 0;
+    x_notified = 0;
+    pthread_mutex_unlock(&xmu);
     if (rt_fd >= 0) {
         uint64_t drained;
         if (read(rt_fd, &drained, sizeof drained) < 0) { /* nothing pending */ }
@@ -659,9 +808,35 @@ static int poll_command(void) {
     return 1;
 }
 
+/* `rx` while the board runs in real time: into the mailbox, and wake the thread */
+static int rt_rx(const char *hex) {
+    pthread_mutex_lock(&xmu);
+    for (size_t i = 0; hex[i] && x_rx_len < QUEUE; i += 2) {
+        x_rx[x_rx_len++] = (uint8_t)(hexval(hex[i]) * 16 + hexval(hex[i + 1]));
+    }
+    pthread_mutex_unlock(&xmu);
+    pthread_cond_signal(&rt_cv);
+    return 1;
+}
+
+/* `inputs` while the board runs in real time: into the mailbox */
+static int rt_inputs(const double *v) {
+    pthread_mutex_lock(&xmu);
+    for (int i = 0; i < 6; ++i) {
+        x_in_counts[i] = v[i];
+        x_in_rates[i] = v[7 + i];
+    }
+    x_in_sigma = v[6];
+    x_in_pending = 1;
+    pthread_mutex_unlock(&xmu);
+    return 1;
+}
+
 static void rt_shutdown(void) {
     if (!rt_thread_up) return;
+    __atomic_add_fetch(&rt_waiting, 1, __ATOMIC_ACQ_REL);
     pthread_mutex_lock(&mu);
+    __atomic_sub_fetch(&rt_waiting, 1, __ATOMIC_ACQ_REL);
     rt_quit = 1;
     rt_on = 0;
     pthread_cond_broadcast(&rt_cv);
@@ -688,6 +863,7 @@ static int command(char *line) {
             if (!a) return 0;
             v[i] = strtod(a, NULL);
         }
+        if (rt_on) return rt_inputs(v);
         for (int i = 0; i < 6; ++i) {
             adc_counts[i] = v[i];
             adc_rate[i] = v[7 + i];
@@ -751,10 +927,12 @@ static int command(char *line) {
     if (!strcmp(cmd, "rx")) {
         char *hex = next_arg();
         if (!hex || strlen(hex) % 2) return 0;
+        for (size_t i = 0; hex[i]; ++i) {
+            if (hexval(hex[i]) < 0) return 0;
+        }
+        if (rt_on) return rt_rx(hex);
         for (size_t i = 0; hex[i]; i += 2) {
-            int hi = hexval(hex[i]), lo = hexval(hex[i + 1]);
-            if (hi < 0 || lo < 0) return 0;
-            rx_q[rx_head] = (uint8_t)(hi * 16 + lo);
+            rx_q[rx_head] = (uint8_t)(hexval(hex[i]) * 16 + hexval(hex[i + 1]));
             rx_head = (rx_head + 1) % QUEUE;
         }
         return 1;
@@ -995,9 +1173,18 @@ const char *simrun_command(const char *line) {
     static char copy[1 << 17];
     static char *reply;
     static size_t reply_cap;
-    __atomic_add_fetch(&rt_waiting, 1, __ATOMIC_ACQ_REL);
-    pthread_mutex_lock(&mu);
-    __atomic_sub_fetch(&rt_waiting, 1, __ATOMIC_ACQ_REL);
+    pthread_mutex_lock(&cmu);
+    /* real time: the host's exchanges go through the mailbox, never waiting for the board */
+    size_t w = strspn(line, " \t");
+    size_t n = strcspn(line + w, " \t\r\n");
+    int fast = rt_on && ((n == 4 && !strncmp(line + w, "poll", 4)) ||
+                         (n == 2 && !strncmp(line + w, "rx", 2)) ||
+                         (n == 6 && !strncmp(line + w, "inputs", 6)));
+    if (!fast) {
+        __atomic_add_fetch(&rt_waiting, 1, __ATOMIC_ACQ_REL);
+        pthread_mutex_lock(&mu);
+        __atomic_sub_fetch(&rt_waiting, 1, __ATOMIC_ACQ_REL);
+    }
     snprintf(copy, sizeof copy, "%s", line);
     olen = 0;
     if (obuf) obuf[0] = 0;
@@ -1012,8 +1199,11 @@ const char *simrun_command(const char *line) {
     }
     memcpy(reply, obuf ? obuf : "", olen);
     reply[olen] = 0;
-    if (rt_thread_up) pthread_cond_broadcast(&rt_cv);
-    pthread_mutex_unlock(&mu);
+    if (!fast) {
+        if (rt_thread_up) pthread_cond_broadcast(&rt_cv);
+        pthread_mutex_unlock(&mu);
+    }
+    pthread_mutex_unlock(&cmu);
     return reply;
 }
 
@@ -1026,9 +1216,9 @@ unsigned long long simrun_rt_now_us(void) {
 
 /* The eventfd that becomes readable when the real-time board has news (-1 if none can be made). */
 int simrun_rt_fd(void) {
-    pthread_mutex_lock(&mu);
+    pthread_mutex_lock(&cmu);
     if (rt_fd < 0) rt_fd = eventfd(0, EFD_NONBLOCK | EFD_CLOEXEC);
-    pthread_mutex_unlock(&mu);
+    pthread_mutex_unlock(&cmu);
     return rt_fd;
 }
 

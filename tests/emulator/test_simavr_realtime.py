@@ -89,6 +89,10 @@ def test_the_board_runs_by_itself_never_ahead_of_the_wall_clock() -> None:
         # paced: never more than a tick (and the sleep that ends it) ahead of the wall clock
         assert result.t_us - t0 <= elapsed_us + 2_000
         assert 0 < stats.busy_us <= stats.wall_us <= elapsed_us
+        # its lag is measured before every slice: it sleeps a tick first, so there was one,
+        # and the worst since the last poll is never more than the worst since the start
+        assert 0 < stats.window_peak_lag_us <= stats.peak_lag_us
+        assert sim.poll()[1].window_peak_lag_us <= stats.peak_lag_us  # per poll: started anew
         with pytest.raises(LinkError, match="real time"):
             sim.step(1000)
         sim.realtime(False)
@@ -139,6 +143,8 @@ async def test_real_time_emulator_moves_the_robot_and_reads_it_back() -> None:
         assert stats["simavr_pacing"] == "realtime"
         assert stats["simavr_realtime"]["peak_lag_ms"] >= 0
         assert stats["realtime"]["windows"] >= 0
+        # the runner's meter takes the board's own worst lag, not its clock's guess
+        assert 0 < stats["realtime"]["lag_max_ms"] <= stats["simavr_realtime"]["peak_lag_ms"] + 1e-3
         await host.stop()
 
 

@@ -48,6 +48,7 @@ __all__ = [
     "Emulator",
     "FixedStreamPort",
     "FreeRunningBoard",
+    "LagReportingBoard",
     "MemoryPortFactory",
     "PortFactory",
     "PtyPortFactory",
@@ -61,6 +62,10 @@ HostT = TypeVar("HostT")
 _log = structlog.get_logger("cablectl.emulator")
 REALTIME_WINDOW_S = 1.0
 """Wall-time window over which the board's real-time factor is measured and reported."""
+REALTIME_LAG_BOUND_S = 0.002
+"""The most a board may be behind the wall clock and still count as keeping real time: one
+period at 500 Hz, the highest telemetry rate (each sample still leaves before the next is
+due); a window in which it was further behind is reported as behind."""
 
 
 class ClockMode(enum.StrEnum):
@@ -78,6 +83,15 @@ class FreeRunningBoard(Protocol):
     def run_free(self) -> int:
         """Run in real time from the next sketch start on; return a file descriptor that is
         readable when the board has news (read it to clear it, then advance the board)."""
+        ...
+
+
+@runtime_checkable
+class LagReportingBoard(Protocol):
+    """A free-running board that measures how far behind the wall clock it was."""
+
+    def take_peak_lag_s(self) -> float:
+        """The most the board was behind the wall clock since the last call, s."""
         ...
 
 
@@ -410,9 +424,19 @@ class Emulator(Generic[HostT]):
             self._send(self.board.advance(now))
             advanced_to = now
             if self.clock is not ClockMode.FAST:
-                # where the board is: a free-running one may be behind the emulated clock
-                board_s = min(now, self.board.now)
-                self.realtime.observe(asyncio.get_running_loop().time(), board_s, self.speed)
+                # where the board is: a free-running one may be behind the emulated clock;
+                # wall, emulated and board time read together (not `now`, from before the
+                # advance: the time that took is no lag of the board's)
+                wall = asyncio.get_running_loop().time()
+                emulated = self.now()
+                board_s = min(emulated, self.board.now)
+                board = self.board
+                lag_s = (
+                    board.take_peak_lag_s()
+                    if isinstance(board, LagReportingBoard)
+                    else emulated - board_s
+                )
+                self.realtime.observe(wall, board_s, self.speed, lag_s)
             if self.clock is ClockMode.FAST:
                 if (
                     self.lockstep_timeout_s is not None
@@ -480,39 +504,56 @@ class Emulator(Generic[HostT]):
 
 
 class RealtimeMeter:
-    """Board time over wall time, per :data:`REALTIME_WINDOW_S` window; loud when behind.
+    """How a board keeps real time: its worst lag behind the wall clock, and board time over
+    wall time, per :data:`REALTIME_WINDOW_S` window; loud when behind.
 
-    The emulator lets its clock slip when the board cannot keep up (``max_catchup_s``);
-    this measures by how much, so a slow board is seen rather than silently slowing time.
+    A paced board cannot run ahead of the wall clock, so over a window its factor is 1 minus
+    the change of its lag over the window's length: the lag is the figure that says whether it
+    kept time (at most :data:`REALTIME_LAG_BOUND_S` at every moment), the factor says by how
+    much it fell behind when it did not. The emulator lets its clock slip when the board cannot
+    keep up (``max_catchup_s``); this measures by how much, so a slow board is seen rather
+    than silently slowing time.
     """
 
     def __init__(self, wall_s: float = 0.0, board_s: float = 0.0) -> None:
         self._wall0 = wall_s
         self._board0 = board_s
+        self._window_lag_s = 0.0
         self.windows = 0
         self.behind_windows = 0
         self.factor_last: float | None = None
         self.factor_min: float | None = None
+        self.lag_max_s = 0.0
+        """The most the board was behind the wall clock since the start, s."""
         self.slipped_s = 0.0
         #: The latest windows' factors, oldest first (when it fell behind, not only by how much).
         self.recent: collections.deque[float] = collections.deque(maxlen=60)
+        #: The latest windows' worst lags, ms, oldest first.
+        self.recent_lag_ms: collections.deque[float] = collections.deque(maxlen=60)
 
-    def observe(self, wall_s: float, board_s: float, speed: float) -> None:
-        """Close the window once it spans :data:`REALTIME_WINDOW_S` of wall time."""
+    def observe(self, wall_s: float, board_s: float, speed: float, lag_s: float = 0.0) -> None:
+        """Note the board's worst lag since the last call; close the window once it spans
+        :data:`REALTIME_WINDOW_S` of wall time."""
+        self._window_lag_s = max(self._window_lag_s, lag_s)
+        self.lag_max_s = max(self.lag_max_s, lag_s)
         span = wall_s - self._wall0
         if span < REALTIME_WINDOW_S:
             return
         factor = (board_s - self._board0) / (span * speed)
-        self._wall0, self._board0 = wall_s, board_s
+        lag = self._window_lag_s
+        self._wall0, self._board0, self._window_lag_s = wall_s, board_s, 0.0
         self.windows += 1
         self.factor_last = factor
         self.recent.append(round(factor, 3))
+        self.recent_lag_ms.append(round(lag * 1e3, 2))
         self.factor_min = factor if self.factor_min is None else min(self.factor_min, factor)
-        if factor < 0.99:
+        if factor < 0.99 or lag > REALTIME_LAG_BOUND_S:
             self.behind_windows += 1
             _log.warning(
                 "board_behind_real_time",
                 factor=round(factor, 3),
+                worst_lag_ms=round(lag * 1e3, 2),
+                lag_bound_ms=REALTIME_LAG_BOUND_S * 1e3,
                 window_s=round(span, 3),
                 slipped_total_s=round(self.slipped_s, 3),
                 hint="the emulated board ran slower than real time: timings are not the chip's",
@@ -526,6 +567,9 @@ class RealtimeMeter:
             "behind_windows": self.behind_windows,
             "factor_last": self.factor_last,
             "factor_min": self.factor_min,
+            "lag_bound_ms": REALTIME_LAG_BOUND_S * 1e3,
+            "lag_max_ms": round(self.lag_max_s * 1e3, 3),
             "slipped_s": self.slipped_s,
             "recent": list(self.recent),
+            "recent_lag_ms": list(self.recent_lag_ms),
         }

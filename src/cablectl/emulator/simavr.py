@@ -62,6 +62,7 @@ from cablectl.protocol import (
 
 __all__ = [
     "BOOTLOADERS",
+    "PACING_PRIORITIES",
     "RT_NOTIFY_US",
     "STEP_US",
     "RealtimeStats",
@@ -81,6 +82,9 @@ RT_NOTIFY_US = 5000
 """Real-time mode: the longest stretch of board time between two exchanges with Python (the
 sensor inputs are refreshed, the pins read); bytes sent, pin changes and resets wake it at once."""
 BOOTLOADERS = ("none", "optiboot44", "optiboot6", "optiboot8")
+PACING_PRIORITIES = ("none", "nice", "fifo")
+"""Priorities of simrun's pacing thread, lowest first (``$CABLECTL_SIMAVR_PRIORITY``)."""
+
 SIMAVR_HEADER = Path("/usr/include/simavr/sim_avr.h")
 _SPIN_SYMBOL = "__stop_program"  # avr-libc's endless loop after main(): a parking spot
 _LOOP_SYMBOL = "loop"
@@ -201,6 +205,14 @@ class RealtimeStats:
     """Wall time since real time was switched on, µs."""
     nice: int
     """The pacing thread's nice value (-5 where the process may raise priorities, else its own)."""
+    window_peak_lag_us: int = 0
+    """The largest lag since the previous poll, µs (the pacing thread's, measured before each
+    slice it simulates: the board was never further behind)."""
+    fifo: int = 0
+    """The pacing thread's SCHED_FIFO priority (0: not real-time scheduled)."""
+    wake_late_us: int = 0
+    """The most the OS ran the pacing thread late after one of its sleeps, µs (the part of
+    the lag that is the machine's: a board whose lag is no more than that kept up)."""
 
 
 class SimrunProcess:
@@ -278,14 +290,27 @@ class SimrunProcess:
             changes=changes,
         )
 
-    def realtime(self, on: bool, *, max_lag_us: int = 20000, notify_us: int = RT_NOTIFY_US) -> None:
+    def realtime(
+        self,
+        on: bool,
+        *,
+        max_lag_us: int = 20000,
+        notify_us: int = RT_NOTIFY_US,
+        priority: str = "nice",
+    ) -> None:
         """Let simrun's own thread run the MCU in real time (CLOCK_MONOTONIC), or stop it.
 
         While on, :meth:`step` and :meth:`run` are refused; read what happened with
         :meth:`poll`. A board more than ``max_lag_us`` behind the wall clock lets time slip.
+        ``priority`` of the pacing thread (one of :data:`PACING_PRIORITIES`, each where
+        allowed, else the next lower): ``none`` the process's own, ``nice`` nice -5, ``fifo``
+        SCHED_FIFO 10.
         """
         if on:
-            self._cmd(f"rt 1 {int(max_lag_us)} {int(notify_us)}")
+            if priority not in PACING_PRIORITIES:
+                raise UsageError(f"priority must be one of {', '.join(PACING_PRIORITIES)}")
+            level = PACING_PRIORITIES.index(priority)
+            self._cmd(f"rt 1 {int(max_lag_us)} {int(notify_us)} {level}")
         else:
             self._cmd("rt 0")
 
@@ -404,6 +429,7 @@ class SimavrFirmware(Firmware):
         realtime: bool = False,
         max_lag_us: int = 20000,
         advance_plant: Callable[[int], None] | None = None,
+        priority: str = "nice",
     ) -> None:
         super().__init__(plant, build_id=0, reset_cause=reset_cause, start_us=start_us)
         self.realtime = realtime
@@ -415,6 +441,8 @@ class SimavrFirmware(Firmware):
         """Real time: the board time simavr had reached at the latest poll."""
         self.rt_stats: RealtimeStats | None = None
         """Real time: the pacing thread's figures at the latest poll."""
+        self._peak_lag_us = 0  # since take_peak_lag_us()
+        self._priority = priority
         self._sim = sim
         self._plant = plant
         self._params = params
@@ -443,7 +471,7 @@ class SimavrFirmware(Firmware):
             self._duty = [0] * CHANNELS
             self.board_us = self.now_us
             self._send_inputs()
-            self._sim.realtime(True, max_lag_us=self._max_lag_us)
+            self._sim.realtime(True, max_lag_us=self._max_lag_us, priority=self._priority)
 
     # ------------------------------------------------------------------ time
 
@@ -480,8 +508,14 @@ class SimavrFirmware(Firmware):
         """Real time: the board time simavr has reached right now."""
         return self._sim.live_us() + self._origin_us - self._sim_origin
 
+    def take_peak_lag_us(self) -> int:
+        """Real time: the most the board was behind the wall clock since the last call, µs."""
+        peak, self._peak_lag_us = self._peak_lag_us, 0
+        return peak
+
     def _exchange(self) -> None:
         result, self.rt_stats = self._sim.poll()
+        self._peak_lag_us = max(self._peak_lag_us, self.rt_stats.window_peak_lag_us)
         base = self._origin_us - self._sim_origin
         for t, ch, d in result.changes:
             if self._advance_plant is not None:
@@ -587,7 +621,8 @@ class SimavrBoard(BoardModel):
     """A :class:`BoardModel` whose sketch is the compiled firmware running in simavr."""
 
     catchup_s = 0.02
-    """The longest lag behind the runner's clock while the sketch runs (see ``max_catchup_s``)."""
+    """The longest lag behind the runner's clock while the sketch runs (see ``max_catchup_s``):
+    beyond it time slips; up to it the board catches up by running faster than real time."""
 
     def __init__(
         self,
@@ -602,6 +637,16 @@ class SimavrBoard(BoardModel):
         params = params or EmulatorParams()
         self.sim = SimrunProcess(Path(elf), simrun, seed=params.seed)
         self.sim.bootloader(bootloader)
+        self.priority = os.environ.get("CABLECTL_SIMAVR_PRIORITY", "fifo")
+        """Real time: the pacing thread's priority (:data:`PACING_PRIORITIES`): by default
+        SCHED_FIFO where the process may (root, CAP_SYS_NICE), else nice -5 where it may, else
+        its own. The board is hardware with a CPU of its own: it must not wait for the
+        host's processes, and paced, it takes a bounded share of a core (it sleeps when it has
+        caught up)."""
+        if self.priority not in PACING_PRIORITIES:
+            raise UsageError(
+                f"CABLECTL_SIMAVR_PRIORITY must be one of {', '.join(PACING_PRIORITIES)}"
+            )
         self.realtime = False
         """The sketch runs in real time by itself (:meth:`run_free`), else in lockstep."""
         super().__init__(params, now, powered=powered)
@@ -637,6 +682,13 @@ class SimavrBoard(BoardModel):
             return max(self._true_time(fw.live_board_us()), self._sketch_start)
         return self._now
 
+    def take_peak_lag_s(self) -> float:
+        """Real time: the most the sketch was behind the wall clock since the last call, s."""
+        fw = self.firmware
+        if isinstance(fw, SimavrFirmware) and fw.realtime:
+            return fw.take_peak_lag_us() / 1e6
+        return 0.0
+
     def _pause(self) -> None:
         fw = self.firmware
         if isinstance(fw, SimavrFirmware) and fw.realtime:
@@ -665,6 +717,7 @@ class SimavrBoard(BoardModel):
             realtime=self.realtime,
             max_lag_us=round(self.catchup_s * 1e6),
             advance_plant=lambda board_us: self._step_plant(self._true_time(board_us)),
+            priority=self.priority,
         )
         self.firmware = fw
         fw.start()
@@ -697,6 +750,8 @@ class SimavrBoard(BoardModel):
                 "slips": rt.slips,
                 "busy": round(rt.busy_us / rt.wall_us, 3) if rt.wall_us else None,
                 "thread_nice": rt.nice,
+                "thread_fifo": rt.fifo,
+                "wake_late_max_ms": rt.wake_late_us / 1e3,
             }
         return stats
 

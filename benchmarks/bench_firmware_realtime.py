@@ -11,6 +11,12 @@ the end the emulator's own real-time factor of its board (board time over wall t
 
     .venv/bin/python benchmarks/bench_firmware_realtime.py --burn 1 --moves 4
 
+simavr's pacing thread runs at SCHED_FIFO where allowed (``CABLECTL_SIMAVR_PRIORITY=none`` or
+``nice`` for less); ``--daemon-fifo P`` gives the daemon's real-time process SCHED_FIFO too
+(``realtime.sched_fifo_priority``; not the default). Each move prints what a slow one would
+come from: stale, missed and backlogged samples, late cycles, host stalls and re-plans, and the
+board's worst lag behind the wall clock during it.
+
 With ``--alone S`` no daemon is attached: the emulator runs the sketch alone for S seconds of
 wall time (the board samples at 200 Hz from boot on) and only its real-time figures are printed.
 Every figure comes with the load average: other work on the machine moves them.
@@ -30,7 +36,7 @@ from pathlib import Path
 from typing import Any
 
 from cablectl.daemon.app import Daemon
-from cablectl.daemon.config import ApiConfig, DaemonConfig, LinkConfig
+from cablectl.daemon.config import ApiConfig, DaemonConfig, LinkConfig, RealtimeConfig
 from cablectl.emulator import EmulatorParams
 from cablectl.rpc import RpcClient
 from cablectl.service import configure_logging
@@ -71,7 +77,9 @@ def print_realtime(stats: dict[str, Any]) -> None:
     print(f"  load average: {os.getloadavg()}")
 
 
-async def run(elf: Path, moves: int, burn: int, seed: int, alone_s: float | None) -> None:
+async def run(
+    elf: Path, moves: int, burn: int, seed: int, alone_s: float | None, daemon_fifo: int | None
+) -> None:
     workdir = tempfile.mkdtemp(prefix="cbl-", dir="/tmp")
     link, control = os.path.join(workdir, "board"), os.path.join(workdir, "ctl")
     emulator = await asyncio.create_subprocess_exec(
@@ -96,13 +104,18 @@ async def run(elf: Path, moves: int, burn: int, seed: int, alone_s: float | None
         config = DaemonConfig(
             link=LinkConfig(port=link),
             api=ApiConfig(socket=os.path.join(workdir, "api.sock")),
+            realtime=RealtimeConfig(sched_fifo_priority=daemon_fifo),
         )
         daemon = Daemon(config)
         served = asyncio.create_task(daemon.run())
         await daemon.wait_started()
         await daemon.wait_ready(30.0)
         controller = daemon.controller
-        print(f"daemon against the firmware in simavr, real time, {burn} CPU-bound beside:")
+        print(
+            f"daemon against the firmware in simavr, real time, {burn} CPU-bound beside "
+            f"(daemon's real-time process: SCHED_FIFO {daemon_fifo}; simavr's pacing thread: "
+            f"{os.environ.get('CABLECTL_SIMAVR_PRIORITY', 'fifo')}):"
+        )
         print(f"  load average at start: {os.getloadavg()}")
         for i in range(moves):
             start = (await ctl.call("get_truth"))["positions_mm"]
@@ -153,6 +166,13 @@ def main() -> None:
     parser.add_argument(
         "--alone", type=float, default=None, metavar="S", help="no daemon: the emulator alone, S s"
     )
+    parser.add_argument(
+        "--daemon-fifo",
+        type=int,
+        default=None,
+        metavar="P",
+        help="the daemon's realtime.sched_fifo_priority (default: none, as shipped)",
+    )
     args = parser.parse_args()
     configure_logging(level="error")
     build = Path(tempfile.mkdtemp(prefix="cablectl-bench-fwrt-"))
@@ -163,7 +183,12 @@ def main() -> None:
     )
     burners = [subprocess.Popen(["yes"], stdout=subprocess.DEVNULL) for _ in range(args.burn)]
     try:
-        asyncio.run(run(build / "cablectl.elf", args.moves, args.burn, args.seed, args.alone))
+        asyncio.run(
+            run(
+                build / "cablectl.elf",
+                *(args.moves, args.burn, args.seed, args.alone, args.daemon_fifo),
+            )
+        )
     finally:
         for b in burners:
             b.terminate()

@@ -59,11 +59,14 @@
  *                          next lower); `rx` and `inputs` then go through a mailbox
  *   poll                   what the real-time board did since the last poll: the `step` reply
  *                          (S and O lines), then "R <lag> <peak lag> <slipped> <slips> <busy>
- *                          <wall> <nice> <window peak lag> <fifo> <late wake>" (us; busy: wall time spent
+ *                          <wall> <nice> <window peak lag> <fifo> <late wake> <slice max>
+ *                          <yielded>" (us; busy: wall time spent
  *                          simulating, since `rt 1`; peak lag: the most the board was behind
  *                          the wall clock since `rt 1`, window peak lag: since the last poll;
  *                          nice and SCHED_FIFO priority (0: none) of the pacing thread;
- *                          late wake: the most the OS ran it late after a sleep, since `rt 1`)
+ *                          late wake: the most the OS ran it late after a sleep; slice max:
+ *                          the longest a slice took (slow, or the thread preempted in it);
+ *                          yielded: wall time it let other commands have the MCU, since `rt 1`)
  *
  * Every reply ends with a line "ok" (or "err <reason>").
  */
@@ -514,7 +517,7 @@ static int rt_waiting; /* commands waiting for the MCU's lock (atomic) */
 static int rt_fd = -1;
 static uint64_t rt_anchor_ns, rt_anchor_cycle, rt_slipped_cycles, rt_max_lag_cycles;
 static uint64_t rt_notify_cycles, rt_lag_peak_cycles;
-static uint64_t rt_busy_ns, rt_run_ns0, rt_wake_late_ns;
+static uint64_t rt_busy_ns, rt_run_ns0, rt_wake_late_ns, rt_slice_max_ns, rt_yield_ns;
 static unsigned rt_slips;
 static int rt_nice, rt_fifo, rt_prio_wanted, rt_prio_applied = -1;
 static char rt_error[160];
@@ -537,7 +540,7 @@ static int16_t x_duty[6];
 static unsigned x_resets, x_resets_seen;
 static int x_hanging, x_failed, x_notified;
 static uint64_t x_cycle, x_poll_cycle, x_slipped, x_lag_peak, x_window_peak, x_busy_ns;
-static uint64_t x_wake_late_ns;
+static uint64_t x_wake_late_ns, x_slice_max_ns, x_yield_ns;
 static unsigned x_slips;
 static char x_error[160];
 
@@ -627,6 +630,8 @@ static int rt_exchange_out(uint64_t window_peak, int wait) {
     if (window_peak > x_window_peak) x_window_peak = window_peak;
     x_busy_ns = rt_busy_ns;
     x_wake_late_ns = rt_wake_late_ns;
+    x_slice_max_ns = rt_slice_max_ns;
+    x_yield_ns = rt_yield_ns;
     if (rt_failed && !x_failed) {
         snprintf(x_error, sizeof x_error, "%s", rt_error[0] ? rt_error : "err cpu stopped\n");
         x_failed = 1;
@@ -655,8 +660,10 @@ static void *rt_main(void *arg) {
         if (__atomic_load_n(&rt_waiting, __ATOMIC_ACQUIRE) > 0) {
             /* a command that needs the MCU (rare while running: faults, `rt 0`): let it in,
              * but not for longer than RT_YIELD_US, whether or not its thread gets to run */
-            struct timespec ts = ts_of(mono_ns() + RT_YIELD_US * 1000u);
+            uint64_t t0 = mono_ns();
+            struct timespec ts = ts_of(t0 + RT_YIELD_US * 1000u);
             pthread_cond_timedwait(&rt_cv, &mu, &ts);
+            rt_yield_ns += mono_ns() - t0;
             if (!rt_on || rt_quit) continue;
         }
         rt_exchange_in();
@@ -680,7 +687,9 @@ static void *rt_main(void *arg) {
                 snprintf(rt_error, sizeof rt_error, "%s", obuf ? obuf : "err cpu stopped\n");
                 rt_failed = 1;
             }
-            rt_busy_ns += mono_ns() - ns;
+            uint64_t took = mono_ns() - ns;
+            rt_busy_ns += took;
+            if (took > rt_slice_max_ns) rt_slice_max_ns = took;  /* slow, or preempted in it */
             __atomic_store_n(&rt_published_cycle, now_cycles(), __ATOMIC_RELEASE);
             if (rt_exchange_out(window_peak, 0)) window_peak = 0;
             continue;
@@ -696,12 +705,11 @@ static void *rt_main(void *arg) {
             wake = ns + 50000u;
         }
         struct timespec ts = ts_of(wake);
-        if (pthread_cond_timedwait(&rt_cv, &mu, &ts) == ETIMEDOUT) {
-            /* how late the OS ran the thread again (and gave it the lock): the part of the
-             * lag that is the machine's, not the simulation's */
-            uint64_t late = mono_ns() - wake;
-            if (late > rt_wake_late_ns) rt_wake_late_ns = late;
-        }
+        pthread_cond_timedwait(&rt_cv, &mu, &ts);
+        /* how late past its due time the OS ran the thread again (woken by its timer or by
+         * the host's bytes): the part of the lag that is the machine's */
+        uint64_t back = mono_ns();
+        if (back > wake && back - wake > rt_wake_late_ns) rt_wake_late_ns = back - wake;
     }
     pthread_mutex_unlock(&mu);
     return NULL;
@@ -744,6 +752,7 @@ static int rt_command(void) {
     rt_anchor_ns = rt_run_ns0 = mono_ns();
     rt_anchor_cycle = now_cycles();
     rt_slipped_cycles = rt_lag_peak_cycles = rt_busy_ns = rt_wake_late_ns = 0;
+    rt_slice_max_ns = rt_yield_ns = 0;
     rt_slips = 0;
     rt_failed = 0;
     rt_error[0] = 0;
@@ -757,6 +766,7 @@ static int rt_command(void) {
     x_hanging = hanging;
     x_cycle = x_poll_cycle = rt_anchor_cycle;
     x_slipped = x_lag_peak = x_window_peak = x_busy_ns = x_wake_late_ns = 0;
+    x_slice_max_ns = x_yield_ns = 0;
     x_slips = 0;
     pthread_mutex_unlock(&xmu);
     __atomic_store_n(&rt_published_cycle, now_cycles(), __ATOMIC_RELEASE);
@@ -766,7 +776,8 @@ static int rt_command(void) {
 
 /* `poll` (real time, from the mailbox): what the board did since the last poll, as `step`
  * reports it (the "O" lines always), then "R <lag us> <peak lag us> <slipped us> <slips>
- * <busy us> <wall us> <nice> <window peak lag us> <fifo priority> <late wake us>": the lag at the board's
+ * <busy us> <wall us> <nice> <window peak lag us> <fifo priority> <late wake us> <slice max us>
+ * <yielded us>": the lag at the board's
  * latest hand-over, the largest the pacing thread saw since `rt 1` and since the last poll
  * (measured each time before it simulates: the board is never further behind than that). */
 static int poll_command(void) {
@@ -788,13 +799,14 @@ static int poll_command(void) {
     for (size_t i = 0; i < x_out_len; ++i) {
         outf("O %llu %u %d\n", (unsigned long long)x_out[i].t_us, x_out[i].ch, x_out[i].duty);
     }
-    outf("R %lld %llu %llu %u %llu %llu %d %llu %d %llu\n",
+    outf("R %lld %llu %llu %u %llu %llu %d %llu %d %llu %llu %llu\n",
          (long long)((int64_t)(target - cur) / (int64_t)CYCLES_PER_US),
          (unsigned long long)(x_lag_peak / CYCLES_PER_US),
          (unsigned long long)(x_slipped / CYCLES_PER_US), x_slips,
          (unsigned long long)(x_busy_ns / 1000u), (unsigned long long)((ns - rt_run_ns0) / 1000u),
          rt_nice, (unsigned long long)(x_window_peak / CYCLES_PER_US), rt_fifo,
-         (unsigned long long)(x_wake_late_ns / 1000u));
+         (unsigned long long)(x_wake_late_ns / 1000u),
+         (unsigned long long)(x_slice_max_ns / 1000u), (unsigned long long)(x_yield_ns / 1000u));
     x_tx_len = x_out_len = 0;
     x_resets_seen = x_resets;
     x_poll_cycle = cur;

@@ -213,6 +213,11 @@ class RealtimeStats:
     wake_late_us: int = 0
     """The most the OS ran the pacing thread late after one of its sleeps, µs (the part of
     the lag that is the machine's: a board whose lag is no more than that kept up)."""
+    slice_max_us: int = 0
+    """The longest wall time one slice took, µs (a slow simulation, or the thread preempted
+    while simulating)."""
+    yielded_us: int = 0
+    """Wall time the thread gave the MCU to other commands (faults, `rt 0`), µs."""
 
 
 class SimrunProcess:
@@ -752,6 +757,8 @@ class SimavrBoard(BoardModel):
                 "thread_nice": rt.nice,
                 "thread_fifo": rt.fifo,
                 "wake_late_max_ms": rt.wake_late_us / 1e3,
+                "slice_max_ms": rt.slice_max_us / 1e3,
+                "yielded_ms": rt.yielded_us / 1e3,
             }
         return stats
 

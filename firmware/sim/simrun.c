@@ -570,7 +570,19 @@ static void rt_apply_priority(void) {
     rt_fifo = 0;
     if (rt_prio_wanted >= 2) {
         sp.sched_priority = RT_FIFO_PRIO;
-        if (pthread_setschedparam(pthread_self(), SCHED_FIFO, &sp) == 0) rt_fifo = RT_FIFO_PRIO;
+        if (pthread_setschedparam(pthread_self(), SCHED_FIFO, &sp) == 0) {
+            rt_fifo = RT_FIFO_PRIO;
+        } else {
+            /* no CAP_SYS_NICE, but a real-time limit granted to the user (limits.conf
+             * `rtprio`, `ulimit -r`): as high as that allows */
+            struct rlimit rl;
+            if (getrlimit(RLIMIT_RTPRIO, &rl) == 0 && rl.rlim_cur >= 1) {
+                sp.sched_priority = rl.rlim_cur < RT_FIFO_PRIO ? (int)rl.rlim_cur : RT_FIFO_PRIO;
+                if (pthread_setschedparam(pthread_self(), SCHED_FIFO, &sp) == 0) {
+                    rt_fifo = sp.sched_priority;
+                }
+            }
+        }
     } else {
         pthread_setschedparam(pthread_self(), SCHED_OTHER, &sp);
     }

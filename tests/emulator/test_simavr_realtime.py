@@ -24,7 +24,7 @@ from cablectl.emulator.board import BoardModel
 from cablectl.emulator.params import ADC_COUNTS_MAX, BoardParams, EmulatorParams, SensorParams
 from cablectl.emulator.runner import REALTIME_WINDOW_S
 from cablectl.emulator.simavr import SimavrBoard, SimrunProcess
-from cablectl.errors import LinkError
+from cablectl.errors import LinkError, UsageError
 from cablectl.protocol import (
     CHANNELS,
     Direction,
@@ -210,3 +210,26 @@ async def test_the_clock_loop_ends_on_stop_even_if_its_cancel_is_swallowed() -> 
     emu._wake.set()
     await asyncio.wait_for(main, 5.0)
     await emu.stop()
+
+
+def test_the_pacing_priority_is_one_of_three(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``CABLECTL_SIMAVR_PRIORITY`` and ``realtime(priority=…)`` take none, nice or fifo; the
+    thread reports what it got (each where allowed, else the next lower: never an error)."""
+    elf, simrun = firmware_backend()
+    monkeypatch.setenv("CABLECTL_SIMAVR_PRIORITY", "highest")
+    with pytest.raises(UsageError, match="CABLECTL_SIMAVR_PRIORITY"):
+        SimavrBoard(elf, fast_params(), powered=False, simrun=simrun)
+    sim = SimrunProcess(elf, simrun)
+    try:
+        with pytest.raises(UsageError, match="priority"):
+            sim.realtime(True, priority="highest")
+        sim.set_inputs([511.5] * CHANNELS, 0.0)
+        sim.step(0)
+        sim.realtime(True, priority="none")
+        time.sleep(0.05)
+        stats = sim.poll()[1]
+        assert stats.fifo == 0
+        assert stats.nice == os.getpriority(os.PRIO_PROCESS, 0)
+        sim.realtime(False)
+    finally:
+        sim.close()

@@ -640,18 +640,18 @@ class SimavrBoard(BoardModel):
         bootloader: str = "none",
     ) -> None:
         params = params or EmulatorParams()
-        self.sim = SimrunProcess(Path(elf), simrun, seed=params.seed)
-        self.sim.bootloader(bootloader)
         self.priority = os.environ.get("CABLECTL_SIMAVR_PRIORITY", "fifo")
         """Real time: the pacing thread's priority (:data:`PACING_PRIORITIES`): by default
-        SCHED_FIFO where the process may (root, CAP_SYS_NICE), else nice -5 where it may, else
-        its own. The board is hardware with a CPU of its own: it must not wait for the
-        host's processes, and paced, it takes a bounded share of a core (it sleeps when it has
-        caught up)."""
+        SCHED_FIFO where the process may (root, CAP_SYS_NICE, a user's `rtprio` limit), else
+        nice -5 where it may, else its own. The board is hardware with a CPU of its own: it
+        must not wait for the host's processes, and paced, it takes a bounded share of a core
+        (it sleeps when it has caught up)."""
         if self.priority not in PACING_PRIORITIES:
             raise UsageError(
                 f"CABLECTL_SIMAVR_PRIORITY must be one of {', '.join(PACING_PRIORITIES)}"
             )
+        self.sim = SimrunProcess(Path(elf), simrun, seed=params.seed)
+        self.sim.bootloader(bootloader)
         self.realtime = False
         """The sketch runs in real time by itself (:meth:`run_free`), else in lockstep."""
         super().__init__(params, now, powered=powered)

@@ -2,12 +2,13 @@
 
 The emulator runs the sketch in simavr in its own process (``cablectl emulator --firmware``, real
 time, a control socket); the daemon runs in this process and its real-time process beside it, on
-the emulator's pty. Optionally ``--burn N`` CPU-bound processes (``yes > /dev/null``) run beside
-them. For each move it prints the move's time on the board's clock (from the command to the
-settled arrival, ``get_status.last_move``) over the physical minimum of the true travel (the
-slowest axis at its true top speed: the tests' definition, tests/daemon/test_e2e_pty.py), and at
-the end the emulator's own real-time factor of its board (board time over wall time per second,
-``get_stats.realtime``: last, minimum, seconds behind).
+the emulator's pty. Optionally ``--burn N`` CPU-bound processes (``python3 -c "while True:
+pass"``) run beside them. For each move it prints the move's time on the board's clock (from
+the command to the settled arrival, ``get_status.last_move``) over the physical minimum of the
+true travel (the slowest axis at its true top speed: the tests' definition,
+tests/daemon/test_e2e_pty.py), and at the end how the emulator's board kept real time
+(``get_stats.realtime``: its worst lag behind the wall clock, per second and in all, and board
+time over wall time per second).
 
     .venv/bin/python benchmarks/bench_firmware_realtime.py --burn 1 --moves 4
 
@@ -161,7 +162,7 @@ async def run(
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--moves", type=int, default=3)
-    parser.add_argument("--burn", type=int, default=1, help="CPU-bound processes beside (yes)")
+    parser.add_argument("--burn", type=int, default=1, help="CPU-bound processes beside")
     parser.add_argument("--seed", type=int, default=11)
     parser.add_argument(
         "--alone", type=float, default=None, metavar="S", help="no daemon: the emulator alone, S s"
@@ -181,7 +182,8 @@ def main() -> None:
         check=True,
         capture_output=True,
     )
-    burners = [subprocess.Popen(["yes"], stdout=subprocess.DEVNULL) for _ in range(args.burn)]
+    spin = [sys.executable, "-c", "while True: pass"]
+    burners = [subprocess.Popen(spin) for _ in range(args.burn)]
     try:
         asyncio.run(
             run(

@@ -57,6 +57,8 @@
  *                          where it is; priority of the pacing thread: 0 as the process's,
  *                          1 (default) nice -5, 2 SCHED_FIFO 10 (each where allowed, else the
  *                          next lower); `rx` and `inputs` then go through a mailbox
+ *   xhold <us>             (tests) hold the real-time mailbox for us, as a host thread that
+ *                          was preempted while it held it: the board must run on meanwhile
  *   poll                   what the real-time board did since the last poll: the `step` reply
  *                          (S and O lines), then "R <lag> <peak lag> <slipped> <slips> <busy>
  *                          <wall> <nice> <window peak lag> <fifo> <late wake> <slice max>
@@ -843,6 +845,17 @@ static int rt_rx(const char *hex) {
     return 1;
 }
 
+/* `xhold <us>` (tests): hold the mailbox for us, as a host thread preempted while it holds it */
+static int rt_xhold(void) {
+    char *us = strtok(NULL, " \t\r\n");
+    if (!us) return 0;
+    pthread_mutex_lock(&xmu);
+    struct timespec ts = ts_of((uint64_t)strtoull(us, NULL, 10) * 1000u);
+    nanosleep(&ts, NULL);
+    pthread_mutex_unlock(&xmu);
+    return 1;
+}
+
 /* `inputs` while the board runs in real time: into the mailbox */
 static int rt_inputs(const double *v) {
     pthread_mutex_lock(&xmu);
@@ -877,6 +890,7 @@ static int command(char *line) {
     if (!cmd) return 1;
     if (!strcmp(cmd, "rt")) return rt_command();
     if (!strcmp(cmd, "poll")) return poll_command();
+    if (!strcmp(cmd, "xhold")) return rt_xhold();
     if (!strcmp(cmd, "inputs")) {  /* inputs <c0..c5> <sigma> <r0..r5>: as poll's */
         char *c0 = next_arg();
         if (!c0) return 0;
@@ -1203,6 +1217,7 @@ const char *simrun_command(const char *line) {
     size_t n = strcspn(line + w, " \t\r\n");
     int fast = rt_on && ((n == 4 && !strncmp(line + w, "poll", 4)) ||
                          (n == 2 && !strncmp(line + w, "rx", 2)) ||
+                         (n == 5 && !strncmp(line + w, "xhold", 5)) ||
                          (n == 6 && !strncmp(line + w, "inputs", 6)));
     if (!fast) {
         __atomic_add_fetch(&rt_waiting, 1, __ATOMIC_ACQ_REL);

@@ -233,3 +233,30 @@ def test_the_pacing_priority_is_one_of_three(monkeypatch: pytest.MonkeyPatch) ->
         sim.realtime(False)
     finally:
         sim.close()
+
+
+def test_a_host_thread_holding_the_mailbox_does_not_hold_the_board_back() -> None:
+    """The pacing thread only tries the mailbox's lock: a host thread preempted while it holds
+    it (a loaded machine) costs the board nothing (it waited for such threads before)."""
+    elf, simrun = firmware_backend()
+    sim = SimrunProcess(elf, simrun)
+    try:
+        sim.set_inputs([511.5] * CHANNELS, 0.0)
+        sim.step(0)
+        sim.realtime(True)
+        time.sleep(0.05)
+        sim.poll()
+        before = sim.live_us()
+        sim.hold_mailbox(200_000)
+        ran_us = sim.live_us() - before
+        stats = sim.poll()[1]
+        if stats.wake_late_us > 50_000 or stats.slice_max_us > 50_000:
+            pytest.skip(
+                f"the OS did not run the pacing thread for {stats.wake_late_us / 1e3:.0f} ms "
+                "(a busy machine): this test needs a board that keeps real time"
+            )
+        assert ran_us >= 150_000  # it ran on through the 200 ms hold
+        assert stats.slips == 0
+        sim.realtime(False)
+    finally:
+        sim.close()

@@ -344,6 +344,10 @@ class SimrunProcess:
         rt = [int(v) for v in lines[-1].split()[1:]]
         return self._step_result(lines[:-1]), RealtimeStats(*rt)
 
+    def hold_mailbox(self, us: int) -> None:
+        """Tests: hold the real-time mailbox for ``us``, as a host thread preempted holding it."""
+        self._cmd(f"xhold {int(us)}")
+
     def set_inputs_moving(
         self, counts: Sequence[float], sigma_counts: float, rates: Sequence[float]
     ) -> None:

@@ -24,7 +24,7 @@ from cablectl.emulator.board import BoardModel
 from cablectl.emulator.params import ADC_COUNTS_MAX, BoardParams, EmulatorParams, SensorParams
 from cablectl.emulator.runner import REALTIME_WINDOW_S
 from cablectl.emulator.simavr import SimavrBoard, SimrunProcess
-from cablectl.errors import LinkError
+from cablectl.errors import LinkError, UsageError
 from cablectl.protocol import (
     CHANNELS,
     Direction,
@@ -89,6 +89,10 @@ def test_the_board_runs_by_itself_never_ahead_of_the_wall_clock() -> None:
         # paced: never more than a tick (and the sleep that ends it) ahead of the wall clock
         assert result.t_us - t0 <= elapsed_us + 2_000
         assert 0 < stats.busy_us <= stats.wall_us <= elapsed_us
+        # its lag is measured before every slice: it sleeps a tick first, so there was one,
+        # and the worst since the last poll is never more than the worst since the start
+        assert 0 < stats.window_peak_lag_us <= stats.peak_lag_us
+        assert sim.poll()[1].window_peak_lag_us <= stats.peak_lag_us  # per poll: started anew
         with pytest.raises(LinkError, match="real time"):
             sim.step(1000)
         sim.realtime(False)
@@ -139,6 +143,8 @@ async def test_real_time_emulator_moves_the_robot_and_reads_it_back() -> None:
         assert stats["simavr_pacing"] == "realtime"
         assert stats["simavr_realtime"]["peak_lag_ms"] >= 0
         assert stats["realtime"]["windows"] >= 0
+        # the runner's meter takes the board's own worst lag, not its clock's guess
+        assert 0 < stats["realtime"]["lag_max_ms"] <= stats["simavr_realtime"]["peak_lag_ms"] + 1e-3
         await host.stop()
 
 
@@ -204,3 +210,53 @@ async def test_the_clock_loop_ends_on_stop_even_if_its_cancel_is_swallowed() -> 
     emu._wake.set()
     await asyncio.wait_for(main, 5.0)
     await emu.stop()
+
+
+def test_the_pacing_priority_is_one_of_three(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``CABLECTL_SIMAVR_PRIORITY`` and ``realtime(priority=…)`` take none, nice or fifo; the
+    thread reports what it got (each where allowed, else the next lower: never an error)."""
+    elf, simrun = firmware_backend()
+    monkeypatch.setenv("CABLECTL_SIMAVR_PRIORITY", "highest")
+    with pytest.raises(UsageError, match="CABLECTL_SIMAVR_PRIORITY"):
+        SimavrBoard(elf, fast_params(), powered=False, simrun=simrun)
+    sim = SimrunProcess(elf, simrun)
+    try:
+        with pytest.raises(UsageError, match="priority"):
+            sim.realtime(True, priority="highest")
+        sim.set_inputs([511.5] * CHANNELS, 0.0)
+        sim.step(0)
+        sim.realtime(True, priority="none")
+        time.sleep(0.05)
+        stats = sim.poll()[1]
+        assert stats.fifo == 0
+        assert stats.nice == os.getpriority(os.PRIO_PROCESS, 0)
+        sim.realtime(False)
+    finally:
+        sim.close()
+
+
+def test_a_host_thread_holding_the_mailbox_does_not_hold_the_board_back() -> None:
+    """The pacing thread only tries the mailbox's lock: a host thread preempted while it holds
+    it (a loaded machine) costs the board nothing (it waited for such threads before)."""
+    elf, simrun = firmware_backend()
+    sim = SimrunProcess(elf, simrun)
+    try:
+        sim.set_inputs([511.5] * CHANNELS, 0.0)
+        sim.step(0)
+        sim.realtime(True)
+        time.sleep(0.05)
+        sim.poll()
+        before = sim.live_us()
+        sim.hold_mailbox(200_000)
+        ran_us = sim.live_us() - before
+        stats = sim.poll()[1]
+        if stats.wake_late_us > 50_000 or stats.slice_max_us > 50_000:
+            pytest.skip(
+                f"the OS did not run the pacing thread for {stats.wake_late_us / 1e3:.0f} ms "
+                "(a busy machine): this test needs a board that keeps real time"
+            )
+        assert ran_us >= 150_000  # it ran on through the 200 ms hold
+        assert stats.slips == 0
+        sim.realtime(False)
+    finally:
+        sim.close()

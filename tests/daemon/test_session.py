@@ -16,7 +16,7 @@ from cablectl.daemon.session import (
     TelemetrySample,
 )
 from cablectl.daemon.session import HostSession as Session
-from cablectl.errors import LocalProtocolError, VersionMismatchError
+from cablectl.errors import ChannelCountMismatchError, LocalProtocolError, VersionMismatchError
 from cablectl.protocol import (
     Ack,
     BoardConfig,
@@ -330,3 +330,35 @@ def test_a_refused_board_is_handshaken_when_it_announces_a_version_we_speak() ->
     _, reply = session.receive(board.send(identify()), 100.0)
     assert session.state.value == "configuring"
     assert [m.TYPE for _, m in board.got(reply)][-1] is MsgType.CONFIG
+
+
+def test_a_board_of_another_channel_count_is_refused_before_config() -> None:
+    nine = BoardConfig(soft_min=(0,) * 9, soft_max=(16368,) * 9)
+    session, board = Session(board_config=nine), Board()
+    session.poll(0.0)
+    events, reply = session.receive(board.send(identify()), 0.01)  # an Uno: six channels
+    [refused] = events
+    assert isinstance(refused, BoardRefused)
+    assert isinstance(refused.error, ChannelCountMismatchError)
+    assert (refused.error.expected, refused.error.reported) == (9, 6)
+    assert session.state is LinkState.REFUSED
+    assert not [m for _, m in board.got(reply) if m.TYPE is MsgType.CONFIG]
+
+
+def test_nine_channel_session_speaks_nine_channel_frames() -> None:
+    nine = BoardConfig(soft_min=(0,) * 9, soft_max=(16368,) * 9)
+    session = Session(board_config=nine)
+    board = Board()
+    board.rx = FrameDecoder(Direction.HOST_TO_BOARD, channels=9)
+    session.poll(0.0)
+    ident = Identify(1, 0xC0FFEE, 9, 16368, 200, 4, 100, 1)
+    _, reply = session.receive(board.send(ident), 0.01)
+    [(_, _hello), (seq, config)] = board.got(reply)
+    assert config == nine
+    events, _ = session.receive(board.send(Ack(seq, MsgType.CONFIG)), 0.02)
+    assert any(isinstance(e, LinkReady) for e in events)
+    tele = Telemetry(1000, (8184,) * 9, (0,) * 9, 4, 0x1FF, 0, 0)
+    events, _ = session.receive(board.send(tele), 0.03)
+    assert [e.telemetry.raw for e in events if hasattr(e, "telemetry")] == [(8184,) * 9]
+    [(_, motor)] = board.got(session.motor(list(range(9))))
+    assert motor.duty == tuple(range(9))  # type: ignore[union-attr]

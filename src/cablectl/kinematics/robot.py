@@ -19,7 +19,6 @@ from numpy.typing import ArrayLike, NDArray
 from cablectl.errors import InvalidLengthsError, KinematicsError
 from cablectl.kinematics._special import cross_columns
 from cablectl.kinematics.arc import (
-    STRAIGHT_KAPPA_PER_M,
     arc_to_lengths,
     arc_transform,
     cable_jacobian_u,
@@ -29,6 +28,7 @@ from cablectl.kinematics.arc import (
     straighten,
 )
 from cablectl.kinematics.geometry import RobotGeometry
+from cablectl.robot import kinematics as _rk
 
 FloatArray = NDArray[np.float64]
 
@@ -74,26 +74,20 @@ def _lengths6(lengths_m: ArrayLike) -> FloatArray:
 
 
 def arcs_to_curvature_vectors(arcs: ArrayLike) -> FloatArray:
-    """``(s, kappa, phi)`` -> ``(s, kx, ky) = (s, kappa cos phi, kappa sin phi)``, (..., 2, 3)."""
-    a = _arcs(arcs)
-    out = np.empty_like(a)
-    out[..., 0] = a[..., 0]
-    out[..., 1] = a[..., 1] * np.cos(a[..., 2])
-    out[..., 2] = a[..., 1] * np.sin(a[..., 2])
-    return out
+    """``(s, kappa, phi)`` -> ``(s, kx, ky) = (s, kappa cos phi, kappa sin phi)``, (..., 2, 3).
+
+    The two-segment shape of :func:`cablectl.robot.kinematics.arcs_to_u` (the one conversion).
+    """
+    return _rk.arcs_to_u(_arcs(arcs))
 
 
 def curvature_vectors_to_arcs(u: ArrayLike) -> FloatArray:
     """``(s, kx, ky)`` -> ``(s, kappa, phi)``, ``kappa >= 0``; straight (``kappa`` below
-    :data:`~cablectl.kinematics.arc.STRAIGHT_KAPPA_PER_M`) is ``kappa = phi = 0``."""
-    a = _arcs(u)
-    out = np.empty_like(a)
-    out[..., 0] = a[..., 0]
-    kappa = np.hypot(a[..., 1], a[..., 2])
-    straight = kappa < STRAIGHT_KAPPA_PER_M
-    out[..., 1] = np.where(straight, 0.0, kappa)
-    out[..., 2] = np.where(straight, 0.0, np.arctan2(a[..., 2], a[..., 1]))
-    return out
+    :data:`~cablectl.kinematics.arc.STRAIGHT_KAPPA_PER_M`) is ``kappa = phi = 0``.
+
+    The two-segment shape of :func:`cablectl.robot.kinematics.u_to_arcs` (the one conversion).
+    """
+    return _rk.u_to_arcs(_arcs(u))
 
 
 def rest_actuator_lengths(geometry: RobotGeometry) -> FloatArray:

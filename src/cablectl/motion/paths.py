@@ -55,9 +55,8 @@ def arcs_from_kappa_phi(kappa_phi: Sequence[Sequence[float]], robot: Robot) -> F
 
 def curvature_vectors(arcs: npt.ArrayLike) -> FloatArray:
     """``(kx1, ky1, …, kxN, kyN)`` (..., 2N) of arcs (..., N, 3)."""
-    a = np.asarray(arcs, dtype=np.float64)
-    k = np.stack([a[..., 1] * np.cos(a[..., 2]), a[..., 1] * np.sin(a[..., 2])], axis=-1)
-    result: FloatArray = k.reshape(*a.shape[:-2], 2 * a.shape[-2])
+    u = rk.arcs_to_u(arcs)
+    result: FloatArray = u[..., 1:].reshape(*u.shape[:-2], 2 * u.shape[-2])
     return result
 
 

@@ -24,6 +24,7 @@ from cablectl.robot.checks import within_travel as checks_within_travel
 from cablectl.robot.description import RobotDescription
 from cablectl.robot.kinematics import (
     RoutedModel,
+    arcs_to_u,
     cable_lengths,
     cable_lengths_jacobian_u,
     lengths_to_positions_mm,
@@ -264,9 +265,7 @@ def solve_tip_position(
     batch = target.shape[0]
 
     def to_q(arcs: ArrayLike) -> FloatArray:
-        a = np.asarray(arcs, dtype=np.float64)
-        k = np.stack([a[..., 1] * np.cos(a[..., 2]), a[..., 1] * np.sin(a[..., 2])], axis=-1)
-        q: FloatArray = k.reshape(*a.shape[:-2], 2 * m.segment_count)
+        q: FloatArray = arcs_to_u(arcs)[..., 1:].reshape(*np.shape(arcs)[:-2], 2 * m.segment_count)
         return q
 
     comfort = (

@@ -14,6 +14,8 @@ import pytest
 from daemon_rig import Rig
 from test_e2e_pty import slowest_axis_min_time_s
 
+from cablectl.calibration.procedures import CalibrationError
+from cablectl.calibration.procedures import Robot as CalibrationRobot
 from cablectl.errors import ApiError
 from cablectl.robot import kinematics as rk
 from cablectl.rpc import ErrorCode
@@ -122,3 +124,8 @@ async def test_three_segment_trajectory_runs_on_the_board_clock(three_segment_ri
     )
     true_lengths = await _settled_truth(rig)
     assert max(abs(t - g) for t, g in zip(true_lengths, goal, strict=True)) <= ARRIVAL_MM
+
+
+async def test_two_segment_calibration_procedures_refuse_clearly(three_segment_rig: Rig) -> None:
+    with pytest.raises(CalibrationError, match="two-segment"):
+        await CalibrationRobot(three_segment_rig.client).geometry()

@@ -174,7 +174,7 @@ async def calibrate_hardstops(
             "rest on its stop (safety.monitor.stall_window_s long); set them for the "
             "calibration run and restart"
         )
-    geometry = RobotGeometry.model_validate(config["geometry"])
+    geometry = await robot.geometry()
     board_id = await robot.board_id()
     stroke = geometry.stroke_m * 1e3
     temp = shrunk(Calibration.nominal(), geometry.zero_position_m * 1e3)

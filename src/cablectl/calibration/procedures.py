@@ -98,8 +98,16 @@ class Robot:
         return None if board is None else str(board["build_id"])
 
     async def geometry(self) -> RobotGeometry:
-        """The geometry in force in the daemon."""
+        """The geometry in force in the daemon; :class:`CalibrationError` unless the daemon
+        drives today's robot (its ``[geometry]`` table: the procedures' shapes and fits are
+        the two-segment, six-cable robot's)."""
         config = await self.client.rpc.call("get_config")
+        if config.get("robot_file") is not None:
+            raise CalibrationError(
+                f"the daemon drives the robot description {config['robot_file']}; the "
+                "sensors, model and hardstops procedures over the daemon are written for "
+                "today's two-segment robot (its [geometry] table) so far"
+            )
         return RobotGeometry.model_validate(config["geometry"])
 
     async def wait_board_s(self, seconds: float) -> None:

@@ -831,7 +831,7 @@ class ControlLoop:
     def step(
         self, now: float, positions_mm: Sequence[float], *, lost_samples: int = 0
     ) -> tuple[int, ...]:
-        """Process one telemetry sample; return the six duties (‰) to send in MOTOR."""
+        """Process one telemetry sample; return one duty per axis (‰) to send in MOTOR."""
         if len(positions_mm) != self._n:
             raise UsageError(f"expected {self._n} positions, got {len(positions_mm)}")
         last = self._last_time

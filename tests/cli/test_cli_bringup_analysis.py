@@ -91,8 +91,14 @@ def test_jog_refuses_big_steps_before_connecting(
 
 def test_jog_axis_range(capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit):
-        main(["jog", "--axis", "7", "--mm", "1"])
-    assert "axis must be 1…6" in capsys.readouterr().err
+        main(["jog", "--axis", "0", "--mm", "1"])
+    assert "axis must be 1…C" in capsys.readouterr().err
+    # the robot's own axis count (from the daemon's status) bounds the rest
+    status = {"axes": [{"target_mm": 200.0}] * 6}
+    with pytest.raises(CablectlError, match="axes 1…6; no axis 7"):
+        jog_lengths(status, 7, 1.0)
+    nine = {"axes": [{"target_mm": 200.0}] * 9}
+    assert jog_lengths(nine, 9, 1.0)[8] == 201.0
 
 
 @pytest.mark.parametrize("speed", [0.25, 1.0, 4.0])

@@ -30,6 +30,8 @@ from cablectl.daemon.config import DaemonConfig
 from cablectl.errors import ApiError, CablectlError, UsageError
 
 AXES = 6
+"""Today's robot's axis count; the commands take the daemon's (one per cable)."""
+_MAX_AXES = 64
 #: Largest ``jog --mm`` without ``--force``, mm.
 JOG_MAX_MM = 2.0
 #: Largest ``jog --mm`` even with ``--force``, mm (the backbone check refuses more anyway).
@@ -112,9 +114,9 @@ def _axis(text: str) -> int:
     try:
         value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"not an axis number: {text!r} (1…6)") from None
-    if not 1 <= value <= AXES:
-        raise argparse.ArgumentTypeError(f"axis must be 1…6, got {value}")
+        raise argparse.ArgumentTypeError(f"not an axis number: {text!r} (1…C)") from None
+    if not 1 <= value <= _MAX_AXES:
+        raise argparse.ArgumentTypeError(f"axis must be 1…C (one per cable), got {value}")
     return value
 
 
@@ -122,7 +124,7 @@ def _axis(text: str) -> int:
 
 
 def jog_lengths(status: dict[str, Any], axis: int, delta_mm: float) -> list[float]:
-    """The six cable lengths (mm) of a jog: each axis's target (or measurement), one changed."""
+    """The cable lengths (mm) of a jog: each axis's target (or measurement), one changed."""
     lengths: list[float] = []
     for i, a in enumerate(status.get("axes") or []):
         held = a.get("target_mm") if isinstance(a, dict) else None
@@ -131,8 +133,10 @@ def jog_lengths(status: dict[str, Any], axis: int, delta_mm: float) -> list[floa
         if not isinstance(held, int | float) or not math.isfinite(held):
             raise CablectlError(f"axis {i + 1} has no measured length; cannot jog (link down?)")
         lengths.append(float(held))
-    if len(lengths) != AXES:
+    if not lengths:
         raise CablectlError("the daemon's status has no axes; cannot jog")
+    if not 1 <= axis <= len(lengths):
+        raise CablectlError(f"the robot has axes 1…{len(lengths)}; no axis {axis}")
     lengths[axis - 1] += delta_mm
     return lengths
 
@@ -281,11 +285,12 @@ def analyse_pulses(
     ``i`` was pulsed with a positive, then a negative duty.
     """
     findings = []
-    for i in range(AXES):
+    n = len(forth_mm)
+    for i in range(n):
         forth = _finite_or_zero(forth_mm[i])
         back = _finite_or_zero(back_mm[i])
         size = [abs(v) for v in forth]
-        main = max(range(AXES), key=lambda k: size[k])
+        main = max(range(n), key=lambda k: size[k])
         travel = forth[main]
         note = ""
         sensor: int | None = main + 1
@@ -294,7 +299,7 @@ def analyse_pulses(
             sensor, sign = None, None
             note = f"largest movement {size[main]:.3f} mm < {min_travel_mm:g} mm"
         else:
-            others = sorted(size[k] for k in range(AXES) if k != main)
+            others = sorted(size[k] for k in range(n) if k != main)
             if others[-1] > max(CROSSTALK * size[main], min_travel_mm):
                 note = f"another sensor moved {others[-1]:.3f} mm as well (coupled?)"
             if back[main] * travel > 0 or abs(back[main]) < min_travel_mm:
@@ -345,10 +350,11 @@ async def check_wiring(
     """
     start = await client.get_status()
     config = await client.get_config()
-    signs = config.get("control", {}).get("duty_sign") or [1] * AXES
+    n = len(start.get("axes") or []) or AXES
+    signs = config.get("control", {}).get("duty_sign") or [1] * n
     forth: list[list[Any]] = []
     back: list[list[Any]] = []
-    for channel in range(AXES):
+    for channel in range(n):
         for duty, into in ((duty_permille, forth), (-duty_permille, back)):
             result = await client.pulse_axis(channel, duty, duration_s)
             if result.get("ended") != "completed":
@@ -356,7 +362,7 @@ async def check_wiring(
                     f"pulse of axis {channel + 1} ended early ({result.get('ended')}); "
                     "wiring not checked"
                 )
-            into.append(list(result.get("delta_mm") or [None] * AXES))
+            into.append(list(result.get("delta_mm") or [None] * n))
     report = analyse_pulses(forth, back, signs)
     if report.ok and return_to_start:
         await _return_to(client, start)
@@ -375,7 +381,7 @@ async def _return_to(client: CablectlClient, start: dict[str, Any]) -> None:
         value = a.get("target_mm") if a.get("target_mm") is not None else a.get("measured_mm")
         if isinstance(value, int | float):
             lengths.append(float(value))
-    if len(lengths) != AXES:
+    if not lengths or len(lengths) != len(start.get("axes") or []):
         return
     try:
         await client.set_cable_lengths(lengths)

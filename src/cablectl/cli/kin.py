@@ -1,7 +1,8 @@
 """``cablectl kin forward|inverse`` and ``cablectl workspace``: kinematics from the shell.
 
 Lengths are given and printed in millimetres (actuator-side cable lengths), tip positions
-in metres; output is JSON on stdout.
+in metres; output is JSON on stdout. ``--robot-file`` takes a robot description (any number
+of segments and cables: one length per cable); without it, today's robot (``--geometry``).
 """
 
 from __future__ import annotations
@@ -13,7 +14,9 @@ from typing import Any
 
 import numpy as np
 
-from cablectl.errors import InvalidLengthsError, UsageError
+from cablectl.control.axes import StrokeLimitError
+from cablectl.daemon.config import axis_map_of
+from cablectl.errors import InvalidLengthsError, UnreachableError, UsageError
 from cablectl.kinematics import (
     RobotGeometry,
     actuator_lengths_to_arcs,
@@ -22,6 +25,10 @@ from cablectl.kinematics import (
     solve_ik,
     tip_transform,
 )
+from cablectl.robot import checks
+from cablectl.robot import kinematics as rk
+from cablectl.robot.description import RobotDescription
+from cablectl.robot.ik import solve_tip_position
 
 _MM = 1e3
 
@@ -34,11 +41,12 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     forward = kin_sub.add_parser("forward", help="arc parameters and tip pose from cable lengths")
     forward.add_argument(
         "--lengths-mm",
-        nargs=6,
+        nargs="+",
         type=float,
         required=True,
         metavar="L",
-        help="six actuator-side cable lengths [mm], cables 1-3 segment 1, 4-6 segment 2",
+        help="one actuator-side cable length per cable [mm] (today's robot: six, cables 1-3 "
+        "segment 1, 4-6 segment 2)",
     )
     _add_geometry(forward)
     forward.set_defaults(handler=_forward)
@@ -54,7 +62,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     )
     inverse.add_argument(
         "--from-lengths-mm",
-        nargs=6,
+        nargs="+",
         type=float,
         metavar="L",
         help="current cable lengths [mm]; the solution stays near this configuration",
@@ -71,9 +79,27 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
 
 
 def _add_geometry(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
+    robot = parser.add_mutually_exclusive_group()
+    robot.add_argument(
         "--geometry", metavar="FILE.toml", help="robot geometry (default: the prototype's)"
     )
+    robot.add_argument(
+        "--robot-file", metavar="ROBOT.toml", help="a robot description (examples/robots/)"
+    )
+
+
+def _description(args: argparse.Namespace) -> RobotDescription | None:
+    path = getattr(args, "robot_file", None)
+    return None if path is None else RobotDescription.from_toml(path)
+
+
+def _lengths(values: list[float], count: int, flag: str) -> np.ndarray[Any, Any]:
+    if len(values) != count:
+        raise UsageError(f"{flag} takes one length per cable: {count}, got {len(values)}")
+    lengths = np.asarray(values, dtype=np.float64) / _MM
+    if not np.all(np.isfinite(lengths)) or np.any(lengths <= 0):
+        raise UsageError("cable lengths must be positive and finite")
+    return lengths
 
 
 def _geometry(args: argparse.Namespace) -> RobotGeometry:
@@ -90,11 +116,67 @@ def _print(payload: dict[str, Any]) -> None:
     sys.stdout.write("\n")
 
 
+def _forward_described(args: argparse.Namespace, robot: RobotDescription) -> int:
+    lengths_m = _lengths(args.lengths_mm, robot.cable_count, "--lengths-mm")
+    # as below: no inextensible shape, exit 1; past the bend limit or the travel, flagged
+    arcs = checks.check_lengths(lengths_m, robot, bend=False)
+    broken = None
+    try:
+        checks.check_bends(arcs, robot)
+        axis_map_of(robot).lengths_to_positions((lengths_m * _MM).tolist())  # the travel
+    except (InvalidLengthsError, StrokeLimitError) as exc:
+        broken = str(exc)
+    positions_mm = rk.lengths_to_positions_mm(lengths_m, robot)
+    tip = rk.tip_transform(arcs)
+    _print(
+        {
+            "segments": _segments(arcs),
+            "tip_transform": tip.tolist(),
+            "tip_position_m": tip[:3, 3].tolist(),
+            "positions_mm": positions_mm.tolist(),
+            "within_limits": broken is None,
+            "limit_broken": broken,
+        }
+    )
+    return 0
+
+
+def _inverse_described(args: argparse.Namespace, robot: RobotDescription) -> int:
+    if args.direction is not None:
+        raise UsageError("--direction needs today's two-segment robot (no --robot-file)")
+    initial = None
+    if args.from_lengths_mm is not None:
+        start = _lengths(args.from_lengths_mm, robot.cable_count, "--from-lengths-mm")
+        initial = rk.lengths_to_arcs(start, robot)[None]
+    target = np.asarray(args.tip_m, dtype=np.float64)
+    result = solve_tip_position(target[None], robot, initial_arcs=initial, within_travel=True)
+    arcs = result.arcs[0]
+    if not result.converged[0]:
+        raise UnreachableError(
+            "no shape within the bend limits and the actuators' travel reaches the target "
+            f"(nearest found {result.error_m[0] * _MM:.3f} mm away)",
+            nearest_position_m=rk.tip_transform(arcs)[:3, 3].tolist(),
+        )
+    lengths = rk.cable_lengths(arcs, robot)
+    _print(
+        {
+            "lengths_mm": (lengths * _MM).tolist(),
+            "positions_mm": rk.lengths_to_positions_mm(lengths, robot).tolist(),
+            "segments": _segments(arcs),
+            "tip_position_m": rk.tip_transform(arcs)[:3, 3].tolist(),
+            "tip_error_m": float(result.error_m[0]),
+            "iterations": int(result.iterations[0]),
+        }
+    )
+    return 0
+
+
 def _forward(args: argparse.Namespace) -> int:
+    robot = _description(args)
+    if robot is not None:
+        return _forward_described(args, robot)
     geometry = _geometry(args)
-    lengths_m = np.asarray(args.lengths_mm, dtype=np.float64) / _MM
-    if not np.all(np.isfinite(lengths_m)) or np.any(lengths_m <= 0):
-        raise UsageError("cable lengths must be positive and finite")
+    lengths_m = _lengths(args.lengths_mm, 6, "--lengths-mm")
     # lengths no inextensible shape takes (a stretched or slack backbone) have no answer:
     # InvalidLengthsError, exit status 1; a shape past a limit is answered and flagged
     arcs = check_lengths(lengths_m, geometry, bend=False, stroke=False)
@@ -118,10 +200,14 @@ def _forward(args: argparse.Namespace) -> int:
 
 
 def _inverse(args: argparse.Namespace) -> int:
+    robot = _description(args)
+    if robot is not None:
+        return _inverse_described(args, robot)
     geometry = _geometry(args)
     initial = None
     if args.from_lengths_mm is not None:
-        initial = actuator_lengths_to_arcs(np.asarray(args.from_lengths_mm) / _MM, geometry)
+        start = _lengths(args.from_lengths_mm, 6, "--from-lengths-mm")
+        initial = actuator_lengths_to_arcs(start, geometry)
     result = solve_ik(
         np.asarray(args.tip_m, dtype=np.float64),
         geometry,
@@ -147,6 +233,8 @@ def _workspace(args: argparse.Namespace) -> int:
 
     if args.samples < 1:
         raise UsageError("--samples must be >= 1")
+    if getattr(args, "robot_file", None) is not None:
+        raise UsageError("workspace plots today's two-segment robot only (use --geometry)")
     out = save_workspace_png(
         args.out, _geometry(args), samples=args.samples, rng=np.random.default_rng(args.seed)
     )

@@ -104,6 +104,7 @@ def check_lengths(
     tolerance_m: float = DEFAULT_ARC_LENGTH_TOLERANCE_M,
     *,
     tol: float = BEND_TOLERANCE_RAD,
+    bend: bool = True,
 ) -> FloatArray:
     """The configuration (N, 3) of one set of actuator-side cable lengths (C,) [m], if valid.
 
@@ -111,7 +112,7 @@ def check_lengths(
     lengths fit no n-section arc (``"sections"``); a segment's implied backbone length
     differs from its rest length by more than ``tolerance_m`` (``"stretch"``;
     ``details["nearest_lengths_m"]`` are the same bends at the rest lengths); a bend limit
-    (``"bend"``). The actuator travel is the actuator map's check.
+    (``"bend"``, unless ``bend=False``). The actuator travel is the actuator map's check.
     """
     m = _model(robot)
     lengths = np.asarray(lengths_m, dtype=np.float64)
@@ -145,7 +146,8 @@ def check_lengths(
                     "nearest_lengths_m": cable_lengths(nearest, m).tolist(),
                 },
             )
-    check_bends(arcs, m, tol=tol)
+    if bend:
+        check_bends(arcs, m, tol=tol)
     return arcs
 
 

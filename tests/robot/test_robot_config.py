@@ -77,3 +77,14 @@ def test_cli_arc_takes_two_numbers_per_segment() -> None:
     assert arc_pairs([1.0, 0.5, 2.0, -1.0, 3.0, 0.0]) == [(1.0, 0.5), (2.0, -1.0), (3.0, 0.0)]
     with pytest.raises(UsageError, match="2×N"):
         arc_pairs([1.0, 0.5, 2.0])
+
+
+def test_print_config_of_a_robot_file_config_loads_back(tmp_path: Path) -> None:
+    config = DaemonConfig.from_toml(f'robot_file = "{THREE}"\n')
+    text = config.to_toml()
+    assert "[geometry]" not in text
+    again = DaemonConfig.from_toml(text)
+    assert again.robot() == config.robot()
+    assert again.control.duty_sign == (1,) * 9
+    # and the unset robot_file of a legacy config is shown as a commented line
+    assert "# robot_file = ..." in DaemonConfig().to_toml()

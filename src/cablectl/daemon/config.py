@@ -390,9 +390,20 @@ class DaemonConfig(BaseModel):
         (``link.port``, ``link.max_sample_age_ms``, ``axes.calibration_file``, …) as
         ``# name = …`` with what leaving them unset means, in their own table.
         """
-        text = tomli_w.dumps(self.model_dump(mode="json", exclude_none=True))
+        data = self.model_dump(mode="json", exclude_none=True)
+        if self.robot_file is not None:
+            # the robot file describes the robot: these tables would describe it again
+            data.pop("geometry", None)
+            for key in ("zero_mm", "sign"):
+                data.get("axes", {}).pop(key, None)
+        text = tomli_w.dumps(data)
         unset: dict[str, list[str]] = {}
         _unset_fields(self, "", unset)
+        if self.robot_file is not None:
+            unset = {k: v for k, v in unset.items() if not k.startswith("geometry")}
+            unset["axes"] = [
+                line for line in unset.get("axes", []) if not line.startswith("# zero_mm")
+            ]
         lines = [
             "# The configuration in force. A line '# name = ...' is a setting left unset (TOML",
             "# has no null): what that means follows it; set it by writing the line without '#'.",
@@ -528,6 +539,6 @@ def _unset_fields(model: BaseModel, table: str, out: dict[str, list[str]]) -> No
         path = f"{table}.{name}" if table else name
         if isinstance(value, BaseModel):
             _unset_fields(value, path, out)
-        elif value is None and table:
+        elif value is None:
             about = " ".join((info.description or "").split())
             out.setdefault(table, []).append(f"# {name} = ...  # unset: {about}")

@@ -88,3 +88,9 @@ def test_print_config_of_a_robot_file_config_loads_back(tmp_path: Path) -> None:
     assert again.control.duty_sign == (1,) * 9
     # and the unset robot_file of a legacy config is shown as a commented line
     assert "# robot_file = ..." in DaemonConfig().to_toml()
+
+
+def test_a_robot_wired_other_than_one_board_in_order_is_refused() -> None:
+    # ftdcr-v4's tendons sit on other channels than their order: not mapped by the daemon yet
+    with pytest.raises(ConfigError, match=r"one board, cable k on its channel"):
+        DaemonConfig.from_toml(f'robot_file = "{ROBOTS / "ftdcr-v4.toml"}"\n')

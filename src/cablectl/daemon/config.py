@@ -347,6 +347,13 @@ class DaemonConfig(BaseModel):
         """Make the loop's rate match the board's, its axes the robot's cables, and its target
         range the actuators' usable travel."""
         robot = self.robot()
+        wires = [(c.actuator.board, c.actuator.channel) for c in robot.cables]
+        if wires != [(0, i) for i in range(len(wires))]:
+            raise ConfigError(
+                f"robot {robot.name!r}: the daemon drives one board, cable k on its channel "
+                f"k - 1 (board 0, channels 0…{len(wires) - 1} in the cables' order), so far; "
+                f"this robot maps its cables to (board, channel) {wires}"
+            )
         usable = [c.actuator.usable_mm for c in robot.cables]
         update: dict[str, Any] = {
             "sample_rate_hz": float(self.board.sample_rate_hz),

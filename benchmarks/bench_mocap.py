@@ -1,14 +1,18 @@
-"""Motion-capture benchmark: every calibration model on the FTDCR v4 recordings.
+"""Motion-capture benchmark: the calibration models on the FTDCR v4 recordings.
 
 Run: .venv/bin/python benchmarks/bench_mocap.py [--data DIR] [--models a,b] [--evals N]
 
 Reads ``train.csv`` and ``val.csv`` from DIR (default ``../shared/reference/tdcr-mocap/
-ftdcr_v4`` relative to the repository root, or ``$CABLECTL_MOCAP_DIR/ftdcr_v4``), fits each
-model of :mod:`cablectl.calibration.mocap` to train (each starting from the previous fit
-where they share parameters) and prints per model the fit RMSE on train and the validation
-RMSE, median and p95 (tip position error, mm), the number of model evaluations and the
-time. Then the IK success rate of the N-segment solver on reachable targets (1, 2 and 3
-segments of FTDCR v4, and today's robot).
+ftdcr_v4`` relative to the repository root, or ``$CABLECTL_MOCAP_DIR/ftdcr_v4``). The
+single-tendon pulls (labels with ``tendon``: the other eight tendons pulled 10 mm, a
+pretensioned regime the other patterns never visit) are left out of every fit unless
+``--keep-tendon-pulls``. Per model of :mod:`cablectl.calibration.mocap`: a fit to the first
+80 % of train (by time) scored on its last 20 % (the model-selection holdout: the choice of
+model and ridge is made on it, not on the validation file), then a fit to all of train
+scored once on the validation file (each fit starting from the previous model's where they
+share parameters). Prints the fit RMSE on train, the holdout RMSE, the validation RMSE,
+median and p95 (tip position error, mm) and the time. Then the IK success rate of the
+N-segment solver on reachable targets (1, 2 and 3 segments of FTDCR v4, and today's robot).
 """
 
 from __future__ import annotations
@@ -20,7 +24,14 @@ from pathlib import Path
 
 import numpy as np
 
-from cablectl.calibration.mocap import MODELS, MocapFit, fit_recording, read_recording
+from cablectl.calibration.mocap import (
+    BENCHMARK_MODELS,
+    MocapFit,
+    fit_recording,
+    read_recording,
+    select_samples,
+    split_by_time,
+)
 from cablectl.robot import RobotDescription, description_from_geometry
 from cablectl.robot import kinematics as rk
 from cablectl.robot.ik import solve_tip_position
@@ -63,11 +74,10 @@ def _ik(count: int) -> None:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=_default_data())
-    parser.add_argument("--models", default=",".join(MODELS))
+    parser.add_argument("--models", default=",".join(BENCHMARK_MODELS))
     parser.add_argument("--evals", type=int, default=100, help="least-squares iterations")
-    parser.add_argument(
-        "--statics-evals", type=int, default=40, help="iterations of the (slow) statics models"
-    )
+    parser.add_argument("--holdout", type=float, default=0.2, help="last fraction of train")
+    parser.add_argument("--keep-tendon-pulls", action="store_true")
     parser.add_argument("--ik-targets", type=int, default=10000)
     args = parser.parse_args()
     robot = RobotDescription.from_toml(ROBOT)
@@ -75,31 +85,59 @@ def main() -> int:
         print(f"no recordings in {args.data}: pass --data or set CABLECTL_MOCAP_DIR")
         _ik(args.ik_targets)
         return 1
+    start = time.perf_counter()
     train = read_recording(args.data / "train.csv", robot)
     val = read_recording(args.data / "val.csv", robot)
-    print(f"FTDCR v4: train {train.tips_m.shape[0]} samples, validation {val.tips_m.shape[0]}")
-    print("| model | fit RMSE (train) | validation RMSE | median | p95 | evaluations | time |")
+    every = train.tips_m.shape[0]
+    if not args.keep_tendon_pulls:
+        train = select_samples(train, exclude_labels=("tendon",))
+    first, held = split_by_time(train, args.holdout)
+    print(
+        f"FTDCR v4: train {every} samples, {train.tips_m.shape[0]} fitted "
+        f"({every - train.tips_m.shape[0]} single-tendon pulls left out), model selection on "
+        f"its last {100 * args.holdout:.0f} % ({held.tips_m.shape[0]}), "
+        f"validation {val.tips_m.shape[0]}"
+    )
+    print(
+        "| model | fit RMSE (train) | holdout RMSE (last 20 % of train) | validation RMSE "
+        "| median | p95 | time |"
+    )
     print("| --- | --- | --- | --- | --- | --- | --- |")
-    previous: MocapFit | None = None
+    fits: dict[str, tuple[MocapFit, MocapFit]] = {}
     for model in args.models.split(","):
         t0 = time.perf_counter()
-        fit = fit_recording(
+        # start where the richest fit tried so far whose name this model extends ended
+        base = max(
+            (m for m in fits if set(m.split("+")) <= set(model.split("+"))), key=len, default=None
+        )
+        prev_sel, prev_full = fits[base] if base is not None else (None, None)
+        sel = fit_recording(
+            robot,
+            first,
+            validation=held,
+            model=model,
+            max_evaluations=args.evals,
+            start=prev_sel,
+        )
+        full = fit_recording(
             robot,
             train,
             validation=val,
             model=model,
-            max_evaluations=args.statics_evals if model.startswith("statics") else args.evals,
-            start=previous,
+            max_evaluations=args.evals,
+            start=prev_full,
         )
+        fits[model] = (sel, full)
         dt = time.perf_counter() - t0
-        previous = fit
-        v = fit.validation
+        h, v = sel.validation, full.validation
+        assert h is not None
         assert v is not None
         print(
-            f"| {model} | {fit.train.rmse_mm:.2f} mm | {v.rmse_mm:.2f} mm | "
-            f"{v.median_mm:.2f} mm | {v.p95_mm:.2f} mm | {fit.evaluations} | {dt:.0f} s |",
+            f"| {model} | {full.train.rmse_mm:.2f} mm | {h.rmse_mm:.2f} mm | {v.rmse_mm:.2f} mm "
+            f"| {v.median_mm:.2f} mm | {v.p95_mm:.2f} mm | {dt:.0f} s |",
             flush=True,
         )
+    print(f"total {time.perf_counter() - start:.0f} s")
     _ik(args.ik_targets)
     return 0
 

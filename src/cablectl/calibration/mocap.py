@@ -88,18 +88,27 @@ from cablectl.robot.kinematics import (
 )
 
 __all__ = [
+    "BENCHMARK_MODELS",
+    "CALIBRATION_OPTIONS",
+    "DEFAULT_MODEL",
     "MODELS",
     "ErrorStats",
     "MocapFit",
     "Recording",
+    "bend_play",
+    "description_model",
     "error_stats",
     "fit_recording",
     "initial_parameters",
+    "parse_mocap_model",
     "play_operator",
     "predict_tips_m",
     "predict_with_description",
     "read_recording",
+    "residual_features",
     "rotation_from_vector",
+    "select_samples",
+    "split_by_time",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -119,8 +128,47 @@ MODELS = (
     "statics",
     "statics+hysteresis",
 )
-"""The models the benchmark tries; any ``base+options`` of :func:`parse_model` is accepted."""
+"""The models the tests try; any ``base+options`` of :func:`parse_mocap_model` is accepted."""
+BENCHMARK_MODELS = (
+    "cc",
+    "cc-cable+hysteresis",
+    "cc-cable+coupling+links+hysteresis",
+    "cc-cable+coupling+links+hysteresis+bendplay",
+    "cc-cable+coupling+links+hysteresis+release",
+    "cc-cable+coupling+links+hysteresis+residual",
+    "cc-cable+coupling+links+hysteresis+release+residual",
+)
+"""The models ``benchmarks/bench_mocap.py`` compares (the slow ``statics`` ones were tried
+before and left out: see the README)."""
+DEFAULT_MODEL = "cc-cable+coupling+links+hysteresis+residual"
+"""The model ``calibrate model --robot-file`` fits unless told: the best on the holdout."""
 _PER_SEGMENT = ("cc", "cc-inextensible")
+CALIBRATION_OPTIONS = ("release", "bendplay", "residual")
+"""Options only the calibration knows (their parameters are in the fit's report, not yet in
+the description's ``[mechanics]``): ``bendplay`` is the friction deadband of every segment's
+bend, see :func:`bend_play`."""
+
+
+def parse_mocap_model(name: str) -> tuple[str, frozenset[str], frozenset[str]]:
+    """Split ``base+options`` into the base, the description's options and the calibration's.
+
+    Raises :class:`ConfigError` for an unknown base or option (via :func:`parse_model`).
+    """
+    parts = name.split("+")
+    extras = [o for o in parts[1:] if o in CALIBRATION_OPTIONS]
+    if len(set(extras)) != len(extras):
+        raise ConfigError(f"model options must be distinct, got {parts[1:]}")
+    kept = "+".join(p for p in parts if p not in CALIBRATION_OPTIONS)
+    try:
+        base, options = parse_model(kept)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from exc
+    return base, options, frozenset(extras)
+
+
+def description_model(name: str) -> str:
+    """The part of a model name that a description's ``[mechanics] model`` can hold."""
+    return "+".join(p for p in name.split("+") if p not in CALIBRATION_OPTIONS)
 
 
 @dataclass(frozen=True, slots=True)
@@ -170,6 +218,44 @@ def read_recording(path: str | Path, description: RobotDescription) -> Recording
     return Recording(ts[order], labels, pos[order], tips[order] * 1e-3)
 
 
+def select_samples(recording: Recording, *, exclude_labels: tuple[str, ...] = ()) -> Recording:
+    """The samples whose ``pattern_label`` contains none of ``exclude_labels``.
+
+    Raises :class:`ConfigError` if none are left.
+    """
+    keep = np.array([not any(x in lab for x in exclude_labels) for lab in recording.labels])
+    if not keep.any():
+        raise ConfigError(f"no samples left without the labels {list(exclude_labels)}")
+    return Recording(
+        recording.timestamps_s[keep],
+        tuple(lab for lab, k in zip(recording.labels, keep, strict=True) if k),
+        recording.positions_mm[keep],
+        recording.tips_m[keep],
+    )
+
+
+def split_by_time(recording: Recording, fraction: float) -> tuple[Recording, Recording]:
+    """The first ``1 - fraction`` of a recording (by time) and the last ``fraction``.
+
+    For model selection without the validation file: fit the first part, score the last.
+    Raises :class:`ConfigError` unless ``0 < fraction < 1`` leaves samples on both sides.
+    """
+    count = recording.timestamps_s.shape[0]
+    cut = round(count * (1.0 - fraction))
+    if not 0.0 < fraction < 1.0 or not 0 < cut < count:
+        raise ConfigError(f"cannot hold out {fraction} of {count} samples")
+
+    def part(sl: slice) -> Recording:
+        return Recording(
+            recording.timestamps_s[sl],
+            recording.labels[sl],
+            recording.positions_mm[sl],
+            recording.tips_m[sl],
+        )
+
+    return part(slice(0, cut)), part(slice(cut, count))
+
+
 def rotation_from_vector(v: ArrayLike) -> FloatArray:
     """Rotation matrix (3, 3) of an axis-angle vector (rad), Rodrigues' formula."""
     w = np.asarray(v, dtype=np.float64)
@@ -179,6 +265,64 @@ def rotation_from_vector(v: ArrayLike) -> FloatArray:
     a = math.sin(angle) / angle if angle > 1e-12 else 1.0
     b = (1.0 - math.cos(angle)) / angle**2 if angle > 1e-6 else 0.5
     out: FloatArray = np.eye(3) + a * k + b * (k @ k)
+    return out
+
+
+def bend_play(bend_rad: ArrayLike, radius_rad: ArrayLike) -> FloatArray:
+    """Vector play (stop) operator along axis 0: a friction deadband around each bend.
+
+    Parameters
+    ----------
+    bend_rad : array-like, shape (T, N, 2)
+        The bend vectors (``s * (kx, ky)``, rad) the model without friction predicts, in time
+        order.
+    radius_rad : array-like, shape (N,)
+        Per segment the deadband radius, rad.
+
+    Returns
+    -------
+    ndarray, shape (T, N, 2)
+        The bends with friction: the output starts at the input and keeps its value while
+        the input stays within ``radius`` of it; beyond, it is dragged along at that
+        distance (the segment stays where it was until the cables' pull beats friction).
+    """
+    xs = np.asarray(bend_rad, dtype=np.float64)
+    r = np.asarray(radius_rad, dtype=np.float64)
+    out = np.empty_like(xs)
+    y = xs[0].copy()
+    for t in range(xs.shape[0]):
+        gap = y - xs[t]
+        norm = np.sqrt(np.sum(gap * gap, axis=-1))
+        shrink = np.minimum(1.0, r / np.maximum(norm, 1e-300))
+        y = xs[t] + gap * shrink[..., None]
+        out[t] = y
+    return out
+
+
+RESIDUAL_PLAY_MM = 1.0
+"""The play width of the residual's direction feature, mm."""
+
+
+def residual_features(displacement_mm: ArrayLike) -> FloatArray:
+    """The features of the ``+residual`` bend correction: what the robot knows at run time.
+
+    Parameters
+    ----------
+    displacement_mm : array-like, shape (T, C)
+        Every actuator's displacement from its zero, mm, in time order.
+
+    Returns
+    -------
+    ndarray, shape (T, 1 + 3 C)
+        A constant, the displacements, their released (positive) parts (both over 5 mm) and
+        each actuator's direction memory ``(d - play(d, 1 mm)) / 0.5 mm`` in [-1, 1] (+1
+        after a release, -1 after a pull).
+    """
+    d = np.asarray(displacement_mm, dtype=np.float64)
+    width = np.full(d.shape[1], RESIDUAL_PLAY_MM)
+    memory = (d - play_operator(d, width)) / (0.5 * RESIDUAL_PLAY_MM)
+    ones = np.ones((d.shape[0], 1))
+    out: FloatArray = np.concatenate([ones, d / 5.0, np.maximum(d, 0.0) / 5.0, memory], axis=1)
     return out
 
 
@@ -434,10 +578,11 @@ class _Problem:
     layout: _Layout = field(init=False)
     base: str = field(init=False)
     options: frozenset[str] = field(init=False)
+    extras: frozenset[str] = field(init=False)
     statics: _Statics = field(default_factory=_Statics)
 
     def __post_init__(self) -> None:
-        self.base, self.options = parse_model(self.model)
+        self.base, self.options, self.extras = parse_mocap_model(self.model)
         d = self.description
         n, c = d.segment_count, d.cable_count
         mech = d.mechanics
@@ -488,6 +633,31 @@ class _Problem:
             blocks.append(
                 _Block("play_mm", np.full(c, 0.5), np.zeros(c), np.full(c, 8.0), np.full(c, 0.3))
             )
+        if "release" in self.extras:
+            blocks.append(
+                _Block("release_gain", np.ones(c), np.zeros(c), np.full(c, 2.0), np.full(c, 0.1))
+            )
+        if "residual" in self.extras:
+            size = (1 + 3 * c) * 2 * n
+            blocks.append(
+                _Block(
+                    "residual_w",
+                    np.zeros(size),
+                    np.full(size, -np.inf),
+                    np.full(size, np.inf),
+                    np.ones(size),
+                )
+            )
+        if "bendplay" in self.extras:
+            blocks.append(
+                _Block(
+                    "bend_play_mrad",
+                    np.full(n, 5.0),
+                    np.zeros(n),
+                    np.full(n, 300.0),
+                    np.full(n, 5.0),
+                )
+            )
         self.layout = _Layout(tuple(blocks))
 
     def _angles(self, p: dict[str, FloatArray]) -> FloatArray:
@@ -503,6 +673,10 @@ class _Problem:
     def predict(self, x: FloatArray, rec: Recording, key: int) -> FloatArray:
         """Predicted marker positions (T, 3) in the tracker frame, m."""
         p = self.layout.split(x)
+        return self.to_tracker(self.arcs(p, rec, key), p)
+
+    def arcs(self, p: dict[str, FloatArray], rec: Recording, key: int) -> FloatArray:
+        """The shapes (T, N, 3) the model predicts for a recording, ``(s, kappa, phi)``."""
         d = _with_geometry(
             self.description,
             self._angles(p),
@@ -512,8 +686,12 @@ class _Problem:
         m = routed_model(d)
         gain = p["segment_gain"][m.ends_on] if "segment_gain" in p else p["cable_gain"]
         disp = rec.positions_mm - m.zero_mm
+        disp_raw = disp
         if "play_mm" in p:
             disp = play_operator(disp, p["play_mm"])
+        if "release_gain" in p:
+            # a released cable goes (partly) slack: its pay-out moves the shape less than a pull
+            disp = np.minimum(disp, 0.0) + p["release_gain"] * np.maximum(disp, 0.0)
         if self.base == "linear":
             gravity = None
             if "gravity_um" in p:
@@ -542,6 +720,22 @@ class _Problem:
             u[..., 0] = m.rest_length_m
             u[..., 1:] = k
             arcs = u_to_arcs(u)
+        if "bend_play_mrad" in p:
+            u = arcs_to_u(arcs)
+            s = u[..., :1]
+            u[..., 1:] = bend_play(u[..., 1:] * s, 1e-3 * p["bend_play_mrad"]) / s
+            arcs = u_to_arcs(u)
+        if "residual_w" in p:
+            u = arcs_to_u(arcs)
+            s = u[..., :1]
+            w = p["residual_w"].reshape(-1, 2 * m.segment_count)
+            extra = residual_features(disp_raw) @ w
+            u[..., 1:] += extra.reshape(u.shape[0], m.segment_count, 2) / s
+            arcs = u_to_arcs(u)
+        return arcs
+
+    def to_tracker(self, arcs: FloatArray, p: dict[str, FloatArray]) -> FloatArray:
+        """Marker positions (T, 3) [m] in the tracker frame of the shapes ``arcs``."""
         links = p["link_mm"] * 1e-3 if "link_mm" in p else None
         marker = _marker(arcs, float(p["marker_offset_mm"][0]) * 1e-3, links, p.get("twist"))
         rot, pos = self.base_pose(p)
@@ -589,7 +783,7 @@ class _Problem:
             mech["twist_per_rad"] = [float(v) for v in p["twist"]]
         if "link_mm" in p:
             mech["links_m"] = [float(v) * 1e-3 for v in p["link_mm"]]
-        mech["model"] = self.model
+        mech["model"] = description_model(self.model)
         return RobotDescription.model_validate(data)
 
 
@@ -686,6 +880,7 @@ def fit_recording(
     max_evaluations: int = 100,
     start: MocapFit | None = None,
     robust_scale_mm: float | None = None,
+    residual_ridge: float = 1e-3,
     progress: Callable[[int, float], None] | None = None,
 ) -> MocapFit:
     """Fit ``model`` (one of :data:`MODELS`) to ``train``; score it on ``validation``.
@@ -697,10 +892,19 @@ def fit_recording(
 
     Raises :class:`ConfigError` for an unknown model, mismatched shapes or too little data.
     """
-    try:
-        parse_model(model)
-    except ValueError as exc:
-        raise ConfigError(str(exc)) from exc
+    _, _, extras = parse_mocap_model(model)
+    if "residual" in extras:
+        physics = "+".join(o for o in model.split("+") if o != "residual")
+        first = fit_recording(
+            description,
+            train,
+            model=physics,
+            max_evaluations=max_evaluations,
+            start=start,
+            robust_scale_mm=robust_scale_mm,
+            progress=progress,
+        )
+        return _fit_residual(description, model, first, train, validation, residual_ridge)
     if train.positions_mm.shape[1] != description.cable_count:
         raise ConfigError("the recording's columns do not match the robot's cables")
     problem = _Problem(description, model)
@@ -751,6 +955,84 @@ def fit_recording(
     return MocapFit(model, fitted, params, train_stats, val_stats, count[0])
 
 
+def _fit_residual(
+    description: RobotDescription,
+    model: str,
+    physics: MocapFit,
+    train: Recording,
+    validation: Recording | None,
+    ridge: float,
+    iterations: int = 8,
+    step_rad: float = 1e-6,
+) -> MocapFit:
+    """The ``+residual`` stage: with the physics model's parameters fixed, the linear bend
+    correction ``features @ W`` by Gauss-Newton (the marker's Jacobian in the bends by finite
+    differences, one vectorised call per bend component) with a ridge of ``ridge`` times the
+    mean diagonal of the normal matrix (features scaled to about 1)."""
+    problem = _Problem(description, model)
+    x = _carry(problem, physics, problem.layout.stack("init"))
+    p = problem.layout.split(x)
+    n = description.segment_count
+    disp = train.positions_mm - routed_model(description).zero_mm
+    phi = residual_features(disp)
+    t, f = phi.shape
+    w = np.zeros((f, 2 * n))
+    p["residual_w"] = w.ravel()
+    base_arcs = problem.arcs({k: v for k, v in p.items() if k != "residual_w"}, train, key=0)
+    u0 = arcs_to_u(base_arcs)
+    s = u0[..., :1]
+    b0 = u0[..., 1:] * s
+
+    def marker_mm(bends: FloatArray) -> FloatArray:
+        u = u0.copy()
+        u[..., 1:] = bends / s
+        out: FloatArray = problem.to_tracker(u_to_arcs(u), p) * 1e3
+        return out
+
+    lam: float | None = None
+    for _ in range(iterations):
+        b = b0 + (phi @ w).reshape(t, n, 2)
+        at = marker_mm(b)
+        jac = np.empty((t, 3, 2 * n))
+        for k in range(2 * n):
+            db = b.copy()
+            db[:, k // 2, k % 2] += step_rad
+            jac[:, :, k] = (marker_mm(db) - at) / step_rad
+        r = (train.tips_m * 1e3 - at).ravel()
+        a = np.einsum("tik,tf->tifk", jac, phi).reshape(3 * t, f * 2 * n)
+        normal = a.T @ a
+        if lam is None:
+            lam = ridge * float(np.mean(np.diag(normal)))
+        cost = float(r @ r) + lam * float(np.sum(w * w))
+        rhs = a.T @ r - lam * w.ravel()
+        step = np.linalg.solve(normal + lam * np.eye(normal.shape[0]), rhs).reshape(f, 2 * n)
+        # halve the Gauss-Newton step until the penalised cost falls
+        for _ in range(8):
+            trial = w + step
+            rt = train.tips_m * 1e3 - marker_mm(b0 + (phi @ trial).reshape(t, n, 2))
+            if float(np.sum(rt * rt)) + lam * float(np.sum(trial * trial)) < cost:
+                w = trial
+                break
+            step = 0.5 * step
+        else:
+            break
+    p["residual_w"] = w.ravel()
+    xf = np.concatenate([p[b.name] for b in problem.layout.blocks])
+    train_stats = error_stats(problem.predict(xf, train, key=0), train.tips_m)
+    val_stats = None
+    if validation is not None:
+        val_stats = error_stats(problem.predict(xf, validation, key=1), validation.tips_m)
+    params = {k: tuple(float(v) for v in vals) for k, vals in problem.layout.split(xf).items()}
+    return MocapFit(
+        model,
+        problem.fitted_description(xf),
+        params,
+        train_stats,
+        val_stats,
+        physics.evaluations + iterations * (2 * n + 1),
+    )
+
+
 def _carry(problem: _Problem, start: MocapFit, x0: FloatArray) -> FloatArray:
     """Start from the parameters of an earlier fit where the blocks share a name."""
     x = x0.copy()
@@ -786,9 +1068,18 @@ def predict_tips_m(
     return problem.predict(x, recording, key=0)
 
 
-def predict_with_description(fitted: RobotDescription, recording: Recording) -> FloatArray:
+def predict_with_description(
+    fitted: RobotDescription,
+    recording: Recording,
+    *,
+    model: str | None = None,
+    calibration: Mapping[str, ArrayLike] | None = None,
+) -> FloatArray:
     """Marker positions (T, 3) [m], tracker frame, of a fitted description (its ``[mechanics]``
-    say the model and the extras; the geometry is already in its segments and routes)."""
+    say the model and the extras; the geometry is already in its segments and routes).
+
+    ``model`` (default the description's) may add :data:`CALIBRATION_OPTIONS`, whose
+    parameter blocks ``calibration`` gives (the fit's report holds them)."""
     mech = fitted.mechanics
     n, c = fitted.segment_count, fitted.cable_count
     cables = fitted.cable_mechanics()
@@ -818,8 +1109,13 @@ def predict_with_description(fitted: RobotDescription, recording: Recording) -> 
         "twist": mech.twist_per_rad,
         "play_mm": [cm.hysteresis_mm for cm in cables],
     }
-    problem = _Problem(fitted, mech.model)
+    name = mech.model if model is None else model
+    if description_model(name) != mech.model:
+        raise ConfigError(f"model {name!r} is not the description's {mech.model!r}")
+    values |= dict(calibration or {})
+    problem = _Problem(fitted, name)
     needed = {b.name for b in problem.layout.blocks}
-    return predict_tips_m(
-        fitted, mech.model, {k: v for k, v in values.items() if k in needed}, recording
-    )
+    missing = needed - set(values)
+    if missing:
+        raise ConfigError(f"model {name!r} needs the parameters {sorted(missing)}")
+    return predict_tips_m(fitted, name, {k: v for k, v in values.items() if k in needed}, recording)

@@ -13,11 +13,25 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from cablectl.calibration.files import atomic_write_text
-from cablectl.calibration.mocap import MocapFit, fit_recording, read_recording
+from cablectl.calibration.mocap import (
+    DEFAULT_MODEL,
+    MocapFit,
+    fit_recording,
+    read_recording,
+    select_samples,
+)
 from cablectl.errors import ConfigError, UsageError
 from cablectl.robot.description import RobotDescription
 
-__all__ = ["MocapRun", "mocap_to_file", "parse_csv_reference", "report_path"]
+RUNTIME_NOTE = (
+    "the fitted TOML holds the geometry, base pose, marker offset, per-cable gains and play; "
+    "the model's calibration-only blocks (release_gain, bend_play_mrad, residual_w) are in "
+    "'parameters' here: cablectl.calibration.mocap.predict_with_description(fitted, recording, "
+    "model=report['model'], calibration=report['parameters']) evaluates them"
+)
+"""What the report says about using the fit at run time."""
+
+__all__ = ["RUNTIME_NOTE", "MocapRun", "mocap_to_file", "parse_csv_reference", "report_path"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -47,13 +61,20 @@ def mocap_to_file(
     out: str | Path,
     *,
     validate: str | None = None,
-    model: str = "cc-cable+coupling+hysteresis",
+    model: str = DEFAULT_MODEL,
     max_evaluations: int = 100,
+    exclude_labels: tuple[str, ...] = (),
     progress: Callable[[int, float], None] | None = None,
 ) -> MocapRun:
-    """Fit ``model`` to the ``reference`` recording; write the fitted robot and the report."""
+    """Fit ``model`` to the ``reference`` recording; write the fitted robot and the report.
+
+    ``exclude_labels``: the reference's samples whose ``pattern_label`` contains one of these
+    are left out of the fit (e.g. ``tendon``: the FTDCR v4 single-tendon pulls, a pretensioned
+    regime outside the operating range); the held-out recording is scored whole.
+    """
     description = RobotDescription.from_toml(robot_file)
-    train = read_recording(parse_csv_reference(reference, "--reference"), description)
+    recorded = read_recording(parse_csv_reference(reference, "--reference"), description)
+    train = select_samples(recorded, exclude_labels=exclude_labels)
     held = None
     if validate is not None:
         held = read_recording(parse_csv_reference(validate, "--validate"), description)
@@ -74,6 +95,9 @@ def mocap_to_file(
         "reference": reference,
         "validate": validate,
         "out": str(out_path),
+        "excluded_labels": list(exclude_labels),
+        "excluded_samples": recorded.tips_m.shape[0] - train.tips_m.shape[0],
+        "runtime_use": RUNTIME_NOTE,
     }
     rpath = report_path(out_path)
     atomic_write_text(rpath, json.dumps(report, indent=2) + "\n")

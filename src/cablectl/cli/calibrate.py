@@ -66,10 +66,19 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
             )
             q.add_argument(
                 "--model",
-                default="cc-cable+coupling+hysteresis",
+                default=None,
                 help="with --robot-file: BASE[+OPTION...], BASE one of cc, cc-inextensible, "
                 "cc-cable, linear, statics; OPTIONs routing, coupling, friction, gravity, links, "
-                "hysteresis (default cc-cable+coupling+hysteresis; see calibration/mocap.py)",
+                "hysteresis, release, bendplay, residual (default "
+                "cc-cable+coupling+links+hysteresis+residual; see calibration/mocap.py)",
+            )
+            q.add_argument(
+                "--exclude-label",
+                action="append",
+                default=[],
+                metavar="TEXT",
+                help="with --robot-file: leave the reference's samples whose pattern_label "
+                "contains TEXT out of the fit (repeatable; e.g. tendon)",
             )
             q.add_argument(
                 "--max-evaluations",
@@ -98,8 +107,9 @@ def _mocap(args: argparse.Namespace) -> int:
         args.reference,
         args.out,
         validate=args.validate,
-        model=args.model,
         max_evaluations=args.max_evaluations,
+        exclude_labels=tuple(args.exclude_label),
+        **({} if args.model is None else {"model": args.model}),
     )
     f = run.fit
     line = (

@@ -15,14 +15,21 @@ import pytest
 
 from cablectl.calibration.mocap import (
     MODELS,
+    MocapFit,
     Recording,
+    bend_play,
+    description_model,
     error_stats,
     fit_recording,
+    fit_residual,
     initial_parameters,
     play_operator,
     predict_tips_m,
     predict_with_description,
     read_recording,
+    residual_features,
+    select_samples,
+    split_by_time,
 )
 from cablectl.cli import main
 from cablectl.errors import ConfigError
@@ -110,12 +117,13 @@ def test_every_model_predicts_and_its_fit_round_trips(model: str, tmp_path: Path
     rec = _synthetic("cc", _truth("cc"), 40, seed=6)
     fit = fit_recording(d, rec, validation=rec, model=model, max_evaluations=1)
     assert np.isfinite(fit.train.rmse_mm)
-    assert fit.description.mechanics.model == model
+    assert fit.description.mechanics.model == description_model(model)
     again = RobotDescription.from_toml_str(fit.description.to_toml_str())
     assert again == fit.description
-    # the fitted file alone predicts what the fit did
+    # the fitted file alone (and, for the calibration-only options, the report's
+    # parameters) predicts what the fit did
     np.testing.assert_allclose(
-        predict_with_description(again, rec),
+        predict_with_description(again, rec, model=model, calibration=fit.parameters),
         predict_tips_m(d, model, fit.parameters, rec),
         rtol=0,
         atol=1e-9,
@@ -262,3 +270,85 @@ def test_real_recording_cc_matches_the_anchor() -> None:
     assert fit.validation is not None
     # the README's anchor for calibrated constant curvature: 12.5-12.8 mm
     assert fit.validation.rmse_mm < 13.5
+
+
+def test_bend_play_holds_within_its_radius_and_drags_beyond() -> None:
+    x = np.zeros((5, 1, 2))
+    x[:, 0, 0] = [0.0, 0.05, 0.2, 0.1, -0.2]
+    y = bend_play(x, np.array([0.1]))
+    np.testing.assert_allclose(y[:, 0, 0], [0.0, 0.0, 0.1, 0.1, -0.1])
+    np.testing.assert_allclose(y[:, 0, 1], 0.0)
+    # in 2-D the output trails the input at the radius, along the line between them
+    z = np.zeros((2, 1, 2))
+    z[1, 0] = [0.3, 0.4]
+    np.testing.assert_allclose(bend_play(z, np.array([0.1]))[1, 0], [0.24, 0.32])
+
+
+def test_residual_features_remember_the_last_motion() -> None:
+    d = np.array([[0.0], [2.0], [1.5], [-1.0]])
+    phi = residual_features(d)
+    assert phi.shape == (4, 4)
+    np.testing.assert_allclose(phi[:, 0], 1.0)
+    np.testing.assert_allclose(phi[:, 1], d[:, 0] / 5.0)
+    np.testing.assert_allclose(phi[:, 2], np.maximum(d[:, 0], 0.0) / 5.0)
+    # +1 after a pay-out (release), -1 after a pull, in between inside the play
+    np.testing.assert_allclose(phi[:, 3], [0.0, 1.0, 0.0, -1.0])
+
+
+def test_residual_stage_learns_a_bend_correction_that_generalises() -> None:
+    d = RobotDescription.from_toml(FTDCR)
+    model = "cc-cable+residual"
+    truth = {k: v.copy() for k, v in initial_parameters(d, model).items()}
+    base = _truth("cc")
+    for k in ("base_position_mm", "base_rotation_rad", "marker_offset_mm"):
+        truth[k] = base[k]
+    rng = np.random.default_rng(11)
+    w = np.zeros_like(truth["residual_w"]).reshape(-1, 2 * d.segment_count)
+    w[19:28] = rng.normal(0.0, 0.004, (9, 2 * d.segment_count))  # on the direction memory
+    w[1:10] = rng.normal(0.0, 0.004, (9, 2 * d.segment_count))
+    truth["residual_w"] = w.ravel()
+    train = _synthetic(model, truth, 200, seed=12)
+    held = _synthetic(model, truth, 80, seed=13)
+    # the physics stage at its truth: what the correction alone must explain
+    physics = {k: tuple(float(x) for x in np.atleast_1d(v)) for k, v in truth.items()}
+    del physics["residual_w"]
+    plain = predict_tips_m(d, "cc-cable", physics, held)
+    before = error_stats(plain, held.tips_m).rmse_mm
+    stats = error_stats(plain, held.tips_m)
+    start = MocapFit("cc-cable", d, physics, stats, stats, 0)
+    fit = fit_residual(d, model, start, train, held, ridge=1e-6)
+    assert fit.validation is not None
+    assert before > 1.0  # the correction matters
+    assert fit.validation.rmse_mm < 0.05 * before
+
+
+def test_split_and_select() -> None:
+    rec = Recording(
+        np.arange(10.0),
+        ("a_tendon",) * 3 + ("seg",) * 7,
+        np.zeros((10, 9)),
+        np.zeros((10, 3)),
+    )
+    first, last = split_by_time(rec, 0.2)
+    assert first.timestamps_s.tolist() == list(np.arange(8.0))
+    assert last.timestamps_s.tolist() == [8.0, 9.0]
+    kept = select_samples(rec, exclude_labels=("tendon",))
+    assert kept.labels == ("seg",) * 7
+    assert kept.positions_mm.shape == (7, 9)
+    with pytest.raises(ConfigError, match="cannot hold out"):
+        split_by_time(rec, 1.0)
+    with pytest.raises(ConfigError, match="no samples left"):
+        select_samples(rec, exclude_labels=("a", "seg"))
+
+
+def test_calibration_options_need_their_parameters() -> None:
+    d = RobotDescription.from_toml(FTDCR)
+    rec = _synthetic("cc", _truth("cc"), 40, seed=7)
+    fit = fit_recording(d, rec, model="cc-cable+release", max_evaluations=1)
+    assert fit.description.mechanics.model == "cc-cable"
+    with pytest.raises(ConfigError, match="needs the parameters"):
+        predict_with_description(fit.description, rec, model="cc-cable+release")
+    with pytest.raises(ConfigError, match="not the description's"):
+        predict_with_description(fit.description, rec, model="cc+release")
+    with pytest.raises(ConfigError, match="distinct"):
+        fit_recording(d, rec, model="cc-cable+release+release")

@@ -99,6 +99,7 @@ __all__ = [
     "description_model",
     "error_stats",
     "fit_recording",
+    "fit_residual",
     "initial_parameters",
     "parse_mocap_model",
     "play_operator",
@@ -127,26 +128,33 @@ MODELS = (
     "linear+gravity+links+hysteresis",
     "statics",
     "statics+hysteresis",
+    "cc-cable+coupling+links+hysteresis+measured+release",
+    "cc-cable+coupling+links+hysteresis+bendplay",
+    "cc-cable+coupling+links+hysteresis+measured+release+residual",
 )
 """The models the tests try; any ``base+options`` of :func:`parse_mocap_model` is accepted."""
 BENCHMARK_MODELS = (
     "cc",
-    "cc-cable+hysteresis",
     "cc-cable+coupling+links+hysteresis",
-    "cc-cable+coupling+links+hysteresis+bendplay",
     "cc-cable+coupling+links+hysteresis+release",
     "cc-cable+coupling+links+hysteresis+residual",
-    "cc-cable+coupling+links+hysteresis+release+residual",
+    "cc-cable+coupling+links+hysteresis+measured",
+    "cc-cable+coupling+links+hysteresis+measured+release",
+    "cc-cable+coupling+links+hysteresis+measured+residual",
+    "cc-cable+coupling+links+hysteresis+measured+release+residual",
 )
 """The models ``benchmarks/bench_mocap.py`` compares (the slow ``statics`` ones were tried
 before and left out: see the README)."""
-DEFAULT_MODEL = "cc-cable+coupling+links+hysteresis+residual"
+DEFAULT_MODEL = "cc-cable+coupling+links+hysteresis+measured+release+residual"
 """The model ``calibrate model --robot-file`` fits unless told: the best on the holdout."""
 _PER_SEGMENT = ("cc", "cc-inextensible")
-CALIBRATION_OPTIONS = ("release", "bendplay", "residual")
+CALIBRATION_OPTIONS = ("measured", "release", "bendplay", "residual")
 """Options only the calibration knows (their parameters are in the fit's report, not yet in
 the description's ``[mechanics]``): ``bendplay`` is the friction deadband of every segment's
 bend, see :func:`bend_play`."""
+
+
+_CALIBRATION_BLOCKS = frozenset({"release_gain", "bend_play_mrad", "residual_w"})
 
 
 def parse_mocap_model(name: str) -> tuple[str, frozenset[str], frozenset[str]]:
@@ -586,11 +594,15 @@ class _Problem:
         d = self.description
         n, c = d.segment_count, d.cable_count
         mech = d.mechanics
+        # +measured: the geometry stays near the description's (lengths within 10 %, the
+        # marker within 4 mm, straight links of at most 5 mm): the data must be explained by
+        # the mechanics, not by a robot of other proportions
+        held = "measured" in self.extras
         blocks = [
             _block("base_position_mm", np.array(mech.base_position_m) * 1e3, 300.0, 10.0),
             _block("base_rotation_rad", mech.base_rotation_vector_rad, math.pi, 0.1),
-            _block("marker_offset_mm", mech.marker_offset_m * 1e3, 20.0, 1.0),
-            _block("segment_length_scale", np.ones(n), 0.5, 0.05),
+            _block("marker_offset_mm", mech.marker_offset_m * 1e3, 4.0 if held else 20.0, 1.0),
+            _block("segment_length_scale", np.ones(n), 0.1 if held else 0.5, 0.05),
         ]
         if self.base in _PER_SEGMENT:
             # per segment: one turn of its cable set and one gain
@@ -627,7 +639,13 @@ class _Problem:
             blocks.append(_block("gravity_um", [0.0, 0.0, -1.0], 100.0, 1.0))
         if "links" in self.options:
             blocks.append(
-                _Block("link_mm", np.full(n, 2.0), np.zeros(n), np.full(n, 40.0), np.ones(n))
+                _Block(
+                    "link_mm",
+                    np.full(n, 2.0),
+                    np.zeros(n),
+                    np.full(n, 5.0 if held else 40.0),
+                    np.ones(n),
+                )
             )
         if "hysteresis" in self.options:
             blocks.append(
@@ -635,7 +653,7 @@ class _Problem:
             )
         if "release" in self.extras:
             blocks.append(
-                _Block("release_gain", np.ones(c), np.zeros(c), np.full(c, 2.0), np.full(c, 0.1))
+                _Block("release_gain", np.ones(c), np.zeros(c), np.full(c, 4.0), np.full(c, 0.1))
             )
         if "residual" in self.extras:
             size = (1 + 3 * c) * 2 * n
@@ -880,7 +898,7 @@ def fit_recording(
     max_evaluations: int = 100,
     start: MocapFit | None = None,
     robust_scale_mm: float | None = None,
-    residual_ridge: float = 1e-3,
+    residual_ridge: float = 1e-5,
     progress: Callable[[int, float], None] | None = None,
 ) -> MocapFit:
     """Fit ``model`` (one of :data:`MODELS`) to ``train``; score it on ``validation``.
@@ -904,7 +922,7 @@ def fit_recording(
             robust_scale_mm=robust_scale_mm,
             progress=progress,
         )
-        return _fit_residual(description, model, first, train, validation, residual_ridge)
+        return fit_residual(description, model, first, train, validation, residual_ridge)
     if train.positions_mm.shape[1] != description.cable_count:
         raise ConfigError("the recording's columns do not match the robot's cables")
     problem = _Problem(description, model)
@@ -955,7 +973,7 @@ def fit_recording(
     return MocapFit(model, fitted, params, train_stats, val_stats, count[0])
 
 
-def _fit_residual(
+def fit_residual(
     description: RobotDescription,
     model: str,
     physics: MocapFit,
@@ -965,7 +983,9 @@ def _fit_residual(
     iterations: int = 8,
     step_rad: float = 1e-6,
 ) -> MocapFit:
-    """The ``+residual`` stage: with the physics model's parameters fixed, the linear bend
+    """Fit the ``+residual`` stage of ``model`` on top of a fitted physics model.
+
+    With the physics model's parameters (``physics``) fixed, the linear bend
     correction ``features @ W`` by Gauss-Newton (the marker's Jacobian in the bends by finite
     differences, one vectorised call per bend component) with a ridge of ``ridge`` times the
     mean diagonal of the normal matrix (features scaled to about 1)."""
@@ -1112,7 +1132,7 @@ def predict_with_description(
     name = mech.model if model is None else model
     if description_model(name) != mech.model:
         raise ConfigError(f"model {name!r} is not the description's {mech.model!r}")
-    values |= dict(calibration or {})
+    values |= {k: v for k, v in (calibration or {}).items() if k in _CALIBRATION_BLOCKS}
     problem = _Problem(fitted, name)
     needed = {b.name for b in problem.layout.blocks}
     missing = needed - set(values)

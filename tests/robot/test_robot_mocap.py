@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from cablectl.calibration.mocap import (
+    DEFAULT_MODEL,
     MODELS,
     MocapFit,
     Recording,
@@ -352,3 +353,42 @@ def test_calibration_options_need_their_parameters() -> None:
         predict_with_description(fit.description, rec, model="cc+release")
     with pytest.raises(ConfigError, match="distinct"):
         fit_recording(d, rec, model="cc-cable+release+release")
+
+
+_REAL = pytest.mark.skipif(
+    not (MOCAP_DIR / "ftdcr_v4" / "train.csv").exists(),
+    reason=f"no motion-capture data at {MOCAP_DIR} (set CABLECTL_MOCAP_DIR)",
+)
+
+
+@_REAL
+def test_real_recording_residual_beats_its_physics_on_the_holdout_quick() -> None:
+    """Quick tier: every 4th operating sample, cc physics + residual, scored on the last 20 %."""
+    d = RobotDescription.from_toml(FTDCR)
+    rec = select_samples(
+        read_recording(MOCAP_DIR / "ftdcr_v4" / "train.csv", d), exclude_labels=("tendon",)
+    )
+    first, held = split_by_time(rec, 0.2)
+    every = Recording(
+        first.timestamps_s[::4], first.labels[::4], first.positions_mm[::4], first.tips_m[::4]
+    )
+    physics = fit_recording(d, every, validation=held, model="cc", max_evaluations=30)
+    fit = fit_residual(d, "cc+residual", physics, every, held, ridge=1e-3)
+    assert physics.validation is not None
+    assert fit.validation is not None
+    assert fit.validation.rmse_mm < physics.validation.rmse_mm - 0.5
+
+
+@_REAL
+@pytest.mark.slow
+def test_real_recording_default_model_beats_the_anchors() -> None:
+    """Slow tier: the default model on all of train (less the single-tendon pulls)."""
+    d = RobotDescription.from_toml(FTDCR)
+    train = select_samples(
+        read_recording(MOCAP_DIR / "ftdcr_v4" / "train.csv", d), exclude_labels=("tendon",)
+    )
+    val = read_recording(MOCAP_DIR / "ftdcr_v4" / "val.csv", d)
+    fit = fit_recording(d, train, validation=val, model=DEFAULT_MODEL, max_evaluations=100)
+    assert fit.validation is not None
+    # the anchors: calibrated constant curvature 12.5-12.8 mm, the authors' MuJoCo 12.11 mm
+    assert fit.validation.rmse_mm < 12.0

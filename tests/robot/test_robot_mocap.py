@@ -392,3 +392,21 @@ def test_real_recording_default_model_beats_the_anchors() -> None:
     assert fit.validation is not None
     # the anchors: calibrated constant curvature 12.5-12.8 mm, the authors' MuJoCo 12.11 mm
     assert fit.validation.rmse_mm < 12.0
+
+
+def test_slack_model_a_released_tendon_does_not_push() -> None:
+    d = RobotDescription.from_toml(FTDCR)
+    model = "linear+measured+slack"
+    p = initial_parameters(d, model)
+    p["log_bend_weight"] = np.full(d.segment_count, -3.0)
+    pos = np.zeros((4, d.cable_count))
+    pos[1, 0] = 3.0  # tendon 0 paid out alone: slack, no bend
+    pos[2, 0] = -2.0  # tendon 0 pulled, its antagonists held: they resist
+    pos[3, 0] = -2.0  # ... and released: the pull bends the segment further
+    pos[3, 1:3] = 3.0
+    rec = Recording(np.arange(4.0), ("t",) * 4, pos, np.zeros((4, 3)))
+    tips = predict_tips_m(d, model, p, rec)
+    moved = np.linalg.norm(tips - tips[0], axis=1) * 1e3
+    assert moved[1] < 1.0  # the hinge is smoothed over 20 um: a trace of pull remains
+    assert moved[2] > 5.0
+    assert moved[3] > 1.2 * moved[2]

@@ -131,6 +131,8 @@ MODELS = (
     "cc-cable+coupling+links+hysteresis+measured+release",
     "cc-cable+coupling+links+hysteresis+bendplay",
     "cc-cable+coupling+links+hysteresis+measured+release+residual",
+    "linear+measured+slack",
+    "linear+links+hysteresis+measured+release+residual",
 )
 """The models the tests try; any ``base+options`` of :func:`parse_mocap_model` is accepted."""
 BENCHMARK_MODELS = (
@@ -142,19 +144,25 @@ BENCHMARK_MODELS = (
     "cc-cable+coupling+links+hysteresis+measured+release",
     "cc-cable+coupling+links+hysteresis+measured+residual",
     "cc-cable+coupling+links+hysteresis+measured+release+residual",
+    "linear+links+hysteresis+measured",
+    "linear+links+hysteresis+measured+slack",
+    "linear+links+hysteresis+measured+release",
+    "linear+links+hysteresis+measured+release+residual",
 )
 """The models ``benchmarks/bench_mocap.py`` compares (the slow ``statics`` ones were tried
 before and left out: see the README)."""
-DEFAULT_MODEL = "cc-cable+coupling+links+hysteresis+measured+release+residual"
+DEFAULT_MODEL = "linear+links+hysteresis+measured+release+residual"
 """The model ``calibrate model --robot-file`` fits unless told: the best on the holdout."""
 _PER_SEGMENT = ("cc", "cc-inextensible")
-CALIBRATION_OPTIONS = ("measured", "release", "bendplay", "residual")
+CALIBRATION_OPTIONS = ("measured", "slack", "release", "bendplay", "residual")
 """Options only the calibration knows (their parameters are in the fit's report, not yet in
 the description's ``[mechanics]``): ``bendplay`` is the friction deadband of every segment's
 bend, see :func:`bend_play`."""
 
 
-_CALIBRATION_BLOCKS = frozenset({"release_gain", "bend_play_mrad", "residual_w"})
+_CALIBRATION_BLOCKS = frozenset(
+    {"release_gain", "bend_play_mrad", "residual_w", "release_slack_mm", "log_cable_stiffness"}
+)
 
 
 def parse_mocap_model(name: str) -> tuple[str, frozenset[str], frozenset[str]]:
@@ -473,6 +481,52 @@ def _inextensible_arcs(change_m: FloatArray, m: RoutedModel) -> FloatArray:
     return u_to_arcs(u)
 
 
+def _slack_arcs(
+    change_m: FloatArray,
+    m: RoutedModel,
+    log_weight: FloatArray,
+    log_cable_stiffness: FloatArray,
+    slack_m: FloatArray,
+    iterations: int = 12,
+    smooth_m: float = 2e-5,
+) -> FloatArray:
+    """Shapes (T, N, 3) at rest length: the elastic equilibrium of tendons that go slack.
+
+    Minimises ``sum_c w_c h(A_c k - a_c - slack_c)^2 / 2 + sum_j lambda_j |k_j|^2 / 2`` per
+    sample, with ``A`` the cables' length change per bend (as in ``linear``), ``a_c`` the
+    commanded change, ``w_c = 10**log_cable_stiffness_c`` (the tendon and servo's stiffness,
+    relative) and ``h`` a smoothed hinge (width ``smooth_m``): a tendon pulls only when its
+    path is longer than what its actuator leaves it, so a released tendon goes slack and a
+    pulled one is resisted by the taut others in proportion to their stiffness. Convex: damped
+    Gauss-Newton from the straight shape, a fixed number of steps (deterministic).
+    """
+    n = m.segment_count
+    a = np.zeros((m.cable_count, 2 * n))
+    for j in range(n):
+        s = float(m.rest_length_m[j])
+        a[:, 2 * j] = -s * m.hole_x_m[:, j] * m.passes[:, j]
+        a[:, 2 * j + 1] = -s * m.hole_y_m[:, j] * m.passes[:, j]
+    w = 10.0**log_cable_stiffness
+    typical = float(np.mean(np.diag(a.T @ a)))
+    reg = np.repeat(10.0**log_weight, 2) * typical
+    target = change_m + slack_m
+    k = np.zeros((change_m.shape[0], 2 * n))
+    eye = np.diag(reg)
+    for _ in range(iterations):
+        stretch = k @ a.T - target
+        root = np.sqrt(stretch * stretch + smooth_m * smooth_m)
+        h = 0.5 * (stretch + root)
+        dh = 0.5 * (1.0 + stretch / root)
+        grad = (w * h * dh) @ a + k * reg
+        hess = a.T @ ((w * dh * dh)[:, :, None] * a) + eye
+        k = k - np.linalg.solve(hess, grad[..., None])[..., 0]
+    u = np.empty((change_m.shape[0], n, 3))
+    u[..., 0] = m.rest_length_m
+    u[..., 1] = k[:, 0::2]
+    u[..., 2] = k[:, 1::2]
+    return u_to_arcs(u)
+
+
 def _linear_arcs(
     change_m: FloatArray,
     m: RoutedModel,
@@ -651,6 +705,11 @@ class _Problem:
             blocks.append(
                 _Block("play_mm", np.full(c, 0.5), np.zeros(c), np.full(c, 8.0), np.full(c, 0.3))
             )
+        if "slack" in self.extras:
+            if self.base != "linear":
+                raise ConfigError("the slack option needs the linear model")
+            blocks.append(_block("release_slack_mm", np.zeros(c), 5.0, 0.3))
+            blocks.append(_block("log_cable_stiffness", np.zeros(c), 3.0, 0.3))
         if "release" in self.extras:
             blocks.append(
                 _Block("release_gain", np.ones(c), np.zeros(c), np.full(c, 4.0), np.full(c, 0.1))
@@ -715,7 +774,17 @@ class _Problem:
             if "gravity_um" in p:
                 # given in the tracker frame (where "down" is one fixed direction)
                 gravity = self.base_pose(p)[0].T @ (p["gravity_um"] * 1e-6)
-            arcs = _linear_arcs(-m.sign * 1e-3 * gain * disp, m, p["log_bend_weight"], gravity)
+            change = -m.sign * 1e-3 * gain * disp
+            if "release_slack_mm" in p:
+                arcs = _slack_arcs(
+                    change,
+                    m,
+                    p["log_bend_weight"],
+                    p["log_cable_stiffness"],
+                    1e-3 * p["release_slack_mm"],
+                )
+            else:
+                arcs = _linear_arcs(change, m, p["log_bend_weight"], gravity)
         elif self.base.startswith("cc"):
             change = -m.sign * 1e-3 * gain * disp
             arcs = (

@@ -207,9 +207,12 @@ def test_cli_robot_file_writes_fit_and_report(
     for name, seed, count in (("train", 4, 150), ("val", 5, 40)):
         rec = _synthetic("cc", truth, count, seed)
         lines = [",".join(["timestamp", "pattern_label", *cols, "tip_x", "tip_y", "tip_z"])]
-        for t, p, tip in zip(rec.timestamps_s, rec.positions_mm, rec.tips_m * 1e3, strict=True):
+        for i, (t, p, tip) in enumerate(
+            zip(rec.timestamps_s, rec.positions_mm, rec.tips_m * 1e3, strict=True)
+        ):
+            label = "rep1_tendon0_pull" if i < 10 else "syn"
             lines.append(
-                ",".join([repr(float(t)), "syn", *map(repr, p.tolist()), *map(repr, tip.tolist())])
+                ",".join([repr(float(t)), label, *map(repr, p.tolist()), *map(repr, tip.tolist())])
             )
         (tmp_path / f"{name}.csv").write_text("\n".join(lines) + "\n")
     out = tmp_path / "fitted.toml"
@@ -229,6 +232,8 @@ def test_cli_robot_file_writes_fit_and_report(
             "cc",
             "--max-evaluations",
             "40",
+            "--exclude-label",
+            "tendon",
         ]
     )
     assert code == 0
@@ -239,6 +244,8 @@ def test_cli_robot_file_writes_fit_and_report(
     report = json.loads(out.with_suffix(".json").read_text())
     assert report["validation"]["rmse_mm"] < 1e-2
     assert set(report["validation"]) >= {"rmse_mm", "median_mm", "p95_mm"}
+    assert report["excluded_samples"] == 10
+    assert report["train"]["count"] == 140
 
 
 def test_cli_validate_needs_robot_file(capsys: pytest.CaptureFixture[str]) -> None:

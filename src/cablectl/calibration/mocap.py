@@ -55,6 +55,25 @@ models, from the simplest to the one that explains the data best:
     the play the cable is on, so the same actuator positions reach different tips on a pull
     and on a release.
 
+Options only the calibration knows (:data:`CALIBRATION_OPTIONS`; their parameters are in
+the fit's report until ``[mechanics]`` has fields for them):
+
+``+measured``
+    The geometry stays near the description's: segment lengths within 10 %, the marker
+    within 4 mm, straight links of at most 5 mm.
+``+release``
+    Per cable a gain on the paid-out (positive) part of its displacement, apart from the
+    pull: a released tendon goes partly slack.
+``+slack`` (``linear`` only)
+    Tendons that cannot push: per cable a slack length and a stiffness, the bends the
+    convex elastic equilibrium of the taut ones (:func:`_slack_arcs`).
+``+bendplay``
+    A friction deadband of fitted radius around every segment's bend (:func:`bend_play`).
+``+residual``
+    A linear bend correction per segment on :func:`residual_features` (a constant, each
+    actuator's displacement, its paid-out part, its direction memory), fitted by
+    ridge-regularised Gauss-Newton with the physics model fixed (:func:`fit_residual`).
+
 The fitted description carries the geometry (hole angles, length offsets) and the extras in
 ``[mechanics]``; :func:`predict_with_description` evaluates a fitted description (a file)
 on a recording, :func:`predict_tips_m` a model with explicit parameters.

@@ -1,9 +1,11 @@
-# Builds the cablectl Uno sketch with plain avr-gcc against the Debian Arduino core (the way
+# Builds the cablectl sketch (the Uno, or with BOARD=mega the Mega 2560) with plain avr-gcc against the Debian Arduino core (the way
 # the Arduino IDE does: core objects in core.a, sketch objects linked against it), and the
 # host test harness of the codec and board logic.
 #
 #   make              AVR build: $(BUILD)/cablectl.elf and .hex, size report and limits
-#   make check-size   fail if flash > 32256 bytes (Optiboot leaves that) or RAM > 2048 bytes
+#   make BOARD=mega   the same for the Arduino Mega 2560 (12 channels), default BUILD=build-mega
+#   make check-size   fail if flash > 32256 bytes (Optiboot leaves that) or RAM > 2048 bytes;
+#                     on the Mega 253952 (the stk500v2 bootloader takes 8 KiB) and 8192
 #   make host         $(BUILD)/host/fw_harness (g++, with sanitizers)
 #   make sim          $(BUILD)/sim/simrun: the ELF in simavr (needs libsimavr-dev)
 #   make flash        avrdude upload to $(PORT)
@@ -13,17 +15,33 @@
 
 SKETCH      := cablectl
 SKETCH_DIR  := arduino/$(SKETCH)
-BUILD       ?= build
+BOARD       ?= uno
 ARDUINO_AVR ?= /usr/share/arduino/hardware/arduino/avr
 CORE_DIR    := $(ARDUINO_AVR)/cores/arduino
-VARIANT_DIR := $(ARDUINO_AVR)/variants/standard
-
-MCU         := atmega328p
 F_CPU       := 16000000L
+PORT        ?= /dev/ttyACM0
+
+ifeq ($(BOARD),uno)
+BUILD       ?= build
+VARIANT_DIR := $(ARDUINO_AVR)/variants/standard
+MCU         := atmega328p
+BOARD_DEF   := ARDUINO_AVR_UNO
 FLASH_MAX   := 32256
 RAM_MAX     := 2048
 RAM_WARN    := 1536
-PORT        ?= /dev/ttyACM0
+AVRDUDE     := -p atmega328p -c arduino -b 115200
+else ifeq ($(BOARD),mega)
+BUILD       ?= build-mega
+VARIANT_DIR := $(ARDUINO_AVR)/variants/mega
+MCU         := atmega2560
+BOARD_DEF   := ARDUINO_AVR_MEGA2560
+FLASH_MAX   := 253952
+RAM_MAX     := 8192
+RAM_WARN    := 6144
+AVRDUDE     := -p atmega2560 -c wiring -b 115200 -D
+else
+$(error BOARD must be uno or mega, not $(BOARD))
+endif
 
 BUILD_ID    ?= $(or $(shell git rev-parse --short=8 HEAD 2>/dev/null | sed 's/^/0x/'),0)
 
@@ -35,7 +53,7 @@ AVR_SIZE    := avr-size
 HOST_CXX    ?= g++
 SANITIZE    ?= -fsanitize=address,undefined -fno-sanitize-recover=all
 
-AVR_DEFS    := -mmcu=$(MCU) -DF_CPU=$(F_CPU) -DARDUINO=10807 -DARDUINO_AVR_UNO -DARDUINO_ARCH_AVR
+AVR_DEFS    := -mmcu=$(MCU) -DF_CPU=$(F_CPU) -DARDUINO=10807 -D$(BOARD_DEF) -DARDUINO_ARCH_AVR
 AVR_INC     := -I$(CORE_DIR) -I$(VARIANT_DIR)
 AVR_OPT     := -Os -g -ffunction-sections -fdata-sections -MMD
 AVR_CXXSTD  := -std=gnu++11 -fno-exceptions -fno-threadsafe-statics
@@ -102,7 +120,7 @@ size: $(ELF)
 	$(AVR_SIZE) $<
 
 # avr-size (Berkeley): text data bss. Flash holds text + data (the .data initialisers), RAM
-# holds data + bss; the stack grows down into what is left of the 2048 bytes.
+# holds data + bss; the stack grows down into what is left of the 2048 (Mega: 8192) bytes.
 check-size: $(ELF)
 	@$(AVR_SIZE) $(ELF)
 	@$(AVR_SIZE) $(ELF) | awk -v fmax=$(FLASH_MAX) -v rmax=$(RAM_MAX) -v rwarn=$(RAM_WARN) \
@@ -110,8 +128,8 @@ check-size: $(ELF)
 	    printf "flash: %d of %d bytes (%.1f%%)\n", flash, fmax, 100 * flash / fmax; \
 	    printf "ram: %d of %d bytes (%.1f%%), %d left for the stack\n", ram, rmax, 100 * ram / rmax, rmax - ram; \
 	    bad = 0; \
-	    if (flash > fmax) { print "FAIL: flash exceeds the Uno limit"; bad = 1 } \
-	    if (ram > rmax) { print "FAIL: RAM exceeds the Uno limit"; bad = 1 } \
+	    if (flash > fmax) { print "FAIL: flash exceeds the board limit"; bad = 1 } \
+	    if (ram > rmax) { print "FAIL: RAM exceeds the board limit"; bad = 1 } \
 	    else if (ram > rwarn) print "WARNING: static RAM above " rwarn " bytes leaves little stack"; \
 	    exit bad }'
 
@@ -135,7 +153,7 @@ $(SIMRUN): sim/simrun.c
 	$(CC) -std=gnu11 -O2 -Wall -Wextra -I$(SIMAVR_INC) $< -o $@ -lsimavr -lm
 
 flash: $(HEX)
-	avrdude -p atmega328p -c arduino -P $(PORT) -b 115200 -U flash:w:$(HEX):i
+	avrdude $(AVRDUDE) -P $(PORT) -U flash:w:$(HEX):i
 
 clean:
 	rm -rf $(BUILD)

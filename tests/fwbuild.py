@@ -41,20 +41,30 @@ def _source_key() -> str:
     return digest.hexdigest()[:16]
 
 
-def shared_build(target: str, product: str) -> Path:
-    """``make -C firmware <target>`` once per source state on this machine; the product's path.
+def shared_build(target: str, product: str, board: str = "uno") -> Path:
+    """``make -C firmware BOARD=<board> <target>`` once per source state; the product's path.
 
     The build directory is keyed by :func:`_source_key` under the temporary directory, and a
-    lock makes pytest-xdist's workers (and later runs) wait for one build and reuse it.
+    lock makes pytest-xdist's workers (and later runs) wait for one build and reuse it. The
+    build's output is kept beside the product as ``make.log``.
     """
-    build = Path(tempfile.gettempdir()) / f"cablectl-fw-{_source_key()}-{target}"
+    suffix = target if board == "uno" else f"{board}-{target}"
+    build = Path(tempfile.gettempdir()) / f"cablectl-fw-{_source_key()}-{suffix}"
     out = build / product
     with open(f"{build}.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         if not out.is_file():
             staging = Path(tempfile.mkdtemp(prefix="cablectl-fw-build-"))
             proc = subprocess.run(
-                ["make", "-C", str(REPO_ROOT / "firmware"), f"BUILD={staging}", "-j2", target],
+                [
+                    "make",
+                    "-C",
+                    str(REPO_ROOT / "firmware"),
+                    f"BUILD={staging}",
+                    f"BOARD={board}",
+                    "-j2",
+                    target,
+                ],
                 capture_output=True,
                 text=True,
                 timeout=300,
@@ -63,28 +73,29 @@ def shared_build(target: str, product: str) -> Path:
             if proc.returncode != 0:
                 shutil.rmtree(staging, ignore_errors=True)
                 raise AssertionError(
-                    f"make -C firmware {target} failed:\n{proc.stdout}\n{proc.stderr}"
+                    f"make -C firmware BOARD={board} {target} failed:\n{proc.stdout}\n{proc.stderr}"
                 )
+            (staging / "make.log").write_text(proc.stdout + proc.stderr)
             shutil.rmtree(build, ignore_errors=True)
             os.replace(staging, build)
     return out
 
 
 @functools.cache
-def _build() -> tuple[Path, Path]:
-    elf = shared_build("all", "cablectl.elf")
+def _build(board: str) -> tuple[Path, Path]:
+    elf = shared_build("all", "cablectl.elf", board)
     with open(f"{elf.parent}.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)  # simrun is compiled (once) into the same directory
         simrun = build_simrun(elf.parent)
     return elf, simrun
 
 
-def firmware_backend() -> tuple[Path, Path]:
-    """(ELF, simrun executable); skips (locally) or fails (CI) if they cannot be built."""
+def firmware_backend(board: str = "uno") -> tuple[Path, Path]:
+    """(ELF for ``board``, simrun); skips (locally) or fails (CI) if they cannot be built."""
     require_tool("avr-gcc", "avr-g++", "avr-objcopy", "avr-size", "make", "cc")
     why = simavr_available()
     if why is not None:
         if IN_CI:
             pytest.fail(f"required in CI: {why}")
         pytest.skip(why)
-    return _build()
+    return _build(board)

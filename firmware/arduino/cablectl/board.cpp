@@ -317,7 +317,7 @@ void Board::check_watchdog(uint32_t now_us) {
 
 void Board::apply_outputs() {
     for (uint8_t ch = 0; ch < CHANNELS; ++ch) {
-        const uint8_t bit = (uint8_t)(1u << ch);
+        const ChannelMask bit = (ChannelMask)(1u << ch);
         int16_t duty = commanded_[ch];
         if (state_ != ARMED || estop_ || watchdog_tripped_ || !have_raw_ ||
             ((rail_mask_ | suspect_mask_) & bit)) {
@@ -416,49 +416,49 @@ void Board::on_sample(const uint16_t sums[CHANNELS], uint8_t k, uint32_t time_us
     // of the button during an acquisition reads some channels at the low rail and not the
     // others. A channel newly at the low rail is therefore held at 0 at once but latched (and
     // reported) only when the next sample confirms it; the high rail latches at once.
-    uint8_t low = 0;
-    uint8_t high = 0;
+    ChannelMask low = 0;
+    ChannelMask high = 0;
     for (uint8_t ch = 0; ch < CHANNELS; ++ch) {
-        if (raw_[ch] <= cfg_.rail_low) low |= (uint8_t)(1u << ch);
-        if (raw_[ch] >= cfg_.rail_high) high |= (uint8_t)(1u << ch);
+        if (raw_[ch] <= cfg_.rail_low) low |= (ChannelMask)(1u << ch);
+        if (raw_[ch] >= cfg_.rail_high) high |= (ChannelMask)(1u << ch);
     }
-    const uint8_t new_rail = (uint8_t)((high | (low & low_seen_mask_)) & ~rail_mask_);
-    suspect_mask_ = (uint8_t)(low & ~low_seen_mask_ & ~rail_mask_);
+    const ChannelMask new_rail = (ChannelMask)((high | (low & low_seen_mask_)) & ~rail_mask_);
+    suspect_mask_ = (ChannelMask)(low & ~low_seen_mask_ & ~rail_mask_);
     low_seen_mask_ = low;
 
-    uint8_t new_limit = 0;
-    uint8_t limit = 0;
+    ChannelMask new_limit = 0;
+    ChannelMask limit = 0;
     for (uint8_t ch = 0; ch < CHANNELS; ++ch) {
-        const uint8_t bit = (uint8_t)(1u << ch);
+        const ChannelMask bit = (ChannelMask)(1u << ch);
         const uint16_t raw = raw_[ch];
         // A limit is held from the reading reaching it until it is back inside by the
         // hysteresis (protocol.md §1.5), so noise at the boundary neither chatters the drive
         // nor repeats the FAULT. A rail-latched (or suspect) channel's reading is not trusted.
         if ((rail_mask_ | new_rail | suspect_mask_) & bit) {
-            at_max_mask_ = (uint8_t)(at_max_mask_ & ~bit);
-            at_min_mask_ = (uint8_t)(at_min_mask_ & ~bit);
+            at_max_mask_ = (ChannelMask)(at_max_mask_ & ~bit);
+            at_min_mask_ = (ChannelMask)(at_min_mask_ & ~bit);
             continue;
         }
         if (raw >= cfg_.soft_max[ch]) {
             at_max_mask_ |= bit;
         } else if ((uint16_t)(raw + SOFT_LIMIT_HYSTERESIS) < cfg_.soft_max[ch]) {
-            at_max_mask_ = (uint8_t)(at_max_mask_ & ~bit);
+            at_max_mask_ = (ChannelMask)(at_max_mask_ & ~bit);
         }
         if (raw <= cfg_.soft_min[ch]) {
             at_min_mask_ |= bit;
         } else if (raw > (uint16_t)(cfg_.soft_min[ch] + SOFT_LIMIT_HYSTERESIS)) {
-            at_min_mask_ = (uint8_t)(at_min_mask_ & ~bit);
+            at_min_mask_ = (ChannelMask)(at_min_mask_ & ~bit);
         }
-        limit |= (uint8_t)((at_max_mask_ | at_min_mask_) & bit);
+        limit |= (ChannelMask)((at_max_mask_ | at_min_mask_) & bit);
     }
-    new_limit = (uint8_t)(limit & ~limit_mask_);
+    new_limit = (ChannelMask)(limit & ~limit_mask_);
     rail_mask_ |= new_rail;
     limit_mask_ = limit;
 
     apply_outputs();  // the pins first, then the reports
 
     for (uint8_t ch = 0; ch < CHANNELS; ++ch) {
-        const uint8_t bit = (uint8_t)(1u << ch);
+        const ChannelMask bit = (ChannelMask)(1u << ch);
         if (new_rail & bit) send_fault(FAULT_SENSOR_RAIL, ch, raw_[ch], time_us);
         if (new_limit & bit) send_fault(FAULT_SOFT_LIMIT, ch, raw_[ch], time_us);
     }

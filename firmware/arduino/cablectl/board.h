@@ -91,14 +91,14 @@ class Board {
     uint8_t estop_frames_;    // ... and the decoder has accepted this many ESTOPs ...
     uint8_t estop_frames_at_cut_;  // ... of which this many before that byte
     bool estop_button_;  // the latest sample read every channel at the low rail (the button)
-    uint8_t low_seen_mask_;  // channels at the low rail in the latest sample (R-RAIL-CONFIRM)
-    uint8_t suspect_mask_;   // newly at the low rail, unconfirmed: held at 0, not latched
+    proto::ChannelMask low_seen_mask_;  // channels at the low rail in the latest sample (R-RAIL-CONFIRM)
+    proto::ChannelMask suspect_mask_;   // newly at the low rail, unconfirmed: held at 0, not latched
     bool watchdog_tripped_;
     bool watchdog_armed_;  // a valid MOTOR since the latest HELLO: only then can it trip
-    uint8_t rail_mask_;
-    uint8_t limit_mask_;
-    uint8_t at_max_mask_;  // held at soft_max until back inside by SOFT_LIMIT_HYSTERESIS
-    uint8_t at_min_mask_;  // held at soft_min likewise
+    proto::ChannelMask rail_mask_;
+    proto::ChannelMask limit_mask_;
+    proto::ChannelMask at_max_mask_;  // held at soft_max until back inside by SOFT_LIMIT_HYSTERESIS
+    proto::ChannelMask at_min_mask_;  // held at soft_min likewise
     uint8_t last_motor_seq_;
     uint32_t last_motor_us_;
 

@@ -34,7 +34,7 @@ bool hal_adc_disarm();
 
 // True once, when the armed acquisition has finished; then `sums[ch]` holds the sum of its
 // `oversample` conversions of channel ch (at most 16 x 1023).
-bool hal_adc_poll(uint16_t sums[6]);
+bool hal_adc_poll(uint16_t sums[]);
 
 // Next received byte, if any. `*estop_cut` is set when the receive interrupt took this byte
 // for the last one of an ESTOP frame and has switched every output off already

@@ -1,7 +1,10 @@
-// hal.h on the Arduino Uno (ATmega328P, 16 MHz): PWM and direction pins, interrupt-driven
-// ADC acquisition, a direct USART driver, the hardware watchdog and the reset cause.
+// hal.h on the Arduino Uno (ATmega328P) and the Arduino Mega 2560 (ATmega2560), both 16 MHz:
+// PWM and direction pins, interrupt-driven ADC acquisition, a direct USART driver, the
+// hardware watchdog and the reset cause. The build's -mmcu selects the board; what differs
+// (pins, timers, the ADC's channel select, the USART vectors, the bootloader's reset-cause
+// hand-over) is under `#if CABLECTL_MEGA`, the rest is shared.
 //
-// Pin map (also in cablectl.ino and firmware/README.md):
+// Uno pin map (also in cablectl.ino and firmware/README.md):
 //
 //   channel  PWM pin (timer output)  DIR pin  SoftPot
 //   0        D3   (OC2B)             D2       A0
@@ -19,6 +22,26 @@
 // pin, so none is left to time the samples: the sample instants are scheduled on micros()
 // (board.cpp), and the conversions then run back to back from the ADC interrupt.
 //
+// Mega 2560 pin map (12 channels; also in firmware/README.md):
+//
+//   channel  PWM pin (timer output)  DIR pin     SoftPot
+//   0        D2   (OC3B, PE4)        D22 (PA0)   A0
+//   1        D3   (OC3C, PE5)        D23 (PA1)   A1
+//   2        D5   (OC3A, PE3)        D24 (PA2)   A2
+//   3        D6   (OC4A, PH3)        D25 (PA3)   A3
+//   4        D7   (OC4B, PH4)        D26 (PA4)   A4
+//   5        D8   (OC4C, PH5)        D27 (PA5)   A5
+//   6        D9   (OC2B, PH6)        D28 (PA6)   A6
+//   7        D10  (OC2A, PB4)        D29 (PA7)   A7
+//   8        D11  (OC1A, PB5)        D30 (PC7)   A8  (ADC8: MUX5 in ADCSRB)
+//   9        D12  (OC1B, PB6)        D31 (PC6)   A9
+//   10       D46  (OC5A, PL3)        D32 (PC5)   A10
+//   11       D45  (OC5B, PL4)        D33 (PC4)   A11
+//
+// Timer0 (and so D4/D13, its outputs) is left to millis()/micros() as on the Uno; D13 keeps
+// the LED. Timers 1, 3, 4 and 5 run fast 8-bit PWM (WGM 5) and Timer2 fast PWM (WGM 3), all
+// /64: every channel at 976.6 Hz, as on the Uno. D0/D1 (USART0) are the link.
+//
 // Why not HardwareSerial: it drops bytes silently when its RX buffer is full and never
 // reports a UART overrun, but FAULT RX_OVERFLOW must be reported; and its write() blocks
 // when the TX buffer is full, whereas telemetry must be dropped instead. The driver below
@@ -35,6 +58,16 @@
 #include "hal_avr.h"
 #include "proto.h"
 #include "pwm_seq.h"
+
+#if defined(__AVR_ATmega2560__)
+#define CABLECTL_MEGA 1
+#elif defined(__AVR_ATmega328P__)
+#define CABLECTL_MEGA 0
+#else
+#error "cablectl's hal_avr.cpp supports the ATmega328P (Uno) and the ATmega2560 (Mega 2560)"
+#endif
+
+using proto::CHANNELS;
 
 // ---------------------------------------------------------------- reset cause
 
@@ -71,6 +104,16 @@ void hal_capture_reset() {
 }
 
 uint8_t hal_reset_cause() {
+#if CABLECTL_MEGA
+    // The Mega 2560's stk500v2 bootloader (with Arduino's "issue 181" watchdog fix) reads
+    // MCUSR, clears it, stops the watchdog and, after a watchdog reset, jumps straight to the
+    // sketch; it hands nothing over in R2 (which its own code may have used for anything). So:
+    // 1. MCUSR, which holds the flags only without a bootloader (ISP-flashed), reads 0 through
+    //    it. 2. R2 is ignored. 3. The marker the watchdog interrupt leaves (a hang with
+    //    interrupts enabled). Limit: through the bootloader a hang with interrupts blocked
+    //    loses the watchdog cause (reads 0), and power-on and external resets read 0 too.
+    uint8_t cause = (uint8_t)(cablectl_mcusr_at_boot & 0x0F);
+#else
     // 1. MCUSR itself, when no bootloader cleared it (no bootloader, or Optiboot 7 and 8,
     //    which keep it). 2. Otherwise R2, if a bootloader handed the flags over there
     //    (Optiboot 4.6 to 6.x clear MCUSR and pass it in R2) and this is a warm start (RAM
@@ -85,6 +128,7 @@ uint8_t hal_reset_cause() {
         (cablectl_r2_at_boot & 0xF0) == 0) {
         cause = (uint8_t)(cablectl_r2_at_boot & 0x07);  // WDRF from R2: see 2. above
     }
+#endif
     if (wdt_fired_marker == WDT_FIRED_MAGIC) cause |= 0x08;  // WDRF
     wdt_fired_marker = 0;
     warm_marker = WARM_MAGIC;
@@ -93,11 +137,21 @@ uint8_t hal_reset_cause() {
 
 // ---------------------------------------------------------------- outputs (pwm_seq.h)
 
+#if CABLECTL_MEGA
+static void pwm_off_all() {
+    TCCR1A &= (uint8_t) ~(_BV(COM1A1) | _BV(COM1B1));
+    TCCR2A &= (uint8_t) ~(_BV(COM2A1) | _BV(COM2B1));
+    TCCR3A &= (uint8_t) ~(_BV(COM3A1) | _BV(COM3B1) | _BV(COM3C1));
+    TCCR4A &= (uint8_t) ~(_BV(COM4A1) | _BV(COM4B1) | _BV(COM4C1));
+    TCCR5A &= (uint8_t) ~(_BV(COM5A1) | _BV(COM5B1));
+}
+#else
 static void pwm_off_all() {
     TCCR0A &= (uint8_t) ~(_BV(COM0A1) | _BV(COM0B1));
     TCCR1A &= (uint8_t) ~(_BV(COM1A1) | _BV(COM1B1));
     TCCR2A &= (uint8_t) ~(_BV(COM2A1) | _BV(COM2B1));
 }
+#endif
 
 static uint8_t saved_sreg;
 void pwm_hw_lock() {
@@ -106,6 +160,110 @@ void pwm_hw_lock() {
 }
 void pwm_hw_unlock() { SREG = saved_sreg; }
 
+#if CABLECTL_MEGA
+// The PWM pin of each channel, as in the pin map at the top.
+bool pwm_hw_pin_high(uint8_t ch) {
+    switch (ch) {
+        case 0: return PINE & _BV(PE4);
+        case 1: return PINE & _BV(PE5);
+        case 2: return PINE & _BV(PE3);
+        case 3: return PINH & _BV(PH3);
+        case 4: return PINH & _BV(PH4);
+        case 5: return PINH & _BV(PH5);
+        case 6: return PINH & _BV(PH6);
+        case 7: return PINB & _BV(PB4);
+        case 8: return PINB & _BV(PB5);
+        case 9: return PINB & _BV(PB6);
+        case 10: return PINL & _BV(PL3);
+        case 11: return PINL & _BV(PL4);
+        default: return false;
+    }
+}
+
+static volatile bool estop_cut;  // the RX interrupt switched the outputs off (R-ESTOP-ISR)
+
+static inline void set_bits(volatile uint8_t& reg, uint8_t mask, bool on) {
+    if (on) reg |= mask; else reg &= (uint8_t)~mask;
+}
+
+void pwm_hw_connect(uint8_t ch, bool on) {
+    // atomic: the RX interrupt's ESTOP clears these same registers (read-modify-write)
+    const uint8_t sreg = SREG;
+    cli();
+    if (!(on && estop_cut)) {  // nothing drives until the board has seen that ESTOP
+        switch (ch) {
+            case 0: set_bits(TCCR3A, _BV(COM3B1), on); break;
+            case 1: set_bits(TCCR3A, _BV(COM3C1), on); break;
+            case 2: set_bits(TCCR3A, _BV(COM3A1), on); break;
+            case 3: set_bits(TCCR4A, _BV(COM4A1), on); break;
+            case 4: set_bits(TCCR4A, _BV(COM4B1), on); break;
+            case 5: set_bits(TCCR4A, _BV(COM4C1), on); break;
+            case 6: set_bits(TCCR2A, _BV(COM2B1), on); break;
+            case 7: set_bits(TCCR2A, _BV(COM2A1), on); break;
+            case 8: set_bits(TCCR1A, _BV(COM1A1), on); break;
+            case 9: set_bits(TCCR1A, _BV(COM1B1), on); break;
+            case 10: set_bits(TCCR5A, _BV(COM5A1), on); break;
+            case 11: set_bits(TCCR5A, _BV(COM5B1), on); break;
+            default: break;
+        }
+    }
+    SREG = sreg;
+}
+
+void pwm_hw_pin_output(uint8_t ch, bool output) {
+    // DDRH and DDRL are outside the I/O space (no SBI/CBI); only the main loop writes them.
+    switch (ch) {
+        case 0: set_bits(DDRE, _BV(PE4), output); break;
+        case 1: set_bits(DDRE, _BV(PE5), output); break;
+        case 2: set_bits(DDRE, _BV(PE3), output); break;
+        case 3: set_bits(DDRH, _BV(PH3), output); break;
+        case 4: set_bits(DDRH, _BV(PH4), output); break;
+        case 5: set_bits(DDRH, _BV(PH5), output); break;
+        case 6: set_bits(DDRH, _BV(PH6), output); break;
+        case 7: set_bits(DDRB, _BV(PB4), output); break;
+        case 8: set_bits(DDRB, _BV(PB5), output); break;
+        case 9: set_bits(DDRB, _BV(PB6), output); break;
+        case 10: set_bits(DDRL, _BV(PL3), output); break;
+        case 11: set_bits(DDRL, _BV(PL4), output); break;
+        default: break;
+    }
+}
+
+void pwm_hw_write_ocr(uint8_t ch, uint8_t v) {
+    switch (ch) {
+        case 0: OCR3B = v; break;
+        case 1: OCR3C = v; break;
+        case 2: OCR3A = v; break;
+        case 3: OCR4A = v; break;
+        case 4: OCR4B = v; break;
+        case 5: OCR4C = v; break;
+        case 6: OCR2B = v; break;
+        case 7: OCR2A = v; break;
+        case 8: OCR1A = v; break;
+        case 9: OCR1B = v; break;
+        case 10: OCR5A = v; break;
+        case 11: OCR5B = v; break;
+        default: break;
+    }
+}
+
+uint8_t pwm_hw_counter(uint8_t ch) {
+    if (ch < 3) return TCNT3L;
+    if (ch < 6) return TCNT4L;
+    if (ch < 8) return TCNT2;
+    if (ch < 10) return TCNT1L;
+    return TCNT5L;
+}
+
+void pwm_hw_write_dir(uint8_t ch, bool positive) {
+    // D22..D29 are PA0..PA7, D30..D33 are PC7..PC4.
+    if (ch < 8) {
+        set_bits(PORTA, (uint8_t)_BV(ch), positive);
+    } else if (ch < 12) {
+        set_bits(PORTC, (uint8_t)_BV(15 - ch), positive);
+    }
+}
+#else
 // The PWM pin of each channel: D3 (PD3), D5 (PD5), D6 (PD6), D9 (PB1), D10 (PB2), D11 (PB3).
 bool pwm_hw_pin_high(uint8_t ch) {
     switch (ch) {
@@ -182,6 +340,7 @@ void pwm_hw_write_dir(uint8_t ch, bool positive) {
         default: break;
     }
 }
+#endif
 
 void hal_set_output(uint8_t ch, int16_t duty_permille) { pwm::set(ch, duty_permille, micros()); }
 
@@ -206,7 +365,7 @@ void hal_estop_cut_release() { estop_cut = false; }
 // GND input (result unused) with the prescaler that brings the instant closest (104 us steps
 // while far, then 26 us, then 13 us), and the interrupt that finds the instant (about) due
 // starts the acquisition: within ~16 us of the instant, whatever the main loop is doing.
-static volatile uint16_t adc_sum[6];
+static volatile uint16_t adc_sum[CHANNELS];
 static volatile uint8_t adc_ch;
 static volatile uint8_t adc_left;  // conversions left on this channel, the thrown-away one included
 static volatile uint8_t adc_rounds;
@@ -217,12 +376,27 @@ static uint8_t adc_acq_ps;  // prescaler bits of the acquisition's conversions
 enum { ADC_IDLE = 0, ADC_ARMED = 1, ADC_RUNNING = 2 };
 
 static const uint8_t ADMUX_AVCC = _BV(REFS0);  // AVcc reference, right-adjusted result
+#if CABLECTL_MEGA
+static const uint8_t ADMUX_GND = 0x1F;  // MUX5..0 = 011111: 0 V, a conversion as a delay
+#else
 static const uint8_t ADMUX_GND = 0x0F;        // MUX3..0 = 1111: 0 V, a conversion as a delay
+#endif
 static const uint8_t ADCSRA_BASE = _BV(ADEN) | _BV(ADIE);
 static const uint8_t ADPS_125K = _BV(ADPS2) | _BV(ADPS1) | _BV(ADPS0);  // /128: 104 us
 static const uint8_t ADPS_250K = _BV(ADPS2) | _BV(ADPS1);               // /64: 52 us
 static const uint8_t ADPS_500K = _BV(ADPS2) | _BV(ADPS0);               // /32: 26 us
 static const uint8_t ADPS_1M = _BV(ADPS2);                              // /16: 13 us
+
+// Input `ch` (0..CHANNELS-1) for the next conversion, with the ADC idle. The Mega's ADC8..15
+// have MUX5 (in ADCSRB) set; ADCSRB's other bits (auto trigger source) stay 0.
+static inline void adc_select(uint8_t ch) {
+#if CABLECTL_MEGA
+    ADCSRB = ch >= 8 ? _BV(MUX5) : 0;
+    ADMUX = ADMUX_AVCC | (ch & 7);
+#else
+    ADMUX = ADMUX_AVCC | ch;
+#endif
+}
 
 // With the ADC idle: start the acquisition if its instant is due, else one GND conversion
 // that ends nearer to it.
@@ -230,11 +404,14 @@ static void adc_tick() {
     const int32_t left_us = (int32_t)(adc_start_at - micros());
     if (left_us <= 4) {  // micros() counts in 4 us steps
         adc_phase = ADC_RUNNING;
-        ADMUX = ADMUX_AVCC | 0;
+        adc_select(0);
         ADCSRA = ADCSRA_BASE | adc_acq_ps | _BV(ADSC);
         return;
     }
     const uint8_t ps = left_us > 240 ? ADPS_125K : left_us > 40 ? ADPS_500K : ADPS_1M;
+#if CABLECTL_MEGA
+    ADCSRB = 0;
+#endif
     ADMUX = ADMUX_AVCC | ADMUX_GND;
     ADCSRA = ADCSRA_BASE | ps | _BV(ADSC);
 }
@@ -242,7 +419,7 @@ static void adc_tick() {
 void hal_adc_arm(uint32_t start_us, uint8_t oversample, bool fast) {
     const uint8_t sreg = SREG;
     cli();
-    for (uint8_t ch = 0; ch < 6; ++ch) adc_sum[ch] = 0;
+    for (uint8_t ch = 0; ch < CHANNELS; ++ch) adc_sum[ch] = 0;
     adc_ch = 0;
     adc_rounds = oversample ? oversample : 1;
     adc_left = (uint8_t)(adc_rounds + 1);
@@ -275,22 +452,22 @@ ISR(ADC_vect) {
     uint8_t left = adc_left;
     if (left <= adc_rounds) adc_sum[ch] += value;  // else: the thrown-away conversion
     if (--left == 0) {
-        if (++ch == 6) {
+        if (++ch == CHANNELS) {
             adc_phase = ADC_IDLE;
             adc_done = true;
             return;
         }
         adc_ch = ch;
         left = (uint8_t)(adc_rounds + 1);
-        ADMUX = ADMUX_AVCC | ch;  // no conversion is running: safe to switch the input now
+        adc_select(ch);  // no conversion is running: safe to switch the input now
     }
     adc_left = left;
     ADCSRA |= _BV(ADSC);
 }
 
-bool hal_adc_poll(uint16_t sums[6]) {
+bool hal_adc_poll(uint16_t sums[]) {
     if (!adc_done) return false;
-    for (uint8_t ch = 0; ch < 6; ++ch) sums[ch] = adc_sum[ch];
+    for (uint8_t ch = 0; ch < CHANNELS; ++ch) sums[ch] = adc_sum[ch];
     adc_done = false;
     return true;
 }
@@ -319,7 +496,15 @@ static bool ends_estop(uint8_t byte) {
     return crc == (uint16_t)(rx_window[3] | (uint16_t)rx_window[4] << 8);
 }
 
-ISR(USART_RX_vect) {
+#if CABLECTL_MEGA
+#define CABLECTL_RX_vect USART0_RX_vect
+#define CABLECTL_UDRE_vect USART0_UDRE_vect
+#else
+#define CABLECTL_RX_vect USART_RX_vect
+#define CABLECTL_UDRE_vect USART_UDRE_vect
+#endif
+
+ISR(CABLECTL_RX_vect) {
     const uint8_t status = UCSR0A;
     const uint8_t byte = UDR0;
     if (status & _BV(DOR0)) rx_lost = true;  // the UART overran before this byte
@@ -347,7 +532,7 @@ ISR(USART_RX_vect) {
     rx_head = next;
 }
 
-ISR(USART_UDRE_vect) {
+ISR(CABLECTL_UDRE_vect) {
     const uint8_t tail = tx_tail;
     if (tail == tx_head) {
         UCSR0B &= (uint8_t)~_BV(UDRIE0);
@@ -438,6 +623,67 @@ void hal_idle(uint32_t quiet_us) {
 
 // ---------------------------------------------------------------- init
 
+#if CABLECTL_MEGA
+void hal_init() {
+    // Outputs low before they become outputs: PWM pins (PE3-5, PH3-6, PB4-6, PL3-4) and the
+    // direction pins (PA0-7, PC4-7).
+    PORTE &= (uint8_t) ~(_BV(PE3) | _BV(PE4) | _BV(PE5));
+    PORTH &= (uint8_t) ~(_BV(PH3) | _BV(PH4) | _BV(PH5) | _BV(PH6));
+    PORTB &= (uint8_t) ~(_BV(PB4) | _BV(PB5) | _BV(PB6));
+    PORTL &= (uint8_t) ~(_BV(PL3) | _BV(PL4));
+    PORTA = 0;
+    PORTC &= 0x0F;
+    DDRE |= _BV(PE3) | _BV(PE4) | _BV(PE5);
+    DDRH |= _BV(PH3) | _BV(PH4) | _BV(PH5) | _BV(PH6);
+    DDRB |= _BV(PB4) | _BV(PB5) | _BV(PB6);
+    DDRL |= _BV(PL3) | _BV(PL4);
+    DDRA = 0xFF;
+    DDRC |= 0xF0;
+    pwm_off_all();
+
+    // Timers 1, 3, 4, 5: fast PWM 8-bit (WGM 5), /64. Timer2: fast PWM (WGM 3), /64. Timer0
+    // untouched (the core's millis()/micros()).
+    TCCR1A = _BV(WGM10);
+    TCCR1B = _BV(WGM12) | _BV(CS11) | _BV(CS10);
+    TCCR3A = _BV(WGM30);
+    TCCR3B = _BV(WGM32) | _BV(CS31) | _BV(CS30);
+    TCCR4A = _BV(WGM40);
+    TCCR4B = _BV(WGM42) | _BV(CS41) | _BV(CS40);
+    TCCR5A = _BV(WGM50);
+    TCCR5B = _BV(WGM52) | _BV(CS51) | _BV(CS50);
+    TCCR2A = _BV(WGM21) | _BV(WGM20);
+    TCCR2B = _BV(CS22);
+    // As on the Uno: Timer1 and Timer2 a third of a period apart from Timer0, so their
+    // overflow interrupts and Timer0's wake an idle loop every 341 us.
+    {
+        const uint8_t sreg = SREG;
+        cli();
+        const uint8_t t0 = TCNT0;
+        TCNT1 = (uint8_t)(t0 + 85 + 1);
+        TCNT2 = (uint8_t)(t0 + 171 + 1);
+        SREG = sreg;
+    }
+    TIMSK1 = _BV(TOIE1);
+    TIMSK2 = _BV(TOIE2);
+
+    // ADC: as on the Uno; the digital buffers of A0..A11 (ADC0..7 in DIDR0, ADC8..11 in DIDR2)
+    // off.
+    DIDR0 = 0xFF;
+    DIDR2 = 0x0F;
+    ADCSRB = 0;
+    ADMUX = ADMUX_AVCC;
+    ADCSRA = ADCSRA_BASE | ADPS_125K;
+
+    // USART0: 250000 baud 8N1, UBRR0 = 3 (exact at 16 MHz), as on the Uno.
+    UCSR0A = 0;
+    UBRR0 = 3;
+    UCSR0C = _BV(UCSZ01) | _BV(UCSZ00);
+    UCSR0B = _BV(RXEN0) | _BV(TXEN0) | _BV(RXCIE0);
+
+    wdt_enable(WDTO_250MS);
+    hal_feed_watchdog();
+}
+#else
 void hal_init() {
     // Outputs low before they become outputs: PWM and direction pins.
     PORTD &= (uint8_t) ~(_BV(PD2) | _BV(PD3) | _BV(PD4) | _BV(PD5) | _BV(PD6) | _BV(PD7));
@@ -482,5 +728,6 @@ void hal_init() {
     wdt_enable(WDTO_250MS);
     hal_feed_watchdog();
 }
+#endif
 
 #endif  // __AVR__

@@ -88,6 +88,24 @@ uint8_t encode_frame(uint8_t* out, uint8_t seq, uint8_t type, const uint8_t* pay
 
 // ---------------------------------------------------------------- messages
 
+// Offsets of the fields after a "xC" field (R-CHANNELS: they shift with the channel count).
+const uint8_t CFG_SOFT_MAX = 9 + 2 * CHANNELS;
+const uint8_t CFG_INVERT = 9 + 4 * CHANNELS;
+const uint8_t TEL_DUTY = 4 + 2 * CHANNELS;
+const uint8_t TEL_FLAGS = 4 + 4 * CHANNELS;
+
+// A channel mask: one byte up to 8 channels, else a little-endian u16.
+static inline void put_mask(uint8_t* p, ChannelMask v) {
+    if (MASK_SIZE == 1) {
+        p[0] = (uint8_t)v;
+    } else {
+        put_u16(p, (uint16_t)v);
+    }
+}
+static inline ChannelMask get_mask(const uint8_t* p) {
+    return MASK_SIZE == 1 ? (ChannelMask)p[0] : (ChannelMask)get_u16(p);
+}
+
 uint8_t pack_hello(const Hello& m, uint8_t* p) {
     p[0] = m.protocol_version;
     return HELLO_SIZE;
@@ -110,9 +128,9 @@ uint8_t pack_config(const Config& m, uint8_t* p) {
     put_u16(p + 7, m.rail_high);
     for (uint8_t i = 0; i < CHANNELS; ++i) {
         put_u16(p + 9 + 2 * i, m.soft_min[i]);
-        put_u16(p + 21 + 2 * i, m.soft_max[i]);
+        put_u16(p + CFG_SOFT_MAX + 2 * i, m.soft_max[i]);
     }
-    p[33] = m.invert_mask;
+    put_mask(p + CFG_INVERT, m.invert_mask);
     return CONFIG_SIZE;
 }
 void unpack_config(const uint8_t* p, Config& m) {
@@ -123,9 +141,9 @@ void unpack_config(const uint8_t* p, Config& m) {
     m.rail_high = get_u16(p + 7);
     for (uint8_t i = 0; i < CHANNELS; ++i) {
         m.soft_min[i] = get_u16(p + 9 + 2 * i);
-        m.soft_max[i] = get_u16(p + 21 + 2 * i);
+        m.soft_max[i] = get_u16(p + CFG_SOFT_MAX + 2 * i);
     }
-    m.invert_mask = p[33];
+    m.invert_mask = get_mask(p + CFG_INVERT);
 }
 
 uint8_t pack_ping(const Ping& m, uint8_t* p) {
@@ -160,24 +178,24 @@ uint8_t pack_telemetry(const Telemetry& m, uint8_t* p) {
     put_u32(p, m.board_time_us);
     for (uint8_t i = 0; i < CHANNELS; ++i) {
         put_u16(p + 4 + 2 * i, m.raw[i]);
-        put_i16(p + 16 + 2 * i, m.duty[i]);
+        put_i16(p + TEL_DUTY + 2 * i, m.duty[i]);
     }
-    p[28] = m.state_flags;
-    p[29] = m.rail_mask;
-    p[30] = m.limit_mask;
-    p[31] = m.last_motor_seq;
+    p[TEL_FLAGS] = m.state_flags;
+    put_mask(p + TEL_FLAGS + 1, m.rail_mask);
+    put_mask(p + TEL_FLAGS + 1 + MASK_SIZE, m.limit_mask);
+    p[TEL_FLAGS + 1 + 2 * MASK_SIZE] = m.last_motor_seq;
     return TELEMETRY_SIZE;
 }
 void unpack_telemetry(const uint8_t* p, Telemetry& m) {
     m.board_time_us = get_u32(p);
     for (uint8_t i = 0; i < CHANNELS; ++i) {
         m.raw[i] = get_u16(p + 4 + 2 * i);
-        m.duty[i] = get_i16(p + 16 + 2 * i);
+        m.duty[i] = get_i16(p + TEL_DUTY + 2 * i);
     }
-    m.state_flags = p[28];
-    m.rail_mask = p[29];
-    m.limit_mask = p[30];
-    m.last_motor_seq = p[31];
+    m.state_flags = p[TEL_FLAGS];
+    m.rail_mask = get_mask(p + TEL_FLAGS + 1);
+    m.limit_mask = get_mask(p + TEL_FLAGS + 1 + MASK_SIZE);
+    m.last_motor_seq = p[TEL_FLAGS + 1 + 2 * MASK_SIZE];
 }
 
 uint8_t pack_ack(const Ack& m, uint8_t* p) {

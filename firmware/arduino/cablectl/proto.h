@@ -12,17 +12,39 @@
 
 namespace proto {
 
+// The board's channel count C (protocol.md R-CHANNELS): 12 on the Mega 2560, else 6 (the Uno,
+// and the host harness). A build may set CABLECTL_CHANNELS itself (1..16).
+#ifndef CABLECTL_CHANNELS
+#if defined(__AVR_ATmega2560__)
+#define CABLECTL_CHANNELS 12
+#else
+#define CABLECTL_CHANNELS 6
+#endif
+#endif
+
 const uint8_t PROTOCOL_VERSION = 1;
-const uint8_t CHANNELS = 6;
+const uint8_t CHANNELS = CABLECTL_CHANNELS;
+// A channel bit mask: u8 on the wire up to 8 channels, u16 from 9.
+#if CABLECTL_CHANNELS > 8
+typedef uint16_t ChannelMask;
+#else
+typedef uint8_t ChannelMask;
+#endif
+const uint8_t MASK_SIZE = sizeof(ChannelMask);
 const uint8_t SYNC = 0x7E;
 const uint8_t MIN_FRAME_LEN = 6;
-const uint8_t MAX_FRAME_LEN = 64;
 const uint8_t FRAME_OVERHEAD = 6;  // LEN, SEQ, TYPE, CRC lo, CRC hi, SYNC
 const uint16_t ADC_MAX = 16368;    // 1023 x 16: raw units are 1/16 of an ADC count
 // A held soft limit releases once the reading is this far back inside (2 ADC counts); CONFIG
 // refuses a soft window (soft_max - soft_min) that is not wider than this.
 const uint16_t SOFT_LIMIT_HYSTERESIS = 32;
 const int16_t DUTY_MAX = 1000;     // per mille of full scale
+
+// <avr/io.h> of the ATmega2560 names port G's input register PING; this file's PING is the
+// message type (the firmware never reads port G).
+#ifdef PING
+#undef PING
+#endif
 
 enum MsgType {
     HELLO = 0x01,
@@ -41,17 +63,19 @@ enum MsgType {
 
 // Payload sizes N (frame LEN = N + 6).
 const uint8_t HELLO_SIZE = 1;
-const uint8_t MOTOR_SIZE = 12;
-const uint8_t CONFIG_SIZE = 34;
+const uint8_t MOTOR_SIZE = 2 * CHANNELS;
+const uint8_t CONFIG_SIZE = 9 + 4 * CHANNELS + MASK_SIZE;
 const uint8_t ESTOP_SIZE = 0;
 const uint8_t CLEAR_SIZE = 0;
 const uint8_t PING_SIZE = 4;
 const uint8_t IDENTIFY_SIZE = 14;
-const uint8_t TELEMETRY_SIZE = 32;
+const uint8_t TELEMETRY_SIZE = 6 + 4 * CHANNELS + 2 * MASK_SIZE;
 const uint8_t ACK_SIZE = 2;
 const uint8_t NACK_SIZE = 3;
 const uint8_t FAULT_SIZE = 8;
 const uint8_t PONG_SIZE = 8;
+// 64, or the longest frame of this channel count (protocol.md §1.2: a 12-channel CONFIG is 65).
+const uint8_t MAX_FRAME_LEN = CONFIG_SIZE + FRAME_OVERHEAD > 64 ? CONFIG_SIZE + FRAME_OVERHEAD : 64;
 const uint8_t MAX_PAYLOAD = MAX_FRAME_LEN - FRAME_OVERHEAD;
 
 enum Direction { HOST_TO_BOARD = 0, BOARD_TO_HOST = 1 };
@@ -118,7 +142,7 @@ struct Config {
     uint16_t rail_high;
     uint16_t soft_min[CHANNELS];
     uint16_t soft_max[CHANNELS];
-    uint8_t invert_mask;
+    ChannelMask invert_mask;
 };
 struct Ping {
     uint32_t token;
@@ -138,8 +162,8 @@ struct Telemetry {
     uint16_t raw[CHANNELS];
     int16_t duty[CHANNELS];
     uint8_t state_flags;
-    uint8_t rail_mask;
-    uint8_t limit_mask;
+    ChannelMask rail_mask;
+    ChannelMask limit_mask;
     uint8_t last_motor_seq;
 };
 struct Ack {

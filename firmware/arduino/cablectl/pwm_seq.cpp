@@ -1,6 +1,8 @@
 // PWM/direction sequencing: see pwm_seq.h.
 #include "pwm_seq.h"
 
+#include "proto.h"
+
 namespace pwm {
 namespace {
 
@@ -19,8 +21,8 @@ struct Channel {
     uint32_t since_us;  // last stop (OFF_*), or start of cleaning
 };
 
-Channel chans[6];  // zero-initialised: OFF_LOW, nothing wanted, stopped "at time 0"
-bool started[6];   // a channel never stopped needs no dead time
+Channel chans[proto::CHANNELS];  // zero-initialised: OFF_LOW, nothing wanted, stopped "at time 0"
+bool started[proto::CHANNELS];   // a channel never stopped needs no dead time
 
 void stop(uint8_t ch, uint32_t now_us) {
     Channel& c = chans[ch];
@@ -87,7 +89,7 @@ uint8_t compare_value(int16_t duty_permille) {
 }
 
 void set(uint8_t ch, int16_t duty_permille, uint32_t now_us) {
-    if (ch >= 6) return;
+    if (ch >= proto::CHANNELS) return;
     Channel& c = chans[ch];
     const uint8_t v = compare_value(duty_permille);
     if (v == 0) {
@@ -109,11 +111,11 @@ void set(uint8_t ch, int16_t duty_permille, uint32_t now_us) {
 }
 
 void service(uint32_t now_us) {
-    for (uint8_t ch = 0; ch < 6; ++ch) step(ch, now_us);
+    for (uint8_t ch = 0; ch < proto::CHANNELS; ++ch) step(ch, now_us);
 }
 
 void forced_off(uint32_t now_us) {
-    for (uint8_t ch = 0; ch < 6; ++ch) {
+    for (uint8_t ch = 0; ch < proto::CHANNELS; ++ch) {
         Channel& c = chans[ch];
         pwm_hw_write_ocr(ch, 0);
         c.state = OFF_HIGH;
@@ -122,12 +124,12 @@ void forced_off(uint32_t now_us) {
     }
 }
 
-bool driving(uint8_t ch) { return ch < 6 && chans[ch].state == ON; }
+bool driving(uint8_t ch) { return ch < proto::CHANNELS && chans[ch].state == ON; }
 
-bool active(uint8_t ch) { return ch < 6 && chans[ch].want_dir != 0; }
+bool active(uint8_t ch) { return ch < proto::CHANNELS && chans[ch].want_dir != 0; }
 
 bool pending() {
-    for (uint8_t ch = 0; ch < 6; ++ch) {
+    for (uint8_t ch = 0; ch < proto::CHANNELS; ++ch) {
         const Channel& c = chans[ch];
         if (c.state == OFF_HIGH || c.state == CLEANING) return true;
         if (c.state == OFF_LOW && c.want_dir != 0) return true;
@@ -136,7 +138,7 @@ bool pending() {
 }
 
 void reset() {
-    for (uint8_t ch = 0; ch < 6; ++ch) {
+    for (uint8_t ch = 0; ch < proto::CHANNELS; ++ch) {
         chans[ch] = Channel();
         started[ch] = false;
     }

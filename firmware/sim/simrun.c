@@ -1,4 +1,5 @@
-/* Runs the real cablectl ELF in simavr (ATmega328P, 16 MHz) behind a line protocol on
+/* Runs the real cablectl ELF in simavr (ATmega328P, 6 channels, or ATmega2560, 12 channels:
+ * from the ELF's e_flags, avr5 or avr6, or SIMRUN_MCU; 16 MHz) behind a line protocol on
  * stdin/stdout: tests/firmware/test_firmware_simavr.py and the emulator's firmware backend
  * (cablectl.emulator.simavr) drive it. Lockstep (the default): simulated time advances only
  * inside `run`/`step`, so results do not depend on the host's speed. Real time (`rt 1`, the
@@ -31,14 +32,16 @@
  *                          was; with `at`, the stall starts when the PC gets there (e.g. loop())
  *   cli                    clear the I flag (with `jump`: a hang with interrupts blocked)
  *   reset <mcusr>          reset the MCU now with these MCUSR flags (power-on 1, external 2)
- *   boot <none|optiboot44|optiboot6|optiboot8>  what a bootloader does to MCUSR and R2 after
+ *   boot <none|optiboot44|optiboot6|optiboot8|stk500v2>  what a bootloader does to MCUSR and R2 after
  *                          every reset (the application then starts at once, no delay):
  *                          optiboot44 (4.4, the stock Uno's) clears MCUSR, R2 untouched;
  *                          optiboot6 (4.6 to 6.x) clears MCUSR and hands the flags over in
  *                          R2; optiboot8 (7.x, 8) keeps MCUSR and also sets R2. After an
  *                          external reset each runs and leaves through its own watchdog
  *                          reset: optiboot6 then hands over WDRF alone, optiboot8 EXTRF|WDRF
- *                          in R2 with MCUSR = EXTRF (it clears the WDRF it caused)
+ *                          in R2 with MCUSR = EXTRF (it clears the WDRF it caused);
+ *                          stk500v2 (the Mega 2560's) clears MCUSR, hands nothing over and
+ *                          (worst case) leaves 0x0D in R2; it never exits by watchdog
  *   outlog <0|1>           report pin changes in `step`
  *   sleepstat              {"sleep_cycles": n, "cycles": n}
  *   adclog                 {"acq_starts": [cycle, ...], "acq_micros": [us, ...], "conv":
@@ -69,6 +72,9 @@
  *                          late wake: the most the OS ran it late after a sleep; slice max:
  *                          the longest a slice took (slow, or the thread preempted in it);
  *                          yielded: wall time it let other commands have the MCU, since `rt 1`)
+ *
+ *   info                   {"mcu": name, "channels": n}; with 12 channels every <c0..c5>,
+ *                          <d0..d5>, <mV0..mV5> and <r0..r5> above holds 12 values
  *
  * Every reply ends with a line "ok" (or "err <reason>").
  */
@@ -122,7 +128,10 @@ static void outf(const char *fmt, ...) {
     }
 }
 static avr_irq_t *uart_in;
-static avr_irq_t *adc_in[6];
+#define MAXCH 12
+static int nch = 6; /* the board's channels: 6 (atmega328p) or 12 (atmega2560) */
+static const char *mcu_name = "atmega328p";
+static avr_irq_t *adc_in[MAXCH];
 
 static uint8_t rx_q[QUEUE];
 static size_t rx_head, rx_tail;
@@ -140,14 +149,14 @@ static int reset_seen;
 static uint64_t sleep_cycles;
 
 /* ADC inputs */
-static double adc_counts[6] = {511.5, 511.5, 511.5, 511.5, 511.5, 511.5};
+static double adc_counts[MAXCH];
 static double adc_sigma;
-static double adc_rate[6];          /* counts per us, from adc_ref_cycle on (rt mode) */
+static double adc_rate[MAXCH];         /* counts per us, from adc_ref_cycle on (rt mode) */
 static uint64_t adc_ref_cycle;
 #define ADC_EXTRAPOLATE_MAX_US 20000 /* no further: a host that stopped polling */
 static int adc_use_counts;
-static unsigned adc_mv[6] = {2500, 2500, 2500, 2500, 2500, 2500};
-static uint8_t hiz_mask;
+static unsigned adc_mv[MAXCH];
+static uint16_t hiz_mask;
 static int last_mux = -1;
 static unsigned last_value_mv = 0;
 static uint64_t rng_state = 0x9E3779B97F4A7C15ull;
@@ -162,12 +171,12 @@ static struct {
 } conv_log[MAX_ADCLOG];
 static size_t conv_len;
 static int prev_conv_ch = -2;
-#define RX_VECTOR_PC 0x48 /* USART_RX, vector 18, byte address */
+static uint32_t rx_vector_pc = 0x48; /* USART_RX: vector 18 (328P), 25 (2560), byte address */
 static uint64_t rx_isr_log[MAX_ADCLOG];
 static size_t rx_isr_len;
 
 /* bootloader emulation */
-enum { BOOT_NONE, BOOT_OPTI44, BOOT_OPTI6, BOOT_OPTI8 };
+enum { BOOT_NONE, BOOT_OPTI44, BOOT_OPTI6, BOOT_OPTI8, BOOT_STK500V2 };
 static int boot_mode = BOOT_NONE;
 
 /* main-loop stall */
@@ -178,7 +187,7 @@ static uint32_t hang_spin_pc;
 
 /* outputs */
 static int outlog;
-static int16_t out_duty[6];
+static int16_t out_duty[MAXCH];
 static struct {
     uint64_t t_us;
     uint8_t ch;
@@ -281,7 +290,11 @@ static void on_adc_trigger(struct avr_irq_t *irq, uint32_t value, void *param) {
         uint32_t v;
     } e = {.v = value};
     int ch = (int)e.mux.src;
-    int logged = (e.mux.kind == ADC_MUX_SINGLE && ch >= 0 && ch <= 5) ? ch : -1;
+    int slot = ch; /* the adc_in[] simavr reads for this conversion */
+    if (nch > 8 && e.mux.kind == ADC_MUX_SINGLE && (avr->data[0x7B] & 0x08) /* MUX5 */) {
+        ch = 8 + (avr->data[0x7C] & 7); /* ADC8..15: simavr keeps 8 values, see simrun_open */
+    }
+    int logged = (e.mux.kind == ADC_MUX_SINGLE && ch >= 0 && ch < nch) ? ch : -1;
     if (conv_len < MAX_ADCLOG) {
         conv_log[conv_len].cycle = now_cycles();
         conv_log[conv_len].ch = logged;
@@ -315,7 +328,7 @@ static void on_adc_trigger(struct avr_irq_t *irq, uint32_t value, void *param) {
     }
     last_mux = ch;
     last_value_mv = mv;
-    avr_raise_irq(adc_in[ch], mv);
+    avr_raise_irq(adc_in[slot], mv);
 }
 
 static void no_sleep(avr_t *a, avr_cycle_count_t how_long) {
@@ -336,20 +349,36 @@ enum {
     R_OCR1AL = 0x88, R_OCR1BL = 0x8A, R_TCCR2A = 0xB0, R_OCR2A = 0xB3, R_OCR2B = 0xB4,
 };
 
-static const struct {
+typedef struct {
     const char *name;
     uint16_t addr;
-} REGS[] = {
+} reg_t;
+static const reg_t REGS_328P[] = {
     {"PORTB", 0x25},  {"DDRB", 0x24},   {"PORTD", 0x2B},  {"DDRD", 0x2A},  {"TCCR0A", 0x44},
     {"TCCR0B", 0x45}, {"OCR0A", 0x47},  {"OCR0B", 0x48},  {"TCCR1A", 0x80}, {"TCCR1B", 0x81},
     {"OCR1AL", 0x88}, {"OCR1BL", 0x8A}, {"TCCR2A", 0xB0}, {"TCCR2B", 0xB1}, {"OCR2A", 0xB3},
     {"OCR2B", 0xB4},  {"MCUSR", 0x54},  {"WDTCSR", 0x60}, {"UCSR0A", 0xC0}, {"UCSR0B", 0xC1},
     {"UBRR0L", 0xC4}, {"ADCSRA", 0x7A}, {"ADMUX", 0x7C},  {"DIDR0", 0x7E},  {"SMCR", 0x53},
+    {NULL, 0},
 };
+static const reg_t REGS_2560[] = {
+    {"PORTA", 0x22},  {"DDRA", 0x21},   {"PORTB", 0x25},  {"DDRB", 0x24},   {"PORTC", 0x28},
+    {"DDRC", 0x27},   {"PORTE", 0x2E},  {"DDRE", 0x2D},   {"PORTH", 0x102}, {"DDRH", 0x101},
+    {"PORTL", 0x10B}, {"DDRL", 0x10A},  {"TCCR0A", 0x44}, {"TCCR0B", 0x45}, {"TCCR1A", 0x80},
+    {"TCCR1B", 0x81}, {"TCCR2A", 0xB0}, {"TCCR2B", 0xB1}, {"TCCR3A", 0x90}, {"TCCR3B", 0x91},
+    {"TCCR4A", 0xA0}, {"TCCR4B", 0xA1}, {"TCCR5A", 0x120}, {"TCCR5B", 0x121}, {"MCUSR", 0x54},
+    {"WDTCSR", 0x60}, {"UCSR0A", 0xC0}, {"UCSR0B", 0xC1}, {"UBRR0L", 0xC4}, {"ADCSRA", 0x7A},
+    {"ADCSRB", 0x7B}, {"ADMUX", 0x7C},  {"DIDR0", 0x7E},  {"DIDR2", 0x7D},  {"SMCR", 0x53},
+    {"OCR1AL", 0x88}, {"OCR1BL", 0x8A}, {"OCR2A", 0xB3},  {"OCR2B", 0xB4},  {"OCR3AL", 0x98},
+    {"OCR3BL", 0x9A}, {"OCR3CL", 0x9C}, {"OCR4AL", 0xA8}, {"OCR4BL", 0xAA}, {"OCR4CL", 0xAC},
+    {"OCR5AL", 0x128}, {"OCR5BL", 0x12A},
+    {NULL, 0},
+};
+static const reg_t *REGS = REGS_328P;
 
 /* Per channel: compare-output enable (register, bit), OCR, DIR (PORT register, bit), PWM pin
  * DDR (register, bit). Pin map of hal_avr.cpp. */
-static const struct {
+typedef struct {
     uint16_t com_reg;
     uint8_t com_bit;
     uint16_t ocr;
@@ -357,11 +386,27 @@ static const struct {
     uint8_t dir_bit;
     uint16_t ddr_reg;
     uint8_t ddr_bit;
-} CH[6] = {
+} chan_t;
+static const chan_t CH_328P[6] = {
     {R_TCCR2A, 5, R_OCR2B, R_PORTD, 2, R_DDRD, 3},  {R_TCCR0A, 5, R_OCR0B, R_PORTD, 4, R_DDRD, 5},
     {R_TCCR0A, 7, R_OCR0A, R_PORTD, 7, R_DDRD, 6},  {R_TCCR1A, 7, R_OCR1AL, R_PORTB, 0, R_DDRB, 1},
     {R_TCCR1A, 5, R_OCR1BL, R_PORTB, 4, R_DDRB, 2}, {R_TCCR2A, 7, R_OCR2A, R_PORTB, 5, R_DDRB, 3},
 };
+/* The Mega's (data addresses of the ATmega2560): PWM on OC3B/C/A, OC4A/B/C, OC2B/A, OC1A/B,
+ * OC5A/B; DIR on PA0..PA7, PC7..PC4. */
+enum {
+    M_PORTA = 0x22, M_PORTC = 0x28, M_DDRB = 0x24, M_DDRE = 0x2D, M_DDRH = 0x101, M_DDRL = 0x10A,
+    M_TCCR1A = 0x80, M_TCCR2A = 0xB0, M_TCCR3A = 0x90, M_TCCR4A = 0xA0, M_TCCR5A = 0x120,
+};
+static const chan_t CH_2560[12] = {
+    {M_TCCR3A, 5, 0x9A, M_PORTA, 0, M_DDRE, 4},  {M_TCCR3A, 3, 0x9C, M_PORTA, 1, M_DDRE, 5},
+    {M_TCCR3A, 7, 0x98, M_PORTA, 2, M_DDRE, 3},  {M_TCCR4A, 7, 0xA8, M_PORTA, 3, M_DDRH, 3},
+    {M_TCCR4A, 5, 0xAA, M_PORTA, 4, M_DDRH, 4},  {M_TCCR4A, 3, 0xAC, M_PORTA, 5, M_DDRH, 5},
+    {M_TCCR2A, 5, 0xB4, M_PORTA, 6, M_DDRH, 6},  {M_TCCR2A, 7, 0xB3, M_PORTA, 7, M_DDRB, 4},
+    {M_TCCR1A, 7, 0x88, M_PORTC, 7, M_DDRB, 5},  {M_TCCR1A, 5, 0x8A, M_PORTC, 6, M_DDRB, 6},
+    {M_TCCR5A, 7, 0x128, M_PORTC, 5, M_DDRL, 3}, {M_TCCR5A, 5, 0x12A, M_PORTC, 4, M_DDRL, 4},
+};
+static const chan_t *CH = CH_328P;
 
 /* The duty the pins of channel ch drive, in per mille: ceil(OCR x 1000 / 255) (the inverse
  * of the firmware's |duty| x 255 / 1000), signed by DIR; 0 when the compare output is off. */
@@ -375,11 +420,17 @@ static int16_t pin_duty(int ch) {
     return (d[CH[ch].dir_reg] >> CH[ch].dir_bit & 1) ? mag : (int16_t)-mag;
 }
 
-static const uint16_t OUT_REGS[] = {R_TCCR0A, R_TCCR1A, R_TCCR2A, R_OCR0A, R_OCR0B, R_OCR1AL,
-                                    R_OCR1BL, R_OCR2A,  R_OCR2B,  R_PORTB, R_PORTD, R_DDRB,
-                                    R_DDRD};
-#define N_OUT_REGS (sizeof OUT_REGS / sizeof OUT_REGS[0])
-static uint8_t out_snapshot[N_OUT_REGS];
+static const uint16_t OUT_REGS_328P[] = {R_TCCR0A, R_TCCR1A, R_TCCR2A, R_OCR0A, R_OCR0B,
+                                         R_OCR1AL, R_OCR1BL, R_OCR2A,  R_OCR2B, R_PORTB,
+                                         R_PORTD,  R_DDRB,   R_DDRD};
+static const uint16_t OUT_REGS_2560[] = {
+    M_TCCR1A, M_TCCR2A, M_TCCR3A, M_TCCR4A, M_TCCR5A, 0x88, 0x8A, 0xB3, 0xB4, 0x98, 0x9A, 0x9C,
+    0xA8,     0xAA,     0xAC,     0x128,    0x12A,    M_PORTA, M_PORTC, M_DDRB, M_DDRE, M_DDRH,
+    M_DDRL};
+#define MAX_OUT_REGS (sizeof OUT_REGS_2560 / sizeof OUT_REGS_2560[0])
+static const uint16_t *OUT_REGS = OUT_REGS_328P;
+static size_t N_OUT_REGS = sizeof OUT_REGS_328P / sizeof OUT_REGS_328P[0];
+static uint8_t out_snapshot[MAX_OUT_REGS];
 
 static void check_outputs(void) {
     /* cheap test first: did any register that shapes the outputs change? */
@@ -392,7 +443,7 @@ static void check_outputs(void) {
         }
     }
     if (same) return;
-    for (int ch = 0; ch < 6; ++ch) {
+    for (int ch = 0; ch < nch; ++ch) {
         int16_t duty = pin_duty(ch);
         if (duty != out_duty[ch]) {
             out_duty[ch] = duty;
@@ -418,6 +469,12 @@ static void after_reset(void) {
             break;
         case BOOT_OPTI8:
             avr->data[2] = (flags & EXTRF) ? (uint8_t)(flags | WDRF) : flags;
+            break;
+        case BOOT_STK500V2:
+            /* clears MCUSR and hands nothing over; R2 holds whatever its code left there:
+             * the worst case, a value that reads as flags (WDRF, BORF, PORF) */
+            avr->data[R_MCUSR] = 0;
+            avr->data[2] = 0x0D;
             break;
         default: break;
     }
@@ -468,7 +525,7 @@ static int simulate(uint64_t cycles) {
                 after_reset();
             }
             last_cycle = avr->cycle;
-            if (avr->pc == RX_VECTOR_PC && rx_isr_len < MAX_ADCLOG) {
+            if (avr->pc == rx_vector_pc && rx_isr_len < MAX_ADCLOG) {
                 rx_isr_log[rx_isr_len++] = now_cycles();
             }
             if (hanging && now_cycles() >= hang_until && avr->pc == hang_spin_pc &&
@@ -529,7 +586,7 @@ static uint64_t rt_published_cycle; /* now_cycles() for readers without a lock (
 static uint8_t x_rx[QUEUE];
 static size_t x_rx_len;
 static int x_in_pending;
-static double x_in_counts[6], x_in_sigma, x_in_rates[6];
+static double x_in_counts[MAXCH], x_in_sigma, x_in_rates[MAXCH];
 static uint8_t x_tx[QUEUE];
 static size_t x_tx_len;
 static struct {
@@ -538,7 +595,7 @@ static struct {
     int16_t duty;
 } x_out[MAX_OUTLOG];
 static size_t x_out_len;
-static int16_t x_duty[6];
+static int16_t x_duty[MAXCH];
 static unsigned x_resets, x_resets_seen;
 static int x_hanging, x_failed, x_notified;
 static uint64_t x_cycle, x_poll_cycle, x_slipped, x_lag_peak, x_window_peak, x_busy_ns;
@@ -604,7 +661,7 @@ static void rt_exchange_in(void) {
     }
     x_rx_len = 0;
     if (x_in_pending) {
-        for (int i = 0; i < 6; ++i) {
+        for (int i = 0; i < nch; ++i) {
             adc_counts[i] = x_in_counts[i];
             adc_rate[i] = x_in_rates[i];
         }
@@ -808,7 +865,7 @@ static int poll_command(void) {
     outf("S %llu ", (unsigned long long)(cur / CYCLES_PER_US));
     if (!x_tx_len) outf("-");
     for (size_t i = 0; i < x_tx_len; ++i) outf("%02x", x_tx[i]);
-    for (int ch = 0; ch < 6; ++ch) outf(" %d", x_duty[ch]);
+    for (int ch = 0; ch < nch; ++ch) outf(" %d", x_duty[ch]);
     outf(" %u %d\n", x_resets, x_hanging);
     for (size_t i = 0; i < x_out_len; ++i) {
         outf("O %llu %u %d\n", (unsigned long long)x_out[i].t_us, x_out[i].ch, x_out[i].duty);
@@ -859,11 +916,11 @@ static int rt_xhold(void) {
 /* `inputs` while the board runs in real time: into the mailbox */
 static int rt_inputs(const double *v) {
     pthread_mutex_lock(&xmu);
-    for (int i = 0; i < 6; ++i) {
+    for (int i = 0; i < nch; ++i) {
         x_in_counts[i] = v[i];
-        x_in_rates[i] = v[7 + i];
+        x_in_rates[i] = v[nch + 1 + i];
     }
-    x_in_sigma = v[6];
+    x_in_sigma = v[nch];
     x_in_pending = 1;
     pthread_mutex_unlock(&xmu);
     return 1;
@@ -894,19 +951,19 @@ static int command(char *line) {
     if (!strcmp(cmd, "inputs")) {  /* inputs <c0..c5> <sigma> <r0..r5>: as poll's */
         char *c0 = next_arg();
         if (!c0) return 0;
-        double v[13];
+        double v[2 * MAXCH + 1];
         v[0] = strtod(c0, NULL);
-        for (int i = 1; i < 13; ++i) {
+        for (int i = 1; i < 2 * nch + 1; ++i) {
             char *a = next_arg();
             if (!a) return 0;
             v[i] = strtod(a, NULL);
         }
         if (rt_on) return rt_inputs(v);
-        for (int i = 0; i < 6; ++i) {
+        for (int i = 0; i < nch; ++i) {
             adc_counts[i] = v[i];
-            adc_rate[i] = v[7 + i];
+            adc_rate[i] = v[nch + 1 + i];
         }
-        adc_sigma = v[6];
+        adc_sigma = v[nch];
         adc_ref_cycle = now_cycles();
         adc_use_counts = 1;
         return 1;
@@ -921,7 +978,7 @@ static int command(char *line) {
         char *c0 = next_arg();
         if (c0) {  /* step <us> c0..c5 sigma: set the inputs as `adcc` does, in the same line */
             adc_counts[0] = strtod(c0, NULL);
-            for (int i = 1; i < 6; ++i) {
+            for (int i = 1; i < nch; ++i) {
                 char *c = next_arg();
                 if (!c) return 0;
                 adc_counts[i] = strtod(c, NULL);
@@ -953,7 +1010,7 @@ static int command(char *line) {
             outf("S %llu ", t_us);
             if (!tx_len) outf("-");
             for (size_t i = 0; i < tx_len; ++i) outf("%02x", tx_buf[i]);
-            for (int ch = 0; ch < 6; ++ch) outf(" %d", out_duty[ch]);
+            for (int ch = 0; ch < nch; ++ch) outf(" %d", out_duty[ch]);
             outf(" %u %d\n", resets, hanging);
             for (size_t i = 0; i < outlog_len; ++i) {
                 outf("O %llu %u %d\n", (unsigned long long)outlog_buf[i].t_us, outlog_buf[i].ch,
@@ -976,7 +1033,7 @@ static int command(char *line) {
         return 1;
     }
     if (!strcmp(cmd, "adc")) {
-        for (int i = 0; i < 6; ++i) {
+        for (int i = 0; i < nch; ++i) {
             char *arg = next_arg();
             if (!arg) return 0;
             adc_mv[i] = (unsigned)strtoul(arg, NULL, 10);
@@ -984,8 +1041,12 @@ static int command(char *line) {
         adc_use_counts = 0;
         return 1;
     }
+    if (!strcmp(cmd, "info")) {
+        outf("{\"mcu\":\"%s\",\"channels\":%d}\n", mcu_name, nch);
+        return 1;
+    }
     if (!strcmp(cmd, "adcc")) {
-        for (int i = 0; i < 6; ++i) {
+        for (int i = 0; i < nch; ++i) {
             char *arg = next_arg();
             if (!arg) return 0;
             adc_counts[i] = strtod(arg, NULL);
@@ -1006,12 +1067,12 @@ static int command(char *line) {
     if (!strcmp(cmd, "hiz")) {
         char *arg = next_arg();
         if (!arg) return 0;
-        hiz_mask = (uint8_t)strtoul(arg, NULL, 0);
+        hiz_mask = (uint16_t)strtoul(arg, NULL, 0);
         return 1;
     }
     if (!strcmp(cmd, "regs")) {
         outf("{");
-        for (size_t i = 0; i < sizeof REGS / sizeof REGS[0]; ++i) {
+        for (size_t i = 0; REGS[i].name; ++i) {
             outf("%s\"%s\":%u", i ? "," : "", REGS[i].name, avr->data[REGS[i].addr]);
         }
         outf(",\"PC\":%u,\"R2\":%u}\n", avr->pc, avr->data[2]);
@@ -1069,6 +1130,7 @@ static int command(char *line) {
         else if (!strcmp(arg, "optiboot44")) boot_mode = BOOT_OPTI44;
         else if (!strcmp(arg, "optiboot6")) boot_mode = BOOT_OPTI6;
         else if (!strcmp(arg, "optiboot8")) boot_mode = BOOT_OPTI8;
+        else if (!strcmp(arg, "stk500v2")) boot_mode = BOOT_STK500V2;
         else return 0;
         if (now_cycles() == 0) {  /* before the first instruction: the power-on boot too */
             after_reset();
@@ -1133,13 +1195,58 @@ static void log_to_stderr(struct avr_t *a, const int level, const char *format, 
     if (level <= LOG_WARNING) vfprintf(stderr, format, ap);
 }
 
-/* Load `elf` into a fresh ATmega328P; 0 on success. */
+/* The MCU an AVR ELF was linked for: its e_flags' machine (avr5: the ATmega328P, avr6: the
+ * ATmega2560), unless SIMRUN_MCU names one; NULL if neither. */
+static const char *elf_mcu(const char *elf) {
+    const char *forced = getenv("SIMRUN_MCU");
+    if (forced && *forced) return forced;
+    unsigned char h[52];
+    FILE *f = fopen(elf, "rb");
+    if (!f) return NULL;
+    size_t n = fread(h, 1, sizeof h, f);
+    fclose(f);
+    if (n < sizeof h || h[4] != 1 /* ELFCLASS32 */) return NULL;
+    uint32_t flags = (uint32_t)h[36] | (uint32_t)h[37] << 8 | (uint32_t)h[38] << 16 |
+                     (uint32_t)h[39] << 24;
+    switch (flags & 0x7F) { /* EF_AVR_MACH */
+        case 5: return "atmega328p";
+        case 6: return "atmega2560";
+        default: return NULL;
+    }
+}
+
+/* Load `elf` into a fresh ATmega328P or ATmega2560 (elf_mcu); 0 on success. */
 int simrun_open(const char *elf) {
     static elf_firmware_t fw;
     avr_global_logger_set(log_to_stderr);
     memset(&fw, 0, sizeof fw);
+    const char *mcu = elf_mcu(elf);
+    if (!mcu) return -3;
+    if (!strcmp(mcu, "atmega2560")) {
+        mcu_name = "atmega2560";
+        nch = 12;
+        CH = CH_2560;
+        REGS = REGS_2560;
+        OUT_REGS = OUT_REGS_2560;
+        N_OUT_REGS = sizeof OUT_REGS_2560 / sizeof OUT_REGS_2560[0];
+        rx_vector_pc = 25 * 4;
+    } else if (!strcmp(mcu, "atmega328p")) {
+        mcu_name = "atmega328p";
+        nch = 6;
+        CH = CH_328P;
+        REGS = REGS_328P;
+        OUT_REGS = OUT_REGS_328P;
+        N_OUT_REGS = sizeof OUT_REGS_328P / sizeof OUT_REGS_328P[0];
+        rx_vector_pc = 18 * 4;
+    } else {
+        return -3;
+    }
+    for (int i = 0; i < MAXCH; ++i) {
+        adc_counts[i] = 511.5;
+        adc_mv[i] = 2500;
+    }
     if (elf_read_firmware(elf, &fw) != 0) return -1;
-    avr = avr_make_mcu_by_name("atmega328p");
+    avr = avr_make_mcu_by_name(mcu_name);
     if (!avr) return -2;
     avr_init(avr);
     avr_load_firmware(avr, &fw);
@@ -1165,12 +1272,25 @@ int simrun_open(const char *elf) {
                             on_xon, NULL);
     avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUT_XOFF),
                             on_xoff, NULL);
-    for (int i = 0; i < 6; ++i) {
+    for (int i = 0; i < (nch < 8 ? nch : 8); ++i) {
         adc_in[i] = avr_io_getirq(avr, AVR_IOCTL_ADC_GETIRQ, ADC_IRQ_ADC0 + i);
         avr_raise_irq(adc_in[i], 2500);
     }
     avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_ADC_GETIRQ, ADC_IRQ_OUT_TRIGGER),
                             on_adc_trigger, NULL);
+    /* simavr's ADC holds the values of ADC0..7 only (adc_values[8]): ADC8..15 (MUX5..0 =
+     * 1000xx) would read past them. Point those mux modes at ADC0..7's slots; the trigger
+     * (on_adc_trigger) tells the channels apart by MUX5 and puts ADC8+k's voltage into slot k
+     * just before the conversion reads it. */
+    if (nch > 8) {
+        for (avr_io_t *io = avr->io_port; io; io = io->next) {
+            if (strcmp(io->kind, "adc")) continue;
+            avr_adc_t *adc = (avr_adc_t *)io;
+            for (int k = 0; k < 8; ++k) {
+                if (adc->muxmode[0x20 + k].kind == ADC_MUX_SINGLE) adc->muxmode[0x20 + k].src = k;
+            }
+        }
+    }
     /* INT0/INT1 are never enabled by the sketch, but simavr polls a low INT pin every cycle
      * in its strict level-trigger mode (D2/D3 are a DIR and a PWM pin, mostly low) */
     avr_extint_set_strict_lvl_trig(avr, 0, 0);

@@ -14,8 +14,8 @@ from cablectl.protocol import CHANNELS, Fault, FaultCode, ResetCause, Telemetry
 from fwbuild import firmware_backend
 
 
-def firmware_board(seed: int = 0) -> SimavrBoard:
-    elf, simrun = firmware_backend()
+def firmware_board(seed: int = 0, board: str = "uno") -> SimavrBoard:
+    elf, simrun = firmware_backend(board)
     return SimavrBoard(elf, fast_params(seed=seed), powered=False, simrun=simrun)
 
 
@@ -29,6 +29,30 @@ async def test_handshake_and_200hz_telemetry_from_the_real_sketch() -> None:
         assert {b.board_time_us - a.board_time_us for a, b in itertools.pairwise(seen)} == {5000}
         # the SoftPots at mid-stroke (75 mm): raw 8184 nominal, within the nonlinearity
         assert all(abs(r - 8184) < 800 for r in seen[-1].raw)
+        await host.stop()
+
+
+async def test_a_mega_elf_runs_as_a_12_channel_board_behind_the_six_actuators() -> None:
+    """SimavrBoard takes the MCU from the ELF: the Mega's sketch in simavr's ATmega2560, its
+    first six channels driving the plant's actuators and the spare six reading mid-scale."""
+    board = firmware_board(board="mega")
+    assert (board.sim.mcu, board.sim.channels) == ("atmega2560", 12)
+    async with Emulator.memory(board=board, clock=ClockMode.FAST) as emu:
+        host = AsyncHost.on_stream(emu.host)
+        host.decoder.channels = 12
+        ident = await handshake(host)
+        assert ident.channel_count == 12
+        start = emu.truth().positions_mm
+        duty = (800, 0, 0, 0, 0, -800) + (0,) * 6
+        seen = await drive_until(host, duty, lambda t: len(host.of(Telemetry)) >= 100)
+        moved = [b - a for a, b in zip(start, emu.truth().positions_mm, strict=True)]
+        assert moved[0] > 1.0
+        assert moved[5] < -1.0
+        assert all(abs(m) < 0.01 for m in moved[1:5])
+        assert seen[-1].duty == duty
+        assert seen[-1].raw[0] > seen[0].raw[0] + 100
+        assert all(abs(r - 511.5 * 16) <= 16 for r in seen[-1].raw[6:])
+        assert seen[-1].rail_mask == 0
         await host.stop()
 
 

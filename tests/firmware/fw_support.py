@@ -11,6 +11,7 @@ from typing import Any
 
 import pytest
 
+from cablectl import protocol
 from fwbuild import shared_build
 from toolcheck import IN_CI
 from toolcheck import require_tool as require_tool  # re-exported for the tests
@@ -208,7 +209,7 @@ def hello(seq: int, version: int = 1) -> str:
 
 def motor(seq: int, duty: list[int]) -> str:
     """MOTOR frame hex."""
-    return frame(0x02, seq, struct.pack("<6h", *duty))
+    return frame(0x02, seq, struct.pack(f"<{len(duty)}h", *duty))
 
 
 def garbled_motor(seq: int) -> str:
@@ -218,11 +219,12 @@ def garbled_motor(seq: int) -> str:
     return bytes(good).hex()
 
 
-def config(seq: int, **changes: Any) -> str:
-    """CONFIG frame hex: the defaults with ``changes`` applied."""
-    c = {**DEFAULT_CONFIG, **changes}
+def config(seq: int, channels: int = 6, **changes: Any) -> str:
+    """CONFIG frame hex for a board of ``channels``: the defaults with ``changes`` applied."""
+    c = {**DEFAULT_CONFIG, "soft_min": [0] * channels, "soft_max": [16368] * channels, **changes}
+    mask = "H" if channels > 8 else "B"
     payload = struct.pack(
-        "<HBHHH6H6HB",
+        f"<HBHHH{channels}H{channels}H{mask}",
         c["sample_rate_hz"],
         c["oversample"],
         c["watchdog_ms"],
@@ -232,7 +234,7 @@ def config(seq: int, **changes: Any) -> str:
         *c["soft_max"],
         c["invert_mask"],
     )
-    assert len(payload) == 34
+    assert len(payload) == 9 + 4 * channels + struct.calcsize(mask)
     return frame(0x03, seq, payload)
 
 
@@ -249,3 +251,82 @@ def clear(seq: int) -> str:
 def ping(seq: int, token: int) -> str:
     """PING frame hex."""
     return frame(0x06, seq, struct.pack("<I", token))
+
+
+# ---------------------------------------------------------------- simavr
+
+
+class SimAvr:
+    """Client of simrun's line protocol, with a host-side decoder of the board's frames."""
+
+    def __init__(self, simrun: Path, elf: Path, channels: int = 6) -> None:
+        self._proc = subprocess.Popen(
+            [str(simrun), str(elf)],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+            text=True,
+            bufsize=1,
+        )
+        self.decoder = protocol.FrameDecoder(protocol.Direction.BOARD_TO_HOST, channels)
+        self.now_us = 0
+        self.host_seq = 0
+
+    def _cmd(self, line: str) -> list[dict[str, Any]]:
+        assert self._proc.stdin is not None
+        assert self._proc.stdout is not None
+        self._proc.stdin.write(line + "\n")
+        self._proc.stdin.flush()
+        out: list[dict[str, Any]] = []
+        while True:
+            reply = self._proc.stdout.readline()
+            if not reply:
+                raise AssertionError(f"simrun exited during {line!r}")
+            if reply.startswith("{"):
+                out.append(json.loads(reply))
+            elif reply.startswith("ok"):
+                return out
+            elif reply.startswith("err"):
+                raise AssertionError(f"simrun: {reply.strip()} (during {line!r})")
+            # anything else is simavr's own chatter ("Loaded ... .text")
+
+    def run(self, us: int) -> list[tuple[int, protocol.Frame]]:
+        """Simulate ``us`` microseconds; return (time of its last byte, frame) per frame."""
+        (result,) = self._cmd(f"run {us}")
+        self.now_us = result["t_us"]
+        frames: list[tuple[int, protocol.Frame]] = []
+        for byte, time_us in zip(bytes.fromhex(result["tx"]), result["tx_us"], strict=True):
+            frames.extend((time_us, frame) for frame in self.decoder.feed(bytes((byte,))))
+        return frames
+
+    def send(self, frame_hex: str) -> None:
+        self._cmd(f"rx {frame_hex}")
+
+    def seq(self) -> int:
+        s = self.host_seq
+        self.host_seq = (s + 1) & 0xFF
+        return s
+
+    def adc(self, millivolts: list[int]) -> None:
+        self._cmd("adc " + " ".join(map(str, millivolts)))
+
+    def regs(self) -> dict[str, int]:
+        (regs,) = self._cmd("regs")
+        return regs
+
+    def jump(self, address: int) -> None:
+        self._cmd(f"jump {address}")
+
+    def do(self, line: str) -> list[dict[str, Any]]:
+        """Any other simrun command (see firmware/sim/simrun.c)."""
+        return self._cmd(line)
+
+    def close(self) -> None:
+        assert self._proc.stdin is not None
+        self._proc.stdin.close()
+        self._proc.wait(timeout=30)
+
+
+def messages(frames: list[tuple[int, protocol.Frame]], kind: type[Any]) -> list[Any]:
+    """The messages of type ``kind`` among ``frames``."""
+    return [f.message for _, f in frames if isinstance(f.message, kind)]

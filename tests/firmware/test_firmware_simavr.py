@@ -9,95 +9,19 @@ codec); frames to it come from fw_support's separate encoder.
 from __future__ import annotations
 
 import itertools
-import json
 import subprocess
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import fw_support as fw
 import pytest
+from fw_support import SimAvr, messages
 
 from cablectl import protocol
 
 SIMAVR_HEADER = Path("/usr/include/simavr/sim_avr.h")
 # simrun makes simavr's UART 40 us a byte, as on the wire (10 bits at 250000 baud).
 ADC_FULL_MV = 5000
-
-
-class SimAvr:
-    """Client of simrun's line protocol, with a host-side decoder of the board's frames."""
-
-    def __init__(self, simrun: Path, elf: Path) -> None:
-        self._proc = subprocess.Popen(
-            [str(simrun), str(elf)],
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.DEVNULL,
-            text=True,
-            bufsize=1,
-        )
-        self.decoder = protocol.FrameDecoder(protocol.Direction.BOARD_TO_HOST)
-        self.now_us = 0
-        self.host_seq = 0
-
-    def _cmd(self, line: str) -> list[dict[str, Any]]:
-        assert self._proc.stdin is not None
-        assert self._proc.stdout is not None
-        self._proc.stdin.write(line + "\n")
-        self._proc.stdin.flush()
-        out: list[dict[str, Any]] = []
-        while True:
-            reply = self._proc.stdout.readline()
-            if not reply:
-                raise AssertionError(f"simrun exited during {line!r}")
-            if reply.startswith("{"):
-                out.append(json.loads(reply))
-            elif reply.startswith("ok"):
-                return out
-            elif reply.startswith("err"):
-                raise AssertionError(f"simrun: {reply.strip()} (during {line!r})")
-            # anything else is simavr's own chatter ("Loaded ... .text")
-
-    def run(self, us: int) -> list[tuple[int, protocol.Frame]]:
-        """Simulate ``us`` microseconds; return (time of its last byte, frame) per frame."""
-        (result,) = self._cmd(f"run {us}")
-        self.now_us = result["t_us"]
-        frames: list[tuple[int, protocol.Frame]] = []
-        for byte, time_us in zip(bytes.fromhex(result["tx"]), result["tx_us"], strict=True):
-            frames.extend((time_us, frame) for frame in self.decoder.feed(bytes((byte,))))
-        return frames
-
-    def send(self, frame_hex: str) -> None:
-        self._cmd(f"rx {frame_hex}")
-
-    def seq(self) -> int:
-        s = self.host_seq
-        self.host_seq = (s + 1) & 0xFF
-        return s
-
-    def adc(self, millivolts: list[int]) -> None:
-        self._cmd("adc " + " ".join(map(str, millivolts)))
-
-    def regs(self) -> dict[str, int]:
-        (regs,) = self._cmd("regs")
-        return regs
-
-    def jump(self, address: int) -> None:
-        self._cmd(f"jump {address}")
-
-    def do(self, line: str) -> list[dict[str, Any]]:
-        """Any other simrun command (see firmware/sim/simrun.c)."""
-        return self._cmd(line)
-
-    def close(self) -> None:
-        assert self._proc.stdin is not None
-        self._proc.stdin.close()
-        self._proc.wait(timeout=30)
-
-
-def messages(frames: list[tuple[int, protocol.Frame]], kind: type[Any]) -> list[Any]:
-    return [f.message for _, f in frames if isinstance(f.message, kind)]
 
 
 @pytest.fixture(scope="module")

@@ -15,6 +15,7 @@ from cablectl.protocol import (
     MotorCommand,
     Telemetry,
 )
+from cablectl.protocol.framing import max_frame_len
 
 
 def _telemetry(channels: int, mask: int) -> Telemetry:
@@ -62,3 +63,20 @@ def test_decoder_takes_the_board_channel_count() -> None:
     assert [f.message for f in dec9.feed(nine)] == [_telemetry(9, 0x1FF)]
     with pytest.raises(RemoteProtocolError):
         Telemetry.decode_payload(nine[3:-3], 6)
+
+
+def test_len_max_follows_the_longest_frame_of_the_channel_count() -> None:
+    """§1.2 LEN_max: 64 up to 11 channels; a 12-channel CONFIG (65 bytes) is a valid frame."""
+    assert [max_frame_len(c) for c in (1, 6, 9, 11)] == [64] * 4
+    cfg12 = BoardConfig(soft_min=(10,) * 12, soft_max=(1000,) * 12, invert_mask=0x0ABC)
+    wire = FrameEncoder().encode(cfg12)
+    assert wire[0] == len(wire) == 65 == max_frame_len(12)
+    assert max_frame_len(MAX_CHANNELS) == 6 + BoardConfig.payload_size(MAX_CHANNELS)
+    dec12 = FrameDecoder(Direction.HOST_TO_BOARD, channels=12)
+    assert [f.message for f in dec12.feed(wire)] == [cfg12]
+    assert dec12.counters.bytes_skipped == 0
+    # to an 11-channel board LEN 65 is no LEN: its first byte is dropped, no frame taken
+    dec11 = FrameDecoder(Direction.HOST_TO_BOARD, channels=11)
+    assert dec11.feed(wire) == []
+    assert dec11.counters.frames == 0
+    assert dec11.counters.bytes_skipped >= 1

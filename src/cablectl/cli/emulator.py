@@ -75,11 +75,12 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     p.add_argument(
         "--firmware",
         metavar="PATH.elf",
-        help="run this build of the sketch in simavr instead of the model firmware",
+        help="run this build of the sketch in simavr instead of the model firmware (an Uno or "
+        "a Mega 2560 ELF: the MCU is taken from the ELF)",
     )
     p.add_argument(
         "--bootloader",
-        choices=("none", "optiboot44", "optiboot6", "optiboot8"),
+        choices=("none", "optiboot44", "optiboot6", "optiboot8", "stk500v2"),
         default="none",
         help="with --firmware: what the bootloader does to the reset flags (default none)",
     )

@@ -46,7 +46,6 @@ from cablectl.emulator.params import ADC_COUNTS_MAX, EmulatorParams
 from cablectl.emulator.plant import Plant
 from cablectl.errors import LinkError, UsageError
 from cablectl.protocol import (
-    CHANNELS,
     DecoderCounters,
     Direction,
     Fault,
@@ -81,7 +80,9 @@ this often (≤ 6 µm of actuator travel at full speed)."""
 RT_NOTIFY_US = 5000
 """Real-time mode: the longest stretch of board time between two exchanges with Python (the
 sensor inputs are refreshed, the pins read); bytes sent, pin changes and resets wake it at once."""
-BOOTLOADERS = ("none", "optiboot44", "optiboot6", "optiboot8")
+BOOTLOADERS = ("none", "optiboot44", "optiboot6", "optiboot8", "stk500v2")
+SPARE_INPUT_COUNTS = 511.5
+"""What a board input with no actuator behind it reads, in ADC counts (mid-scale)."""
 PACING_PRIORITIES = ("none", "nice", "fifo")
 """Priorities of simrun's pacing thread, lowest first (``$CABLECTL_SIMAVR_PRIORITY``)."""
 
@@ -255,6 +256,11 @@ class SimrunProcess:
             SimrunProcess._open = self
         self._lib: ctypes.CDLL | None = lib
         self.t_us = 0
+        info = json.loads(self._cmd("info")[0])
+        self.mcu: str = info["mcu"]
+        """The simulated MCU, from the ELF: ``atmega328p`` (the Uno) or ``atmega2560``."""
+        self.channels: int = info["channels"]
+        """The board's channels (6 on the Uno, 12 on the Mega 2560): every input and duty."""
         self._cmd(f"seed {seed}")
         self._cmd(f"microsaddr {self._micros_addr}")
 
@@ -280,7 +286,8 @@ class SimrunProcess:
 
     def _step_result(self, lines: list[str]) -> StepResult:
         head = lines[0].split()
-        if head[0] != "S" or len(head) != 11:
+        n = self.channels
+        if head[0] != "S" or len(head) != 5 + n:
             raise LinkError(f"simavr runner: unexpected step reply {lines[0]!r}")
         self.t_us = int(head[1])
         changes = tuple(
@@ -289,9 +296,9 @@ class SimrunProcess:
         return StepResult(
             t_us=self.t_us,
             tx=b"" if head[2] == "-" else bytes.fromhex(head[2]),
-            duty=tuple(int(v) for v in head[3:9]),
-            resets=int(head[9]),
-            hanging=head[10] == "1",
+            duty=tuple(int(v) for v in head[3 : 3 + n]),
+            resets=int(head[3 + n]),
+            hanging=head[4 + n] == "1",
             changes=changes,
         )
 
@@ -440,12 +447,14 @@ class SimavrFirmware(Firmware):
         advance_plant: Callable[[int], None] | None = None,
         priority: str = "nice",
     ) -> None:
-        super().__init__(plant, build_id=0, reset_cause=reset_cause, start_us=start_us)
+        super().__init__(
+            plant, build_id=0, reset_cause=reset_cause, start_us=start_us, channels=sim.channels
+        )
         self.realtime = realtime
         """The sketch runs by itself in real time (simrun's thread), not stepped in lockstep."""
         self._max_lag_us = max_lag_us
         self._advance_plant = advance_plant
-        self._duty: list[int] = [0] * CHANNELS
+        self._duty: list[int] = [0] * sim.channels
         self.board_us = start_us
         """Real time: the board time simavr had reached at the latest poll."""
         self.rt_stats: RealtimeStats | None = None
@@ -458,8 +467,8 @@ class SimavrFirmware(Firmware):
         self._origin_us = start_us  # board µs at the sim's reset
         self._sim_origin = sim.t_us
         self._out = bytearray()
-        self._observer = FrameDecoder(Direction.BOARD_TO_HOST)
-        self._rx_observer = FrameDecoder(Direction.HOST_TO_BOARD)
+        self._observer = FrameDecoder(Direction.BOARD_TO_HOST, sim.channels)
+        self._rx_observer = FrameDecoder(Direction.HOST_TO_BOARD, sim.channels)
         self._resets = 0
         self.reboots = 0
         """Resets the sketch went through by itself (the hardware watchdog)."""
@@ -477,7 +486,7 @@ class SimavrFirmware(Firmware):
         self._sim_origin = self._sim.t_us
         self.state = BoardState.WAIT_HELLO
         if self.realtime:
-            self._duty = [0] * CHANNELS
+            self._duty = [0] * self.channels
             self.board_us = self.now_us
             self._send_inputs()
             self._sim.realtime(True, max_lag_us=self._max_lag_us, priority=self._priority)
@@ -552,20 +561,26 @@ class SimavrFirmware(Firmware):
         sensors = self._plant.sensors
         positions = self._plant.actuators.positions_mm
         speeds = self._plant.actuators.speeds_mm_s
-        rates = []
-        for ch in range(CHANNELS):
+        rates = [0.0] * len(counts)
+        for ch in range(self._plant.channels):
             ahead = sensors.wiper_fraction(ch, positions[ch] + speeds[ch] * 1e-3)
-            rates.append((ahead * ADC_COUNTS_MAX + 0.5 - counts[ch]) / 1000.0)
+            rates[ch] = (ahead * ADC_COUNTS_MAX + 0.5 - counts[ch]) / 1000.0
         self._sim.set_inputs_moving(counts, sigma, rates)
 
     def _inputs(self) -> tuple[list[float], float]:
-        """The SoftPots' wiper voltages now, in ADC counts (+0.5: conversions round)."""
+        """The SoftPots' wiper voltages now, in ADC counts (+0.5: conversions round).
+
+        A board with more channels than the plant has actuators (9 cables on a 12-channel
+        Mega) reads mid-scale on the spare inputs, as if each had a fixed divider fitted: a
+        floating or grounded input would latch a sensor-rail fault there.
+        """
         sensors = self._plant.sensors
         positions = self._plant.actuators.positions_mm
         counts = [
             sensors.wiper_fraction(ch, positions[ch]) * ADC_COUNTS_MAX + 0.5
-            for ch in range(CHANNELS)
+            for ch in range(self._plant.channels)
         ]
+        counts += [SPARE_INPUT_COUNTS] * (self.channels - len(counts))
         return counts, sensors.params.noise_counts
 
     # ------------------------------------------------------------------ bytes

@@ -24,6 +24,7 @@ __all__ = [
     "FrameDecoder",
     "FrameEncoder",
     "encode_frame",
+    "max_frame_len",
 ]
 
 SYNC = 0x7E
@@ -32,8 +33,18 @@ MAX_FRAME_LEN = 64
 FRAME_OVERHEAD = 6  # LEN, SEQ, TYPE, CRC (2), SYNC
 DEFAULT_BAUD = 250000
 
-# Any byte that is not a valid LEN: the decoder drops these in bulk (same counts as one by one).
-_NOT_A_LEN = re.compile(rb"[^\x06-\x40]+")
+
+def max_frame_len(channels: int) -> int:
+    """The largest valid LEN on a link to a board of ``channels`` channels (protocol.md §1.2):
+    64, or the longest frame of that channel count if longer (a 12-channel CONFIG: 65)."""
+    longest = max(cls.payload_size(channels) for cls in MESSAGE_CLASSES.values())
+    return max(MAX_FRAME_LEN, longest + FRAME_OVERHEAD)
+
+
+def _not_a_len(max_len: int) -> re.Pattern[bytes]:
+    """Any run of bytes that are not a valid LEN: the decoder drops these in bulk (same counts
+    as one by one)."""
+    return re.compile(b"[^\\x%02x-\\x%02x]+" % (MIN_FRAME_LEN, max_len))
 
 
 @dataclass(frozen=True, slots=True)
@@ -129,6 +140,8 @@ class FrameDecoder:
         "_frames",
         "_in_drop_run",
         "_malformed",
+        "_max_len",
+        "_not_a_len",
         "_resyncs",
         "_skipped",
     )
@@ -137,6 +150,8 @@ class FrameDecoder:
         self._direction = Direction(direction)
         self._channels = CHANNELS
         self._classes: dict[int, tuple[type[Message], int]] = {}
+        self._max_len = MAX_FRAME_LEN
+        self._not_a_len = _not_a_len(MAX_FRAME_LEN)
         self.channels = channels
         self._buf = b""
         self._in_drop_run = False
@@ -160,6 +175,8 @@ class FrameDecoder:
             for kind, cls in MESSAGE_CLASSES.items()
             if kind.direction is self._direction
         }
+        self._max_len = max_frame_len(channels)
+        self._not_a_len = _not_a_len(self._max_len)
         self._channels = channels
 
     @property
@@ -195,8 +212,8 @@ class FrameDecoder:
         skipped = resyncs = crc_errors = malformed = 0
         while at < end:
             length = buf[at]
-            if not MIN_FRAME_LEN <= length <= MAX_FRAME_LEN:  # step 1
-                run = _NOT_A_LEN.match(buf, at)
+            if not MIN_FRAME_LEN <= length <= self._max_len:  # step 1
+                run = self._not_a_len.match(buf, at)
                 assert run is not None
                 dropped = run.end() - at
                 skipped += dropped

@@ -12,7 +12,10 @@ byte. Every figure is simulated time (the cycle count), so it does not depend on
   own 240 us on an idle line (it can queue behind the MOTOR answering the last telemetry);
 * CONFIG and HELLO turnaround: the frame's last byte in -> the ACK's / IDENTIFY's last byte out.
 
-    .venv/bin/python benchmarks/bench_firmware_sim.py [seconds per rate]
+With ``mega`` it is the Mega 2560 build (``make BOARD=mega``, 12 channels) in simavr's
+ATmega2560, and the rates tried are those around what 12 channels sustain.
+
+    .venv/bin/python benchmarks/bench_firmware_sim.py [seconds per rate] [uno|mega]
 """
 
 from __future__ import annotations
@@ -41,7 +44,8 @@ class Host:
     def __init__(self, sim: SimrunProcess) -> None:
         self.sim = sim
         self.encoder = protocol.FrameEncoder()
-        self.decoder = protocol.FrameDecoder(protocol.Direction.BOARD_TO_HOST)
+        self.channels = sim.channels
+        self.decoder = protocol.FrameDecoder(protocol.Direction.BOARD_TO_HOST, sim.channels)
         self.outs: list[tuple[int, int, int]] = []
         self.line_free_us = 0  # the last byte queued for the board is in by then
         self.rx_us: list[float] = []  # the board's UART receive interrupt entered (a byte in)
@@ -65,6 +69,12 @@ class Host:
         return got
 
 
+def board_config(channels: int, **changes: int) -> protocol.BoardConfig:
+    """The default CONFIG for a board of ``channels``, with ``changes``."""
+    full = protocol.BoardConfig(soft_min=(0,) * channels, soft_max=(protocol.ADC_MAX,) * channels)
+    return dataclasses.replace(full, **changes)
+
+
 def pct(values: Sequence[float], q: float) -> float:
     ordered = sorted(values)
     return ordered[min(len(ordered) - 1, int(q * len(ordered)))]
@@ -73,7 +83,7 @@ def pct(values: Sequence[float], q: float) -> float:
 def telemetry_timing(host: Host, rate_hz: int, oversample: int, seconds: float) -> None:
     """A MOTOR answering every TELEMETRY; instants served and acquisition start latency."""
     k = oversample
-    host.send(dataclasses.replace(protocol.BoardConfig(), sample_rate_hz=rate_hz, oversample=k))
+    host.send(board_config(host.channels, sample_rate_hz=rate_hz, oversample=k))
     host.run(50_000)
     host.sim.adc_log()
     arrivals: list[tuple[int, int]] = []  # (board_time_us, arrival of the last byte)
@@ -83,7 +93,7 @@ def telemetry_timing(host: Host, rate_hz: int, oversample: int, seconds: float) 
         for t, msg in host.run(250):
             if isinstance(msg, protocol.Telemetry):
                 arrivals.append((msg.board_time_us, t))
-                host.send(protocol.MotorCommand(duty=(300,) * 6))
+                host.send(protocol.MotorCommand(duty=(300,) * host.channels))
     wall = time.perf_counter() - wall
     starts, _ = host.sim.adc_log()  # the sketch's micros() at each acquisition start
     period = 1e6 / rate_hz
@@ -127,25 +137,29 @@ def drive(host: Host, duty: int, us: int) -> int:
     while host.sim.t_us < end:
         for _, msg in host.run(250):
             if isinstance(msg, protocol.Telemetry):
-                last = host.send(protocol.MotorCommand(duty=(duty,) * 6))
+                last = host.send(protocol.MotorCommand(duty=(duty,) * host.channels))
     return last
 
 
 def main() -> None:
     seconds = float(sys.argv[1]) if len(sys.argv) > 1 else 5.0
+    board = sys.argv[2] if len(sys.argv) > 2 else "uno"
     build = Path(tempfile.mkdtemp(prefix="cablectl-bench-fw-"))
     subprocess.run(
-        ["make", "-C", str(ROOT / "firmware"), f"BUILD={build}", "-j2", "all"],
+        ["make", "-C", str(ROOT / "firmware"), f"BUILD={build}", f"BOARD={board}", "-j2", "all"],
         check=True,
         capture_output=True,
     )
     sim = SimrunProcess(build / "cablectl.elf", build_simrun(build), seed=1)
     try:
         sim.outlog(True)
-        sim.set_inputs([511.5] * 6, 0.5)
+        sim.set_inputs([511.5] * sim.channels, 0.5)
         host = Host(sim)
         host.run(50_000)
-        print("firmware in simavr (simulated time, 16 MHz, 250000 baud):")
+        print(
+            f"firmware in simavr ({sim.mcu}, {sim.channels} channels; simulated time, 16 MHz, "
+            "250000 baud):"
+        )
         # HELLO turnaround, a few times
         turn: list[int] = []
         for _ in range(5):
@@ -155,13 +169,16 @@ def main() -> None:
         print(f"  HELLO -> IDENTIFY: {min(turn)}..{max(turn)} us (last byte in -> last byte out)")
         turn = []
         for _ in range(5):
-            t_in = host.send(protocol.BoardConfig())
+            t_in = host.send(board_config(host.channels))
             got = host.run(20_000)
             turn += [t - t_in for t, m in got if isinstance(m, protocol.Ack)][:1]
         print(f"  CONFIG -> ACK: {min(turn)}..{max(turn)} us")
-        telemetry_timing(host, 200, 4, seconds)
-        telemetry_timing(host, 500, 3, seconds)
-        host.send(protocol.BoardConfig())
+        rates = [(200, 4), (500, 3)]
+        if sim.channels == 12:  # 12 x (oversample + 1) conversions of 52 us each at most
+            rates = [(200, 4), (250, 4), (300, 4), (400, 3), (500, 3), (500, 1), (90, 16)]
+        for rate_hz, oversample in rates:
+            telemetry_timing(host, rate_hz, oversample, seconds)
+        host.send(board_config(host.channels))
         host.run(20_000)
         # watchdog: drive, go silent, time the stop
         stops: list[float] = []

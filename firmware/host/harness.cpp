@@ -420,14 +420,16 @@ bool hal_adc_disarm() {
     return true;
 }
 
-bool hal_adc_poll(uint16_t sums[6]) {
+bool hal_adc_done() {
     if (!g_adc_busy) return false;
     // one thrown-away conversion per channel, then k: 6 x (k + 1) conversions
     // 15 ADC clocks a conversion (board.cpp's model of the chip)
     const uint32_t conv_us = g_adc_conv_set ? g_adc_conv_us : (g_adc_fast ? 60 : 120);
-    if ((int32_t)(g_now_us - g_adc_start_us) < (int32_t)(conv_us * CHANNELS * (g_adc_k + 1u))) {
-        return false;
-    }
+    return (int32_t)(g_now_us - g_adc_start_us) >= (int32_t)(conv_us * CHANNELS * (g_adc_k + 1u));
+}
+
+bool hal_adc_poll(uint16_t sums[6]) {
+    if (!hal_adc_done()) return false;
     for (int ch = 0; ch < CHANNELS; ++ch) {
         uint32_t sum = 0;
         for (int round = 0; round < g_adc_k; ++round) {

@@ -158,7 +158,7 @@ def test_motor_of_12_duties_drives_the_12_pwm_pins(board: SimAvr) -> None:
     _armed(board)
     duty = [1000, -500, 250, 0, 100, -1000, 600, -300, 800, -50, 400, -700]
     board.send(fw.motor(board.seq(), duty))
-    board.run(3_000)
+    board.run(5_000)  # 30 bytes on the wire, then the sequencer (pwm_seq.h)
     regs = board.regs()
     for ch, (com, bit, ocr, dir_reg, dir_bit) in enumerate(PINS):
         assert bool(regs[com] >> bit & 1) == (duty[ch] != 0), ch
@@ -173,7 +173,7 @@ def test_command_watchdog_and_estop_switch_the_12_outputs_off(board: SimAvr) -> 
     board.adc([2500] * C)
     _armed(board)
     board.send(fw.motor(board.seq(), [600] * C))
-    board.run(3_000)
+    board.run(5_000)
     assert all(_pwm_on(board.regs()))
     frames = board.run(110_000)
     (fault,) = messages(frames, protocol.Fault)
@@ -182,7 +182,7 @@ def test_command_watchdog_and_estop_switch_the_12_outputs_off(board: SimAvr) -> 
     assert not any(_pwm_on(board.regs()))
 
     board.send(fw.motor(board.seq(), [600] * C))
-    board.run(3_000)
+    board.run(5_000)
     assert all(_pwm_on(board.regs()))
     board.do("outlog 1")
     sent_at = board.now_us
@@ -220,7 +220,7 @@ def test_hung_main_loop_resets_with_the_watchdog_cause(
     board.adc([2500] * C)
     _armed(board)
     board.send(fw.motor(board.seq(), [700] * C))
-    board.run(3_000)
+    board.run(5_000)
     board.jump(_symbol(built[1], "__stop_program"))
     board.run(300_000)  # past the first 250 ms time-out: the watchdog interrupt ran
     assert not any(_pwm_on(board.regs()))
@@ -233,3 +233,30 @@ def test_hung_main_loop_resets_with_the_watchdog_cause(
     assert not identify.reset_cause & protocol.ResetCause.WATCHDOG
     expected = 0 if bootloader == "stk500v2" else protocol.ResetCause.EXTERNAL
     assert identify.reset_cause == expected
+
+
+def test_every_instant_at_200hz_starts_within_50us_with_a_motor_per_sample(
+    board: SimAvr, built: tuple[Path, Path]
+) -> None:
+    """R-GRID on the Mega at the default rate, the host answering every TELEMETRY with a
+    30-byte MOTOR (its bytes arrive while an acquisition ends: the next is armed in time)."""
+    board.do(f"microsaddr {_symbol(built[1], 'timer0_overflow_count') & 0xFFFF}")
+    board.adc([2500] * C)
+    _armed(board)
+    board.do("adclog")
+    stamps: list[int] = []
+    starts: list[int] = []
+    for _ in range(300):
+        for t in messages(board.run(1_000), protocol.Telemetry):
+            stamps.append(t.board_time_us)
+            board.send(fw.motor(board.seq(), [300] * C))
+        (log,) = board.do("adclog")
+        starts += log["acq_micros"]
+    assert len(stamps) >= 59
+    assert {b - a for a, b in itertools.pairwise(stamps)} == {5000}
+    late = []
+    for stamp in stamps[2:]:  # (the first ones may have started before the log was reset)
+        (start,) = [s - stamp for s in starts if -50 <= s - stamp < 2500]
+        late.append(start)
+    assert min(late) >= -4
+    assert max(late) <= 50

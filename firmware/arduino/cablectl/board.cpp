@@ -9,6 +9,7 @@ using namespace proto;
 
 namespace {
 const uint8_t MAX_RX_BYTES_PER_POLL = 64;  // keeps one pass short even under a byte flood
+
 // One conversion as the acquisition runs them (single conversions, each started from the
 // previous one's interrupt): 13 ADC clocks, plus the wait for the next ADC clock edge after
 // ADSC is set and the interrupt's latency: 15 ADC clocks at most, 120 us at 125 kHz (60 us at
@@ -112,7 +113,12 @@ void Board::poll_input(uint32_t now_us) {
     check_watchdog(now_us);
     uint8_t byte;
     bool cut;
-    for (uint8_t n = 0; n < MAX_RX_BYTES_PER_POLL && hal_rx_read(&byte, &cut); ++n) {
+    // With 12 channels a byte's handling can take as long as its 40 us on the wire, so this
+    // loop could stay here for a whole 30-byte MOTOR while an acquisition has finished, and arm
+    // the next one late (seen in simavr at 200 Hz): there it yields to poll_timers() then.
+    for (uint8_t n = 0; n < MAX_RX_BYTES_PER_POLL && !(CHANNELS > 8 && n && hal_adc_done()) &&
+                        hal_rx_read(&byte, &cut);
+         ++n) {
         if (cut) {
             estop_cut_ = true;
             estop_frames_at_cut_ = estop_frames_;
@@ -372,6 +378,10 @@ void Board::choose_adc_clock() {
 
 void Board::schedule_sample(uint32_t now_us) {
     if (sampling_) return;
+    // With 12 channels the pass's first steps (the PWM service of 12 channels) take long
+    // enough that the pass's clock may be ~100 us old: judge "far enough ahead" on a fresh one,
+    // so a passed instant is skipped rather than started late.
+    if (CHANNELS > 8) now_us = hal_clock_us();
     // The acquisition starts by interrupt at its instant (hal_adc_arm), not at a pass of this
     // loop. The next one is armed once the previous one is done: an instant that came due
     // while it ran (or during a stall) is skipped, so every sample stays on the t0 + k / rate

@@ -36,6 +36,9 @@ bool hal_adc_disarm();
 // `oversample` conversions of channel ch (at most 16 x 1023).
 bool hal_adc_poll(uint16_t sums[]);
 
+// True if the armed acquisition has finished (hal_adc_poll() would take it), leaving it there.
+bool hal_adc_done();
+
 // Next received byte, if any. `*estop_cut` is set when the receive interrupt took this byte
 // for the last one of an ESTOP frame and has switched every output off already
 // (protocol.md R-ESTOP-ISR); the outputs then stay off until hal_estop_cut_release().

@@ -465,6 +465,8 @@ ISR(ADC_vect) {
     ADCSRA |= _BV(ADSC);
 }
 
+bool hal_adc_done() { return adc_done; }
+
 bool hal_adc_poll(uint16_t sums[]) {
     if (!adc_done) return false;
     for (uint8_t ch = 0; ch < CHANNELS; ++ch) sums[ch] = adc_sum[ch];

@@ -20,7 +20,6 @@ ATmega2560, and the rates tried are those around what 12 channels sustain.
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import os
 import statistics
@@ -69,10 +68,16 @@ class Host:
         return got
 
 
-def board_config(channels: int, **changes: int) -> protocol.BoardConfig:
-    """The default CONFIG for a board of ``channels``, with ``changes``."""
-    full = protocol.BoardConfig(soft_min=(0,) * channels, soft_max=(protocol.ADC_MAX,) * channels)
-    return dataclasses.replace(full, **changes)
+def board_config(
+    channels: int, sample_rate_hz: int = 200, oversample: int = 4
+) -> protocol.BoardConfig:
+    """The default CONFIG for a board of ``channels``, at this rate and oversampling."""
+    return protocol.BoardConfig(
+        sample_rate_hz=sample_rate_hz,
+        oversample=oversample,
+        soft_min=(0,) * channels,
+        soft_max=(protocol.ADC_MAX,) * channels,
+    )
 
 
 def pct(values: Sequence[float], q: float) -> float:

@@ -179,8 +179,10 @@ def main() -> None:
             turn += [t - t_in for t, m in got if isinstance(m, protocol.Ack)][:1]
         print(f"  CONFIG -> ACK: {min(turn)}..{max(turn)} us")
         rates = [(200, 4), (500, 3)]
-        if sim.channels == 12:  # 12 x (oversample + 1) conversions of 52 us each at most
-            rates = [(200, 4), (250, 4), (300, 4), (400, 3), (500, 3), (500, 1), (90, 16)]
+        if sim.channels == 12:
+            # 12 x (oversample + 1) conversions of ~57 us; a 64-byte TELEMETRY fills the line
+            # from 390 Hz on (500 Hz x1 is left out: the board then reports RX_OVERFLOW)
+            rates = [(200, 4), (250, 4), (300, 4), (300, 1), (400, 3), (90, 16), (80, 16)]
         for rate_hz, oversample in rates:
             telemetry_timing(host, rate_hz, oversample, seconds)
         host.send(board_config(host.channels))

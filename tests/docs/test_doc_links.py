@@ -19,7 +19,7 @@ DOCUMENTS = sorted(
 #: Top-level directories whose paths a document may name in backticks.
 TREE = ("packaging", "docs", "firmware", "tests", "benchmarks", "src", ".ci")
 #: Paths that exist only after a build.
-BUILT = ("firmware/build/",)
+BUILT = ("firmware/build/", "firmware/build-mega/")
 
 LINK = re.compile(r"\]\(([^)\s]+)\)")
 MD_NAME = re.compile(r"(?<![\w/.-])([\w][\w./-]*\.md)\b")

@@ -9,6 +9,7 @@ using namespace proto;
 
 namespace {
 const uint8_t MAX_RX_BYTES_PER_POLL = 64;  // keeps one pass short even under a byte flood
+
 // One conversion as the acquisition runs them (single conversions, each started from the
 // previous one's interrupt): 13 ADC clocks, plus the wait for the next ADC clock edge after
 // ADSC is set and the interrupt's latency: 15 ADC clocks at most, 120 us at 125 kHz (60 us at
@@ -112,7 +113,12 @@ void Board::poll_input(uint32_t now_us) {
     check_watchdog(now_us);
     uint8_t byte;
     bool cut;
-    for (uint8_t n = 0; n < MAX_RX_BYTES_PER_POLL && hal_rx_read(&byte, &cut); ++n) {
+    // With 12 channels a byte's handling can take as long as its 40 us on the wire, so this
+    // loop could stay here for a whole 30-byte MOTOR while an acquisition has finished, and arm
+    // the next one late (seen in simavr at 200 Hz): there it yields to poll_timers() then.
+    for (uint8_t n = 0; n < MAX_RX_BYTES_PER_POLL && !(CHANNELS > 8 && n && hal_adc_done()) &&
+                        hal_rx_read(&byte, &cut);
+         ++n) {
         if (cut) {
             estop_cut_ = true;
             estop_frames_at_cut_ = estop_frames_;
@@ -317,7 +323,7 @@ void Board::check_watchdog(uint32_t now_us) {
 
 void Board::apply_outputs() {
     for (uint8_t ch = 0; ch < CHANNELS; ++ch) {
-        const uint8_t bit = (uint8_t)(1u << ch);
+        const ChannelMask bit = (ChannelMask)(1u << ch);
         int16_t duty = commanded_[ch];
         if (state_ != ARMED || estop_ || watchdog_tripped_ || !have_raw_ ||
             ((rail_mask_ | suspect_mask_) & bit)) {
@@ -372,6 +378,10 @@ void Board::choose_adc_clock() {
 
 void Board::schedule_sample(uint32_t now_us) {
     if (sampling_) return;
+    // With 12 channels the pass's first steps (the PWM service of 12 channels) take long
+    // enough that the pass's clock may be ~100 us old: judge "far enough ahead" on a fresh one,
+    // so a passed instant is skipped rather than started late.
+    if (CHANNELS > 8) now_us = hal_clock_us();
     // The acquisition starts by interrupt at its instant (hal_adc_arm), not at a pass of this
     // loop. The next one is armed once the previous one is done: an instant that came due
     // while it ran (or during a stall) is skipped, so every sample stays on the t0 + k / rate
@@ -416,49 +426,49 @@ void Board::on_sample(const uint16_t sums[CHANNELS], uint8_t k, uint32_t time_us
     // of the button during an acquisition reads some channels at the low rail and not the
     // others. A channel newly at the low rail is therefore held at 0 at once but latched (and
     // reported) only when the next sample confirms it; the high rail latches at once.
-    uint8_t low = 0;
-    uint8_t high = 0;
+    ChannelMask low = 0;
+    ChannelMask high = 0;
     for (uint8_t ch = 0; ch < CHANNELS; ++ch) {
-        if (raw_[ch] <= cfg_.rail_low) low |= (uint8_t)(1u << ch);
-        if (raw_[ch] >= cfg_.rail_high) high |= (uint8_t)(1u << ch);
+        if (raw_[ch] <= cfg_.rail_low) low |= (ChannelMask)(1u << ch);
+        if (raw_[ch] >= cfg_.rail_high) high |= (ChannelMask)(1u << ch);
     }
-    const uint8_t new_rail = (uint8_t)((high | (low & low_seen_mask_)) & ~rail_mask_);
-    suspect_mask_ = (uint8_t)(low & ~low_seen_mask_ & ~rail_mask_);
+    const ChannelMask new_rail = (ChannelMask)((high | (low & low_seen_mask_)) & ~rail_mask_);
+    suspect_mask_ = (ChannelMask)(low & ~low_seen_mask_ & ~rail_mask_);
     low_seen_mask_ = low;
 
-    uint8_t new_limit = 0;
-    uint8_t limit = 0;
+    ChannelMask new_limit = 0;
+    ChannelMask limit = 0;
     for (uint8_t ch = 0; ch < CHANNELS; ++ch) {
-        const uint8_t bit = (uint8_t)(1u << ch);
+        const ChannelMask bit = (ChannelMask)(1u << ch);
         const uint16_t raw = raw_[ch];
         // A limit is held from the reading reaching it until it is back inside by the
         // hysteresis (protocol.md §1.5), so noise at the boundary neither chatters the drive
         // nor repeats the FAULT. A rail-latched (or suspect) channel's reading is not trusted.
         if ((rail_mask_ | new_rail | suspect_mask_) & bit) {
-            at_max_mask_ = (uint8_t)(at_max_mask_ & ~bit);
-            at_min_mask_ = (uint8_t)(at_min_mask_ & ~bit);
+            at_max_mask_ = (ChannelMask)(at_max_mask_ & ~bit);
+            at_min_mask_ = (ChannelMask)(at_min_mask_ & ~bit);
             continue;
         }
         if (raw >= cfg_.soft_max[ch]) {
             at_max_mask_ |= bit;
         } else if ((uint16_t)(raw + SOFT_LIMIT_HYSTERESIS) < cfg_.soft_max[ch]) {
-            at_max_mask_ = (uint8_t)(at_max_mask_ & ~bit);
+            at_max_mask_ = (ChannelMask)(at_max_mask_ & ~bit);
         }
         if (raw <= cfg_.soft_min[ch]) {
             at_min_mask_ |= bit;
         } else if (raw > (uint16_t)(cfg_.soft_min[ch] + SOFT_LIMIT_HYSTERESIS)) {
-            at_min_mask_ = (uint8_t)(at_min_mask_ & ~bit);
+            at_min_mask_ = (ChannelMask)(at_min_mask_ & ~bit);
         }
-        limit |= (uint8_t)((at_max_mask_ | at_min_mask_) & bit);
+        limit |= (ChannelMask)((at_max_mask_ | at_min_mask_) & bit);
     }
-    new_limit = (uint8_t)(limit & ~limit_mask_);
+    new_limit = (ChannelMask)(limit & ~limit_mask_);
     rail_mask_ |= new_rail;
     limit_mask_ = limit;
 
     apply_outputs();  // the pins first, then the reports
 
     for (uint8_t ch = 0; ch < CHANNELS; ++ch) {
-        const uint8_t bit = (uint8_t)(1u << ch);
+        const ChannelMask bit = (ChannelMask)(1u << ch);
         if (new_rail & bit) send_fault(FAULT_SENSOR_RAIL, ch, raw_[ch], time_us);
         if (new_limit & bit) send_fault(FAULT_SOFT_LIMIT, ch, raw_[ch], time_us);
     }

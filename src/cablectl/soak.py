@@ -88,13 +88,35 @@ async def send_random_target(
     return await client.set_arcs(shape)
 
 
+async def _wait_on_board_time(rig: EmulatedRig, limit_s: float) -> dict[str, Any]:
+    """``wait_until_arrived`` until the move ends or ``limit_s`` of *board* time pass.
+
+    On the FAST clock a busy machine slows emulated time below the wall clock's: a move
+    still running after its plan + 30 s of wall time need not be late on the board's clock.
+    A board whose clock stands still for ``limit_s`` of wall time ends the wait too.
+    """
+    elapsed_us = 0
+    last_us, last_wall = rig.emulator.truth().board_time_us or 0, time.monotonic()
+    while True:
+        done: dict[str, Any] = await rig.client.wait_until_arrived(2.0)
+        if done["arrived"] or not done["status"]["moving"]:
+            return done
+        now_us = rig.emulator.truth().board_time_us or 0
+        wall = time.monotonic()
+        if now_us != last_us:
+            elapsed_us += max(0, now_us - last_us)  # a rebooted board's clock starts again
+            last_us, last_wall = now_us, wall
+        if elapsed_us > limit_s * 1e6 or wall - last_wall > limit_s:
+            return done
+
+
 async def soak_seed(
     seed: int, targets: int, clock: ClockMode, calibrated: bool, rng_seed: int
 ) -> dict[str, Any]:
     """Run ``targets`` random targets on the built robot of ``seed``; every move's record.
 
     Each record: ``kind``, ``how`` (``arrived``, ``fault:CAUSE``, ``cancelled``, ``ended``,
-    ``hang`` — not ended within the plan + 30 s — or ``no_answer``), ``planned_s`` and
+    ``hang`` — not ended within the plan + 30 s of board time — or ``no_answer``), ``planned_s`` and
     ``duration_s`` (board clock), ``wall_s``, and ``why`` for a move that did not arrive (the
     fault's message, or the daemon's last errors). Refused targets are listed apart, and so
     are faults found latched before a target (raised after the previous move ended): those
@@ -135,7 +157,7 @@ async def soak_seed(
                 continue
             planned = float(reply.get("duration_s") or 0.0)
             wall = time.monotonic()
-            done = await rig.client.wait_until_arrived(planned + WAIT_EXTRA_S)
+            done = await _wait_on_board_time(rig, planned + WAIT_EXTRA_S)
             status = done["status"]
             last = status.get("last_move") or {}
             fault = status.get("fault")

@@ -178,16 +178,21 @@ async def test_a_board_unheard_for_2s_trips_no_watchdog_while_the_daemon_says_he
     Real time: the deterministic clock's lockstep waits for the host after every frame the
     board sends, and a host that hears none answers only every 250 ms.
     """
-    trips0 = rig.emulator.stats()["sent"]["watchdog_trips"]
     silences0 = (await rig.client.get_status())["link"]["board_silences"]
     await rig.emulator.inject_fault("drop", rate=1.0, direction="to_host")
-    await advance(rig, 2.0)
+    # Once the daemon has noticed the silence it drives nothing and only says HELLO. (Before
+    # that, a busy host may let 100 ms pass between its last commands: a trip then is
+    # R-WATCHDOG doing its job, not a HELLO's.)
+    start_us = rig.emulator.truth().board_time_us or 0
+    while (await rig.client.get_status())["link"]["state"] == "ready":
+        now_us = rig.emulator.truth().board_time_us or 0
+        assert now_us - start_us < 3_000_000, "the daemon never noticed the silence"
+        await asyncio.sleep(0.02)
+    trips0 = rig.emulator.stats()["sent"]["watchdog_trips"]
+    await advance(rig, 1.5)  # six HELLOs
+    assert rig.emulator.stats()["sent"]["watchdog_trips"] == trips0  # one after each, before
     rig.emulator.clear_faults()
     await advance(rig, 1.0)
     status = await rig.client.get_status()
     assert status["link"]["state"] == "ready"
     assert status["link"]["board_silences"] == silences0 + 1
-    # The HELLOs trip nothing (6 trips before); one trip may come from the drive's own end, if
-    # the loaded host let more than 100 ms pass between its last commands before the silence
-    # was noticed (R-WATCHDOG doing its job).
-    assert rig.emulator.stats()["sent"]["watchdog_trips"] - trips0 <= 1

@@ -497,8 +497,9 @@ class BoardLink:
         message = f"no telemetry from the board for {self._timing.telemetry_timeout_s} s"
         self._note_error(message)
         self.board_clock.reset()
+        hello = session.restart(now)  # handshaking from here on: the state published says so
         self._handler.on_link_down(message)
-        stream.write(session.restart(now))
+        stream.write(hello)
 
     def _host_stalled(self, gap_s: float, now: float) -> None:
         timing = self.timing

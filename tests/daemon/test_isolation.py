@@ -80,11 +80,15 @@ async def test_subscribers_share_one_encoding_per_tick(fast_rig: Rig) -> None:
             await c.call("subscribe", {"rate_hz": 50})
         subs = rig.daemon.subscriptions
         sent0, encoded0 = subs.sent, subs.encoded
-        await asyncio.sleep(1.0)
+        got0 = list(got)
+        # 30 notifications each (0.6 s at 50 Hz on a quiet machine; a busy one slows the
+        # emulated clock and thins the fan-out: wait for the count, not for a time)
+        async with asyncio.timeout(30.0):
+            while min(g - g0 for g, g0 in zip(got, got0, strict=True)) < 30:  # noqa: ASYNC110
+                await asyncio.sleep(0.05)
         sent, encoded = subs.sent - sent0, subs.encoded - encoded0
         assert sent >= 20 * 30
         assert encoded <= sent / 10  # one encoding serves every subscriber due at a tick
-        assert min(got) >= 30
     finally:
         for c in clients:
             await c.close()

@@ -80,7 +80,9 @@ async def test_sigterm_stops_the_motors_first_and_notifies_systemd() -> None:
                     data = await loop.sock_recv(notify, 4096)
                     messages.extend(data.decode().splitlines())
 
-        await wait_for_message("READY=1", 15)
+        await wait_for_message(
+            "READY=1", 60
+        )  # start-up: imports, the real-time process, the handshake
         await wait_for_message("WATCHDOG=1", 5)
         # READY means the socket listens; the board link follows.
         client = await CablectlClient.connect(api)

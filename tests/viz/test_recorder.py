@@ -36,7 +36,7 @@ async def test_recording_of_a_move_reads_back(rig: VizRig, tmp_path: Path) -> No
     summary = await asyncio.wait_for(task, 20.0)
     # 4 s at 100 Hz; the API process runs niced, so a busy machine thins its fan-out
     # (telemetry is dropped, never queued): judge the count loosely, the content exactly.
-    assert summary.messages["/telemetry"] > 100
+    assert summary.messages["/telemetry"] > 40  # 10 Hz; 89 at load 17, 400 when quiet
 
     with out.open("rb") as f:  # a finished file: summary section, index, statistics
         reader = make_reader(f)

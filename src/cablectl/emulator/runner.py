@@ -421,6 +421,22 @@ class Emulator(Generic[HostT]):
                     if pending:
                         self._send(self.board.receive(pending, advanced_to))
                         self._rx.set()
+            lockstep = (
+                self.clock is ClockMode.FAST
+                and self.lockstep_timeout_s is not None
+                and stream is not None
+                and not stream.is_closed
+            )
+            if lockstep and stream is not None:
+                # What the host sent while this process was off the CPU (its repeats of the
+                # last command) reaches the board now, before the next frame goes out: taken
+                # for the answer to that frame, it put the loop one sample behind.
+                await asyncio.sleep(0)
+                with contextlib.suppress(LinkError):
+                    pending = stream.read_nowait()
+                    if pending:
+                        self._send(self.board.receive(pending, advanced_to))
+                self._rx.clear()
             self._send(self.board.advance(now))
             advanced_to = now
             if self.clock is not ClockMode.FAST:
@@ -438,13 +454,14 @@ class Emulator(Generic[HostT]):
                 )
                 self.realtime.observe(wall, board_s, self.speed, lag_s)
             if self.clock is ClockMode.FAST:
+                timeout = self.lockstep_timeout_s
                 if (
-                    self.lockstep_timeout_s is not None
+                    lockstep
+                    and timeout is not None
                     and self._stream is not None
                     and self._telemetry_sent() > sent_before
                 ):
-                    self._rx.clear()
-                    patience = self.lockstep_timeout_s
+                    patience = timeout
                     if not self._host_answering:
                         patience = min(patience, _SILENT_WAIT_S)
                     try:

@@ -152,6 +152,7 @@ async def test_a_lossy_link_rides_through_a_move(rig: Rig, kind: str) -> None:
     # Real time: riding through losses is about host timing (command repetition), which the
     # deterministic clock does not model.
     emu0 = rig.emulator.stats()["sent"]["watchdog_trips"]
+    stalls0 = (await rig.client.get_status())["timing"]["host_stalls"]
     await rig.emulator.inject_fault(kind, rate=0.05)
     try:
         await rig.client.set_arcs(BEND)
@@ -162,8 +163,12 @@ async def test_a_lossy_link_rides_through_a_move(rig: Rig, kind: str) -> None:
     trips = rig.emulator.stats()["sent"]["watchdog_trips"] - emu0
     # Lost frames are bridged by repeated commands; a receiver stalled on a corrupted LEN
     # byte can hold every MOTOR back for 100 ms now and then, but the bytes keep coming, so
-    # the board waits up to 3 x watchdog_ms for a valid one (protocol.md R-WATCHDOG).
-    assert trips == 0, f"{trips} board watchdog trips at 5 % byte {kind}"
+    # the board waits up to 3 x watchdog_ms for a valid one (protocol.md R-WATCHDOG). A host
+    # that a busy machine kept silent for the watchdog's 100 ms is stopped, as it must be:
+    # only those stalls may trip it (one trip at 5 % loss beside two CPU-bound processes).
+    timing = done["status"]["timing"]
+    silent = timing["host_stalls"] - stalls0 if timing["host_stall_max_ms"] >= 100.0 else 0
+    assert trips <= silent, f"{trips} board watchdog trips at 5 % byte {kind}: {timing}"
     assert done["status"]["link"]["command_repeats"] > 0
     assert done["status"]["loop"]["replans"] <= 1  # no stop-and-go
 

@@ -47,9 +47,12 @@ async def test_a_300_ms_host_stall_mid_move_gets_one_motor_and_the_move_complete
         first = after[0]
         burst = [t for t in after if t < first + 20_000]
         # Before: one MOTOR per stale buffered sample (~60 within 20 ms). Now: one for the
-        # backlog, then one per fresh sample (5 ms apart at 200 Hz; a sample that comes late
-        # may be bridged by one repeat of the last command).
-        assert len(burst) <= 6, f"{len(burst)} MOTOR frames within 20 ms of the resume"
+        # backlog, then one per fresh sample (5 ms apart at 200 Hz), and the host's repeats of
+        # its last command (every 7.5 ms of *host* time without a write). A board slower than
+        # real time (simavr while the machine catches up after the stall: CI saw 7 frames
+        # 0.8-4.7 ms apart) sees those repeats closer together on its own clock, so the bound
+        # leaves room for them and still fails on one MOTOR per buffered sample.
+        assert len(burst) <= 15, f"{len(burst)} MOTOR frames within 20 ms of the resume"
     done = await rig.client.wait_until_arrived(30)
     status = done["status"]
     timing = status["timing"]

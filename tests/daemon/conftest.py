@@ -97,9 +97,13 @@ async def three_segment_rig() -> AsyncIterator[Rig]:
         yield r
 
 
+_REALTIME_TEST_LAG_MS = 10.0
+
+
 async def _require_real_time(emulator: Emulator[str]) -> None:
     """A real-time test on the firmware needs simavr to keep up: measure that first (one
-    second of the emulator's own real-time factor) and skip, saying so, when it does not."""
+    second of the emulator's own real-time factor and worst lag) and skip, saying so, when it
+    does not."""
     seen = emulator.realtime.windows
     for _ in range(100):  # a whole window after the start-up (which the daemon, in this
         if emulator.realtime.windows > seen + 1:  # event loop, holds up): up to 2 s
@@ -110,6 +114,16 @@ async def _require_real_time(emulator: Emulator[str]) -> None:
         pytest.skip(
             f"the firmware in simavr ran at {factor:.2f}x real time on this machine (busy): "
             "this test needs a board that keeps real time"
+        )
+    # A board on time on average can still fall behind for a moment (the OS woke its pacing
+    # thread late); past two sample periods at 200 Hz the daemon takes its samples for stale,
+    # and the test would fail for the machine's sake, not the code's.
+    lags_ms = emulator.realtime.recent_lag_ms
+    if lags_ms and lags_ms[-1] > _REALTIME_TEST_LAG_MS:
+        pytest.skip(
+            f"the firmware in simavr fell {lags_ms[-1]:.1f} ms behind real time on this machine "
+            f"(busy; more than {_REALTIME_TEST_LAG_MS:.0f} ms, two sample periods): this test "
+            "needs a board that keeps real time"
         )
 
 

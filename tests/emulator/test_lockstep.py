@@ -20,8 +20,11 @@ from cablectl.protocol import (
 )
 
 
-async def slow_host(lockstep_timeout_s: float | None) -> tuple[int, list[Telemetry]]:
-    """Answer every telemetry frame with MOTOR 20 ms (wall) late; return watchdog trips."""
+async def slow_host(
+    lockstep_timeout_s: float | None, emulated_delay_s: float = 0.0
+) -> tuple[int, list[Telemetry]]:
+    """Answer every telemetry frame with MOTOR 20 ms (wall) late, and not before the emulated
+    clock has moved ``emulated_delay_s`` on; return watchdog trips and the telemetry."""
     params = EmulatorParams(seed=3, board=BoardParams(boot_delay_s=0.0))
     emulator = Emulator.memory(params, clock=ClockMode.FAST, lockstep_timeout_s=lockstep_timeout_s)
     async with emulator:
@@ -39,7 +42,11 @@ async def slow_host(lockstep_timeout_s: float | None) -> tuple[int, list[Telemet
                     trips += 1
                 if isinstance(msg, Telemetry):
                     telemetry.append(msg)
+                    seen_s = emulator.now()
                     await asyncio.sleep(0.02)
+                    async with asyncio.timeout(10.0):
+                        while emulator.now() < seen_s + emulated_delay_s:  # noqa: ASYNC110
+                            await asyncio.sleep(0.001)
                     host.write(tx.encode(MotorCommand((300, 0, 0, 0, 0, 0))))
     return trips, telemetry
 
@@ -53,8 +60,12 @@ async def test_lockstep_hides_the_host_latency_from_the_board() -> None:
 
 
 async def test_without_lockstep_the_same_host_is_too_slow() -> None:
-    trips, _ = await slow_host(lockstep_timeout_s=None)
-    assert trips > 0  # 20 ms of wall time is many emulated ticks: the watchdog trips
+    # Without lockstep the emulated clock runs on while the host works: on a quiet machine
+    # 20 ms of wall time is many emulated ticks, but a busy one runs the FAST clock slower
+    # (CI beside two CPU-bound processes: no trip in 40 frames), so the host also waits out
+    # 150 ms of emulated time, past the 100 ms watchdog, as any slow host does on a fast clock.
+    trips, _ = await slow_host(lockstep_timeout_s=None, emulated_delay_s=0.15)
+    assert trips > 0
 
 
 @pytest.mark.parametrize("timeout_s", [0.01])

@@ -330,3 +330,20 @@ class SimAvr:
 def messages(frames: list[tuple[int, protocol.Frame]], kind: type[Any]) -> list[Any]:
     """The messages of type ``kind`` among ``frames``."""
     return [f.message for _, f in frames if isinstance(f.message, kind)]
+
+
+def elf_symbol(elf: Path, name: str) -> int:
+    """The address of ``name`` in the firmware image (from ``avr-nm``)."""
+    out = subprocess.run(["avr-nm", str(elf)], capture_output=True, text=True, check=True).stdout
+    for line in out.splitlines():
+        parts = line.split()
+        if len(parts) == 3 and parts[2] == name:
+            return int(parts[0], 16)
+    raise AssertionError(f"{name} not in {elf}")
+
+
+def armed(board: SimAvr) -> list[tuple[int, protocol.Frame]]:
+    """Boot the board, say HELLO and return what it sent meanwhile (20 ms + 10 ms)."""
+    frames = board.run(20_000)
+    board.send(hello(board.seq()))
+    return frames + board.run(10_000)

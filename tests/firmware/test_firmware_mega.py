@@ -64,21 +64,6 @@ def board(built: tuple[Path, Path]) -> Iterator[SimAvr]:
     sim.close()
 
 
-def _symbol(elf: Path, name: str) -> int:
-    out = subprocess.run(["avr-nm", str(elf)], capture_output=True, text=True, check=True).stdout
-    for line in out.splitlines():
-        parts = line.split()
-        if len(parts) == 3 and parts[2] == name:
-            return int(parts[0], 16)
-    raise AssertionError(f"{name} not in {elf}")
-
-
-def _armed(board: SimAvr) -> list[tuple[int, protocol.Frame]]:
-    frames = board.run(20_000)
-    board.send(fw.hello(board.seq()))
-    return frames + board.run(10_000)
-
-
 def _pwm_on(regs: dict[str, int]) -> list[bool]:
     return [bool(regs[com] >> bit & 1) for com, bit, *_ in PINS]
 
@@ -134,7 +119,7 @@ def test_telemetry_on_the_grid_with_12_readings(board: SimAvr) -> None:
     millivolts = [300 + 370 * ch for ch in range(C)]  # A8..A11 (MUX5) differ from A0..A3
     millivolts[10] = 0  # at the rail: a u16 rail mask with bit 10
     board.adc(millivolts)
-    first = _armed(board)
+    first = fw.armed(board)
     frames = board.run(200_000)
     telemetry = messages(frames, protocol.Telemetry)
     assert len(telemetry) >= 39
@@ -155,7 +140,7 @@ def test_telemetry_on_the_grid_with_12_readings(board: SimAvr) -> None:
 
 def test_motor_of_12_duties_drives_the_12_pwm_pins(board: SimAvr) -> None:
     board.adc([2500] * C)
-    _armed(board)
+    fw.armed(board)
     duty = [1000, -500, 250, 0, 100, -1000, 600, -300, 800, -50, 400, -700]
     board.send(fw.motor(board.seq(), duty))
     board.run(5_000)  # 30 bytes on the wire, then the sequencer (pwm_seq.h)
@@ -171,7 +156,7 @@ def test_motor_of_12_duties_drives_the_12_pwm_pins(board: SimAvr) -> None:
 
 def test_command_watchdog_and_estop_switch_the_12_outputs_off(board: SimAvr) -> None:
     board.adc([2500] * C)
-    _armed(board)
+    fw.armed(board)
     board.send(fw.motor(board.seq(), [600] * C))
     board.run(5_000)
     assert all(_pwm_on(board.regs()))
@@ -200,7 +185,7 @@ def test_command_watchdog_and_estop_switch_the_12_outputs_off(board: SimAvr) -> 
 def test_a_12_channel_config_frame_of_65_bytes_is_accepted(board: SimAvr) -> None:
     """§1.2 LEN_max: the Mega's CONFIG is 65 bytes; the invert mask is u16."""
     board.adc([2500] * C)
-    _armed(board)
+    fw.armed(board)
     config = fw.config(board.seq(), channels=C, sample_rate_hz=100, invert_mask=0x0801)
     assert len(bytes.fromhex(config)) == 65
     board.send(config)
@@ -218,10 +203,10 @@ def test_hung_main_loop_resets_with_the_watchdog_cause(
     its R2 is not trusted); an external reset through it is never taken for the watchdog."""
     board.do(f"boot {bootloader}")
     board.adc([2500] * C)
-    _armed(board)
+    fw.armed(board)
     board.send(fw.motor(board.seq(), [700] * C))
     board.run(5_000)
-    board.jump(_symbol(built[1], "__stop_program"))
+    board.jump(fw.elf_symbol(built[1], "__stop_program"))
     board.run(300_000)  # past the first 250 ms time-out: the watchdog interrupt ran
     assert not any(_pwm_on(board.regs()))
     frames = board.run(400_000)
@@ -240,9 +225,9 @@ def test_every_instant_at_200hz_starts_within_50us_with_a_motor_per_sample(
 ) -> None:
     """R-GRID on the Mega at the default rate, the host answering every TELEMETRY with a
     30-byte MOTOR (its bytes arrive while an acquisition ends: the next is armed in time)."""
-    board.do(f"microsaddr {_symbol(built[1], 'timer0_overflow_count') & 0xFFFF}")
+    board.do(f"microsaddr {fw.elf_symbol(built[1], 'timer0_overflow_count') & 0xFFFF}")
     board.adc([2500] * C)
-    _armed(board)
+    fw.armed(board)
     board.do("adclog")
     stamps: list[int] = []
     starts: list[int] = []

@@ -9,7 +9,6 @@ codec); frames to it come from fw_support's separate encoder.
 from __future__ import annotations
 
 import itertools
-import subprocess
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -38,21 +37,6 @@ def board(built: tuple[Path, Path]) -> Iterator[SimAvr]:
     sim = SimAvr(*built)
     yield sim
     sim.close()
-
-
-def _symbol(elf: Path, name: str) -> int:
-    out = subprocess.run(["avr-nm", str(elf)], capture_output=True, text=True, check=True).stdout
-    for line in out.splitlines():
-        parts = line.split()
-        if len(parts) == 3 and parts[2] == name:
-            return int(parts[0], 16)
-    raise AssertionError(f"{name} not in {elf}")
-
-
-def _armed(board: SimAvr) -> list[tuple[int, protocol.Frame]]:
-    frames = board.run(20_000)
-    board.send(fw.hello(board.seq()))
-    return frames + board.run(10_000)
 
 
 def _pwm_on(regs: dict[str, int]) -> dict[int, bool]:
@@ -95,7 +79,7 @@ def test_boot_configures_the_hardware_and_sends_identify(board: SimAvr) -> None:
 def test_telemetry_streams_on_a_200hz_grid_with_scaled_readings(board: SimAvr) -> None:
     millivolts = [0, 1000, 2500, 4000, 4700, 2000]
     board.adc(millivolts)
-    first = _armed(board)
+    first = fw.armed(board)
     frames = board.run(300_000)
     telemetry = messages(frames, protocol.Telemetry)
     assert len(telemetry) >= 59
@@ -115,7 +99,7 @@ def test_telemetry_streams_on_a_200hz_grid_with_scaled_readings(board: SimAvr) -
 
 def test_motor_sets_pwm_compare_values_and_direction_pins(board: SimAvr) -> None:
     board.adc([2500] * 6)
-    _armed(board)
+    fw.armed(board)
     board.send(fw.motor(board.seq(), [1000, -500, 250, 0, 100, -1000]))
     board.run(3_000)
     regs = board.regs()
@@ -136,7 +120,7 @@ def test_motor_sets_pwm_compare_values_and_direction_pins(board: SimAvr) -> None
 
 def test_command_watchdog_and_estop_switch_the_pwm_off(board: SimAvr) -> None:
     board.adc([2500] * 6)
-    _armed(board)
+    fw.armed(board)
     board.send(fw.motor(board.seq(), [600] * 6))
     board.run(3_000)
     assert all(_pwm_on(board.regs()).values())
@@ -165,7 +149,7 @@ def test_command_watchdog_and_estop_switch_the_pwm_off(board: SimAvr) -> None:
 def test_a_silent_host_is_stopped_at_100ms_a_garbled_line_at_300ms(board: SimAvr) -> None:
     """R-WATCHDOG on the chip: garbled MOTORs every 5 ms keep driving until 3 x watchdog_ms."""
     board.adc([2500] * 6)
-    _armed(board)
+    fw.armed(board)
     board.send(fw.motor(board.seq(), [600] * 6))
     frames = board.run(3_000)
     for _ in range(58):  # to 293 ms after the MOTOR
@@ -208,13 +192,13 @@ def test_hung_main_loop_is_caught_by_the_hardware_watchdog(
     board: SimAvr, built: tuple[Path, Path]
 ) -> None:
     board.adc([2500] * 6)
-    _armed(board)
+    fw.armed(board)
     board.send(fw.motor(board.seq(), [700] * 6))
     board.run(3_000)
     assert all(_pwm_on(board.regs()).values())
     # park the CPU in an endless loop with interrupts on: the main loop stops feeding the
     # watchdog while the timers keep the PWM running
-    board.jump(_symbol(built[1], "__stop_program"))
+    board.jump(fw.elf_symbol(built[1], "__stop_program"))
     board.run(200_000)
     assert all(_pwm_on(board.regs()).values())
     board.run(100_000)  # past the first 250 ms time-out: the watchdog interrupt ran
@@ -247,8 +231,8 @@ def test_watchdog_reset_cause_survives_the_bootloader(
 ) -> None:
     """R-RESET-CAUSE: reset_cause bit 3 after a hardware-watchdog reset, where knowable."""
     board.do(f"boot {bootloader}")
-    _armed(board)
-    board.jump(_symbol(built[1], "__stop_program"))
+    fw.armed(board)
+    board.jump(fw.elf_symbol(built[1], "__stop_program"))
     if interrupts == "blocked":
         board.do("cli")
     board.run(400_000)  # past the first 250 ms time-out; a frame may have been cut short
@@ -284,7 +268,7 @@ def test_throw_away_conversion_after_a_channel_switch(board: SimAvr) -> None:
     """A lifted wiper (high impedance) first reads the previous channel's charge."""
     board.do("hiz 0x02")  # ch1's wiper is lifted: held only by its pull-down
     board.adc([4000, 0, 2500, 2500, 2500, 2500])
-    frames = _armed(board) + board.run(50_000)
+    frames = fw.armed(board) + board.run(50_000)
     rails = [
         f for f in messages(frames, protocol.Fault) if f.code == protocol.FaultCode.SENSOR_RAIL
     ]
@@ -296,7 +280,7 @@ def test_throw_away_conversion_after_a_channel_switch(board: SimAvr) -> None:
 
 def test_500hz_with_oversample_3_is_sustained_in_simavr(board: SimAvr) -> None:
     board.adc([2500] * 6)
-    _armed(board)
+    fw.armed(board)
     board.send(fw.config(board.seq(), sample_rate_hz=500, oversample=3))
     board.run(20_000)
     frames = []
@@ -313,11 +297,12 @@ def test_a_stalled_loop_trips_the_watchdog_before_a_buffered_motor(
 ) -> None:
     """R-TIMERS-FIRST on the chip: a 150 ms stall with a MOTOR arriving meanwhile."""
     board.adc([2500] * 6)
-    _armed(board)
+    fw.armed(board)
     board.send(fw.motor(board.seq(), [300] * 6))
     board.run(5_000)
     # the stall starts between two passes of the main loop (at loop()'s entry)
-    board.do(f"hang 150000 {_symbol(built[1], '__stop_program')} {_symbol(built[1], 'loop')}")
+    stop, loop = fw.elf_symbol(built[1], "__stop_program"), fw.elf_symbol(built[1], "loop")
+    board.do(f"hang 150000 {stop} {loop}")
     board.run(20_000)
     board.send(fw.motor(board.seq(), [200] * 6))  # buffered by the RX interrupt
     frames = board.run(140_000)
@@ -333,12 +318,13 @@ def test_estop_switches_the_outputs_off_from_the_receive_interrupt(
 ) -> None:
     """R-ESTOP-ISR: outputs off within one byte time of the frame's end, the main loop stalled."""
     board.adc([2500] * 6)
-    _armed(board)
+    fw.armed(board)
     board.do("outlog 1")
     board.send(fw.motor(board.seq(), [600] * 6))
     board.run(5_000)
     assert all(_pwm_on(board.regs()).values())
-    board.do(f"hang 50000 {_symbol(built[1], '__stop_program')} {_symbol(built[1], 'loop')}")
+    stop, loop = fw.elf_symbol(built[1], "__stop_program"), fw.elf_symbol(built[1], "loop")
+    board.do(f"hang 50000 {stop} {loop}")
     board.run(1_000)
     sent_at = board.now_us
     board.send(fw.estop(board.seq()))
@@ -359,7 +345,7 @@ def test_estop_switches_the_outputs_off_from_the_receive_interrupt(
 def test_an_estop_look_alike_inside_another_frame_stops_nothing_for_long(board: SimAvr) -> None:
     """R-ESTOP-ISR: ESTOP-like bytes inside a MOTOR's payload: cut at once, then resumed."""
     board.adc([2500] * 6)
-    _armed(board)
+    fw.armed(board)
     board.send(fw.motor(board.seq(), [600] * 6))
     board.run(5_000)
     payload = bytes.fromhex(fw.estop(7)) + bytes(6)  # duty 0x0706 > 1000: refused, harmless

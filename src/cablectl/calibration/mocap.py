@@ -500,6 +500,18 @@ def _inextensible_arcs(change_m: FloatArray, m: RoutedModel) -> FloatArray:
     return u_to_arcs(u)
 
 
+def _bend_matrix(m: RoutedModel) -> FloatArray:
+    """(C, 2N) m²: each cable's length change per unit of each segment's curvature components
+    ``(u_x, u_y)`` (1/m), at rest length (the linear model's ``A``)."""
+    n = m.segment_count
+    a = np.zeros((m.cable_count, 2 * n))
+    for j in range(n):
+        s = float(m.rest_length_m[j])
+        a[:, 2 * j] = -s * m.hole_x_m[:, j] * m.passes[:, j]
+        a[:, 2 * j + 1] = -s * m.hole_y_m[:, j] * m.passes[:, j]
+    return a
+
+
 def _slack_arcs(
     change_m: FloatArray,
     m: RoutedModel,
@@ -520,11 +532,7 @@ def _slack_arcs(
     Gauss-Newton from the straight shape, a fixed number of steps (deterministic).
     """
     n = m.segment_count
-    a = np.zeros((m.cable_count, 2 * n))
-    for j in range(n):
-        s = float(m.rest_length_m[j])
-        a[:, 2 * j] = -s * m.hole_x_m[:, j] * m.passes[:, j]
-        a[:, 2 * j + 1] = -s * m.hole_y_m[:, j] * m.passes[:, j]
+    a = _bend_matrix(m)
     w = 10.0**log_cable_stiffness
     typical = float(np.mean(np.diag(a.T @ a)))
     reg = np.repeat(10.0**log_weight, 2) * typical
@@ -560,11 +568,7 @@ def _linear_arcs(
     right-hand side, solved by fixed-point iteration from the gravity-free shape.
     """
     n = m.segment_count
-    a = np.zeros((m.cable_count, 2 * n))
-    for j in range(n):
-        s = float(m.rest_length_m[j])
-        a[:, 2 * j] = -s * m.hole_x_m[:, j] * m.passes[:, j]
-        a[:, 2 * j + 1] = -s * m.hole_y_m[:, j] * m.passes[:, j]
+    a = _bend_matrix(m)
     ata = a.T @ a
     typical = float(np.mean(np.diag(ata)))
     reg = np.repeat(10.0**log_weight, 2) * typical

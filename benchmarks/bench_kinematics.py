@@ -128,7 +128,7 @@ def main() -> None:
     targets = tip_transform(cfg)[:, :3, 3]
     nearby = targets + np.random.default_rng(2).normal(0.0, 0.002, targets.shape)
     box = np.random.default_rng(3).uniform([-0.5, -0.5, -0.1], [0.5, 0.5, 0.6], (4 * n_single, 3))
-    solve_ik(targets[0], geometry)  # warm caches (seed library, scalar model)
+    solve_ik(targets[0], geometry)  # warm caches (seed library, routed model)
     straight_runs, nearby_ok_runs, nearby_bad_runs, box_bad_runs = [], [], [], []
     large_runs, not_found = [], []
     for _ in range(repeats):

@@ -1,4 +1,4 @@
-"""The blocked batch forward kinematics against the textbook two-step and matrix-product forms."""
+"""The batch forward kinematics against the textbook two-step and matrix-product forms."""
 
 from __future__ import annotations
 
@@ -19,10 +19,10 @@ from cablectl.kinematics import (
     lengths_to_arc,
     tip_transform,
 )
-from cablectl.kinematics.robot import _CHUNK
 from cablectl.kinematics.workspace import sample_valid_arcs
 
 GEOMETRY = RobotGeometry()
+_CHUNK = 8192  # a large batch: more rows than fit the cache in one go
 
 
 def _random_arcs(n: int, seed: int) -> np.ndarray:
@@ -37,7 +37,7 @@ def _random_arcs(n: int, seed: int) -> np.ndarray:
 
 
 def test_tip_transform_is_the_product_of_the_arc_transforms() -> None:
-    n = 2 * _CHUNK + 37  # several blocks and a ragged last one
+    n = 2 * _CHUNK + 37
     arcs = _random_arcs(n, 1)
     t = arc_transform(arcs[..., 0], arcs[..., 1], arcs[..., 2])  # (n, 2, 4, 4)
     expected = t[:, 0] @ t[:, 1]

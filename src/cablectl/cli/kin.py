@@ -233,10 +233,12 @@ def _workspace(args: argparse.Namespace) -> int:
 
     if args.samples < 1:
         raise UsageError("--samples must be >= 1")
-    if getattr(args, "robot_file", None) is not None:
-        raise UsageError("workspace plots today's two-segment robot only (use --geometry)")
+    robot = _description(args)
     out = save_workspace_png(
-        args.out, _geometry(args), samples=args.samples, rng=np.random.default_rng(args.seed)
+        args.out,
+        _geometry(args) if robot is None else robot,
+        samples=args.samples,
+        rng=np.random.default_rng(args.seed),
     )
     print(f"wrote {out}")
     return 0

@@ -1,11 +1,14 @@
-"""Constant-curvature kinematics of the two-segment, six-cable continuum robot.
+"""Constant-curvature kinematics of today's two-segment, six-cable robot, and its IK.
 
 Pure numpy, no I/O, SI units (metres, radians, 1/metre), vectorised over leading batch
-dimensions. Conventions: ``docs/kinematics.md``: one segment is
-described by its arc parameters ``(s, kappa, phi)``; the whole robot by ``arcs`` of shape
-``(..., 2, 3)``; the six actuator-side cable lengths include the coupling of the segment-2
-cables through segment 1. Plotting helpers live in :mod:`cablectl.kinematics.plot`
-(imports matplotlib; not imported here).
+dimensions. Conventions: ``docs/kinematics.md``: one segment is described by its arc
+parameters ``(s, kappa, phi)`` (:mod:`cablectl.kinematics.arc`, the per-segment maths); the
+whole robot by ``arcs`` of shape ``(..., 2, 3)``. The whole-robot functions take the legacy
+:class:`RobotGeometry` (the daemon's ``[geometry]`` table) and are a view of the one N-segment
+kinematics of :mod:`cablectl.robot.kinematics` (:mod:`cablectl.kinematics.robot`); the
+two-segment IK (:mod:`cablectl.kinematics.ik`, tip position and direction) solves on it.
+Plotting helpers live in :mod:`cablectl.kinematics.plot` (imports matplotlib; not imported
+here).
 """
 
 from cablectl.kinematics.arc import arc_to_lengths, arc_transform, lengths_to_arc

@@ -186,30 +186,19 @@ _DEFAULT_SEGMENT2 = SegmentGeometry(
 
 @dataclass(frozen=True, slots=True, eq=False)
 class GeometryArrays:
-    """The geometry as numpy arrays, precomputed once per geometry for the vectorised code.
+    """The limits of a geometry as numpy arrays, for the two-segment IK (computed once).
 
-    Compared by identity (``eq=False``) so that comparing two geometries, which pydantic
-    does on their ``__dict__`` first, never compares arrays.
+    The kinematics itself is the one of :mod:`cablectl.robot.kinematics` (through
+    :func:`cablectl.kinematics.robot.routed_model_of`). Compared by identity (``eq=False``) so
+    that comparing two geometries, which pydantic does on their ``__dict__`` first, never
+    compares arrays.
     """
 
     rest_length_m: NDArray[np.float64]  # (2,)
-    half_inv_sections: tuple[float, float]  # 1/(2n), 0 for a continuous segment
-    cable_radius_m: NDArray[np.float64]  # (2,)
-    # hole x / nominal radius and hole y / nominal radius: cos and sin of the cable angles for
-    # the drawing's holes, so that ``radius * cos_sigma`` is each hole's x as built
-    cos_sigma: NDArray[np.float64]  # (2, 3)
-    sin_sigma: NDArray[np.float64]  # (2, 3)
-    d2_in_1_m: float
     max_curvature_per_m: NDArray[np.float64]  # (2,) max_bend / rest length
     rest_lengths_m: NDArray[np.float64]  # (6,) actuator-side lengths of the straight shape
     min_lengths_m: NDArray[np.float64]  # (6,) shortest allowed (actuator at full stroke)
     max_lengths_m: NDArray[np.float64]  # (6,) longest allowed (no slack)
-    cos_sigma_21: NDArray[np.float64]  # (3,) holes of cables 4-6 in segment 1, / d2_in_1_m
-    sin_sigma_21: NDArray[np.float64]  # (3,)
-    length_offsets_m: NDArray[np.float64]  # (6,) actuator-side length at zero minus nominal
-    lengths_inverse: NDArray[np.float64] | None
-    """None for the drawing's holes; else (2, 3, 3): per segment the matrix taking its three
-    cable lengths to ``(S, d Sx, d Sy)``, ``S = s sinc(kappa s/(2n))``, ``(Sx, Sy) = S k``."""
 
 
 class RobotGeometry(BaseModel):
@@ -303,55 +292,21 @@ class RobotGeometry(BaseModel):
         """Numpy arrays derived from the fields (computed once, read-only)."""
         segs = self.segments
         rest = np.array([g.rest_length_m for g in segs])
-        sigma = np.array([g.cable_angles_rad for g in segs])
-        radius = np.array([g.cable_radius_m for g in segs])
         rest6 = np.concatenate([np.full(3, rest[0]), np.full(3, rest[0] + rest[1])])
         offsets = np.array(self.cable_length_offsets_m, dtype=np.float64)
-        hin = tuple(0.0 if g.sections is None else 1.0 / (2.0 * g.sections) for g in segs)
-        cos_sigma, sin_sigma = np.cos(sigma), np.sin(sigma)
-        cos21, sin21 = cos_sigma[1].copy(), sin_sigma[1].copy()
-        inverse = None
-        if not self.nominal_holes:
-            for i, g in enumerate(segs):
-                x, y = g.hole_xy_m()
-                cos_sigma[i], sin_sigma[i] = x / radius[i], y / radius[i]
-            if self.d2_in_1_m > 0.0:
-                x, y = self.hole_xy_21_m()
-                cos21, sin21 = x / self.d2_in_1_m, y / self.d2_in_1_m
-            # l_i = S - d (cos_i, sin_i) . (d Sx, d Sy) / d: linear in (S, d Sx, d Sy)
-            forward = np.stack(
-                [np.stack([np.ones(3), -cos_sigma[i], -sin_sigma[i]], axis=1) for i in range(2)]
-            )
-            inverse = np.linalg.inv(forward)
         arrays = GeometryArrays(
             rest_length_m=rest,
-            half_inv_sections=(hin[0], hin[1]),
-            cable_radius_m=radius,
-            cos_sigma=cos_sigma,
-            sin_sigma=sin_sigma,
-            d2_in_1_m=self.d2_in_1_m,
             max_curvature_per_m=np.array([g.max_bend_rad / g.rest_length_m for g in segs]),
             rest_lengths_m=rest6,
             min_lengths_m=rest6 + offsets + self.zero_position_m - self.stroke_m,
             max_lengths_m=rest6 + offsets + self.zero_position_m - self.slack_margin_m,
-            cos_sigma_21=cos21,
-            sin_sigma_21=sin21,
-            length_offsets_m=offsets,
-            lengths_inverse=inverse,
         )
         for a in (
-            arrays.cos_sigma_21,
-            arrays.sin_sigma_21,
-            arrays.length_offsets_m,
             arrays.rest_length_m,
-            arrays.cable_radius_m,
-            arrays.cos_sigma,
-            arrays.sin_sigma,
             arrays.max_curvature_per_m,
             arrays.rest_lengths_m,
             arrays.min_lengths_m,
             arrays.max_lengths_m,
-            *(() if inverse is None else (inverse,)),
         ):
             a.setflags(write=False)
         return arrays

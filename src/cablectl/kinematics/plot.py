@@ -1,10 +1,11 @@
-"""Drawing helpers: robot shapes (backbone, discs, six cables) and the reachable workspace.
+"""Drawing helpers: robot shapes (backbone, discs, cables) and the reachable workspace.
 
-Like the paper's Fig. 6, but for both segments. Uses matplotlib's object API with the Agg
-canvas (no global backend switch, no display needed); axes passed to :func:`plot_robot` and
-:func:`plot_workspace` must be 3-D (``fig.add_subplot(projection="3d")``). Coordinates are
-plotted in millimetres. :func:`save_workspace_png` is the figure of ``cablectl workspace``:
-the 3-D view beside the density of tip positions in three projections and in the (r, z)
+Like the paper's Fig. 6, for every segment of a robot (a description, or today's geometry).
+Uses matplotlib's object API with the Agg canvas (no global backend switch, no display
+needed); axes passed to :func:`plot_robot` and :func:`plot_workspace` must be 3-D
+(``fig.add_subplot(projection="3d")``). Coordinates are plotted in millimetres.
+The figure of ``cablectl workspace`` is :func:`save_workspace_png`: the
+3-D view beside the density of tip positions in three projections and in the (r, z)
 half-plane (the workspace is a solid of revolution up to the cable layout), with colour bars,
 a legend and units.
 """
@@ -18,53 +19,82 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cablectl.kinematics.geometry import RobotGeometry
-from cablectl.kinematics.robot import cable_paths, disc_frames
+from cablectl.kinematics.robot import routed_model_of
 from cablectl.kinematics.workspace import sample_valid_arcs, sample_workspace
+from cablectl.robot import kinematics as rk
+from cablectl.robot.legacy import Robot
+
+FloatArray = NDArray[np.float64]
 
 __all__ = ["plot_robot", "plot_robot_projection", "plot_workspace", "save_workspace_png"]
 
 _MM = 1e3
-_SEGMENT_COLOURS = ("tab:blue", "tab:orange")
-_CABLE_COLOURS = ("tab:red", "tab:green")
+_SEGMENT_COLOURS = ("tab:blue", "tab:orange", "tab:purple", "tab:brown", "tab:olive")
+_CABLE_COLOURS = ("tab:red", "tab:green", "tab:pink", "tab:gray", "tab:cyan")
 _DISC_SCALE = 1.25  # discs drawn this much larger than their cable-hole circle
 
 
-def plot_robot(ax: Any, arcs: ArrayLike, geometry: RobotGeometry, *, alpha: float = 1.0) -> None:
-    """Draw one configuration ``arcs`` (2, 3): backbone through the discs, discs, six cables.
+def _model(robot: Robot) -> rk.RoutedModel:
+    return routed_model_of(robot) if isinstance(robot, RobotGeometry) else rk.routed_model(robot)
 
-    Segment 1 is blue with red cables, segment 2 orange with green cables. In the n-section
-    model the backbone and cables are straight between discs, which is what is drawn.
+
+def _sections(m: rk.RoutedModel, j: int) -> str:
+    n = m.sections[j]
+    return "continuous" if n is None else f"{n} sections"
+
+
+def _cable_list(m: rk.RoutedModel, j: int) -> str:
+    return ", ".join(str(c + 1) for c in m.own_cables[j])
+
+
+def _discs(arcs: ArrayLike, robot: Robot) -> tuple[FloatArray, list[tuple[int, int]], FloatArray]:
+    """Disc frames (D, 4, 4), each segment's (first, end) disc range, and disc radii (D,)."""
+    m = _model(robot)
+    frames = rk.disc_frames(np.asarray(arcs, dtype=np.float64), m)
+    counts = [rk.CONTINUOUS_DRAW_INTERVALS if n is None else n for n in m.sections]
+    first = np.concatenate([[0], np.cumsum(counts)]).astype(int)
+    ranges = [(int(first[j]), int(first[j] + counts[j] + 1)) for j in range(m.segment_count)]
+    hole_radius = np.max(np.hypot(m.hole_x_m, m.hole_y_m) * m.passes, axis=0)  # (N,)
+    radii = np.concatenate(
+        [[hole_radius[0]], *[np.full(counts[j], hole_radius[j]) for j in range(len(counts))]]
+    )
+    return frames, ranges, radii
+
+
+def plot_robot(ax: Any, arcs: ArrayLike, geometry: Robot, *, alpha: float = 1.0) -> None:
+    """Draw one configuration ``arcs`` (N, 3): backbone through the discs, discs, cables.
+
+    Segment 1 is blue with red cables (the cables ending on it), segment 2 orange with green
+    cables, and so on. In the n-section model the backbone and cables are straight between
+    discs, which is what is drawn.
     """
-    a = np.asarray(arcs, dtype=np.float64)
-    frames = disc_frames(a, geometry)  # (D, 4, 4)
-    n1 = geometry.segment1.sections or (frames.shape[0] - 1) // 2
+    frames, ranges, radii = _discs(arcs, geometry)
     centres = frames[:, :3, 3] * _MM
-    for seg, (lo, hi) in enumerate(((0, n1 + 1), (n1, frames.shape[0]))):
-        ax.plot(*centres[lo:hi].T, color=_SEGMENT_COLOURS[seg], lw=2.5, alpha=alpha)
+    for seg, (lo, hi) in enumerate(ranges):
+        colour = _SEGMENT_COLOURS[seg % len(_SEGMENT_COLOURS)]
+        ax.plot(*centres[lo:hi].T, color=colour, lw=2.5, alpha=alpha)
     angle = np.linspace(0.0, 2.0 * np.pi, 25)
     ring = np.stack([np.cos(angle), np.sin(angle), np.zeros_like(angle)], axis=1)
-    radii = [geometry.segment1.cable_radius_m] * (n1 + 1) + [geometry.segment2.cable_radius_m] * (
-        frames.shape[0] - n1 - 1
-    )
     for frame, radius in zip(frames, radii, strict=True):
         pts = (ring * radius * _DISC_SCALE) @ frame[:3, :3].T + frame[:3, 3]
         ax.plot(*(pts * _MM).T, color="0.35", lw=0.8, alpha=alpha)
-    cables_1, cables_2 = cable_paths(a, geometry)
-    for group, cables in enumerate((cables_1, cables_2)):
-        for cable in cables:
-            ax.plot(*(cable * _MM).T, color=_CABLE_COLOURS[group], lw=0.9, alpha=alpha)
+    m = _model(geometry)
+    points = rk.cable_hole_points(np.asarray(arcs, dtype=np.float64), m)
+    for end, path in zip(m.ends_on.tolist(), points, strict=True):
+        colour = _CABLE_COLOURS[end % len(_CABLE_COLOURS)]
+        ax.plot(*(path * _MM).T, color=colour, lw=0.9, alpha=alpha)
 
 
 def plot_robot_projection(
-    ax: Any, arcs: ArrayLike, geometry: RobotGeometry, axes: tuple[int, int], *, lw: float = 1.6
+    ax: Any, arcs: ArrayLike, geometry: Robot, axes: tuple[int, int], *, lw: float = 1.6
 ) -> None:
     """Draw the backbone of one configuration projected on two base axes (0 x, 1 y, 2 z), mm."""
-    frames = disc_frames(np.asarray(arcs, dtype=np.float64), geometry)
-    n1 = geometry.segment1.sections or (frames.shape[0] - 1) // 2
+    frames, ranges, _ = _discs(arcs, geometry)
     centres = frames[:, :3, 3] * _MM
     i, j = axes
-    for seg, (lo, hi) in enumerate(((0, n1 + 1), (n1, frames.shape[0]))):
-        ax.plot(centres[lo:hi, i], centres[lo:hi, j], color=_SEGMENT_COLOURS[seg], lw=lw)
+    for seg, (lo, hi) in enumerate(ranges):
+        colour = _SEGMENT_COLOURS[seg % len(_SEGMENT_COLOURS)]
+        ax.plot(centres[lo:hi, i], centres[lo:hi, j], color=colour, lw=lw)
     ax.plot(centres[:, i], centres[:, j], ".", color="0.25", ms=2.5)
 
 
@@ -122,7 +152,7 @@ def _max_count(uv: NDArray[np.float64]) -> float:
 
 def save_workspace_png(
     path: str | Path,
-    geometry: RobotGeometry,
+    geometry: Robot,
     *,
     samples: int = 20000,
     shapes: int = 3,
@@ -146,9 +176,9 @@ def save_workspace_png(
     points = sample_workspace(samples, geometry, generator)
     pts = points * _MM
     arcs_shown = sample_valid_arcs(shapes, geometry, generator)
-    straight = np.array(
-        [[geometry.segment1.rest_length_m, 0.0, 0.0], [geometry.segment2.rest_length_m, 0.0, 0.0]]
-    )
+    m = _model(geometry)
+    straight = np.zeros((m.segment_count, 3))
+    straight[:, 0] = m.rest_length_m
 
     fig = Figure(figsize=(17, 9.5), dpi=110, layout="constrained")
     FigureCanvasAgg(fig)
@@ -172,11 +202,27 @@ def save_workspace_png(
     ax.legend(
         handles=[
             Line2D([], [], color="tab:green", marker=".", ls="", ms=8, label="tip positions"),
-            Line2D([], [], color=_SEGMENT_COLOURS[0], lw=2.5, label="segment 1 backbone"),
-            Line2D([], [], color=_SEGMENT_COLOURS[1], lw=2.5, label="segment 2 backbone"),
-            Line2D([], [], color=_CABLE_COLOURS[0], lw=1, label="cables 1–3"),
-            Line2D([], [], color=_CABLE_COLOURS[1], lw=1, label="cables 4–6"),
-            Line2D([], [], color="0.35", lw=0.8, label="discs (7 + 7 sections)"),
+            *(
+                Line2D(
+                    [],
+                    [],
+                    color=_SEGMENT_COLOURS[j % len(_SEGMENT_COLOURS)],
+                    lw=2.5,
+                    label=f"segment {j + 1} backbone, {_sections(m, j)}",
+                )
+                for j in range(m.segment_count)
+            ),
+            *(
+                Line2D(
+                    [],
+                    [],
+                    color=_CABLE_COLOURS[j % len(_CABLE_COLOURS)],
+                    lw=1,
+                    label=f"cables {_cable_list(m, j)} (ending on segment {j + 1})",
+                )
+                for j in range(m.segment_count)
+            ),
+            Line2D([], [], color="0.35", lw=0.8, label="discs"),
         ],
         loc="upper left",
         fontsize=8.5,
@@ -218,12 +264,12 @@ def save_workspace_png(
     bar3 = fig.colorbar(radial, ax=a2, shrink=0.9, pad=0.01)
     bar3.set_label(f"per {_BIN_MM:g} mm ring × {_BIN_MM:g} mm, radial (log)")
     z = pts[:, 2]
+    limits = "/".join(f"{np.degrees(b):.0f}°" for b in rk.bend_limits_rad(m))
+    travel = np.diff(m.usable_mm, axis=1)[:, 0]
     fig.suptitle(
-        f"Reachable workspace of the two-segment robot: z {z.min():.0f}…{z.max():.0f} mm, "
-        f"reach up to {r.max():.0f} mm from the axis (bend ≤ "
-        f"{np.degrees(geometry.segment1.max_bend_rad):.0f}°/"
-        f"{np.degrees(geometry.segment2.max_bend_rad):.0f}°, stroke "
-        f"{geometry.stroke_m * _MM:.0f} mm)",
+        f"Reachable workspace of the {m.segment_count}-segment robot: z "
+        f"{z.min():.0f}…{z.max():.0f} mm, reach up to {r.max():.0f} mm from the axis (bend ≤ "
+        f"{limits}, actuator travel up to {travel.max():.0f} mm)",
         fontsize=13,
     )
     out = Path(path)

@@ -55,9 +55,7 @@ def arcs_from_kappa_phi(kappa_phi: Sequence[Sequence[float]], robot: Robot) -> F
 
 def curvature_vectors(arcs: npt.ArrayLike) -> FloatArray:
     """``(kx1, ky1, …, kxN, kyN)`` (..., 2N) of arcs (..., N, 3)."""
-    u = rk.arcs_to_u(arcs)
-    result: FloatArray = u[..., 1:].reshape(*u.shape[:-2], 2 * u.shape[-2])
-    return result
+    return rk.arcs_to_curvatures(arcs)
 
 
 def curvature_path(start_arcs: npt.ArrayLike, goal_arcs: npt.ArrayLike, samples: int) -> FloatArray:
@@ -83,11 +81,7 @@ def positions_for_curvatures(
     m = rk.routed_model(d)
     qa = np.atleast_2d(np.asarray(q, dtype=np.float64))
     amap = axis_map or AxisMap()
-    u = np.zeros((qa.shape[0], m.segment_count, 3))
-    u[:, :, 0] = m.rest_length_m
-    u[:, :, 1] = qa[:, 0::2]
-    u[:, :, 2] = qa[:, 1::2]
-    lengths_mm = rk.cable_lengths(rk.u_to_arcs(u), m) * 1e3
+    lengths_mm = rk.cable_lengths_u(rk.curvatures_to_u(qa, m), m) * 1e3
     return np.array([amap.lengths_to_positions(row.tolist()) for row in lengths_mm])
 
 

@@ -46,6 +46,7 @@ from cablectl.motion.paths import (
     positions_for_curvatures,
 )
 from cablectl.robot import checks
+from cablectl.robot import kinematics as rk
 from cablectl.robot.legacy import Robot, as_description
 
 FloatArray = npt.NDArray[np.float64]
@@ -249,8 +250,6 @@ def _point_positions(
     positions = []
     qs: list[FloatArray] = []
     prev_arcs = None if initial_arcs is None else np.asarray(initial_arcs, dtype=np.float64)
-    rest = np.array([seg.rest_length_m for seg in d.segments])
-    limits = checks.bend_limits_rad(d)
     for k, pt in enumerate(params.points):
         try:
             if pt.lengths_mm is not None:
@@ -271,14 +270,10 @@ def _point_positions(
                         k, f"the robot has {n} segments, the point gives {len(pt.arcs)} arcs"
                     )
                 arcs = checks.arcs_from_kappa_phi(pt.arcs, d)
-                for seg in range(n):
-                    bend = abs(arcs[seg, 1]) * rest[seg]
-                    if bend > limits[seg] + checks.BEND_TOLERANCE_RAD:
-                        raise TrajectoryError(
-                            k,
-                            f"segment {seg + 1} bends {math.degrees(bend):.1f}°, over its limit"
-                            f" {math.degrees(limits[seg]):.1f}°",
-                        )
+                try:
+                    checks.check_bends(arcs, d)
+                except InvalidLengthsError as exc:
+                    raise TrajectoryError(k, str(exc)) from None
             else:
                 assert pt.tip_m is not None
                 if solve_tip is None:
@@ -354,17 +349,16 @@ def build_trajectory(
         ahead = positions_for_curvatures(qv + eps * qd, geom, AxisMap(axes=_unbounded(amap)))
         behind = positions_for_curvatures(qv - eps * qd, geom, AxisMap(axes=_unbounded(amap)))
         vel = (ahead - behind) / (2.0 * eps)
-        limits = checks.bend_limits_rad(desc)
-        for seg, segment in enumerate(desc.segments):
-            kappa = np.hypot(qv[:, 2 * seg], qv[:, 2 * seg + 1])
-            bend = kappa * segment.rest_length_m
-            over = np.nonzero(bend > limits[seg] + checks.BEND_TOLERANCE_RAD)[0]
-            if over.size:
-                raise TrajectoryError(
-                    bad_point(int(over[0])),
-                    f"between points: segment {seg + 1} exceeds its bend limit"
-                    f" {math.degrees(limits[seg]):.1f}° at t = {tq[over[0]]:.3f} s",
-                )
+        limits = rk.bend_limits_rad(desc)
+        shapes = rk.u_to_arcs(rk.curvatures_to_u(qv, desc))
+        within = rk.segments_within_bend_limits(shapes, desc)  # (M, N)
+        if not within.all():
+            sample, seg = (int(v[0]) for v in np.nonzero(~within))
+            raise TrajectoryError(
+                bad_point(sample),
+                f"between points: segment {seg + 1} exceeds its bend limit"
+                f" {math.degrees(limits[seg]):.1f}° at t = {tq[sample]:.3f} s",
+            )
         space: Literal["actuator", "arc"] = "arc"
     else:
         pos, vel = interp(times, point_pos, tq)

@@ -17,11 +17,15 @@ from numpy.typing import ArrayLike, NDArray
 from cablectl.errors import InvalidLengthsError, KinematicsError, UsageError
 from cablectl.robot.description import RobotDescription
 from cablectl.robot.kinematics import (
+    BEND_TOLERANCE_RAD,
     RoutedModel,
+    bend_angles,
+    bend_limits_rad,
     cable_lengths,
     lengths_to_arcs,
     lengths_to_positions_mm,
     routed_model,
+    segments_within_bend_limits,
 )
 
 __all__ = [
@@ -37,21 +41,13 @@ __all__ = [
 FloatArray = NDArray[np.float64]
 
 #: How far a segment's backbone length implied by cable lengths may differ from its rest
-#: length before the lengths count as impossible (the backbone is inextensible), m.
+#: length before the lengths count as impossible (the backbone is inextensible), m. The
+#: daemon's ``limits.arc_length_tolerance_mm`` default is this value.
 DEFAULT_ARC_LENGTH_TOLERANCE_M = 1e-3
-#: A bend this much over a segment's limit is still within it (rounding), rad.
-BEND_TOLERANCE_RAD = 1e-9
 
 
 def _model(robot: RobotDescription | RoutedModel) -> RoutedModel:
     return robot if isinstance(robot, RoutedModel) else routed_model(robot)
-
-
-def bend_limits_rad(robot: RobotDescription | RoutedModel) -> FloatArray:
-    """Every segment's bend limit ``kappa s`` (N,), rad."""
-    m = _model(robot)
-    result: FloatArray = m.max_curvature_per_m * m.rest_length_m
-    return result
 
 
 def arcs_from_kappa_phi(
@@ -74,9 +70,7 @@ def arcs_from_kappa_phi(
     return arcs
 
 
-def check_bends(
-    arcs: ArrayLike, robot: RobotDescription | RoutedModel, *, tol: float = BEND_TOLERANCE_RAD
-) -> None:
+def check_bends(arcs: ArrayLike, robot: RobotDescription | RoutedModel) -> None:
     """Raise :class:`InvalidLengthsError` (``"bend"``) naming the first segment over its limit.
 
     Parameters
@@ -84,10 +78,9 @@ def check_bends(
     arcs : array-like, shape (N, 3)
         ``(s, kappa, phi)`` per segment; the bend is ``|kappa| s``.
     """
-    a = np.asarray(arcs, dtype=np.float64)
     limits = bend_limits_rad(robot)
-    bends = np.abs(a[:, 0] * a[:, 1])
-    for seg in np.flatnonzero(~(bends <= limits + tol)):
+    bends = bend_angles(arcs)
+    for seg in np.flatnonzero(~segments_within_bend_limits(arcs, robot)):
         angle, limit = float(bends[seg]), float(limits[seg])
         raise InvalidLengthsError(
             f"segment {seg + 1}: bend angle {np.degrees(angle):.1f}° exceeds the limit "
@@ -103,7 +96,6 @@ def check_lengths(
     robot: RobotDescription | RoutedModel,
     tolerance_m: float = DEFAULT_ARC_LENGTH_TOLERANCE_M,
     *,
-    tol: float = BEND_TOLERANCE_RAD,
     bend: bool = True,
 ) -> FloatArray:
     """The configuration (N, 3) of one set of actuator-side cable lengths (C,) [m], if valid.
@@ -121,7 +113,7 @@ def check_lengths(
     if not np.all(np.isfinite(lengths)):
         raise InvalidLengthsError("cable lengths must be finite", kind="sections")
     try:
-        arcs = lengths_to_arcs(lengths, m)
+        arcs = lengths_to_arcs(lengths, m, any_backbone=True)
     except KinematicsError as exc:
         raise InvalidLengthsError(
             f"no shape takes these cable lengths: {exc}", kind="sections"
@@ -147,7 +139,7 @@ def check_lengths(
                 },
             )
     if bend:
-        check_bends(arcs, m, tol=tol)
+        check_bends(arcs, m)
     return arcs
 
 

@@ -29,19 +29,25 @@ from cablectl.errors import KinematicsError
 from cablectl.kinematics._special import asin_over_x, dsinc_over_x, sinc
 from cablectl.kinematics.arc import (
     STRAIGHT_KAPPA_PER_M,
-    cable_lengths_u,
     segment_jacobian_u,
     segment_pose_u,
 )
+from cablectl.kinematics.arc import cable_lengths_u as _segment_cable_lengths_u
 from cablectl.robot.description import RobotDescription
 
 __all__ = [
+    "BEND_TOLERANCE_RAD",
     "CONTINUOUS_DRAW_INTERVALS",
     "RoutedModel",
+    "arcs_to_curvatures",
     "arcs_to_u",
     "bend_angles",
+    "bend_limits_rad",
+    "cable_hole_points",
     "cable_lengths",
     "cable_lengths_jacobian_u",
+    "cable_lengths_u",
+    "curvatures_to_u",
     "disc_frames",
     "lengths_to_arcs",
     "lengths_to_positions_mm",
@@ -49,6 +55,10 @@ __all__ = [
     "routed_model",
     "sample_arcs",
     "segment_frames",
+    "segment_frames_u",
+    "segments_within_bend_limits",
+    "tip_jacobian_arcs",
+    "tip_jacobian_lengths",
     "tip_jacobian_u",
     "tip_transform",
     "u_to_arcs",
@@ -59,6 +69,10 @@ FloatArray = NDArray[np.float64]
 
 CONTINUOUS_DRAW_INTERVALS = 8
 """Disc intervals placed along a continuous segment by :func:`disc_frames`."""
+
+BEND_TOLERANCE_RAD = 1e-9
+"""A bend this much over a segment's limit is still within it (rounding), rad: the one
+tolerance of the one bend limit (:func:`within_bend_limits`)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -177,6 +191,38 @@ def u_to_arcs(u: ArrayLike) -> FloatArray:
     return out
 
 
+def curvatures_to_u(q: ArrayLike, robot: RobotDescription | RoutedModel) -> FloatArray:
+    """Curvature vectors ``(s, kx, ky)`` (..., N, 3) of the inextensible robot from ``q``.
+
+    Parameters
+    ----------
+    q : array-like, shape (..., 2N)
+        ``(kx_1, ky_1, ..., kx_N, ky_N)`` [1/m], the unknowns of the IK and the paths.
+    robot : RobotDescription or RoutedModel
+
+    Returns
+    -------
+    u : ndarray, shape (..., N, 3)
+        Every backbone at its rest length.
+    """
+    m = _model(robot)
+    qa = np.asarray(q, dtype=np.float64)
+    if qa.shape[-1:] != (2 * m.segment_count,):
+        raise ValueError(f"expected shape (..., {2 * m.segment_count}), got {qa.shape}")
+    u = np.empty((*qa.shape[:-1], m.segment_count, 3))
+    u[..., 0] = m.rest_length_m
+    u[..., 1] = qa[..., 0::2]
+    u[..., 2] = qa[..., 1::2]
+    return u
+
+
+def arcs_to_curvatures(arcs: ArrayLike) -> FloatArray:
+    """``q = (kx_1, ky_1, ..., kx_N, ky_N)`` (..., 2N) of configurations (..., N, 3)."""
+    u = arcs_to_u(arcs)
+    result: FloatArray = u[..., 1:].reshape(*u.shape[:-2], 2 * u.shape[-2])
+    return result
+
+
 def bend_angles(arcs: ArrayLike) -> FloatArray:
     """Bend angle ``kappa s`` (..., N) of every segment."""
     a = np.asarray(arcs, dtype=np.float64)
@@ -184,14 +230,37 @@ def bend_angles(arcs: ArrayLike) -> FloatArray:
     return result
 
 
-def within_bend_limits(
-    arcs: ArrayLike, robot: RobotDescription | RoutedModel, *, tolerance_rad: float = 1e-9
-) -> NDArray[np.bool_]:
-    """Whether every segment's bend is within its limit, (...,)."""
+def bend_limits_rad(robot: RobotDescription | RoutedModel) -> FloatArray:
+    """Every segment's bend limit, the largest ``|kappa| s`` (N,) [rad]: the one definition."""
     m = _model(robot)
-    a = _config(arcs, m)
-    limit = m.max_curvature_per_m * m.rest_length_m
-    result: NDArray[np.bool_] = np.all(bend_angles(a) <= limit + tolerance_rad, axis=-1)
+    result: FloatArray = m.max_curvature_per_m * m.rest_length_m
+    return result
+
+
+def segments_within_bend_limits(
+    arcs: ArrayLike, robot: RobotDescription | RoutedModel
+) -> NDArray[np.bool_]:
+    """Whether each segment's bend ``|kappa| s`` is within its limit, (..., N): the one check.
+
+    Parameters
+    ----------
+    arcs : array-like, shape (..., N, 3)
+    robot : RobotDescription or RoutedModel
+
+    Returns
+    -------
+    ok : ndarray of bool, shape (..., N)
+        ``|kappa| s <= limit + BEND_TOLERANCE_RAD`` per segment (:func:`bend_limits_rad`).
+    """
+    m = _model(robot)
+    limits = bend_limits_rad(m) + BEND_TOLERANCE_RAD
+    result: NDArray[np.bool_] = bend_angles(_config(arcs, m)) <= limits
+    return result
+
+
+def within_bend_limits(arcs: ArrayLike, robot: RobotDescription | RoutedModel) -> NDArray[np.bool_]:
+    """Whether every segment of configurations (..., N, 3) is within its bend limit, (...,)."""
+    result: NDArray[np.bool_] = np.all(segments_within_bend_limits(arcs, robot), axis=-1)
     return result
 
 
@@ -210,7 +279,7 @@ def sample_arcs(
 
 def _segment_lengths_u(u: FloatArray, m: RoutedModel, j: int) -> FloatArray:
     """Length (..., C) of every cable's part in segment ``j`` (zero where it does not pass)."""
-    part = cable_lengths_u(
+    part = _segment_cable_lengths_u(
         u[..., j, 0],
         u[..., j, 1],
         u[..., j, 2],
@@ -221,6 +290,19 @@ def _segment_lengths_u(u: FloatArray, m: RoutedModel, j: int) -> FloatArray:
     )
     result: FloatArray = part * m.passes[:, j]
     return result
+
+
+def cable_lengths_u(u: ArrayLike, robot: RobotDescription | RoutedModel) -> FloatArray:
+    """Actuator-side length (..., C) of every cable [m] from curvature vectors (..., N, 3).
+
+    The same as :func:`cable_lengths` of ``u_to_arcs(u)``, without the round trip.
+    """
+    m = _model(robot)
+    v = _config(u, m)
+    total = np.zeros((*v.shape[:-2], m.cable_count))
+    for j in range(m.segment_count):
+        total += _segment_lengths_u(v, m, j)
+    return total
 
 
 def cable_lengths(arcs: ArrayLike, robot: RobotDescription | RoutedModel) -> FloatArray:
@@ -239,11 +321,7 @@ def cable_lengths(arcs: ArrayLike, robot: RobotDescription | RoutedModel) -> Flo
         length offsets enter at the actuator, :func:`lengths_to_positions_mm`).
     """
     m = _model(robot)
-    u = arcs_to_u(_config(arcs, m))
-    total = np.zeros((*u.shape[:-2], m.cable_count))
-    for j in range(m.segment_count):
-        total += _segment_lengths_u(u, m, j)
-    return total
+    return cable_lengths_u(arcs_to_u(_config(arcs, m)), m)
 
 
 def cable_lengths_jacobian_u(u: ArrayLike, robot: RobotDescription | RoutedModel) -> FloatArray:
@@ -282,6 +360,35 @@ def _segment_poses(u: FloatArray) -> tuple[FloatArray, FloatArray]:
     return segment_pose_u(u[..., 0], u[..., 1], u[..., 2])
 
 
+def segment_frames_u(u: ArrayLike) -> FloatArray:
+    """Base frame and every segment's tip frame, (..., N + 1, 4, 4), from curvature vectors.
+
+    Parameters
+    ----------
+    u : array-like, shape (..., N, 3)
+        ``(s, kx, ky)`` per segment.
+
+    Returns
+    -------
+    frames : ndarray, shape (..., N + 1, 4, 4)
+        ``frames[..., 0]`` is the identity, ``frames[..., j + 1]`` = T_1 ... T_{j+1} [m].
+    """
+    v = np.asarray(u, dtype=np.float64)
+    rot, pos = _segment_poses(v)
+    n = v.shape[-2]
+    out = np.zeros((*v.shape[:-2], n + 1, 4, 4))
+    out[..., :, 3, 3] = 1.0
+    r = np.broadcast_to(np.eye(3), (*v.shape[:-2], 3, 3)).copy()
+    p = np.zeros((*v.shape[:-2], 3))
+    out[..., 0, :3, :3] = r
+    for j in range(n):
+        p = p + np.einsum("...ik,...k->...i", r, pos[..., j, :])
+        r = r @ rot[..., j, :, :]
+        out[..., j + 1, :3, :3] = r
+        out[..., j + 1, :3, 3] = p
+    return out
+
+
 def segment_frames(arcs: ArrayLike) -> FloatArray:
     """Base frame and every segment's tip frame in the robot base frame, (..., N + 1, 4, 4).
 
@@ -294,20 +401,7 @@ def segment_frames(arcs: ArrayLike) -> FloatArray:
     frames : ndarray, shape (..., N + 1, 4, 4)
         ``frames[..., 0]`` is the identity, ``frames[..., j + 1]`` = T_1 ... T_{j+1}.
     """
-    a = np.asarray(arcs, dtype=np.float64)
-    rot, pos = _segment_poses(arcs_to_u(a))
-    n = a.shape[-2]
-    out = np.zeros((*a.shape[:-2], n + 1, 4, 4))
-    out[..., :, 3, 3] = 1.0
-    r = np.broadcast_to(np.eye(3), (*a.shape[:-2], 3, 3)).copy()
-    p = np.zeros((*a.shape[:-2], 3))
-    out[..., 0, :3, :3] = r
-    for j in range(n):
-        p = p + np.einsum("...ik,...k->...i", r, pos[..., j, :])
-        r = r @ rot[..., j, :, :]
-        out[..., j + 1, :3, :3] = r
-        out[..., j + 1, :3, 3] = p
-    return out
+    return segment_frames_u(arcs_to_u(arcs))
 
 
 def tip_transform(arcs: ArrayLike) -> FloatArray:
@@ -343,6 +437,35 @@ def disc_frames(arcs: ArrayLike, robot: RobotDescription | RoutedModel) -> Float
         chained = start @ t
         frames.extend(chained[..., i, :, :] for i in range(k))
     return np.stack(frames, axis=-3)
+
+
+def cable_hole_points(
+    arcs: ArrayLike, robot: RobotDescription | RoutedModel
+) -> tuple[FloatArray, ...]:
+    """Where every cable passes the discs, in the base frame [m] (for drawing), one per cable.
+
+    Cable ``c`` gets shape (..., P_c, 3): for each segment it passes, base first, its hole in
+    that segment's ``n_j + 1`` discs (a disc shared by two segments appears twice, once with
+    each segment's hole: the radial step inside it is not part of the modelled length). In
+    the n-section model the straight pieces between consecutive points of one segment sum to
+    the cable's length in that segment. A continuous segment gets
+    :data:`CONTINUOUS_DRAW_INTERVALS` intervals.
+    """
+    m = _model(robot)
+    a = _config(arcs, m)
+    frames = disc_frames(a, m)
+    counts = [CONTINUOUS_DRAW_INTERVALS if n is None else n for n in m.sections]
+    first = np.concatenate([[0], np.cumsum(counts)])  # disc index of each segment's base
+    out = []
+    for c in range(m.cable_count):
+        parts = []
+        for j in np.flatnonzero(m.passes[c]):
+            discs = frames[..., first[j] : first[j] + counts[j] + 1, :, :]
+            hole = np.array([m.hole_x_m[c, j], m.hole_y_m[c, j], 0.0])
+            pts = np.einsum("...dij,j->...di", discs[..., :3, :3], hole) + discs[..., :3, 3]
+            parts.append(pts)
+        out.append(np.concatenate(parts, axis=-2))
+    return tuple(out)
 
 
 def tip_jacobian_u(u: ArrayLike) -> FloatArray:
@@ -385,7 +508,54 @@ def tip_jacobian_u(u: ArrayLike) -> FloatArray:
     return out
 
 
-def lengths_to_arcs(lengths_m: ArrayLike, robot: RobotDescription | RoutedModel) -> FloatArray:
+def tip_jacobian_arcs(arcs: ArrayLike) -> FloatArray:
+    """Tip twist per unit change of every arc parameter ``(s, kappa, phi)``, (..., 6, N, 3).
+
+    The chain rule on :func:`tip_jacobian_u`; at ``kappa = 0`` the ``phi`` columns vanish
+    (a straight segment has no bending direction): use the curvature-vector form where a
+    full-rank map is needed there.
+    """
+    a = np.asarray(arcs, dtype=np.float64)
+    ju = tip_jacobian_u(arcs_to_u(a))
+    c = np.cos(a[..., 2])[..., None, :]  # (..., 1, N)
+    s_ = np.sin(a[..., 2])[..., None, :]
+    kappa = a[..., 1][..., None, :]
+    dkx, dky = ju[..., 1], ju[..., 2]
+    out = np.empty_like(ju)
+    out[..., 0] = ju[..., 0]
+    out[..., 1] = c * dkx + s_ * dky
+    out[..., 2] = kappa * (c * dky - s_ * dkx)
+    return out
+
+
+def tip_jacobian_lengths(arcs: ArrayLike, robot: RobotDescription | RoutedModel) -> FloatArray:
+    """Tip twist per metre of extra actuator-side length of every cable, (..., 6, C).
+
+    ``J_u (dL/du)^+`` in the smooth ``(s, kx, ky)`` parameters (finite at the straight shape
+    too): the cable lengths as independent coordinates of the extensible robot. With
+    ``C = 3N`` the map is square and this is its inverse; with more cables the
+    least-squares (minimum-norm) one.
+    """
+    m = _model(robot)
+    u = arcs_to_u(_config(arcs, m))
+    batch = u.shape[:-2]
+    ju = tip_jacobian_u(u).reshape(*batch, 6, 3 * m.segment_count)
+    dl = cable_lengths_jacobian_u(u, m).reshape(*batch, m.cable_count, 3 * m.segment_count)
+    if m.cable_count == 3 * m.segment_count:
+        # J_L = J_u M^-1  <=>  M^T J_L^T = J_u^T
+        solved = np.linalg.solve(np.swapaxes(dl, -1, -2), np.swapaxes(ju, -1, -2))
+        result: FloatArray = np.swapaxes(solved, -1, -2)
+        return result
+    out: FloatArray = ju @ np.linalg.pinv(dl)
+    return out
+
+
+def lengths_to_arcs(
+    lengths_m: ArrayLike,
+    robot: RobotDescription | RoutedModel,
+    *,
+    any_backbone: bool = False,
+) -> FloatArray:
     """Configuration (..., N, 3) from the actuator-side cable lengths (..., C) [m].
 
     Segment by segment from the base: the known parts of the cables ending on segment ``j``
@@ -393,10 +563,15 @@ def lengths_to_arcs(lengths_m: ArrayLike, robot: RobotDescription | RoutedModel)
     S_j ky_j)`` (least squares when more than three cables end there); ``k = (S kx, S ky)/S``
     and ``s = S asin(x)/x`` with ``x = kappa S/(2n)``.
 
+    ``any_backbone``: answer for lengths that imply a backbone of zero or negative length
+    too (its ``s <= 0``), for a check that says by how much (``checks.check_lengths``, rule
+    ``"stretch"``) rather than refusing them outright.
+
     Raises
     ------
     KinematicsError
-        If no n-section arc of positive length has the lengths of some segment.
+        If no n-section arc (of positive length, unless ``any_backbone``) has the lengths of
+        some segment.
     """
     m = _model(robot)
     lengths = np.asarray(lengths_m, dtype=np.float64)
@@ -409,13 +584,15 @@ def lengths_to_arcs(lengths_m: ArrayLike, robot: RobotDescription | RoutedModel)
         chord, skx, sky = np.moveaxis(
             np.einsum("ik,...k->...i", m.solve_matrices[j], remaining[..., idx]), -1, 0
         )
-        if np.any(chord <= 0.0):
+        if not any_backbone and np.any(chord <= 0.0):
             raise KinematicsError(f"segment {j + 1}: the cable lengths imply a backbone <= 0")
-        kx, ky = skx / chord, sky / chord
-        x = np.hypot(kx, ky) * chord * m.half_inv_sections[j]
+        safe = np.where(chord == 0.0, 1.0, chord)
+        kx, ky = skx / safe, sky / safe
+        x = np.hypot(kx, ky) * np.abs(chord) * m.half_inv_sections[j]
         if np.any(x > 1.0):
             raise KinematicsError(
-                f"segment {j + 1}: no {m.sections[j]}-section arc has these cable lengths"
+                f"segment {j + 1}: no n-section arc (n = {m.sections[j]}) has these cable "
+                f"lengths (kappa S / (2n) up to {float(np.max(x)):.6g} > 1)"
             )
         u[..., j, 0] = chord * asin_over_x(x)
         u[..., j, 1] = kx

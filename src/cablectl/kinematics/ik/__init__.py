@@ -44,10 +44,10 @@ the result is the nearest point within the limits found. :func:`solve_ik` raises
 :class:`~cablectl.errors.UnreachableError` then; :func:`solve_ik_batch` never raises and
 flags such targets with ``converged = False``.
 
-One target (what :func:`solve_ik` and a batch of one do) runs the same iteration on Python
-floats (:mod:`cablectl.kinematics.ik.scalar_model`), ~10x cheaper per iteration than numpy on
-3 x 4 arrays; larger batches run it vectorised. Both give the same solutions up to
-rounding. A straight segment is reported with ``kappa = phi = 0``.
+One target and a batch run the same vectorised iteration; its tip, Jacobians and cable
+lengths are those of the one kinematics (:mod:`cablectl.robot.kinematics`, through
+:mod:`cablectl.kinematics.ik.model`). A straight segment is reported with
+``kappa = phi = 0``.
 """
 
 from cablectl.kinematics.ik.results import IkBatchResult, IkResult

@@ -14,7 +14,8 @@ from cablectl.kinematics.ik.constants import (
     BoolArray,
     FloatArray,
 )
-from cablectl.kinematics.robot import arcs_to_actuator_lengths
+from cablectl.kinematics.robot import routed_model_of
+from cablectl.robot import kinematics as rk
 
 
 def _project_bend(q: FloatArray, kappa_max: FloatArray) -> FloatArray:
@@ -28,27 +29,20 @@ def _project_bend(q: FloatArray, kappa_max: FloatArray) -> FloatArray:
 
 def _lengths_of_q(q: FloatArray, geometry: RobotGeometry) -> FloatArray:
     """The six actuator-side lengths (M, 6) of configurations ``q`` (no Jacobian)."""
-    arcs = np.empty((q.shape[0], 2, 3))
-    arcs[:, :, 0] = geometry.arrays.rest_length_m
-    for seg in range(2):
-        kx, ky = q[:, 2 * seg], q[:, 2 * seg + 1]
-        arcs[:, seg, 1] = np.hypot(kx, ky)
-        arcs[:, seg, 2] = np.arctan2(ky, kx)
-    return arcs_to_actuator_lengths(arcs, geometry)
+    m = routed_model_of(geometry)
+    return rk.cable_lengths_u(rk.curvatures_to_u(q, m), m)
 
 
 def _feasible(q: FloatArray, geometry: RobotGeometry, tol: float = 1e-12) -> BoolArray:
+    """Every cable length within the actuator range and every bend within its limit."""
     ga = geometry.arrays
-    lengths = _lengths_of_q(q, geometry)
+    m = routed_model_of(geometry)
+    u = rk.curvatures_to_u(q, m)
+    lengths = rk.cable_lengths_u(u, m)
     ok_len = np.all(
         (lengths >= ga.min_lengths_m - tol) & (lengths <= ga.max_lengths_m + tol), axis=1
     )
-    k1 = np.hypot(q[:, 0], q[:, 1])
-    k2 = np.hypot(q[:, 2], q[:, 3])
-    ok_bend = (k1 <= ga.max_curvature_per_m[0] * (1 + 1e-12)) & (
-        k2 <= ga.max_curvature_per_m[1] * (1 + 1e-12)
-    )
-    result: BoolArray = ok_len & ok_bend
+    result: BoolArray = ok_len & rk.within_bend_limits(rk.u_to_arcs(u), m)
     return result
 
 

@@ -1,6 +1,7 @@
 """The IK's model, vectorised: tip, Jacobians and cable lengths in ``q = (kx1, ky1, kx2, ky2)``.
 
-The arc lengths are fixed at the rest lengths (inextensible segments).
+The arc lengths are fixed at the rest lengths (inextensible segments). Every value comes
+from the one kinematics (:mod:`cablectl.robot.kinematics`) of the geometry's description.
 """
 
 from __future__ import annotations
@@ -8,56 +9,44 @@ from __future__ import annotations
 import numpy as np
 
 from cablectl.kinematics._special import cross_columns
-from cablectl.kinematics.arc import segment_jacobian_u, segment_pose_u
 from cablectl.kinematics.geometry import RobotGeometry
 from cablectl.kinematics.ik.constants import (
     FloatArray,
 )
-from cablectl.kinematics.robot import _lengths_u_and_jacobian
+from cablectl.kinematics.robot import routed_model_of
+from cablectl.robot import kinematics as rk
 
 
 def _u_from_q(q: FloatArray, rest: FloatArray) -> FloatArray:
     u = np.empty((q.shape[0], 2, 3))
     u[:, :, 0] = rest
-    u[:, 0, 1:] = q[:, 0:2]
-    u[:, 1, 1:] = q[:, 2:4]
+    u[:, :, 1] = q[:, 0::2]
+    u[:, :, 2] = q[:, 1::2]
     return u
 
 
 def _tip(q: FloatArray, rest: FloatArray) -> tuple[FloatArray, FloatArray]:
     """Tip position (M, 3) and tip z axis (M, 3)."""
-    u = _u_from_q(q, rest)
-    rot, pos = segment_pose_u(u[..., 0], u[..., 1], u[..., 2])
-    r1 = rot[:, 0]
-    tip = pos[:, 0] + np.einsum("mij,mj->mi", r1, pos[:, 1])
-    axis = np.einsum("mij,mj->mi", r1, rot[:, 1, :, 2])
-    return tip, axis
+    tip = rk.segment_frames_u(_u_from_q(q, rest))[:, -1]
+    return tip[:, :3, 3], tip[:, :3, 2]
 
 
 def _evaluate(
     q: FloatArray, geometry: RobotGeometry, want_axis: bool
 ) -> tuple[FloatArray, FloatArray, FloatArray | None, FloatArray | None, FloatArray, FloatArray]:
     """Tip (M,3), dtip/dq (M,3,4), axis, daxis/dq, lengths (M,6), dlengths/dq (M,6,4)."""
-    rest = geometry.arrays.rest_length_m
-    u = _u_from_q(q, rest)
-    s, kx, ky = u[..., 0], u[..., 1], u[..., 2]
-    rot, pos = segment_pose_u(s, kx, ky)
-    dp, dw = segment_jacobian_u(s, kx, ky)
-    r1 = rot[:, 0]
-    arm = np.einsum("mij,mj->mi", r1, pos[:, 1])
-    tip = pos[:, 0] + arm
-    jp = np.empty((q.shape[0], 3, 4))
-    jp[:, :, 0:2] = dp[:, 0, :, 1:] + cross_columns(dw[:, 0, :, 1:], arm[:, :, None])
-    jp[:, :, 2:4] = r1 @ dp[:, 1, :, 1:]
+    m = routed_model_of(geometry)
+    u = _u_from_q(q, m.rest_length_m)
+    frames = rk.segment_frames_u(u)[:, -1]
+    tip = frames[:, :3, 3]
+    jac = rk.tip_jacobian_u(u)[..., 1:]  # (M, 6, 2, 2): the curvature columns
+    jp = jac[:, :3].reshape(q.shape[0], 3, 4)
     axis = jaxis = None
     if want_axis:
-        axis = np.einsum("mij,mj->mi", r1, rot[:, 1, :, 2])
-        jw = np.empty((q.shape[0], 3, 4))
-        jw[:, :, 0:2] = dw[:, 0, :, 1:]
-        jw[:, :, 2:4] = r1 @ dw[:, 1, :, 1:]
-        jaxis = cross_columns(jw, axis[:, :, None])
-    lengths, dl_du = _lengths_u_and_jacobian(u, geometry)
-    dl_dq = dl_du[:, :, [1, 2, 4, 5]]
+        axis = frames[:, :3, 2]
+        jaxis = cross_columns(jac[:, 3:].reshape(q.shape[0], 3, 4), axis[:, :, None])
+    lengths = rk.cable_lengths_u(u, m)
+    dl_dq = rk.cable_lengths_jacobian_u(u, m)[..., 1:].reshape(q.shape[0], 6, 4)
     return tip, jp, axis, jaxis, lengths, dl_dq
 
 

@@ -32,13 +32,11 @@ from cablectl.kinematics.ik.results import (
     IkBatchResult,
     IkResult,
 )
-from cablectl.kinematics.ik.scalar import (
-    _solve_one,
-)
 from cablectl.kinematics.ik.seeds import (
     _restart_starts,
 )
-from cablectl.kinematics.robot import _lengths_u_and_jacobian, lengths_to_positions, within_limits
+from cablectl.kinematics.robot import lengths_to_positions, routed_model_of, within_limits
+from cablectl.robot import kinematics as rk
 
 
 def _as_batch(name: str, value: ArrayLike, width: int) -> FloatArray:
@@ -56,12 +54,7 @@ def _q_from_arcs(arcs: ArrayLike, batch: int) -> FloatArray:
     a = np.asarray(arcs, dtype=np.float64)
     if a.shape[-2:] != (2, 3):
         raise UsageError(f"initial_arcs must have shape (2, 3) or (B, 2, 3), got {a.shape}")
-    a = np.broadcast_to(a, (batch, 2, 3))
-    q = np.empty((batch, 4))
-    q[:, 0] = a[:, 0, 1] * np.cos(a[:, 0, 2])
-    q[:, 1] = a[:, 0, 1] * np.sin(a[:, 0, 2])
-    q[:, 2] = a[:, 1, 1] * np.cos(a[:, 1, 2])
-    q[:, 3] = a[:, 1, 1] * np.sin(a[:, 1, 2])
+    q = rk.arcs_to_curvatures(np.broadcast_to(a, (batch, 2, 3)))
     if not np.all(np.isfinite(q)):
         raise UsageError("initial_arcs must be finite")
     return q
@@ -118,10 +111,6 @@ def solve_ik_batch(
         if np.any(norms == 0):
             raise UsageError("target_directions must be non-zero vectors")
         directions = directions / norms
-    if batch == 1:
-        return _solve_one(
-            targets, q_ref, directions, geometry, tolerance_m, max_iterations, restarts
-        )
     q, converged, iterations, _ = _iterate(
         targets, q_ref, q_ref, directions, geometry, tolerance_m, max_iterations
     )
@@ -192,12 +181,9 @@ def _package(
     ga = geometry.arrays
     q = _straighten(q)
     u = _u_from_q(q, ga.rest_length_m)
-    lengths, _ = _lengths_u_and_jacobian(u, geometry)
+    lengths = rk.cable_lengths_u(u, routed_model_of(geometry))
     tip, axis = _tip(q, ga.rest_length_m)
-    arcs = np.empty_like(u)
-    arcs[:, :, 0] = u[:, :, 0]
-    arcs[:, :, 1] = np.hypot(u[:, :, 1], u[:, :, 2])
-    arcs[:, :, 2] = np.arctan2(u[:, :, 2], u[:, :, 1])
+    arcs = rk.u_to_arcs(u)
     dir_err = None
     if directions is not None:
         dir_err = np.arccos(np.clip(np.einsum("mi,mi->m", axis, directions), -1.0, 1.0))

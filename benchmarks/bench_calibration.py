@@ -22,6 +22,7 @@ import numpy as np
 
 from cablectl.calibration.emulated import EmulatedRig, emulated_rig
 from cablectl.calibration.hardstops import calibrate_hardstops
+from cablectl.calibration.model_fit import ModelFit
 from cablectl.calibration.procedures import Robot, model_poses
 from cablectl.calibration.references import EmulatorReference
 from cablectl.calibration.run import model_to_file, sensors_to_file
@@ -105,6 +106,7 @@ async def main(seed: int, count: int) -> None:
         f"model fit: held-out tip RMS {f.rms_before_mm:.2f} mm (drawing) → {f.rms_after_mm:.3f}"
         f" mm, max {f.max_after_mm:.3f} mm ({f.holdout_after_mm.size} held-out poses)"
     )
+    assert isinstance(model.fit, ModelFit)  # today's robot: a [geometry] fit
     fitted = np.array(model.fit.geometry.cable_length_offsets_m)
     print(
         "cable length offsets at zero, fitted − true: "

@@ -3,7 +3,8 @@
 Used by ``benchmarks/bench_soak.py`` (many seeds, real-time clock, under load) and by the
 quick test tier (a few seeds). Kinds: cable lengths, arcs (random, with a straight segment,
 with φ on a cable's axis), tips, and timed trajectories; all are shapes the robot can take
-(:func:`cablectl.calibration.procedures.model_poses`, within 60 % of the bend limits).
+(:func:`cablectl.calibration.procedures.model_poses`, within 60 % of the bend limits), of
+today's robot or of a robot file (``soak_seed(..., robot_file=...)``).
 """
 
 from __future__ import annotations
@@ -21,8 +22,12 @@ from cablectl.control.calibration import Calibration
 from cablectl.emulator import ClockMode, EmulatorParams
 from cablectl.emulator.plant import Plant
 from cablectl.errors import ApiError, LinkTimeoutError
-from cablectl.kinematics import RobotGeometry, arcs_to_actuator_lengths, tip_transform
+from cablectl.kinematics import RobotGeometry
 from cablectl.motion.simulate import bench_calibration as track_calibration
+from cablectl.robot import checks
+from cablectl.robot import kinematics as rk
+from cablectl.robot.description import RobotDescription
+from cablectl.robot.legacy import Robot, as_description
 
 __all__ = [
     "KINDS",
@@ -38,34 +43,29 @@ ON_AXIS = (0.0, math.pi / 3, 2 * math.pi / 3, math.pi, -math.pi / 3, -2 * math.p
 WAIT_EXTRA_S = 30.0
 
 
-def bench_calibration(seed: int) -> Calibration:
+def bench_calibration(seed: int, robot: RobotDescription | None = None) -> Calibration:
     """Each SoftPot track of the seed's built robot, fitted noise-free (a bench calibration)."""
-    return track_calibration(Plant(EmulatorParams(seed=seed)).sensors)
+    return track_calibration(Plant(EmulatorParams(seed=seed, robot=robot)).sensors)
 
 
-def random_shape(
-    rng: np.random.Generator, geometry: RobotGeometry, kind: str
-) -> list[tuple[float, float]]:
+def random_shape(rng: np.random.Generator, geometry: Robot, kind: str) -> list[tuple[float, float]]:
     """A random valid shape (per segment κ 1/m, φ rad) for ``kind``."""
-    (k1, p1), (k2, p2) = model_poses(
-        geometry, 1, seed=int(rng.integers(1 << 30)), bend_fraction=0.6, margin_mm=6.0
-    )[0]
-    shape = [(k1, p1), (k2, p2)]
+    seed = int(rng.integers(1 << 30))
+    shape = list(model_poses(geometry, 1, seed=seed, bend_fraction=0.6, margin_mm=6.0)[0])
     if kind == "arcs_straight":
-        shape[int(rng.integers(2))] = (0.0, float(rng.uniform(-math.pi, math.pi)))
+        shape[int(rng.integers(len(shape)))] = (0.0, float(rng.uniform(-math.pi, math.pi)))
     elif kind == "arcs_on_axis":
         shape = [(k, float(ON_AXIS[int(rng.integers(len(ON_AXIS)))])) for k, _ in shape]
     return shape
 
 
-def shape_arcs(geometry: RobotGeometry, shape: list[tuple[float, float]]) -> np.ndarray:
-    """Arcs (2, 3) ``(s, κ, φ)`` of the inextensible robot for a shape."""
-    rest = geometry.arrays.rest_length_m
-    return np.array([[rest[0], *shape[0]], [rest[1], *shape[1]]])
+def shape_arcs(geometry: Robot, shape: list[tuple[float, float]]) -> np.ndarray:
+    """Arcs (N, 3) ``(s, κ, φ)`` of the inextensible robot for a shape."""
+    return checks.arcs_from_kappa_phi(shape, as_description(geometry))
 
 
 async def send_random_target(
-    rig: EmulatedRig, kind: str, rng: np.random.Generator, geometry: RobotGeometry
+    rig: EmulatedRig, kind: str, rng: np.random.Generator, geometry: Robot
 ) -> dict[str, Any]:
     """Send one random target of ``kind``; return the daemon's reply."""
     client = rig.client
@@ -80,10 +80,10 @@ async def send_random_target(
         return await client.follow_trajectory({"points": points, "interpolation": "cubic"})
     shape = random_shape(rng, geometry, kind)
     if kind == "lengths":
-        lengths = arcs_to_actuator_lengths(shape_arcs(geometry, shape), geometry) * 1e3
+        lengths = rk.cable_lengths(shape_arcs(geometry, shape), as_description(geometry)) * 1e3
         return await client.set_cable_lengths([float(v) for v in lengths])
     if kind == "tip":
-        tip = tip_transform(shape_arcs(geometry, shape), geometry)[:3, 3]
+        tip = rk.tip_transform(shape_arcs(geometry, shape))[:3, 3]
         return await client.set_tip([float(v) for v in tip])
     return await client.set_arcs(shape)
 
@@ -111,9 +111,17 @@ async def _wait_on_board_time(rig: EmulatedRig, limit_s: float) -> dict[str, Any
 
 
 async def soak_seed(
-    seed: int, targets: int, clock: ClockMode, calibrated: bool, rng_seed: int
+    seed: int,
+    targets: int,
+    clock: ClockMode,
+    calibrated: bool,
+    rng_seed: int,
+    *,
+    robot_file: str | None = None,
 ) -> dict[str, Any]:
     """Run ``targets`` random targets on the built robot of ``seed``; every move's record.
+
+    ``robot_file``: the robot (the emulator builds it, the daemon drives it); default today's.
 
     Each record: ``kind``, ``how`` (``arrived``, ``fault:CAUSE``, ``cancelled``, ``ended``,
     ``hang`` — not ended within the plan + 30 s of board time — or ``no_answer``), ``planned_s`` and
@@ -123,13 +131,15 @@ async def soak_seed(
     are reset first, so that one does not refuse every target after it.
     """
     rng = np.random.default_rng([rng_seed, seed])
-    geometry = RobotGeometry()
+    described = None if robot_file is None else RobotDescription.from_toml(robot_file)
+    geometry: Robot = RobotGeometry() if described is None else described
     moves: list[dict[str, Any]] = []
     refused: list[str] = []
-    async with emulated_rig(EmulatorParams(seed=seed), clock=clock) as rig:
+    params = EmulatorParams(seed=seed, robot=described)
+    async with emulated_rig(params, clock=clock, robot_file=robot_file) as rig:
         if calibrated:
             path = os.path.join(rig.workdir, "softpots.toml")
-            bench_calibration(seed).save(path)
+            bench_calibration(seed, described).save(path)
             await rig.client.rpc.call("load_calibration", {"path": path})
         latched: list[str] = []
         for n in range(targets):
@@ -190,7 +200,7 @@ async def soak_seed(
         status = await rig.client.get_status()
         motion = status.get("motion") or {}
         chatter_status = motion.get("chatter") or {}
-        chatter = chatter_status.get("events", [0] * 6)
+        chatter = chatter_status.get("events", [0])
     return {
         "seed": seed,
         "calibrated": calibrated,

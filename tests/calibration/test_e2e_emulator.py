@@ -6,14 +6,13 @@ the emulator's instruments; the daemon uses the files at once; tips land where a
 
 from __future__ import annotations
 
-import math
 import tomllib
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from cablectl.calibration.emulated import emulated_rig
+from cablectl.calibration.emulated import emulated_rig, tip_errors_mm
 from cablectl.calibration.procedures import Robot
 from cablectl.calibration.references import EmulatorReference
 from cablectl.calibration.run import model_to_file, sensors_to_file
@@ -47,12 +46,7 @@ async def test_calibrate_sensors_and_model_on_the_emulator(tmp_path: Path) -> No
             await ref.close()
         config = await rig.client.rpc.call("get_config")
         assert any(config["geometry"]["cable_length_offsets_m"])  # the fit is in force
-        errors = []
-        for goal in ([0.05, -0.02, 0.40], [-0.08, 0.06, 0.37]):
-            await rig.client.set_tip(goal)
-            assert (await rig.client.wait_until_arrived(120))["arrived"]
-            await robot.wait_board_s(0.3)
-            errors.append(1e3 * math.dist(goal, rig.emulator.truth().tip_position_m))
+        errors = await tip_errors_mm(rig, ([0.05, -0.02, 0.40], [-0.08, 0.06, 0.37]))
         assert max(errors) < 0.5, errors
 
         # a bad file is refused over the API and the calibration in force stays

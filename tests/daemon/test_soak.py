@@ -8,10 +8,14 @@ faded into the path; odd seeds run with a bench calibration of their SoftPots.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from cablectl.emulator import ClockMode
 from cablectl.soak import KINDS, soak_seed
+
+THREE_SEGMENTS = Path(__file__).resolve().parents[2] / "examples" / "robots" / "cablectl-3seg.toml"
 
 
 @pytest.mark.parametrize(
@@ -27,4 +31,16 @@ async def test_every_target_of_every_kind_arrives(seed: int) -> None:
         assert m["duration_s"] <= 1.25 * m["planned_s"] + 0.3, m
     # A fold or a fight chatters for ever (hundreds of events); a reversal at a brake can
     # burst once.
+    assert result["chatter_events"] <= 3, result["chatter"]
+
+
+@pytest.mark.slow
+async def test_every_kind_arrives_on_the_three_segment_robot() -> None:
+    result = await soak_seed(
+        7, len(KINDS), ClockMode.FAST, calibrated=True, rng_seed=7, robot_file=str(THREE_SEGMENTS)
+    )
+    moves = result["moves"]
+    assert not result["refused"], result["refused"]
+    assert [m["kind"] for m in moves] == list(KINDS)
+    assert all(m["how"] == "arrived" for m in moves), moves
     assert result["chatter_events"] <= 3, result["chatter"]

@@ -11,10 +11,11 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import os
 import shutil
 import tempfile
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -24,7 +25,7 @@ from cablectl.daemon.config import ApiConfig, BoardSettings, DaemonConfig, LinkC
 from cablectl.emulator import ClockMode, Emulator, EmulatorParams
 from cablectl.emulator.control import serve_control
 
-__all__ = ["EmulatedRig", "emulated_rig", "link_config_for"]
+__all__ = ["EmulatedRig", "emulated_rig", "link_config_for", "tip_errors_mm"]
 
 #: How long the daemon hears nothing from a board on the FAST clock before it calls the link
 #: lost, s. That board is this process's emulator, not a real-time device: a busy machine keeps
@@ -104,3 +105,21 @@ async def emulated_rig(
         await server.aclose()
         await emulator.stop()
         shutil.rmtree(workdir, ignore_errors=True)
+
+
+async def tip_errors_mm(rig: EmulatedRig, goals: Sequence[Sequence[float]]) -> list[float]:
+    """``set_tip`` to each goal (m), settle 0.3 s of board time; |true tip - goal| (mm) each.
+
+    Raises :class:`RuntimeError` if a move does not arrive.
+    """
+    from cablectl.calibration.procedures import Robot
+
+    robot = Robot(rig.client)
+    errors = []
+    for goal in goals:
+        await rig.client.set_tip(list(goal))
+        if not (await rig.client.wait_until_arrived(120))["arrived"]:
+            raise RuntimeError(f"set_tip {list(goal)} did not arrive")
+        await robot.wait_board_s(0.3)
+        errors.append(1e3 * math.dist(goal, rig.emulator.truth().tip_position_m))
+    return errors

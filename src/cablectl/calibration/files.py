@@ -4,9 +4,12 @@ A calibration is refused (:class:`~cablectl.errors.ConfigError`) when it is corr
 TOML, wrong format, a non-monotone table), when it was measured on another board, or when its
 recorded residuals say it fits badly; the caller then keeps the one in force.
 
-The geometry file written by ``cablectl calibrate model`` is a RobotGeometry TOML
-(:meth:`cablectl.kinematics.RobotGeometry.to_toml_str`) with one extra table, ``[calibration]``
-(:class:`GeometryCalibrationInfo`), which :func:`load_geometry_file` checks and strips.
+The file written by ``cablectl calibrate model`` is, for today's robot (the daemon's
+``[geometry]`` table), a RobotGeometry TOML (:meth:`cablectl.kinematics.RobotGeometry.to_toml_str`),
+for a robot description (``robot_file``) a robot description TOML
+(:meth:`cablectl.robot.RobotDescription.to_toml_str`, usable as a robot file itself), each with
+one extra table, ``[calibration]`` (:class:`GeometryCalibrationInfo`), which
+:func:`load_geometry_file` / :func:`load_description_file` check and strip.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ import stat
 import tempfile
 import tomllib
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import tomli_w
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -25,6 +28,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from cablectl.control.calibration import Calibration
 from cablectl.errors import ConfigError
 from cablectl.kinematics import RobotGeometry
+from cablectl.robot.description import RobotDescription
 
 __all__ = [
     "MAX_MODEL_RMS_MM",
@@ -33,11 +37,15 @@ __all__ = [
     "GeometryCalibrationInfo",
     "atomic_write_text",
     "check_board",
+    "description_file_text",
     "file_mode_for",
     "geometry_file_text",
     "load_calibration_file",
+    "load_description_file",
     "load_geometry_file",
 ]
+
+_Model = TypeVar("_Model", bound=BaseModel)
 
 MAX_SENSOR_RMS_MM = 0.05
 """A sensor calibration whose fit residual RMS exceeds this on any axis fits badly."""
@@ -118,8 +126,9 @@ def load_calibration_file(path: str | Path, *, board_id: str | None = None) -> C
     meta = cal.metadata
     if meta is not None:
         check_board(meta.board_id, board_id, f"calibration {path}")
-        if len(meta.residual_rms_mm) != 6 or len(meta.residual_max_mm) != 6:
-            raise ConfigError(f"{path}: metadata needs six residuals per kind")
+        axes = len(cal.axes)
+        if len(meta.residual_rms_mm) != axes or len(meta.residual_max_mm) != axes:
+            raise ConfigError(f"{path}: metadata needs {axes} residuals per kind, one per axis")
         worst_rms, worst_max = max(meta.residual_rms_mm), max(meta.residual_max_mm)
         if worst_rms > MAX_SENSOR_RMS_MM or worst_max > MAX_SENSOR_MAX_MM:
             raise ConfigError(
@@ -129,21 +138,29 @@ def load_calibration_file(path: str | Path, *, board_id: str | None = None) -> C
     return cal
 
 
-def geometry_file_text(geometry: RobotGeometry, info: GeometryCalibrationInfo) -> str:
-    """The geometry TOML with its ``[calibration]`` table."""
-    text = geometry.to_toml_str()
+def _with_calibration(text: str, info: GeometryCalibrationInfo) -> str:
     table = tomli_w.dumps({"calibration": info.model_dump(mode="json", exclude_none=True)})
     return f"{text}\n{table}"
 
 
-def load_geometry_file(
-    path: str | Path, *, board_id: str | None = None
-) -> tuple[RobotGeometry, GeometryCalibrationInfo | None]:
-    """Read and check a geometry file (plain, or fitted with a ``[calibration]`` table)."""
+def geometry_file_text(geometry: RobotGeometry, info: GeometryCalibrationInfo) -> str:
+    """The geometry TOML with its ``[calibration]`` table."""
+    return _with_calibration(geometry.to_toml_str(), info)
+
+
+def description_file_text(robot: RobotDescription, info: GeometryCalibrationInfo) -> str:
+    """The robot description TOML with its ``[calibration]`` table."""
+    return _with_calibration(robot.to_toml_str(), info)
+
+
+def _read_fitted(
+    path: str | Path, what: str, board_id: str | None
+) -> tuple[dict[str, Any], GeometryCalibrationInfo | None]:
+    """The TOML table of a (possibly fitted) file and its checked ``[calibration]``, stripped."""
     try:
         text = Path(path).read_text(encoding="utf-8")
     except OSError as exc:
-        raise ConfigError(f"cannot read geometry file {path}: {exc}") from exc
+        raise ConfigError(f"cannot read {what} file {path}: {exc}") from exc
     try:
         data: dict[str, Any] = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -154,14 +171,33 @@ def load_geometry_file(
             info = GeometryCalibrationInfo.model_validate(data.pop("calibration"))
         except ValidationError as exc:
             raise ConfigError(f"{path}: invalid [calibration]: {exc}") from exc
-        check_board(info.board_id, board_id, f"geometry {path}")
+        check_board(info.board_id, board_id, f"{what} {path}")
         if not info.tip_rms_after_mm <= MAX_MODEL_RMS_MM:
             raise ConfigError(
                 f"{path}: the model fits badly (held-out tip RMS {info.tip_rms_after_mm:.3f} mm"
                 f" > {MAX_MODEL_RMS_MM} mm)"
             )
+    return data, info
+
+
+def load_geometry_file(
+    path: str | Path, *, board_id: str | None = None
+) -> tuple[RobotGeometry, GeometryCalibrationInfo | None]:
+    """Read and check a geometry file (plain, or fitted with a ``[calibration]`` table)."""
+    data, info = _read_fitted(path, "geometry", board_id)
+    return _validated(RobotGeometry, data, path, "robot geometry"), info
+
+
+def load_description_file(
+    path: str | Path, *, board_id: str | None = None
+) -> tuple[RobotDescription, GeometryCalibrationInfo | None]:
+    """Read and check a robot description file (plain, or fitted with ``[calibration]``)."""
+    data, info = _read_fitted(path, "robot", board_id)
+    return _validated(RobotDescription, data, path, "robot description"), info
+
+
+def _validated(model: type[_Model], data: dict[str, Any], path: str | Path, what: str) -> _Model:
     try:
-        geometry = RobotGeometry.model_validate(data)
+        return model.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError(f"{path}: invalid robot geometry: {exc}") from exc
-    return geometry, info
+        raise ConfigError(f"{path}: invalid {what}: {exc}") from exc

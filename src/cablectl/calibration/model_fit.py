@@ -1,16 +1,29 @@
-"""The model fit: the geometry as built, by least squares on measured tip positions (pure).
+"""The model fit: the robot as built, by least squares on measured tip positions (pure).
 
-Unknowns (24): per cable its length offset at the zero position (6), and for every cable
-hole its radius and angle (cables 1-3 in segment 1's discs, cables 4-6 in segment 1's and in
-segment 2's: 9 holes, 18 values). Data: per pose the six actuator positions as the
-(calibrated) SoftPots measure them and the tip position from the reference. The predicted tip
-is the forward kinematics of the positions through the candidate geometry; the fit minimises
-the tip residuals with :func:`scipy.optimize.least_squares` (trust region, bounds that keep
-the geometry inside what :class:`~cablectl.kinematics.RobotGeometry` accepts).
+Unknowns, for a robot description of C cables: per cable its length offset at the zero
+position (C), and for every cable hole (one per segment a cable passes) its radius and
+angle. Today's two-segment robot has 24: 6 offsets and 9 holes (cables 1-3 in segment 1's
+discs, cables 4-6 in segment 1's and in segment 2's); the three-segment, nine-cable one 45
+(9 offsets, 18 holes). Data: per pose the actuator positions as the (calibrated) SoftPots
+measure them and the tip position from the reference. The predicted tip is the forward
+kinematics of the positions (:mod:`cablectl.robot.kinematics`) through the candidate
+description; the fit minimises the tip residuals with :func:`scipy.optimize.least_squares`
+(trust region, bounds that keep the robot inside what the description accepts).
 
 Every parameter is observable from tip positions alone: per segment the cable lengths are an
 affine function of ``(S, S kx, S ky)`` whose coefficients are the hole coordinates and the
 offsets, and poses spread over the workspace excite all of them (the recovery tests show it).
+The segments' rest lengths are not fitted: in the forward kinematics of measured positions a
+rest length enters only through the cable lengths at the zero position, where lengthening
+segment ``j`` by ``d`` is the same as lengthening by ``d`` the offset of every cable that
+passes it — the tips cannot tell them apart (the offsets take it). The actuator zeros are the
+offsets too (a zero ``d`` mm higher is an offset ``d`` mm longer).
+
+Parameter order: the C offsets (mm); then the hole groups, first every segment's own cables'
+holes in it (base first), then the holes of the cables passing a segment they do not end on
+(by the segment they end on, then the segment passed); per group the relative radius errors,
+then the angle errors (degrees). For today's robot this is the order of
+:func:`geometry_from_parameters`.
 """
 
 from __future__ import annotations
@@ -24,24 +37,81 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import least_squares
 
 from cablectl.errors import ConfigError, KinematicsError
-from cablectl.kinematics import (
-    RobotGeometry,
-    actuator_lengths_to_arcs,
-    positions_to_lengths,
-    tip_transform,
-)
+from cablectl.kinematics import RobotGeometry
+from cablectl.robot import kinematics as rk
+from cablectl.robot.description import RobotDescription
+from cablectl.robot.legacy import description_from_geometry
 
-__all__ = ["ModelFit", "fit_model", "geometry_from_parameters", "predict_tips_m"]
+__all__ = [
+    "DescriptionFit",
+    "FitErrors",
+    "ModelFit",
+    "description_from_parameters",
+    "fit_description",
+    "fit_model",
+    "geometry_from_parameters",
+    "hole_groups",
+    "parameter_count",
+    "predict_description_tips_m",
+    "predict_tips_m",
+]
 
 FloatArray = NDArray[np.float64]
 PARAMETERS = 24
+"""The two-segment robot's parameter count (:func:`geometry_from_parameters`)."""
 _OFFSET_BOUND_MM = 10.0
 _RADIUS_BOUND = 0.2  # relative
 _ANGLE_BOUND_DEG = 10.0
 
 
+def hole_groups(robot: RobotDescription) -> list[tuple[int, tuple[int, ...]]]:
+    """The fitted hole groups in parameter order: ``(segment index, cable indices)``."""
+    ends = [c.ends_on_segment - 1 for c in robot.cables]
+    n = robot.segment_count
+    own = [(j, tuple(c for c, e in enumerate(ends) if e == j)) for j in range(n)]
+    through = [
+        (i, tuple(c for c, e in enumerate(ends) if e == j)) for j in range(n) for i in range(j)
+    ]
+    return [(seg, cables) for seg, cables in own + through if cables]
+
+
+def parameter_count(robot: RobotDescription) -> int:
+    """How many parameters the fit of ``robot`` has: C offsets and two per cable hole."""
+    return robot.cable_count + 2 * sum(len(c.route) for c in robot.cables)
+
+
+def description_from_parameters(drawing: RobotDescription, x: ArrayLike) -> RobotDescription:
+    """The drawing with the parameters applied (order: the module docstring)."""
+    v = np.asarray(x, dtype=np.float64)
+    count = parameter_count(drawing)
+    if v.shape != (count,):
+        raise ConfigError(f"need {count} model parameters, got shape {v.shape}")
+    data: dict[str, Any] = drawing.model_dump()
+    cables = data["cables"]
+    for c, cable in enumerate(cables):
+        cable["length_offset_m"] = drawing.cables[c].length_offset_m + float(v[c]) * 1e-3
+    at = drawing.cable_count
+    for seg, group in hole_groups(drawing):
+        k = len(group)
+        for i, c in enumerate(group):
+            hole = cables[c]["route"][seg]
+            built = drawing.cables[c].route[seg]
+            hole["radius_m"] = built.radius_m * (1.0 + float(v[at + i]))
+            hole["angle_rad"] = built.angle_rad + math.radians(float(v[at + k + i]))
+        at += 2 * k
+    return RobotDescription.model_validate(data)
+
+
+def predict_description_tips_m(robot: RobotDescription, positions_mm: ArrayLike) -> FloatArray:
+    """Tip positions (M, 3) [m] for measured actuator positions (M, C) [mm]."""
+    m = rk.routed_model(robot)
+    arcs = rk.lengths_to_arcs(rk.positions_mm_to_lengths(positions_mm, m), m)
+    tips: FloatArray = rk.tip_transform(arcs)[..., :3, 3]
+    return tips
+
+
 def geometry_from_parameters(drawing: RobotGeometry, x: ArrayLike) -> RobotGeometry:
-    """The drawing with the 24 parameters applied.
+    """The two-segment drawing with the 24 parameters applied.
 
     ``x``: 6 cable length offsets (mm); then for segment 1's holes, segment 2's holes and the
     holes of cables 4-6 in segment 1, three relative radius errors and three angle errors (deg).
@@ -71,21 +141,22 @@ def geometry_from_parameters(drawing: RobotGeometry, x: ArrayLike) -> RobotGeome
     return RobotGeometry.model_validate(data)
 
 
+def _as_description(geometry: RobotGeometry) -> RobotDescription:
+    """The two-segment geometry as the description the fit works on (positions as its own)."""
+    return description_from_geometry(geometry, end_stop_margin_mm=0.0)
+
+
 def predict_tips_m(geometry: RobotGeometry, positions_mm: ArrayLike) -> FloatArray:
     """Tip positions (N, 3) [m] for measured actuator positions (N, 6) [mm]."""
-    p = np.asarray(positions_mm, dtype=np.float64) * 1e-3
-    arcs = actuator_lengths_to_arcs(positions_to_lengths(p, geometry), geometry)
-    tips: FloatArray = tip_transform(arcs, geometry)[..., :3, 3]
-    return tips
+    return predict_description_tips_m(_as_description(geometry), positions_mm)
 
 
 @dataclass(frozen=True, slots=True)
-class ModelFit:
-    """The fitted geometry and how well it predicts the tip, on fitted and held-out poses."""
+class FitErrors:
+    """How well a fit predicts the tip, on fitted and held-out poses."""
 
-    geometry: RobotGeometry
     parameters: FloatArray
-    """The 24 values of :func:`geometry_from_parameters`."""
+    """The fitted values (order: the module docstring)."""
     fit_residuals_mm: FloatArray
     """|tip error| per fitted pose with the fit, mm."""
     holdout_before_mm: FloatArray
@@ -113,49 +184,66 @@ class ModelFit:
         return float(np.max(self.holdout_after_mm)) if self.holdout_after_mm.size else math.nan
 
 
-def fit_model(
-    drawing: RobotGeometry,
+@dataclass(frozen=True, slots=True)
+class DescriptionFit(FitErrors):
+    """A fitted robot description and its errors."""
+
+    description: RobotDescription
+    """The drawing with the fitted offsets and holes."""
+
+
+@dataclass(frozen=True, slots=True)
+class ModelFit(FitErrors):
+    """The fitted two-segment geometry and its errors (the 24 parameters)."""
+
+    geometry: RobotGeometry
+    """The drawing with the fitted offsets and holes (``[geometry]`` fields)."""
+
+
+def fit_description(
+    drawing: RobotDescription,
     positions_mm: ArrayLike,
     tips_m: ArrayLike,
     *,
     holdout_every: int = 4,
-) -> ModelFit:
-    """Fit the 24 parameters to poses (N, 6) mm and tips (N, 3) m; every k-th pose held out.
+) -> DescriptionFit:
+    """Fit offsets and holes to poses (M, C) mm and tips (M, 3) m; every k-th pose held out.
 
     Raises :class:`ConfigError` for too few poses or non-finite data.
     """
     p = np.asarray(positions_mm, dtype=np.float64)
     t = np.asarray(tips_m, dtype=np.float64)
-    if p.ndim != 2 or p.shape[1] != 6 or t.shape != (p.shape[0], 3):
-        raise ConfigError(f"need (N, 6) positions and (N, 3) tips, got {p.shape} and {t.shape}")
+    c = drawing.cable_count
+    if p.ndim != 2 or p.shape[1] != c or t.shape != (p.shape[0], 3):
+        raise ConfigError(f"need (M, {c}) positions and (M, 3) tips, got {p.shape} and {t.shape}")
     if not (np.all(np.isfinite(p)) and np.all(np.isfinite(t))):
         raise ConfigError("model calibration data must be finite")
+    n = parameter_count(drawing)
     held = np.zeros(p.shape[0], dtype=bool)
     if holdout_every > 1:
         held[holdout_every - 1 :: holdout_every] = True
     train = ~held
-    if 3 * int(train.sum()) < 2 * PARAMETERS:
+    if 3 * int(train.sum()) < 2 * n:
         raise ConfigError(
-            f"need at least {math.ceil(2 * PARAMETERS / 3)} fitted poses for {PARAMETERS} "
-            f"parameters, got {int(train.sum())}"
+            f"need at least {math.ceil(2 * n / 3)} fitted poses for {n} parameters, "
+            f"got {int(train.sum())}"
         )
 
     def residuals(x: FloatArray) -> FloatArray:
         try:
-            g = geometry_from_parameters(drawing, x)
-            out: FloatArray = (predict_tips_m(g, p[train]) - t[train]).ravel() * 1e3
+            robot = description_from_parameters(drawing, x)
+            out: FloatArray = (predict_description_tips_m(robot, p[train]) - t[train]).ravel()
+            out = out * 1e3
         except (KinematicsError, ValueError):
             out = np.full(3 * int(train.sum()), 1e3)
         return out
 
-    n = PARAMETERS
+    groups = hole_groups(drawing)
     bound = np.concatenate(
-        [
-            np.full(6, _OFFSET_BOUND_MM),
-            np.tile(np.concatenate([np.full(3, _RADIUS_BOUND), np.full(3, _ANGLE_BOUND_DEG)]), 3),
-        ]
+        [np.full(c, _OFFSET_BOUND_MM)]
+        + [np.repeat([_RADIUS_BOUND, _ANGLE_BOUND_DEG], len(g)) for _, g in groups]
     )
-    scale = np.concatenate([np.ones(6), np.tile([0.01] * 3 + [1.0] * 3, 3)])
+    scale = np.concatenate([np.ones(c)] + [np.repeat([0.01, 1.0], len(g)) for _, g in groups])
     result = least_squares(
         residuals,
         np.zeros(n),
@@ -167,14 +255,42 @@ def fit_model(
         gtol=1e-12,
         max_nfev=200 * n,
     )
-    geometry = geometry_from_parameters(drawing, result.x)
-    fit_res = np.linalg.norm(predict_tips_m(geometry, p[train]) - t[train], axis=1) * 1e3
-    before = np.linalg.norm(predict_tips_m(drawing, p[held]) - t[held], axis=1) * 1e3
-    after = np.linalg.norm(predict_tips_m(geometry, p[held]) - t[held], axis=1) * 1e3
-    return ModelFit(
-        geometry=geometry,
+    fitted = description_from_parameters(drawing, result.x)
+
+    def errors(robot: RobotDescription, rows: NDArray[np.bool_]) -> FloatArray:
+        tips = predict_description_tips_m(robot, p[rows])
+        result: FloatArray = np.linalg.norm(tips - t[rows], axis=1) * 1e3
+        return result
+
+    return DescriptionFit(
         parameters=np.asarray(result.x),
-        fit_residuals_mm=fit_res,
-        holdout_before_mm=before,
-        holdout_after_mm=after,
+        fit_residuals_mm=errors(fitted, train),
+        holdout_before_mm=errors(drawing, held),
+        holdout_after_mm=errors(fitted, held),
+        description=fitted,
+    )
+
+
+def fit_model(
+    drawing: RobotGeometry,
+    positions_mm: ArrayLike,
+    tips_m: ArrayLike,
+    *,
+    holdout_every: int = 4,
+) -> ModelFit:
+    """Fit the two-segment robot's 24 parameters to poses (N, 6) mm and tips (N, 3) m.
+
+    :func:`fit_description` on the geometry's description; the result as a geometry.
+    Raises :class:`ConfigError` for too few poses or non-finite data.
+    """
+    # the parameters apply to the drawing's nominal holes and zero offsets (as-built fields of
+    # ``drawing`` are not compounded): the description of the drawing with all of them zero
+    base = _as_description(geometry_from_parameters(drawing, np.zeros(PARAMETERS)))
+    fit = fit_description(base, positions_mm, tips_m, holdout_every=holdout_every)
+    return ModelFit(
+        parameters=fit.parameters,
+        fit_residuals_mm=fit.fit_residuals_mm,
+        holdout_before_mm=fit.holdout_before_mm,
+        holdout_after_mm=fit.holdout_after_mm,
+        geometry=geometry_from_parameters(drawing, fit.parameters),
     )

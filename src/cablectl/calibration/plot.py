@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from cablectl.calibration.files import file_mode_for
-from cablectl.calibration.model_fit import ModelFit
+from cablectl.calibration.model_fit import FitErrors
 from cablectl.calibration.sensor_fit import AxisFit
 
 __all__ = ["plot_model_residuals", "plot_path", "plot_sensor_residuals"]
@@ -63,7 +63,7 @@ def plot_sensor_residuals(fits: Sequence[AxisFit], path: str | Path, title: str)
     return target
 
 
-def plot_model_residuals(fit: ModelFit, path: str | Path, title: str) -> Path:
+def plot_model_residuals(fit: FitErrors, path: str | Path, title: str) -> Path:
     """Tip error per pose: fitted poses, held-out poses before and after."""
     import matplotlib
 

@@ -1,10 +1,13 @@
 """The calibration procedures, run against the daemon's socket API (asyncio).
 
+The procedures take the robot the daemon drives (``get_robot``): today's two-segment robot
+(its ``[geometry]`` table) or a robot description of any number of segments (``robot_file``).
+
 Sensor sweep (``calibrate sensors``)
-    All six axes move together through *valid shapes only*: both segments bend the same way
+    All axes move together through *valid shapes only*: every segment bends the same way
     by a fixed angle while the bending direction steps round a full turn (a cone). Every
     target is a constant-curvature shape of the inextensible robot that the daemon itself
-    checks (``set_arcs``), so the three cables of a segment never pull against each other;
+    checks (``set_arcs``), so the cables of a segment never pull against each other;
     between two points the daemon's coordinated profile moves all axes together. The bend is
     chosen so that every rod passes through nearly its whole stroke (6.5 mm from each end as
     the daemon measures: more than an uncalibrated SoftPot can be off). At each point the
@@ -12,7 +15,7 @@ Sensor sweep (``calibrate sensors``)
     reference's rod positions are recorded.
 
 Model poses (``calibrate model``)
-    Seeded random shapes spread over the workspace (both segments up to 70 % of their bend
+    Seeded random shapes spread over the workspace (every segment up to 70 % of its bend
     limit, every rod at least 3 mm inside its stroke), visited in a nearest-neighbour order to
     keep the travel short. At each pose the measured actuator positions and the reference tip.
 
@@ -33,14 +36,24 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from cablectl.calibration.model_fit import ModelFit, fit_model
+from cablectl.calibration.model_fit import (
+    DescriptionFit,
+    ModelFit,
+    fit_description,
+    fit_model,
+    parameter_count,
+)
 from cablectl.calibration.progress import Progress
 from cablectl.calibration.references import Reference
 from cablectl.calibration.sensor_fit import AxisFit, fit_sensors
 from cablectl.client import CablectlClient
 from cablectl.control.calibration import Calibration
-from cablectl.errors import CablectlError
-from cablectl.kinematics import RobotGeometry, arcs_to_actuator_lengths, lengths_to_positions
+from cablectl.errors import CablectlError, ConfigError
+from cablectl.kinematics import RobotGeometry
+from cablectl.robot import kinematics as rk
+from cablectl.robot.description import RobotDescription
+from cablectl.robot.legacy import Robot as RobotSpec
+from cablectl.robot.legacy import as_description
 
 __all__ = [
     "CalibrationError",
@@ -48,9 +61,12 @@ __all__ = [
     "SensorRun",
     "calibrate_model",
     "calibrate_sensors",
+    "default_poses",
     "model_poses",
     "shape_positions_mm",
+    "straight",
     "sweep_plan",
+    "sweep_ratios",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -99,16 +115,36 @@ class Robot:
 
     async def geometry(self) -> RobotGeometry:
         """The geometry in force in the daemon; :class:`CalibrationError` unless the daemon
-        drives today's robot (its ``[geometry]`` table: the procedures' shapes and fits are
-        the two-segment, six-cable robot's)."""
+        drives today's robot (its ``[geometry]`` table)."""
         config = await self.client.rpc.call("get_config")
         if config.get("robot_file") is not None:
             raise CalibrationError(
-                f"the daemon drives the robot description {config['robot_file']}; the "
-                "sensors, model and hardstops procedures over the daemon are written for "
-                "today's two-segment robot (its [geometry] table) so far"
+                f"the daemon drives the robot description {config['robot_file']}; this "
+                "procedure is written for today's two-segment robot (its [geometry] table)"
             )
         return RobotGeometry.model_validate(config["geometry"])
+
+    async def robot(self) -> RobotSpec:
+        """The robot in force: today's geometry, or the daemon's robot description."""
+        config = await self.client.rpc.call("get_config")
+        if config.get("robot_file") is None:
+            return RobotGeometry.model_validate(config["geometry"])
+        return RobotDescription.model_validate(await self.client.rpc.call("get_robot"))
+
+    async def drawing(self) -> RobotSpec:
+        """What a model fit starts from: the robot as drawn, not a fit loaded since.
+
+        Today's geometry without its as-built fields; a description as its robot file says
+        (the one in force if the file cannot be read here).
+        """
+        config = await self.client.rpc.call("get_config")
+        path = config.get("robot_file")
+        if path is None:
+            return _drawing_of(RobotGeometry.model_validate(config["geometry"]))
+        try:
+            return RobotDescription.from_toml(path)
+        except ConfigError:
+            return RobotDescription.model_validate(await self.client.rpc.call("get_robot"))
 
     async def wait_board_s(self, seconds: float) -> None:
         """Let ``seconds`` of board time pass (works with the emulator's fast clock too)."""
@@ -175,64 +211,110 @@ async def ensure_ready(robot: Robot) -> None:
 # -- the sensor sweep --------------------------------------------------------------------------
 
 
-def shape_positions_mm(
-    geometry: RobotGeometry, kappa_phi: Sequence[tuple[float, float]]
-) -> FloatArray:
-    """Actuator positions (N, 6) mm of shapes given as (kappa, phi) pairs, two per shape."""
-    arcs = np.zeros((len(kappa_phi) // 2, 2, 3))
-    arcs[:, :, 0] = geometry.arrays.rest_length_m
-    flat = np.asarray(kappa_phi, dtype=np.float64).reshape(-1, 2, 2)
+Shape = tuple[tuple[float, float], ...]
+"""One ``(kappa [1/m], phi [rad])`` per segment, base first (what ``set_arcs`` takes)."""
+
+
+def _travel_mm(robot: RobotDescription) -> tuple[FloatArray, FloatArray]:
+    """Each actuator's travel ends (C,) and (C,), mm (its stroke, not the end-stop margin)."""
+    lo = np.array([c.actuator.min_mm for c in robot.cables])
+    return lo, lo + np.array([c.actuator.stroke_mm for c in robot.cables])
+
+
+def shape_positions_mm(robot: RobotSpec, kappa_phi: Sequence[tuple[float, float]]) -> FloatArray:
+    """Actuator positions (M, C) mm of shapes given as (kappa, phi) pairs, N per shape."""
+    d = as_description(robot)
+    m = rk.routed_model(d)
+    n = m.segment_count
+    flat = np.asarray(kappa_phi, dtype=np.float64).reshape(-1, n, 2)
+    arcs = np.zeros((flat.shape[0], n, 3))
+    arcs[:, :, 0] = m.rest_length_m
     arcs[:, :, 1:] = flat
-    positions: FloatArray = (
-        lengths_to_positions(arcs_to_actuator_lengths(arcs, geometry), geometry) * 1e3
-    )
+    positions: FloatArray = rk.lengths_to_positions_mm(rk.cable_lengths(arcs, m), m)
     return positions
 
 
+def sweep_ratios(robot: RobotSpec) -> FloatArray:
+    """Per segment its bend in the sweep over segment 1's (N,), segment 1's being 1.
+
+    Chosen so the cables ending on every segment swing as far as segment 1's own: a cable's
+    length change is about ``sum_i r_i theta_i`` over the segments it passes (``r_i`` its
+    hole radius there), so segment ``j``'s bend makes up what the segments below leave of
+    segment 1's swing (mean radii of the cables ending on ``j``; none below 0). For today's
+    robot ``theta_2 = theta_1 (d1 - d2_in_1) / d2``.
+    """
+    m = rk.routed_model(as_description(robot))
+    radius = np.hypot(m.hole_x_m, m.hole_y_m)  # (C, N)
+    ratios = np.zeros(m.segment_count)
+    ratios[0] = 1.0
+    swing = float(np.mean(radius[m.own_cables[0], 0]))
+    for j in range(1, m.segment_count):
+        own = m.own_cables[j]
+        below = float(np.mean(radius[own, :j] @ ratios[:j]))
+        r_j = float(np.mean(radius[own, j]))
+        ratios[j] = max(0.0, (swing - below) / r_j) if r_j > 0 else 0.0
+    return ratios
+
+
 def sweep_plan(
-    geometry: RobotGeometry, points: int, *, radial: int = 2, margin_mm: float = 6.5
-) -> list[tuple[tuple[float, float], tuple[float, float]]]:
-    """The sensor sweep: ``points`` shapes ``((kappa1, phi), (kappa2, phi))`` on the cone.
+    robot: RobotSpec, points: int, *, radial: int = 2, margin_mm: float = 6.5
+) -> list[Shape]:
+    """The sensor sweep: ``points`` shapes on the cone, every segment bent toward one phi.
 
     Plus ``radial`` shapes on the way out to the cone and ``radial`` on the way back.
 
-    Both segments bend toward ``phi = 2 pi k / points``; segment 2's bend is chosen so its
-    cables (which also run through segment 1) swing as far as segment 1's; the common scale is
-    the largest that keeps every rod ``margin_mm`` inside the stroke and both bends within
-    their limits. The margin covers what an uncalibrated SoftPot may misread (2 mm mounting,
-    3 % gain, 1.5 mm nonlinearity: up to 5.8 mm), so no rod is sent into its end stop; the
-    fitted table extends its end slopes over the last few millimetres.
+    Every segment bends toward ``phi = 2 pi k / points``, by :func:`sweep_ratios` times
+    segment 1's bend; the common scale is the largest that keeps every rod ``margin_mm``
+    inside its stroke and every bend within its limit. The margin covers what an
+    uncalibrated SoftPot may misread (2 mm mounting, 3 % gain, 1.5 mm nonlinearity: up to
+    5.8 mm), so no rod is sent into its end stop; the fitted table extends its end slopes
+    over the last few millimetres.
     """
     if points < 8:
         raise CalibrationError("a sweep needs at least 8 points")
-    g1, g2 = geometry.segments
-    ratio = max(0.0, (g1.cable_radius_m - geometry.d2_in_1_m) / g2.cable_radius_m)
+    d = as_description(robot)
+    m = rk.routed_model(d)
+    ratios = sweep_ratios(d)
+    lo_mm, hi_mm = _travel_mm(d)
     phis = 2 * math.pi * np.arange(720) / 720
-    stroke = geometry.stroke_m * 1e3
+
+    def kappas(theta1: float) -> FloatArray:
+        result: FloatArray = theta1 * ratios / m.rest_length_m
+        return result
 
     def fits(theta1: float) -> bool:
-        theta2 = theta1 * ratio
-        if theta1 > g1.max_bend_rad or theta2 > g2.max_bend_rad:
+        k = kappas(theta1)
+        arcs = np.zeros((1, m.segment_count, 3))
+        arcs[..., 0], arcs[..., 1] = m.rest_length_m, k
+        if not rk.within_bend_limits(arcs, m)[0]:
             return False
-        k1, k2 = theta1 / g1.rest_length_m, theta2 / g2.rest_length_m
-        shapes = [v for phi in phis for v in ((k1, phi), (k2, phi))]
-        p = shape_positions_mm(geometry, shapes)
-        return bool(p.min() >= margin_mm and p.max() <= stroke - margin_mm)
+        shapes = [(float(kj), phi) for phi in phis for kj in k]
+        p = shape_positions_mm(d, shapes)
+        return bool(np.all(p >= lo_mm + margin_mm) and np.all(p <= hi_mm - margin_mm))
 
-    lo, hi = 0.0, g1.max_bend_rad
+    lo, hi = 0.0, float(rk.bend_limits_rad(m)[0])
     for _ in range(40):
         mid = 0.5 * (lo + hi)
         lo, hi = (mid, hi) if fits(mid) else (lo, mid)
-    k1, k2 = lo / g1.rest_length_m, lo * ratio / g2.rest_length_m
-    cone = [((k1, 2 * math.pi * k / points), (k2, 2 * math.pi * k / points)) for k in range(points)]
+    k = [float(v) for v in kappas(lo)]
+
+    def shape(fraction: float, phi: float) -> Shape:
+        return tuple((fraction * kj, phi) for kj in k)
+
+    cone = [shape(1.0, 2 * math.pi * i / points) for i in range(points)]
     # on the way out and back, points at fractions of the bend: the cone's points crowd the
     # stroke ends (positions go as a cosine), these fill the middle at no extra travel
     fractions = [(i + 1) / (radial + 1) for i in range(radial)]
     phi_in, phi_out = cone[0][0][1], cone[-1][0][1]
-    out = [((f * k1, phi_in), (f * k2, phi_in)) for f in fractions]
+    out = [shape(f, phi_in) for f in fractions]
     out += cone
-    out += [((f * k1, phi_out), (f * k2, phi_out)) for f in reversed(fractions)]
+    out += [shape(f, phi_out) for f in reversed(fractions)]
     return out
+
+
+def straight(robot: RobotSpec) -> Shape:
+    """The straight shape: ``(0, 0)`` for every segment."""
+    return tuple((0.0, 0.0) for _ in range(as_description(robot).segment_count))
 
 
 @dataclass(slots=True)
@@ -264,21 +346,23 @@ async def calibrate_sensors(
     robot = Robot(client)
     await ensure_ready(robot)
     board_id = await robot.board_id()
-    plan = sweep_plan(await robot.geometry(), points)
+    spec = await robot.robot()
+    plan = sweep_plan(spec, points)
+    axes = as_description(spec).cable_count
     raws: list[FloatArray] = []
     refs: list[list[float]] = []
     try:
         for index, shape in enumerate(plan):
             await robot.move(shape)
             raw, _ = await robot.samples()
-            ref = await reference.rod_positions_mm(index)
+            ref = await reference.rod_positions_mm(index, axes)
             if ref is not None:
                 raws.append(raw)
                 refs.append(list(ref))
             if progress is not None:
                 progress(index + 1, len(plan))
     finally:
-        await robot.move([(0.0, 0.0), (0.0, 0.0)])
+        await robot.move(straight(spec))
     if len(raws) < 8:
         raise CalibrationError(f"only {len(raws)} points had a reference reading; need 8")
     r, m = np.array(raws), np.array(refs)
@@ -297,30 +381,32 @@ async def calibrate_sensors(
 
 
 def model_poses(
-    geometry: RobotGeometry,
+    robot: RobotSpec,
     count: int,
     *,
     seed: int = 0,
     bend_fraction: float = 0.7,
     margin_mm: float = 3.0,
-) -> list[tuple[tuple[float, float], tuple[float, float]]]:
+) -> list[Shape]:
     """``count`` seeded shapes spread over the workspace, in a short visiting order."""
     rng = np.random.default_rng([seed, 0x4D4F])
-    g1, g2 = geometry.segments
-    kmax = np.array([g1.max_bend_rad / g1.rest_length_m, g2.max_bend_rad / g2.rest_length_m])
-    stroke = geometry.stroke_m * 1e3
-    shapes: list[tuple[tuple[float, float], tuple[float, float]]] = []
+    d = as_description(robot)
+    m = rk.routed_model(d)
+    n = m.segment_count
+    kmax = m.max_curvature_per_m
+    lo_mm, hi_mm = _travel_mm(d)
+    shapes: list[Shape] = []
     positions: list[FloatArray] = []
     while len(shapes) < count:
-        k = np.sqrt(rng.uniform(0, 1, 2)) * bend_fraction * kmax  # uniform over the disc
-        phi = rng.uniform(-math.pi, math.pi, 2)
-        shape = ((float(k[0]), float(phi[0])), (float(k[1]), float(phi[1])))
-        p = shape_positions_mm(geometry, [shape[0], shape[1]])[0]
-        if p.min() >= margin_mm and p.max() <= stroke - margin_mm:
+        k = np.sqrt(rng.uniform(0, 1, n)) * bend_fraction * kmax  # uniform over the disc
+        phi = rng.uniform(-math.pi, math.pi, n)
+        shape = tuple((float(k[j]), float(phi[j])) for j in range(n))
+        p = shape_positions_mm(d, list(shape))[0]
+        if np.all(p >= lo_mm + margin_mm) and np.all(p <= hi_mm - margin_mm):
             shapes.append(shape)
             positions.append(p)
     # nearest neighbour from the straight shape; distance = the slowest axis' travel
-    here = np.full(6, geometry.zero_position_m * 1e3)
+    here = np.array([c.actuator.zero_mm for c in d.cables])
     left = list(range(count))
     order: list[int] = []
     while left:
@@ -331,14 +417,23 @@ def model_poses(
     return [shapes[i] for i in order]
 
 
+def default_poses(robot: RobotSpec) -> int:
+    """Poses of a model run: 40, or more where the fit has more parameters (1.3 per one).
+
+    Three quarters of the poses are fitted (three residuals each), so this keeps about three
+    residuals per parameter: 40 for today's 24, 60 for the three-segment robot's 45.
+    """
+    return max(40, math.ceil(4 * parameter_count(as_description(robot)) / 3))
+
+
 @dataclass(slots=True)
 class ModelRun:
     """The result of a model calibration run."""
 
-    fit: ModelFit
-    drawing: RobotGeometry
-    positions_mm: FloatArray  # (N, 6)
-    tips_m: FloatArray  # (N, 3)
+    fit: ModelFit | DescriptionFit
+    drawing: RobotSpec
+    positions_mm: FloatArray  # (M, C)
+    tips_m: FloatArray  # (M, 3)
     board_s: float
     wall_s: float
     board_id: str | None
@@ -349,23 +444,25 @@ async def calibrate_model(
     client: CablectlClient,
     reference: Reference,
     *,
-    poses: int = 40,
+    poses: int | None = None,
     seed: int = 0,
     holdout_every: int = 4,
     progress: Callable[[int, int], None] | None = None,
 ) -> ModelRun:
-    """Visit the poses, record measured positions and the reference tip, fit the geometry.
+    """Visit the poses, record measured positions and the reference tip, fit the robot.
 
-    The fit starts from the geometry in force in the daemon, with its as-built fields reset
-    to the drawing (a previous fit is not compounded). The robot ends straight.
+    The fit starts from the robot as drawn (:meth:`Robot.drawing`: a previous fit is not
+    compounded): today's geometry gives a :class:`ModelFit`, a robot description a
+    :class:`DescriptionFit`. ``poses`` defaults to :func:`default_poses`. The robot ends
+    straight.
     """
     wall0 = time.monotonic()
     robot = Robot(client)
     await ensure_ready(robot)
     board_id = await robot.board_id()
-    in_force = await robot.geometry()
-    drawing = _drawing_of(in_force)
-    plan = model_poses(in_force, poses, seed=seed)
+    in_force = await robot.robot()
+    drawing = await robot.drawing()
+    plan = model_poses(in_force, default_poses(drawing) if poses is None else poses, seed=seed)
     rows: list[FloatArray] = []
     tips: list[tuple[float, float, float]] = []
     try:
@@ -379,9 +476,13 @@ async def calibrate_model(
             if progress is not None:
                 progress(index + 1, len(plan))
     finally:
-        await robot.move([(0.0, 0.0), (0.0, 0.0)])
+        await robot.move(straight(in_force))
     p, t = np.array(rows), np.array(tips)
-    fit = await asyncio.to_thread(fit_model, drawing, p, t, holdout_every=holdout_every)
+    fit: ModelFit | DescriptionFit
+    if isinstance(drawing, RobotGeometry):
+        fit = await asyncio.to_thread(fit_model, drawing, p, t, holdout_every=holdout_every)
+    else:
+        fit = await asyncio.to_thread(fit_description, drawing, p, t, holdout_every=holdout_every)
     return ModelRun(
         fit,
         drawing,

@@ -2,8 +2,8 @@
 
 A reference answers two questions at one calibration point (``index``):
 
-* :meth:`Reference.rod_positions_mm`: the six actuator rod positions, as a dial gauge on each
-  rod reads them (sensor calibration);
+* :meth:`Reference.rod_positions_mm`: the actuator rod positions (one per cable), as a dial
+  gauge on each rod reads them (sensor calibration);
 * :meth:`Reference.tip_position_m`: the tip position in the robot's base frame, as a
   motion-capture marker reads it (model calibration).
 
@@ -57,8 +57,8 @@ class Reference(Protocol):
 
     name: str
 
-    async def rod_positions_mm(self, index: int) -> tuple[float, ...] | None:
-        """The six rod positions at point ``index``, mm (None: no reading)."""
+    async def rod_positions_mm(self, index: int, count: int = 6) -> tuple[float, ...] | None:
+        """The ``count`` rod positions (one per cable) at point ``index``, mm (None: no reading)."""
         ...
 
     async def tip_position_m(self, index: int) -> tuple[float, float, float] | None:
@@ -91,8 +91,8 @@ class EmulatorReference:
             out.append(await self._rpc.call("get_truth"))
         return out
 
-    async def rod_positions_mm(self, index: int) -> tuple[float, ...] | None:
-        """Mean of a few gauge readings (true rod positions + gauge noise)."""
+    async def rod_positions_mm(self, index: int, count: int = 6) -> tuple[float, ...] | None:
+        """Mean of a few gauge readings (true rod positions + gauge noise), every rod."""
         rows = np.array([t["positions_mm"] for t in await self._truths()], dtype=np.float64)
         rows += self._rng.normal(0.0, GAUGE_NOISE_MM, rows.shape)
         return tuple(float(v) for v in rows.mean(axis=0))
@@ -135,10 +135,10 @@ class ManualReference:
                 return values
             self._say(f"need {count} numbers (or 'skip'); got {line!r}")
 
-    async def rod_positions_mm(self, index: int) -> tuple[float, ...] | None:
-        """Ask for the six gauge readings."""
+    async def rod_positions_mm(self, index: int, count: int = 6) -> tuple[float, ...] | None:
+        """Ask for the ``count`` gauge readings."""
         return await self._numbers(
-            f"point {index + 1}: gauge reading of rods 1-6, mm (or 'skip'): ", 6
+            f"point {index + 1}: gauge reading of rods 1-{count}, mm (or 'skip'): ", count
         )
 
     async def tip_position_m(self, index: int) -> tuple[float, float, float] | None:
@@ -183,9 +183,9 @@ class CsvReference:
             raise ConfigError(f"reference row {index} has {len(row)} values, need {count}")
         return row
 
-    async def rod_positions_mm(self, index: int) -> tuple[float, ...] | None:
-        """Row ``index``: six rod positions, mm."""
-        return self._get(index, 6)
+    async def rod_positions_mm(self, index: int, count: int = 6) -> tuple[float, ...] | None:
+        """Row ``index``: ``count`` rod positions, mm."""
+        return self._get(index, count)
 
     async def tip_position_m(self, index: int) -> tuple[float, float, float] | None:
         """Row ``index``: tip x, y, z in mm."""

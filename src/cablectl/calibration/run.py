@@ -11,8 +11,10 @@ from cablectl.calibration.files import (
     MAX_MODEL_RMS_MM,
     GeometryCalibrationInfo,
     atomic_write_text,
+    description_file_text,
     geometry_file_text,
 )
+from cablectl.calibration.model_fit import ModelFit
 from cablectl.calibration.plot import plot_model_residuals, plot_path, plot_sensor_residuals
 from cablectl.calibration.procedures import (
     CalibrationError,
@@ -67,13 +69,13 @@ async def model_to_file(
     reference: Reference,
     out: str | Path,
     *,
-    poses: int = 40,
+    poses: int | None = None,
     seed: int = 0,
     load: bool = True,
     plot: bool = True,
     progress: Progress = None,
 ) -> ModelRun:
-    """Model calibration → ``out`` (geometry TOML) + ``out.png``; then ``load_geometry``.
+    """Model calibration → ``out`` (geometry or robot TOML) + ``out.png``; then ``load_geometry``.
 
     A fit whose held-out tip RMS exceeds the limit is refused before anything is written.
     """
@@ -99,7 +101,10 @@ async def model_to_file(
         tip_max_after_mm=round(fit.max_after_mm, 6),
     )
     path = _absolute(out)
-    atomic_write_text(path, geometry_file_text(fit.geometry, info))
+    if isinstance(fit, ModelFit):
+        atomic_write_text(path, geometry_file_text(fit.geometry, info))
+    else:
+        atomic_write_text(path, description_file_text(fit.description, info))
     if plot:
         await asyncio.to_thread(
             plot_model_residuals, fit, plot_path(path), f"model calibration ({reference.name})"

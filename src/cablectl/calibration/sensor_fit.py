@@ -98,16 +98,18 @@ def fit_sensors(
     degree: int = 7,
     note: str = "",
 ) -> tuple[Calibration, list[AxisFit]]:
-    """Fit all six axes from points (N, 6); return the calibration (with metadata) and fits.
+    """Fit every axis from points (N, C); return the calibration (with metadata) and fits.
 
     NaN marks a point an axis lacks (a reference that did not read that rod).
     """
     r = np.asarray(raw, dtype=np.float64)
     m = np.asarray(reference_mm, dtype=np.float64)
-    if r.ndim != 2 or r.shape[1] != 6 or r.shape != m.shape:
-        raise ConfigError(f"need (N, 6) raw readings and reference values, got {r.shape}")
+    if r.ndim != 2 or r.shape[1] < 1 or r.shape != m.shape:
+        raise ConfigError(
+            f"need (N, C) raw readings and reference values alike, got {r.shape} and {m.shape}"
+        )
     fits: list[AxisFit] = []
-    for axis in range(6):
+    for axis in range(r.shape[1]):
         keep = np.isfinite(r[:, axis]) & np.isfinite(m[:, axis])
         try:
             fits.append(fit_axis(r[keep, axis], m[keep, axis], degree=degree))

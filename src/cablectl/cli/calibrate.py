@@ -53,7 +53,12 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
                 help="hardstops: confirm driving each rod into its end stops",
             )
         else:
-            q.add_argument("--poses", type=int, default=40, help="poses (default 40)")
+            q.add_argument(
+                "--poses",
+                type=int,
+                default=None,
+                help="poses (default 40; more for a robot with more cables: 4/3 per parameter)",
+            )
             q.add_argument(
                 "--robot-file",
                 metavar="ROBOT",

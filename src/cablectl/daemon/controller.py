@@ -22,7 +22,11 @@ from typing import Any
 import numpy as np
 import structlog
 
-from cablectl.calibration.files import load_calibration_file, load_geometry_file
+from cablectl.calibration.files import (
+    load_calibration_file,
+    load_description_file,
+    load_geometry_file,
+)
 from cablectl.control import StrokeLimitError
 from cablectl.daemon.config import DaemonConfig
 from cablectl.daemon.ipc import (
@@ -126,7 +130,6 @@ class Controller:
         self.axes = robot.cable_count
         self.segments = robot.segment_count
         self.axis_map = self.config.axis_map(robot)
-        self._rest_m = rk.routed_model(robot).rest_length_m
         self._ik_geometry = _legacy_ik_geometry(self.config, robot)
 
     # -- the real-time side's reports -------------------------------------------------------
@@ -378,17 +381,16 @@ class Controller:
                 {"expected": self.segments, "got": len(kappa_phi)},
             )
         arcs = checks.arcs_from_kappa_phi(kappa_phi, self.robot)
-        limits = checks.bend_limits_rad(self.robot)
-        for seg, (kappa, _) in enumerate(kappa_phi):
-            bend = abs(kappa) * float(self._rest_m[seg])
-            if bend > limits[seg] + checks.BEND_TOLERANCE_RAD:
-                raise RpcError(
-                    OUT_OF_RANGE,
-                    f"segment {seg + 1}: kappa {kappa:g} 1/m bends it "
-                    f"{math.degrees(bend):.1f}°, over the limit "
-                    f"{math.degrees(limits[seg]):.1f}°",
-                    {"segment": seg + 1},
-                )
+        limits = rk.bend_limits_rad(self.robot)
+        bends = rk.bend_angles(arcs)
+        for seg in np.flatnonzero(~rk.segments_within_bend_limits(arcs, self.robot)).tolist():
+            raise RpcError(
+                OUT_OF_RANGE,
+                f"segment {seg + 1}: kappa {kappa_phi[seg][0]:g} 1/m bends it "
+                f"{math.degrees(bends[seg]):.1f}°, over the limit "
+                f"{math.degrees(limits[seg]):.1f}°",
+                {"segment": seg + 1},
+            )
         return arcs
 
     def lengths_for_arcs(self, kappa_phi: Sequence[tuple[float, float]]) -> list[float]:
@@ -557,12 +559,7 @@ class Controller:
         use the new geometry from now on (the actuators keep their positions).
         """
         if self.config.robot_file is not None:
-            raise RpcError(
-                REJECTED,
-                f"this daemon's robot is {self.config.robot_file}: a [geometry] file describes "
-                "today's two-segment robot only; put the calibrated values in the robot file",
-                {"path": path},
-            )
+            return await self._load_description(path)
         board = self._require_still("geometry")
         try:
             geometry, info = await asyncio.to_thread(load_geometry_file, path, board_id=board)
@@ -574,6 +571,43 @@ class Controller:
         self.geometry = geometry
         self._use_robot(self.config.robot())
         _log.info("geometry_loaded", path=path)
+        return {
+            "loaded": True,
+            "path": path,
+            "calibration": None if info is None else info.model_dump(mode="json"),
+        }
+
+    async def _load_description(self, path: str) -> dict[str, Any]:
+        """:meth:`load_geometry` for a daemon driving a robot file: a fitted description.
+
+        The file is a robot description (``cablectl calibrate model`` on this robot writes
+        one, with its ``[calibration]``); it may change the segments' lengths, the holes and
+        the cables' length offsets, not what the real-time process drives: the segment and
+        cable count, and every cable's name and actuator map must be the robot file's.
+        """
+        board = self._require_still("robot description")
+        try:
+            robot, info = await asyncio.to_thread(load_description_file, path, board_id=board)
+        except ConfigError as exc:
+            raise RpcError(REJECTED, str(exc), {"path": path}) from None
+        same = (
+            robot.segment_count == self.robot.segment_count
+            and robot.cable_count == self.robot.cable_count
+            and all(
+                (a.name, a.actuator) == (b.name, b.actuator)
+                for a, b in zip(robot.cables, self.robot.cables, strict=True)
+            )
+        )
+        if not same:
+            raise RpcError(
+                REJECTED,
+                f"{path}: not a calibration of {self.robot.name!r}: it needs the same "
+                f"{self.robot.segment_count} segments and {self.robot.cable_count} cables with "
+                "their names and actuator maps",
+                {"path": path},
+            )
+        self._use_robot(robot)
+        _log.info("robot_loaded", path=path)
         return {
             "loaded": True,
             "path": path,

@@ -11,8 +11,8 @@ the tip error against the truth before vs after.
 With a robot description (``cablectl demo --robot-file examples/robots/cablectl-3seg.toml``)
 the emulator builds that robot and its board and the daemon drives it from the same file:
 the sequence (each segment bent in turn, an S-shape over all segments, a tip target,
-straight) runs once with the per-axis report; the calibration procedures are the
-two-segment robot's, so that run is uncalibrated.
+straight) runs once with the per-axis report, uncalibrated (``cablectl calibrate sensors``
+and ``model`` work on that robot too, over the daemon: the README's Calibration).
 """
 
 from __future__ import annotations

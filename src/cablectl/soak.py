@@ -45,7 +45,8 @@ WAIT_EXTRA_S = 30.0
 
 def bench_calibration(seed: int, robot: RobotDescription | None = None) -> Calibration:
     """Each SoftPot track of the seed's built robot, fitted noise-free (a bench calibration)."""
-    return track_calibration(Plant(EmulatorParams(seed=seed, robot=robot)).sensors)
+    params = EmulatorParams(seed=seed, robot=robot)
+    return track_calibration(Plant(params).sensors, params.channels)
 
 
 def random_shape(rng: np.random.Generator, geometry: Robot, kind: str) -> list[tuple[float, float]]:

@@ -152,8 +152,10 @@ def test_the_drawing_is_its_own_fit() -> None:
 @pytest.mark.timeout(1200)  # nine axes, 20 + 48 points: minutes of wall time on a busy machine
 async def test_calibrate_the_three_segment_robot_through_the_daemon(tmp_path: Path) -> None:
     params = EmulatorParams(seed=7, robot=ROBOT)
+    goals = ([0.05, -0.02, 0.56], [-0.08, 0.06, 0.52])
     async with emulated_rig(params, robot_file=str(ROBOT_FILE)) as rig:
         robot = Robot(rig.client)
+        before = await tip_errors_mm(rig, goals)
         ref = await EmulatorReference.connect(rig.control_socket, seed=3)
         try:
             await sensors_to_file(rig.client, ref, tmp_path / "s.toml", points=16)
@@ -179,9 +181,14 @@ async def test_calibrate_the_three_segment_robot_through_the_daemon(tmp_path: Pa
         assert any(c.length_offset_m for c in in_force.cables)
         written = (tmp_path / "m.toml").read_text()
         assert "[calibration]" in written
-        errors = await tip_errors_mm(rig, ([0.05, -0.02, 0.56], [-0.08, 0.06, 0.52]))
-        print(f"3-seg set_tip after calibration: {max(errors):.3f} mm from the goals (truth)")
-        assert max(errors) < 0.5, errors
+        errors = await tip_errors_mm(rig, goals)
+        print(
+            "3-seg set_tip, tip from the goal on the truth before → after calibration: "
+            + ", ".join(f"{b:.2f} → {a:.3f} mm" for b, a in zip(before, errors, strict=True))
+        )
+        # 0.6 m of robot over rods known to ~0.03 mm: a tip within 1 mm, and far better
+        assert max(errors) < 1.0, errors
+        assert max(errors) < 0.2 * min(before), (before, errors)
         # a description of another robot is refused, the fitted one stays in force
         other = tmp_path / "other.toml"
         other.write_text((ROBOT_FILE.parent / "cablectl-2seg.toml").read_text())

@@ -404,10 +404,38 @@ def segment_frames(arcs: ArrayLike) -> FloatArray:
     return segment_frames_u(arcs_to_u(arcs))
 
 
+def _compose3(r: FloatArray, s: FloatArray) -> FloatArray:
+    """``r @ s`` for batches of 3 x 3 rotations, written out (faster than batched matmul)."""
+    out = np.empty(np.broadcast_shapes(r.shape, s.shape))
+    for i in range(3):
+        for k in range(3):
+            out[..., i, k] = r[..., i, 0] * s[..., 0, k] + r[..., i, 1] * s[..., 1, k]
+            out[..., i, k] += r[..., i, 2] * s[..., 2, k]
+    return out
+
+
 def tip_transform(arcs: ArrayLike) -> FloatArray:
-    """Tip pose (..., 4, 4) in the robot base frame for a configuration (..., N, 3)."""
-    result: FloatArray = segment_frames(arcs)[..., -1, :, :]
-    return result
+    """Tip pose (..., 4, 4) in the robot base frame for a configuration (..., N, 3).
+
+    The last of :func:`segment_frames`, chained without keeping the frames between.
+    """
+    a = np.asarray(arcs, dtype=np.float64)
+    rot, pos = _segment_poses(arcs_to_u(a))
+    r, p = rot[..., 0, :, :], pos[..., 0, :]
+    for j in range(1, a.shape[-2]):
+        q = pos[..., j, :]
+        p = (
+            p
+            + r[..., 0] * q[..., 0, None]
+            + r[..., 1] * q[..., 1, None]
+            + r[..., 2] * q[..., 2, None]
+        )
+        r = _compose3(r, rot[..., j, :, :])
+    out = np.zeros((*a.shape[:-2], 4, 4))
+    out[..., :3, :3] = r
+    out[..., :3, 3] = p
+    out[..., 3, 3] = 1.0
+    return out
 
 
 def disc_frames(arcs: ArrayLike, robot: RobotDescription | RoutedModel) -> FloatArray:

@@ -13,6 +13,9 @@ the emulator builds that robot and its board and the daemon drives it from the s
 the sequence (each segment bent in turn, an S-shape over all segments, a tip target,
 straight) runs once with the per-axis report; the calibration procedures are the
 two-segment robot's, so that run is uncalibrated.
+
+``truth="mech"`` (``cablectl demo --truth mech --mount horizontal``) runs it on the
+mechanical robot instead of the constant-curvature one (:mod:`cablectl.emulator.mechanics`).
 """
 
 from __future__ import annotations
@@ -31,6 +34,8 @@ from cablectl.calibration.references import EmulatorReference
 from cablectl.calibration.run import model_to_file, sensors_to_file
 from cablectl.client import CablectlClient
 from cablectl.emulator import EmulatorParams
+from cablectl.emulator.mechanics import MechanicsParams
+from cablectl.emulator.params import TruthKind
 from cablectl.robot import kinematics as rk
 from cablectl.robot.description import RobotDescription
 
@@ -171,17 +176,31 @@ def steps_for(robot: RobotDescription) -> tuple[Step, ...]:
     )
 
 
+def _truth_line(params: EmulatorParams) -> str:
+    if params.truth == "mech":
+        return f"; mechanical truth, mounted {params.mechanics.mount}"
+    return ""
+
+
 async def run_robot_file_demo(
-    robot_file: str, *, seed: int = 7, out: Callable[[str], None] = print
+    robot_file: str,
+    *,
+    seed: int = 7,
+    out: Callable[[str], None] = print,
+    truth: TruthKind = "cc",
+    mechanics: MechanicsParams | None = None,
 ) -> list[StepResult]:
     """The sequence of :func:`steps_for` on the built robot of a description, uncalibrated."""
     robot = RobotDescription.from_toml(robot_file)
-    params = EmulatorParams(seed=seed, robot=robot)
+    params = EmulatorParams(
+        seed=seed, robot=robot, truth=truth, mechanics=mechanics or MechanicsParams()
+    )
     async with emulated_rig(params, robot_file=robot_file) as rig:
         out(
             f"emulator: {robot.name} ({robot.segment_count} segments, {robot.cable_count} "
             f"cables, a {params.channels}-channel board), built robot of seed {seed}, board on "
-            f"{rig.emulator.host}, fast lockstep clock; daemon on {robot_file}: link ready"
+            f"{rig.emulator.host}, fast lockstep clock{_truth_line(params)}; daemon on "
+            f"{robot_file}: link ready"
         )
         out("== uncalibrated (nominal SoftPot map, the description's geometry)")
         results = await _run_steps(rig, steps_for(robot), out)
@@ -202,6 +221,8 @@ async def run_demo(
     points: int = 22,
     poses: int = 40,
     progress: bool | None = None,
+    truth: TruthKind = "cc",
+    mechanics: MechanicsParams | None = None,
 ) -> list[StepResult]:
     """Run the whole demo; return the results of every step after calibration.
 
@@ -209,12 +230,12 @@ async def run_demo(
     SoftPots and the model are calibrated against the emulator's instruments, then the
     sequence runs again with the full per-axis report and the tip error before vs after.
     """
-    params = EmulatorParams(seed=seed)
+    params = EmulatorParams(seed=seed, truth=truth, mechanics=mechanics or MechanicsParams())
     async with emulated_rig(params) as rig:
         out(
             f"emulator: built robot of seed {seed} (SoftPot offsets/gains/nonlinearity, cable "
-            f"and hole errors), board on {rig.emulator.host}, fast lockstep clock; "
-            "daemon: link ready"
+            f"and hole errors), board on {rig.emulator.host}, fast lockstep clock"
+            f"{_truth_line(params)}; daemon: link ready"
         )
         out("== uncalibrated (nominal SoftPot map, the drawing's geometry)")
         before = await _run_steps(rig, steps, None)

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import asyncio
 
+from cablectl.cli.emulator import add_truth_arguments, mechanics_from_args
+
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add the ``demo`` command."""
@@ -22,6 +24,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         metavar="ROBOT.toml",
         help="run the sequence on this robot description (examples/robots/), uncalibrated",
     )
+    add_truth_arguments(p)
     p.add_argument("--verbose", action="store_true", help="show the daemon's log")
     p.set_defaults(handler=_run)
 
@@ -31,8 +34,13 @@ def _run(args: argparse.Namespace) -> int:
     from cablectl.service import configure_logging
 
     configure_logging(json=False, level="info" if args.verbose else "error")
+    mechanics = mechanics_from_args(args)
     if args.robot_file is not None:
-        results = asyncio.run(run_robot_file_demo(args.robot_file, seed=args.seed))
+        results = asyncio.run(
+            run_robot_file_demo(
+                args.robot_file, seed=args.seed, truth=args.truth, mechanics=mechanics
+            )
+        )
     else:
-        results = asyncio.run(run_demo(seed=args.seed))
+        results = asyncio.run(run_demo(seed=args.seed, truth=args.truth, mechanics=mechanics))
     return 0 if all(r.arrived for r in results) else 1

@@ -4,7 +4,8 @@ On start it prints one JSON line to stdout and flushes it::
 
     {"pty": "/dev/pts/7", "link": "/tmp/cablectl-board" | null, "control": PATH | null,
      "seed": 0, "clock": "realtime", "speed": 1.0, "boot_delay_s": 1.0,
-     "backend": "model" | "firmware", "firmware": PATH.elf | null}
+     "backend": "model" | "firmware", "firmware": PATH.elf | null,
+     "truth": "cc" | "mech", "mount": "upright" | "hanging" | "horizontal" | null}
 
 With ``--firmware PATH.elf`` the board runs the compiled sketch (``make -C firmware`` builds
 ``firmware/build/cablectl.elf``) in simavr instead of the Python model of the firmware, behind
@@ -27,7 +28,9 @@ from typing import Any
 
 from cablectl.emulator.board import LinkDirection
 from cablectl.emulator.control import serve_control
+from cablectl.emulator.mechanics import MOUNTS, MechanicsParams
 from cablectl.emulator.params import (
+    TRUTHS,
     ActuatorParams,
     BoardParams,
     BuildErrorParams,
@@ -40,7 +43,40 @@ from cablectl.protocol import CHANNELS
 from cablectl.robot.description import RobotDescription
 from cablectl.service.logging import configure_logging
 
-__all__ = ["params_from_args", "register"]
+__all__ = ["add_truth_arguments", "mechanics_from_args", "params_from_args", "register"]
+
+
+def add_truth_arguments(p: argparse.ArgumentParser) -> None:
+    """Add ``--truth``, ``--mount`` and ``--tip-mass-kg`` (the emulator and the demo)."""
+    p.add_argument(
+        "--truth",
+        choices=TRUTHS,
+        default="cc",
+        help="what the emulated robot is: cc = its constant-curvature model as built "
+        "(default), mech = the mechanical robot (rigid sections on ball joints, elastic "
+        "cables with slack, gravity, joint friction; MuJoCo)",
+    )
+    p.add_argument(
+        "--mount",
+        choices=MOUNTS,
+        default="upright",
+        help="with --truth mech: how the base is mounted (gravity along the base's -z, +z "
+        "or -x; default upright)",
+    )
+    p.add_argument(
+        "--tip-mass-kg",
+        type=float,
+        default=0.0,
+        metavar="KG",
+        help="with --truth mech: a payload at the tip (default 0)",
+    )
+
+
+def mechanics_from_args(args: argparse.Namespace) -> MechanicsParams:
+    """The mechanical robot's figures the command line asks for."""
+    return MechanicsParams(
+        mount=getattr(args, "mount", "upright"), tip_mass_kg=getattr(args, "tip_mass_kg", 0.0)
+    )
 
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -72,6 +108,7 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         help="emulate this robot description (examples/robots/): its segments, cables and "
         "one board channel per cable (default: today's two-segment, six-cable robot)",
     )
+    add_truth_arguments(p)
     p.add_argument(
         "--firmware",
         metavar="PATH.elf",
@@ -148,6 +185,8 @@ def params_from_args(args: argparse.Namespace) -> EmulatorParams:
             clock_ppm=args.clock_ppm,
             reset_on_open=not args.no_reset_on_open,
         ),
+        truth=getattr(args, "truth", "cc"),
+        mechanics=mechanics_from_args(args),
     )
 
 
@@ -198,6 +237,8 @@ async def _serve(args: argparse.Namespace) -> int:
                 "boot_delay_s": params.board.boot_delay_s,
                 "backend": "firmware" if board is not None else "model",
                 "firmware": args.firmware,
+                "truth": params.truth,
+                "mount": params.mechanics.mount if params.truth == "mech" else None,
             }
         )
         plugs = emu.plugs

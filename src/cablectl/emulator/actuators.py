@@ -35,7 +35,17 @@ class SlipFault:
 class ActuatorBank:
     """The actuators (six by default, one per channel) sharing :class:`ActuatorParams`."""
 
-    __slots__ = ("_drive_mm", "_drive_u", "_params", "_rod_mm", "_speed_mm_s", "slips", "stalled")
+    __slots__ = (
+        "_drive_mm",
+        "_drive_u",
+        "_params",
+        "_rod_mm",
+        "_speed_mm_s",
+        "cable_tensions_n",
+        "pull_signs",
+        "slips",
+        "stalled",
+    )
 
     def __init__(self, params: ActuatorParams | None = None, channels: int = CHANNELS) -> None:
         self._params = params or ActuatorParams()
@@ -48,6 +58,12 @@ class ActuatorBank:
         """Channels whose motor is blocked (stall fault): they do not move at any duty."""
         self.slips: dict[int, SlipFault] = {}
         """Channels with a slip fault."""
+        self.cable_tensions_n: list[float] | None = None
+        """Per channel the tension of its cable (set by a mechanical truth; None: unknown, the
+        position-based ``pull_slowdown`` stands in for it)."""
+        self.pull_signs: tuple[int, ...] = (1,) * channels
+        """Per channel the direction of drive that pulls its cable in (+1: toward higher
+        positions)."""
 
     @property
     def params(self) -> ActuatorParams:
@@ -88,15 +104,21 @@ class ActuatorBank:
         """The steady speed the present drive would reach at the present position."""
         if channel in self.stalled:
             return 0.0
-        return self._target(self._drive_u[channel], self._rod_mm[channel])
+        return self._target(self._drive_u[channel], self._rod_mm[channel], channel)
 
-    def _target(self, u: float, rod_mm: float) -> float:
+    def _target(self, u: float, rod_mm: float, channel: int) -> float:
         p = self._params
         deadband = p.deadband_duty / DUTY_MAX
         magnitude = abs(u)
         if magnitude <= deadband:
             return 0.0
         speed = p.full_speed_mm_s * (magnitude - deadband) / (1.0 - deadband)
+        tensions = self.cable_tensions_n
+        if tensions is not None:
+            sign = 1.0 if u > 0 else -1.0
+            if sign == self.pull_signs[channel]:
+                speed *= max(0.0, 1.0 - tensions[channel] / p.stall_force_n)
+            return sign * speed
         if u > 0:  # pulling the cable against its tension
             load = 0.5 + 0.5 * rod_mm / p.stroke_mm
             return speed * (1.0 - p.pull_slowdown * load)
@@ -122,6 +144,7 @@ class ActuatorBank:
             self._drive_u,
         )
         stalled, slips = self.stalled, self.slips
+        tensions, stall_n, pull = self.cable_tensions_n, p.stall_force_n, self.pull_signs
         for i in range(len(rods)):
             v0 = speeds[i]
             u = drive_u[i]
@@ -131,6 +154,15 @@ class ActuatorBank:
             rod = rods[i]
             if stalled and i in stalled:
                 target = v0 = 0.0
+            elif tensions is not None:  # the mechanical truth's cable tension slows a pull
+                if u > deadband:
+                    target = gain * (u - deadband)
+                elif u < -deadband:
+                    target = gain * (u + deadband)
+                else:
+                    target = 0.0
+                if target * pull[i] > 0.0:
+                    target *= max(0.0, 1.0 - tensions[i] / stall_n)
             elif u > deadband:  # pulling the cable against its tension: a little slower
                 target = gain * (u - deadband) * (1.0 - pull_k * (0.5 + 0.5 * rod / stroke))
             elif u < -deadband:

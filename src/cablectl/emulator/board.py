@@ -25,7 +25,7 @@ from cablectl.emulator.firmware import BoardState, Firmware
 from cablectl.emulator.params import EmulatorParams
 from cablectl.emulator.plant import Plant
 from cablectl.emulator.sensors import SensorMode
-from cablectl.emulator.truth import Truth, compute_truth
+from cablectl.emulator.truth import Truth
 from cablectl.errors import UsageError
 from cablectl.protocol import ResetCause
 
@@ -194,7 +194,7 @@ class BoardModel:
         """Teleport the actuators to ``positions_mm`` (at rest) at ``now``: test set-up."""
         self._run_to(now)
         self._sync_plant()
-        self.plant.actuators.set_positions_mm(positions_mm)
+        self.plant.set_positions_mm(positions_mm)
 
     @property
     def positions_mm(self) -> tuple[float, ...]:
@@ -456,11 +456,9 @@ class BoardModel:
     def truth(self) -> Truth:
         """The true state of the robot now: positions, cable lengths, tip pose."""
         fw = self.firmware
-        return compute_truth(
-            self.positions_mm,
-            model=self.plant.model,
-            board_time_us=fw.board_time_us if fw is not None else None,
-            time_s=self._now,
+        self._sync_plant()
+        return self.plant.truth(
+            board_time_us=fw.board_time_us if fw is not None else None, time_s=self._now
         )
 
     def stats(self) -> dict[str, Any]:

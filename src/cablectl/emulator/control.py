@@ -2,8 +2,12 @@
 
 Methods (params → result):
 
-* ``get_truth`` → ``{"positions_mm": [C], "cable_lengths_mm": [C], "arcs": [[s, kappa, phi]×N],
-  "tip_transform": 4×4 (m), "tip_position_m": [3], "board_time_us": int|null, "time_s": float}``
+* ``get_truth`` → ``{"truth": "cc"|"mech", "mount": str|null, "positions_mm": [C],
+  "cable_lengths_mm": [C], "arcs": [[s, kappa, phi]×N], "tip_transform": 4×4 (m),
+  "tip_position_m": [3], "tip_position_mm": [3], "section_frames_m": [4×4 (m)×D],
+  "cable_tensions_n": [C]|null, "cable_slack": [C]|null, "cable_path_lengths_mm": [C]|null,
+  "board_time_us": int|null, "time_s": float, "true_parameters": {...}}`` (tensions, slack
+  and path lengths from the mechanical truth only)
 * ``inject_fault`` :class:`~cablectl.emulator.faults.FaultSpec` (``{"kind": ..., "channel"?,
   "rate"?, "direction"?, "count"?, "loss_fraction"?, "drift_mm_s"?, "duration_s"?}``)
   → ``{"faults": active faults, "port": port info}``

@@ -10,8 +10,9 @@ from __future__ import annotations
 import math
 import random
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, Literal, get_args
 
+from cablectl.emulator.mechanics import MechanicsParams
 from cablectl.errors import ConfigError
 from cablectl.kinematics import RobotGeometry
 from cablectl.protocol import CHANNELS, MAX_CHANNELS
@@ -20,13 +21,22 @@ from cablectl.robot.description import RobotDescription
 __all__ = [
     "ADC_COUNTS_MAX",
     "RAW_PER_COUNT",
+    "TRUTHS",
     "ActuatorParams",
     "BoardParams",
     "BuildErrorParams",
     "EmulatorParams",
+    "MechanicsParams",
     "RobotModel",
     "SensorParams",
+    "TruthKind",
 ]
+
+TruthKind = Literal["cc", "mech"]
+TRUTHS: tuple[str, ...] = get_args(TruthKind)
+"""What the emulated robot is: ``cc`` its constant-curvature model with the build errors,
+``mech`` the mechanical robot (:mod:`cablectl.emulator.mechanics`: sections on ball joints,
+elastic cables with slack, gravity, friction)."""
 
 ADC_COUNTS_MAX = 1023  # the Uno's 10-bit ADC
 RAW_PER_COUNT = 16  # raw units are 1/16 of an ADC count (protocol.md §1.4)
@@ -57,6 +67,10 @@ class ActuatorParams:
     """Total play between the drive and the rod (0 = none)."""
     pwm_levels: int = 255
     """The firmware maps |duty| ‰ to ``|duty| × pwm_levels // 1000`` (8-bit PWM)."""
+    stall_force_n: float = 1500.0
+    """Rated pull (the paper's actuators: 1500 N). With the mechanical truth a pulling
+    actuator's speed falls with its cable's tension ``T`` by ``1 - T / stall_force_n`` (in
+    place of ``pull_slowdown``): it stalls at this tension."""
 
     def __post_init__(self) -> None:
         if self.stroke_mm <= 0 or not 0 <= self.start_mm <= self.stroke_mm:
@@ -67,6 +81,8 @@ class ActuatorParams:
             raise ConfigError("actuator: deadband_duty must be in 0…999 ‰")
         if not 0 <= self.pull_slowdown < 1 or self.backlash_mm < 0:
             raise ConfigError("actuator: need 0 <= pull_slowdown < 1 and backlash_mm >= 0")
+        if not self.stall_force_n > 0:
+            raise ConfigError("actuator: stall_force_n must be > 0")
 
 
 @dataclass(frozen=True, slots=True)
@@ -193,10 +209,17 @@ class EmulatorParams:
     max_physics_step_s: float = 0.005
     """Longest physics integration step (the speed lag is integrated exactly within a step;
     the step bounds the error of the load model, end stops and backlash)."""
+    truth: TruthKind = "cc"
+    """``cc``: the robot is its constant-curvature model as built; ``mech``: the mechanical
+    robot built from the description as built (needs the ``mujoco`` package)."""
+    mechanics: MechanicsParams = field(default_factory=MechanicsParams)
+    """The mechanical robot's figures (mount, stiffness, cables, loads); used by ``mech``."""
 
     def __post_init__(self) -> None:
         if not 0 < self.max_physics_step_s <= 0.01:
             raise ConfigError("max_physics_step_s must be in (0, 0.01] s")
+        if self.truth not in TRUTHS:
+            raise ConfigError(f"truth must be one of {', '.join(TRUTHS)}, got {self.truth!r}")
         if self.robot is not None:
             _check_emulated_actuators(self.robot, self.actuator.stroke_mm)
 

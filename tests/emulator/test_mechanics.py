@@ -236,3 +236,21 @@ def test_mechanics_params_are_checked() -> None:
         MechanicalModel(TWO, MechanicsParams(joint_stiffness_nm_per_rad=(1.0,)))
     with pytest.raises(ConfigError):
         EmulatorParams(truth="fem")  # type: ignore[arg-type]
+
+
+def test_a_step_mujoco_finds_unstable_is_settled_again(monkeypatch: pytest.MonkeyPatch) -> None:
+    import cablectl.emulator.mechanics as mechanics
+
+    stiff = replace(WEIGHTLESS, cable_modulus_pa=193e9 * 100)
+    arcs = _mech_arcs(TWO, np.array([[0.5, 0.5], [0.4, 2.0]]))
+    target = rk.lengths_to_positions_mm(rk.cable_lengths(arcs, TWO), TWO)
+    calm = MechanicalModel(TWO, stiff)
+    calm.settle(target)
+    assert calm.instabilities == 0
+    # no ramp: the whole move in one step of 100x stiff cables, which MuJoCo cannot integrate
+    monkeypatch.setattr(mechanics, "_RAMP_MM", 1e3)
+    monkeypatch.setattr(mechanics, "_RAMP_N", 1e12)
+    jumpy = MechanicalModel(TWO, stiff)
+    jumpy.settle(target)
+    assert jumpy.instabilities >= 1
+    assert np.allclose(jumpy.state().tip_transform, calm.state().tip_transform, atol=1e-5)

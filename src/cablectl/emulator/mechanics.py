@@ -51,9 +51,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Literal, get_args
+from typing import TYPE_CHECKING, Any, Literal, get_args
 
 import numpy as np
+import structlog
 from numpy.typing import ArrayLike, NDArray
 
 from cablectl.errors import ConfigError
@@ -97,6 +98,8 @@ MATERIAL_DENSITY_KG_M3: dict[str, float] = {
 }
 """Densities of section materials (lower-case names); others take :data:`_DEFAULT_DENSITY`."""
 
+_log = structlog.get_logger(__name__)
+_WARNINGS_HOOKED: list[bool] = []
 _DEFAULT_DENSITY = 1200.0
 _DEFAULT_DIAMETER_M = 0.05
 _INERTIA_SCALE = 1e-2
@@ -105,8 +108,17 @@ _TAUT_MARGIN_M = 1e-3
 """A cable within this of taut is damped like a taut one."""
 _RAMP_MM = 0.1
 """Largest change of an actuator position per MuJoCo step (larger moves are ramped)..."""
+_BAD_QACC = 5
+"""``mjtWarning.mjWARN_BADQACC``: MuJoCo reset the state after a huge acceleration."""
 _RAMP_N = 300.0
 """... and at most this change of a cable's tension."""
+
+
+def _quiet_warnings(mujoco: Any) -> None:
+    """MuJoCo's warnings to our log, not to stdout and a MUJOCO_LOG.TXT in the working dir."""
+    if not _WARNINGS_HOOKED:
+        mujoco.set_mju_user_warning(lambda text: _log.warning("mujoco warning", text=text))
+        _WARNINGS_HOOKED.append(True)
 
 
 def gravity_vector(mount: str, g_m_s2: float) -> FloatArray:
@@ -282,6 +294,7 @@ class MechanicalModel:
                 "the mechanical truth needs the mujoco package (pip install mujoco)"
             ) from exc
         self._mj = mujoco
+        _quiet_warnings(mujoco)
         self.description = description
         self.params = params or MechanicsParams()
         self._routed = rk.routed_model(description)
@@ -316,6 +329,9 @@ class MechanicalModel:
         self._apply_positions(self._positions)
         mujoco.mj_forward(self.model, self.data)
         self._lengths = self.data.ten_length.copy()
+        self.instabilities = 0
+        """Steps MuJoCo found unstable (each reset the robot, which then settled again)."""
+        self._recovering = False
         self.settle()
 
     # -- building ----------------------------------------------------------------------
@@ -474,12 +490,35 @@ class MechanicalModel:
             # the lengths this step's forces came from (a query's kinematics must not change
             # what the next step sees)
             self._lengths[:] = self.data.ten_length
+        if self.data.warning[_BAD_QACC].number != self.instabilities and not self._recovering:
+            self._recovering = True
+            try:
+                self._recover()
+            finally:
+                self._recovering = False
 
-    def _ramp_to(self, positions_mm: FloatArray) -> int:
-        """Move the free lengths to ``positions_mm`` by at most :data:`_RAMP_MM` a step."""
+    def _recover(self) -> None:
+        """MuJoCo found a step unstable and reset the robot to straight: settle it again,
+        ramping the cables ten times more gently than usual (30 N a step)."""
+        self.instabilities = int(self.data.warning[_BAD_QACC].number)
+        target = self._positions.copy()
+        self._mj.mj_resetData(self.model, self.data)
+        self.data.warning[_BAD_QACC].number = self.instabilities
+        self._set_loads()
+        self._positions = self._routed.zero_mm.astype(np.float64)
+        self._apply_positions(self._positions)
+        self._mj.mj_forward(self.model, self.data)
+        self._lengths = self.data.ten_length.copy()
+        self._ramp_to(target, 30.0 / float(np.max(self.cable_stiffness)) * 1e3)
+        self.settle()
+
+    def _ramp_to(self, positions_mm: FloatArray, ramp_mm: float | None = None) -> int:
+        """Move the free lengths to ``positions_mm`` by at most ``ramp_mm`` a step (default:
+        :data:`_RAMP_MM`, and :data:`_RAMP_N` of tension)."""
         start = self._positions
         jump = float(np.max(np.abs(positions_mm - start))) if start.size else 0.0
-        ramp_mm = min(_RAMP_MM, _RAMP_N / float(np.max(self.cable_stiffness)) * 1e3)
+        if ramp_mm is None:
+            ramp_mm = min(_RAMP_MM, _RAMP_N / float(np.max(self.cable_stiffness)) * 1e3)
         parts = max(1, math.ceil(jump / ramp_mm - 1e-9))
         for k in range(1, parts + 1):
             self._apply_positions(start + (positions_mm - start) * (k / parts))

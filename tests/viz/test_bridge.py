@@ -218,3 +218,32 @@ async def test_bridge_records_on_the_same_subscription(rig: VizRig, tmp_path: Pa
     assert rec.geometry() == RobotGeometry.model_validate(
         (await rig.client.rpc.call("get_config"))["geometry"]
     )
+
+
+async def test_bridge_draws_the_emulators_true_shape(rig: VizRig) -> None:
+    from cablectl.emulator.control import serve_control
+
+    control = str(Path(rig.workdir) / "ctl")
+    server = await serve_control(control, rig.emulator)
+    b = Bridge(rig.socket, port=0, truth_socket=control, scene_hz=20.0)
+    task = asyncio.create_task(b.run())
+    try:
+        await asyncio.wait_for(b.feed.connected.wait(), 10.0)
+        for _ in range(100):
+            if b.channels.truth is not None:
+                break
+            await asyncio.sleep(0.05)
+        shape = b.channels.truth
+        assert shape is not None
+        true_tip = rig.emulator.truth().tip_position_m
+        assert shape.tip_position_m == pytest.approx(true_tip, abs=1e-6)
+        await server.aclose()  # the emulator's socket goes away: no truth drawn any more
+        for _ in range(100):
+            if b.channels.truth is None:
+                break
+            await asyncio.sleep(0.05)
+        assert b.channels.truth is None
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task

@@ -109,3 +109,31 @@ def test_unknown_shapes_are_left_out() -> None:
     msg = _decode(scene_update(None, None, GEOMETRY, 0))
     assert [e.id for e in msg.entities] == ["base_plate"]
     assert len(_decode(frame_transforms(None, None, 0)).transforms) == 0
+
+
+def test_the_true_shape_of_an_emulator_is_drawn_beside_the_measured_one() -> None:
+    from cablectl.emulator import BoardModel, EmulatorParams
+    from cablectl.viz.model import shape_from_arcs, shape_from_truth
+
+    board = BoardModel(EmulatorParams(seed=4), 0.0)
+    board.set_positions_mm([80.0, 72.0, 73.0, 78.0, 74.0, 73.0], 0.1)
+    truth = board.truth().as_dict()
+    shape = shape_from_truth(truth, GEOMETRY)
+    assert shape is not None
+    # the cc truth's frames are the kinematics' discs of its arcs (the geometry as built)
+    assert np.allclose(shape.frames, np.array(truth["section_frames_m"]))
+    assert np.allclose(shape.tip[:3, 3], truth["tip_position_m"])
+    drawn = shape_from_arcs(np.array(truth["arcs"]), GEOMETRY)
+    assert np.allclose(shape.frames, drawn.frames)
+    assert shape_from_truth({"arcs": truth["arcs"]}, GEOMETRY) is None
+    assert shape_from_truth({**truth, "section_frames_m": [[[0.0]]]}, GEOMETRY) is None
+    measured, target = _shapes([[0.2, 3.0, 0.3], [0.22, 4.0, 2.0]], [[0.2, 1.0, 0.0], [0.22, 0, 0]])
+    msg = _decode(scene_update(measured, target, GEOMETRY, 1, None, shape))
+    by_id = {e.id: e for e in msg.entities}
+    assert set(by_id) == {"base_plate", "robot", "target", "truth"}
+    true_tip = by_id["truth"].spheres[0].pose.position
+    assert [true_tip.x, true_tip.y, true_tip.z] == pytest.approx(truth["tip_position_m"])
+    assert len(by_id["truth"].cylinders) == 15
+    assert "truth" not in {
+        e.id for e in _decode(scene_update(measured, None, GEOMETRY, 1)).entities
+    }

@@ -32,6 +32,12 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     )
     p.add_argument("--overwrite", action="store_true", help="replace the --record file")
     p.add_argument(
+        "--truth-socket",
+        metavar="PATH",
+        help="an emulator's control socket (cablectl emulator --control PATH): draw the "
+        "robot's true shape (get_truth) beside the measured one",
+    )
+    p.add_argument(
         "--print-layout",
         action="store_true",
         help="print the Foxglove layout (3-D view, plots, service buttons) to import, and exit",
@@ -70,6 +76,7 @@ def _run(args: argparse.Namespace) -> int:
             status_hz=args.status_hz,
             record=args.record,
             overwrite=args.overwrite,
+            truth_socket=args.truth_socket,
         )
         try:
             bridge.start_server()

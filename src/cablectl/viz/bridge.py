@@ -26,9 +26,10 @@ import structlog
 from foxglove import MessageSchema, Schema, Service, ServiceRequest, ServiceSchema
 from foxglove.websocket import Capability, WebSocketServer
 
-from cablectl.errors import UsageError
+from cablectl.errors import CablectlError, UsageError
 from cablectl.kinematics import RobotGeometry
 from cablectl.robot.description import RobotDescription
+from cablectl.rpc.client import RpcClient
 from cablectl.viz.channels import VizChannels
 from cablectl.viz.feed import DaemonFeed
 from cablectl.viz.recorder import McapSink
@@ -81,8 +82,11 @@ class Bridge:
         status_hz: float = 1.0,
         record: str | Path | None = None,
         overwrite: bool = False,
+        truth_socket: str | None = None,
     ) -> None:
         self.host = host
+        self.truth_socket = truth_socket
+        """An emulator's control socket: its ``get_truth`` shape is drawn beside the measured."""
         self.requested_port = port
         self.feed = DaemonFeed(socket_path, telemetry_hz=telemetry_hz, status_hz=status_hz)
         self.context = foxglove.Context()
@@ -201,15 +205,40 @@ class Bridge:
             if self.recording is None
             else asyncio.create_task(self.recording.flush_periodically())
         )
+        truth = None if self.truth_socket is None else asyncio.create_task(self._poll_truth())
         self.started.set()
         try:
             await self.feed.run(self._on_sample, self._on_status, on_connect=self._on_connect)
         finally:
             self._loop = None
-            if flusher is not None:
-                flusher.cancel()
-                await asyncio.gather(flusher, return_exceptions=True)
+            for task in (flusher, truth):
+                if task is not None:
+                    task.cancel()
+                    await asyncio.gather(task, return_exceptions=True)
             self.close()
+
+    async def _poll_truth(self) -> None:
+        """Ask the emulator for its truth at the scene rate; reconnect when it goes away."""
+        assert self.truth_socket is not None
+        period = 1.0 / self.scene_hz
+        while True:
+            try:
+                rpc = await RpcClient.connect_unix(self.truth_socket)
+            except OSError:
+                self.channels.set_truth(None)
+                await asyncio.sleep(1.0)
+                continue
+            try:
+                while True:
+                    truth = await rpc.call("get_truth", timeout=2.0)
+                    self.channels.set_truth(truth if isinstance(truth, Mapping) else None)
+                    await asyncio.sleep(period)
+            except (CablectlError, OSError) as exc:
+                log.warning("emulator truth lost", socket=self.truth_socket, error=str(exc))
+                self.channels.set_truth(None)
+                await asyncio.sleep(1.0)
+            finally:
+                await rpc.close()
 
     def close(self) -> None:
         """Stop the WebSocket server and close the recording, if any (idempotent)."""

@@ -23,7 +23,7 @@ from foxglove.channels import FrameTransformsChannel, LogChannel, SceneUpdateCha
 from foxglove.messages import Log, LogLevel
 
 from cablectl.robot.legacy import Robot
-from cablectl.viz.model import Decimator, TelemetryBuilder
+from cablectl.viz.model import Decimator, Shape, TelemetryBuilder, shape_from_truth
 from cablectl.viz.scene import frame_transforms, scene_update, timestamp
 from cablectl.viz.schemas import STATUS_SCHEMA, TELEMETRY_SCHEMA
 
@@ -54,6 +54,8 @@ class VizChannels:
         self._scene_gate = Decimator(scene_hz)
         self._seen_errors: set[tuple[Any, ...]] = set()
         self.counts = dict.fromkeys(TOPICS, 0)
+        self.truth: Shape | None = None
+        """The robot's true shape (an emulator's ``get_truth``), drawn beside the measured."""
 
     @property
     def geometry(self) -> Robot:
@@ -94,9 +96,14 @@ class VizChannels:
         if scene_wanted:
             duty = [a["duty_permille"] for a in view.message["axes"]]
             self.scene.log(
-                scene_update(measured, target, self.geometry, time_ns, duty), log_time=time_ns
+                scene_update(measured, target, self.geometry, time_ns, duty, self.truth),
+                log_time=time_ns,
             )
             self.counts["/scene"] += 1
+
+    def set_truth(self, truth: Mapping[str, Any] | None) -> None:
+        """Draw the true shape of an emulator ``get_truth`` answer (None: no more)."""
+        self.truth = None if truth is None else shape_from_truth(truth, self.geometry)
 
     def publish_status(self, status: Mapping[str, Any], time_ns: int) -> None:
         """Log a ``get_status`` answer, and each daemon error not logged before."""

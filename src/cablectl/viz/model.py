@@ -156,8 +156,34 @@ def _disc_layout(robot: RobotDescription) -> tuple[NDArray[np.int64], FloatArray
 def shape_from_arcs(arcs: FloatArray, geometry: Robot) -> Shape:
     """Disc frames and cable polylines of one configuration (N, 3)."""
     robot = as_description(geometry)
+    return shape_from_frames(rk.disc_frames(arcs, rk.routed_model(robot)), arcs, geometry)
+
+
+def shape_from_truth(truth: Mapping[str, Any], geometry: Robot) -> Shape | None:
+    """The :class:`Shape` of an emulator ``get_truth`` answer (its true disc frames).
+
+    ``None`` when it has no frames or not one per disc of the robot's layout.
+    """
+    frames = truth.get("section_frames_m")
+    arcs = truth.get("arcs")
+    if not isinstance(frames, list) or not isinstance(arcs, list):
+        return None
+    f = np.asarray(frames, dtype=np.float64)
+    robot = as_description(geometry)
+    disc_segment, _ = _disc_layout(robot)
+    if f.shape != (disc_segment.size, 4, 4) or not np.all(np.isfinite(f)):
+        return None
+    return shape_from_frames(f, np.asarray(arcs, dtype=np.float64), geometry)
+
+
+def shape_from_frames(frames: FloatArray, arcs: FloatArray, geometry: Robot) -> Shape:
+    """Cable polylines through the holes of given disc frames (D, 4, 4), as a :class:`Shape`.
+
+    ``frames`` are one per disc of :func:`cablectl.robot.kinematics.disc_frames`'s layout
+    (from the kinematics, or the emulator's true frames); ``arcs`` (N, 3) go with them.
+    """
+    robot = as_description(geometry)
     m = rk.routed_model(robot)
-    frames = rk.disc_frames(arcs, m)
     disc_segment, disc_radius = _disc_layout(robot)
     cables = []
     for c in range(m.cable_count):

@@ -4,8 +4,10 @@
 measured lengths (each disc relative to the one below it, a kinematic chain as RViz shows it),
 and the same chain under ``target/`` for the target shape. ``foxglove.SceneUpdate``: the discs
 (thin cylinders), the backbone through their centres, the six cables through their holes
-coloured by duty, the tip, and the target shape as a translucent ghost; all entities are
-given in the ``base`` frame so the scene does not depend on when transforms arrive.
+coloured by duty, the tip, and the target shape as a translucent ghost; with an emulator's
+truth (``cablectl foxglove --truth-socket``) also the robot's *true* shape, entity ``truth``,
+drawn in white beside the measured one; all entities are given in the ``base`` frame so the
+scene does not depend on when transforms arrive.
 """
 
 from __future__ import annotations
@@ -47,6 +49,7 @@ _SEGMENT_RGBA = (
     (0.70, 0.20, 0.25, 0.9),
 )
 _GHOST_ALPHA = 0.22
+_TRUTH_RGBA = (0.95, 0.95, 0.95, 0.55)
 
 
 def timestamp(time_ns: int) -> Timestamp:
@@ -124,6 +127,7 @@ def _robot_entity(
     stamp: Timestamp,
     duty_permille: list[float | None] | None,
     ghost: bool,
+    rgba: tuple[float, float, float, float] | None = None,
 ) -> SceneEntity:
     alpha = _GHOST_ALPHA if ghost else None
     cylinders = []
@@ -137,7 +141,7 @@ def _robot_entity(
                 size=Vector3(x=d, y=d, z=_DISC_THICKNESS_M),
                 bottom_scale=1.0,
                 top_scale=1.0,
-                color=_colour(_SEGMENT_RGBA[int(seg) % len(_SEGMENT_RGBA)], alpha),
+                color=_colour(rgba or _SEGMENT_RGBA[int(seg) % len(_SEGMENT_RGBA)], alpha),
             )
         )
     centres = shape.frames[:, :3, 3]
@@ -149,19 +153,19 @@ def _robot_entity(
             pose=Pose(position=Vector3(), orientation=Quaternion(w=1.0)),
             thickness=0.004,
             points=_points(centres[lo:hi]),
-            color=_colour(_SEGMENT_RGBA[seg % len(_SEGMENT_RGBA)], alpha),
+            color=_colour(rgba or _SEGMENT_RGBA[seg % len(_SEGMENT_RGBA)], alpha),
         )
         for seg, (lo, hi) in enumerate(spans)
     ]
     for i, cable in enumerate(shape.cables):
-        rgba = duty_rgba(None if ghost or duty_permille is None else duty_permille[i])
+        cable_rgba = rgba or duty_rgba(None if ghost or duty_permille is None else duty_permille[i])
         lines.append(
             LinePrimitive(
                 type=LinePrimitiveLineType.LineStrip,
                 pose=Pose(position=Vector3(), orientation=Quaternion(w=1.0)),
                 thickness=0.0015 if ghost else 0.0025,
                 points=_points(cable),
-                color=_colour(rgba, alpha),
+                color=_colour(cable_rgba, alpha),
             )
         )
     tip = shape.tip[:3, 3]
@@ -207,12 +211,16 @@ def scene_update(
     geometry: Robot,
     time_ns: int,
     duty_permille: list[float | None] | None = None,
+    truth: Shape | None = None,
 ) -> SceneUpdate:
-    """The robot (``robot``), its target ghost (``target``) and the base plate."""
+    """The robot (``robot``), its target ghost (``target``), its true shape (``truth``: an
+    emulator's, white) and the base plate."""
     stamp = timestamp(time_ns)
     entities = [_base_entity(as_description(geometry), stamp)]
     if measured is not None:
         entities.append(_robot_entity(measured, "robot", stamp, duty_permille, False))
     if target is not None:
         entities.append(_robot_entity(target, "target", stamp, None, True))
+    if truth is not None:
+        entities.append(_robot_entity(truth, "truth", stamp, None, False, _TRUTH_RGBA))
     return SceneUpdate(entities=entities)

@@ -9,8 +9,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-pytest.importorskip("mujoco")
-
 from cablectl.emulator import EmulatorParams
 from cablectl.emulator.mechanics import (
     MechanicalModel,
@@ -254,3 +252,26 @@ def test_a_step_mujoco_finds_unstable_is_settled_again(monkeypatch: pytest.Monke
     jumpy.settle(target)
     assert jumpy.instabilities >= 1
     assert np.allclose(jumpy.state().tip_transform, calm.state().tip_transform, atol=1e-5)
+
+
+def test_the_command_line_chooses_the_truth_and_the_mount() -> None:
+    import argparse
+
+    from cablectl.cli import demo, emulator
+
+    parser = argparse.ArgumentParser()
+    sub = parser.add_subparsers()
+    emulator.register(sub)
+    demo.register(sub)
+    args = parser.parse_args(
+        ["emulator", "--truth", "mech", "--mount", "horizontal", "--tip-mass-kg", "0.1"]
+    )
+    params = emulator.params_from_args(args)
+    assert params.truth == "mech"
+    assert params.mechanics.mount == "horizontal"
+    assert params.mechanics.tip_mass_kg == 0.1
+    assert emulator.params_from_args(parser.parse_args(["emulator"])).truth == "cc"
+    shown = parser.parse_args(["demo", "--truth", "mech", "--mount", "hanging"])
+    assert emulator.mechanics_from_args(shown).mount == "hanging"
+    with pytest.raises(SystemExit):
+        parser.parse_args(["emulator", "--mount", "sideways"])

@@ -10,8 +10,6 @@ from typing import Any
 import numpy as np
 import pytest
 
-pytest.importorskip("mujoco")
-
 from cablectl.calibration.emulated import EmulatedRig, emulated_rig
 from cablectl.calibration.procedures import Robot
 from cablectl.emulator import EmulatorParams

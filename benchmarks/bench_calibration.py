@@ -1,6 +1,15 @@
 """Calibration campaign on the seeded built robot of the emulator (one command, prints figures).
 
     .venv/bin/python benchmarks/bench_calibration.py [--seed 7] [--targets 32]
+        [--truth cc|mech] [--mount upright|hanging|horizontal] [--no-hardstops]
+        [--accept-any-fit]
+
+``--truth mech`` measures against the mechanical robot (cablectl.emulator.mechanics: gravity
+per ``--mount``, elastic cables with slack, joint friction) instead of the constant-curvature
+one; a target that does not arrive counts as ``not arrived`` and is left out of the figures.
+``--accept-any-fit`` lifts the model file's 1 mm held-out RMS limit for this run (the daemon
+runs in this process), so that the constant-curvature model's accuracy on a robot it cannot
+represent is measured rather than refused.
 
 1. Tip error over random reachable ``set_tip`` targets against the emulator's truth:
    uncalibrated → SoftPots calibrated → SoftPots and model calibrated (median, max).
@@ -27,6 +36,8 @@ from cablectl.calibration.references import EmulatorReference
 from cablectl.calibration.run import model_to_file, sensors_to_file
 from cablectl.control.calibration import RAW_FULL_SCALE, Calibration
 from cablectl.emulator import EmulatorParams
+from cablectl.emulator.mechanics import MechanicsParams
+from cablectl.emulator.params import TruthKind
 from cablectl.kinematics import RobotGeometry, arcs_to_actuator_lengths, tip_transform
 
 
@@ -48,7 +59,11 @@ async def tip_errors(rig: EmulatedRig, goals: list[list[float]]) -> tuple[np.nda
     for goal in goals:
         await rig.client.set_tip(goal)
         if not (await rig.client.wait_until_arrived(120))["arrived"]:
-            raise RuntimeError(f"set_tip {goal} did not arrive")
+            print(f"  set_tip {goal} did not arrive: {(await rig.client.get_status())['fault']}")
+            tips.append(math.nan)
+            rods.append(np.full(6, math.nan))
+            await rig.client.reset()
+            continue
         await robot.wait_board_s(0.3)
         _, measured = await robot.samples(20)
         truth = rig.emulator.truth()
@@ -60,7 +75,11 @@ async def tip_errors(rig: EmulatedRig, goals: list[list[float]]) -> tuple[np.nda
 
 
 def line(name: str, errors: np.ndarray) -> str:
-    return f"  {name:<22} median {np.median(errors):6.3f} mm   max {np.max(errors):6.3f} mm"
+    ok = errors[~np.isnan(errors)]
+    missed = errors.size - ok.size
+    return f"  {name:<22} median {np.median(ok):6.3f} mm   max {np.max(ok):6.3f} mm" + (
+        f"   ({missed} not arrived)" if missed else ""
+    )
 
 
 def map_error(
@@ -76,10 +95,18 @@ def map_error(
     return np.array(out)
 
 
-async def main(seed: int, count: int) -> None:
+async def main(seed: int, count: int, truth: TruthKind, mount: str, hardstops: bool) -> None:
     goals = targets(count, seed)
-    print(f"seeded built robot: emulator --seed {seed}; {count} random reachable tip targets")
-    async with emulated_rig(EmulatorParams(seed=seed)) as rig:
+    params = EmulatorParams(
+        seed=seed,
+        truth=truth,
+        mechanics=MechanicsParams(mount=mount),  # type: ignore[arg-type]
+    )
+    what = f"mechanical truth, mounted {mount}" if truth == "mech" else "constant-curvature truth"
+    print(
+        f"seeded built robot: emulator --seed {seed} ({what}); {count} random reachable tip targets"
+    )
+    async with emulated_rig(params) as rig:
         ref = await EmulatorReference.connect(rig.control_socket, seed=seed)
         wall = time.monotonic()
         before, rods0 = await tip_errors(rig, goals)
@@ -99,7 +126,7 @@ async def main(seed: int, count: int) -> None:
     print("true rod position error per axis (measured − true; = the cable length error up to")
     print("the cable's length offset, which the model calibration fits), max over the targets:")
     for name, rods in (("uncalibrated", rods0), ("after SoftPot cal.", rods1)):
-        print(f"  {name:<20} " + " ".join(f"{v:6.3f}" for v in rods.max(axis=0)) + " mm")
+        print(f"  {name:<20} " + " ".join(f"{v:6.3f}" for v in np.nanmax(rods, axis=0)) + " mm")
     f = model.fit
     print(
         f"model fit: held-out tip RMS {f.rms_before_mm:.2f} mm (drawing) → {f.rms_after_mm:.3f}"
@@ -120,7 +147,9 @@ async def main(seed: int, count: int) -> None:
         f"  model ({f.fit_residuals_mm.size + f.holdout_after_mm.size} poses):  "
         f"{model.board_s:6.1f} s robot, {model.wall_s:5.1f} s wall"
     )
-    async with emulated_rig(EmulatorParams(seed=seed)) as rig:
+    if not hardstops:
+        return
+    async with emulated_rig(params) as rig:
         hs = await calibrate_hardstops(rig.client)
         hard_map = map_error(rig, hs.calibration)
     print("SoftPot map error over the stroke, max |calibrated − true| per axis:")
@@ -134,8 +163,18 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--seed", type=int, default=7)
     parser.add_argument("--targets", type=int, default=32)
+    parser.add_argument("--truth", choices=("cc", "mech"), default="cc")
+    parser.add_argument("--mount", choices=("upright", "hanging", "horizontal"), default="upright")
+    parser.add_argument("--no-hardstops", action="store_true", help="skip part 3")
+    parser.add_argument("--accept-any-fit", action="store_true", help="no model RMS limit")
     args = parser.parse_args()
+    if args.accept_any_fit:
+        import cablectl.calibration.files as files
+        import cablectl.calibration.run as run
+
+        for module in (files, run):
+            setattr(module, "MAX_MODEL_RMS_MM", math.inf)  # noqa: B010
     from cablectl.service import configure_logging
 
     configure_logging(json=False, level="error")
-    asyncio.run(main(args.seed, args.targets))
+    asyncio.run(main(args.seed, args.targets, args.truth, args.mount, not args.no_hardstops))

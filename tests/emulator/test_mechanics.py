@@ -77,6 +77,7 @@ def test_weightless_equal_joints_take_the_constant_curvature_shape() -> None:
             start = end
 
 
+@pytest.mark.slow
 def test_weightless_consistent_lengths_reach_the_kinematics_tip() -> None:
     # stiff cables (the cables' stretch out of the way): the lengths of a CC shape the chain
     # can take put the tip where the kinematics says, within 0.5 mm

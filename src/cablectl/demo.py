@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from cablectl.calibration.emulated import EmulatedRig, emulated_rig
-from cablectl.calibration.procedures import Robot, progress_callback
+from cablectl.calibration.procedures import CalibrationError, Robot, progress_callback
 from cablectl.calibration.references import EmulatorReference
 from cablectl.calibration.run import model_to_file, sensors_to_file
 from cablectl.client import CablectlClient
@@ -258,23 +258,31 @@ async def run_demo(
                 f"sweep, residual RMS <= {rms:.0f} µm, {sensors.board_s:.0f} s of robot time"
             )
             update, close = progress_callback("calibrate model", enabled=progress)
-            model = await model_to_file(
-                rig.client,
-                reference,
-                os.path.join(rig.workdir, "geometry.toml"),
-                poses=poses,
-                seed=seed,
-                progress=update,
-            )
-            close()
+            try:
+                model = await model_to_file(
+                    rig.client,
+                    reference,
+                    os.path.join(rig.workdir, "geometry.toml"),
+                    poses=poses,
+                    seed=seed,
+                    progress=update,
+                )
+            except CalibrationError as exc:
+                # the constant-curvature model cannot represent every robot (the mechanical
+                # truth): a refused fit leaves the drawing's model in force
+                model = None
+                out(f"== the model calibration was refused: {exc}")
+            finally:
+                close()
         finally:
             await reference.close()
-        f = model.fit
-        out(
-            f"== calibrated the model: {f.fit_residuals_mm.size} poses fitted, held-out tip RMS "
-            f"{f.rms_before_mm:.2f} mm → {f.rms_after_mm:.3f} mm, {model.board_s:.0f} s of "
-            "robot time"
-        )
+        if model is not None:
+            f = model.fit
+            out(
+                f"== calibrated the model: {f.fit_residuals_mm.size} poses fitted, held-out tip "
+                f"RMS {f.rms_before_mm:.2f} mm → {f.rms_after_mm:.3f} mm, {model.board_s:.0f} s "
+                "of robot time"
+            )
         out("== calibrated")
         results = await _run_steps(rig, steps, out)
     out("tip error (truth) per move, before → after calibration:")

@@ -8,14 +8,14 @@ emulator's instruments (``cablectl calibrate``). After every calibrated move the
 target vs reached per axis (the daemon's measurement and the emulator's ground truth), then
 the tip error against the truth before vs after.
 
+``truth="mech"`` (``cablectl demo --truth mech --mount horizontal``) runs it on the
+mechanical robot instead of the constant-curvature one (:mod:`cablectl.emulator.mechanics`).
+
 With a robot description (``cablectl demo --robot-file examples/robots/cablectl-3seg.toml``)
 the emulator builds that robot and its board and the daemon drives it from the same file:
 the sequence (each segment bent in turn, an S-shape over all segments, a tip target,
 straight) runs once with the per-axis report; the calibration procedures are the
 two-segment robot's, so that run is uncalibrated.
-
-``truth="mech"`` (``cablectl demo --truth mech --mount horizontal``) runs it on the
-mechanical robot instead of the constant-curvature one (:mod:`cablectl.emulator.mechanics`).
 """
 
 from __future__ import annotations

@@ -8,6 +8,9 @@ emulator's instruments (``cablectl calibrate``). After every calibrated move the
 target vs reached per axis (the daemon's measurement and the emulator's ground truth), then
 the tip error against the truth before vs after.
 
+``truth="mech"`` (``cablectl demo --truth mech --mount horizontal``) runs it on the
+mechanical robot instead of the constant-curvature one (:mod:`cablectl.emulator.mechanics`).
+
 With a robot description (``cablectl demo --robot-file examples/robots/cablectl-3seg.toml``)
 the emulator builds that robot and its board and the daemon drives it from the same file:
 the sequence (each segment bent in turn, an S-shape over all segments, a tip target,
@@ -26,11 +29,13 @@ from typing import Any
 import numpy as np
 
 from cablectl.calibration.emulated import EmulatedRig, emulated_rig
-from cablectl.calibration.procedures import Robot, progress_callback
+from cablectl.calibration.procedures import CalibrationError, Robot, progress_callback
 from cablectl.calibration.references import EmulatorReference
 from cablectl.calibration.run import model_to_file, sensors_to_file
 from cablectl.client import CablectlClient
 from cablectl.emulator import EmulatorParams
+from cablectl.emulator.mechanics import MechanicsParams
+from cablectl.emulator.params import TruthKind
 from cablectl.robot import kinematics as rk
 from cablectl.robot.description import RobotDescription
 
@@ -171,17 +176,31 @@ def steps_for(robot: RobotDescription) -> tuple[Step, ...]:
     )
 
 
+def _truth_line(params: EmulatorParams) -> str:
+    if params.truth == "mech":
+        return f"; mechanical truth, mounted {params.mechanics.mount}"
+    return ""
+
+
 async def run_robot_file_demo(
-    robot_file: str, *, seed: int = 7, out: Callable[[str], None] = print
+    robot_file: str,
+    *,
+    seed: int = 7,
+    out: Callable[[str], None] = print,
+    truth: TruthKind = "cc",
+    mechanics: MechanicsParams | None = None,
 ) -> list[StepResult]:
     """The sequence of :func:`steps_for` on the built robot of a description, uncalibrated."""
     robot = RobotDescription.from_toml(robot_file)
-    params = EmulatorParams(seed=seed, robot=robot)
+    params = EmulatorParams(
+        seed=seed, robot=robot, truth=truth, mechanics=mechanics or MechanicsParams()
+    )
     async with emulated_rig(params, robot_file=robot_file) as rig:
         out(
             f"emulator: {robot.name} ({robot.segment_count} segments, {robot.cable_count} "
             f"cables, a {params.channels}-channel board), built robot of seed {seed}, board on "
-            f"{rig.emulator.host}, fast lockstep clock; daemon on {robot_file}: link ready"
+            f"{rig.emulator.host}, fast lockstep clock{_truth_line(params)}; daemon on "
+            f"{robot_file}: link ready"
         )
         out("== uncalibrated (nominal SoftPot map, the description's geometry)")
         results = await _run_steps(rig, steps_for(robot), out)
@@ -202,6 +221,8 @@ async def run_demo(
     points: int = 22,
     poses: int = 40,
     progress: bool | None = None,
+    truth: TruthKind = "cc",
+    mechanics: MechanicsParams | None = None,
 ) -> list[StepResult]:
     """Run the whole demo; return the results of every step after calibration.
 
@@ -209,12 +230,12 @@ async def run_demo(
     SoftPots and the model are calibrated against the emulator's instruments, then the
     sequence runs again with the full per-axis report and the tip error before vs after.
     """
-    params = EmulatorParams(seed=seed)
+    params = EmulatorParams(seed=seed, truth=truth, mechanics=mechanics or MechanicsParams())
     async with emulated_rig(params) as rig:
         out(
             f"emulator: built robot of seed {seed} (SoftPot offsets/gains/nonlinearity, cable "
-            f"and hole errors), board on {rig.emulator.host}, fast lockstep clock; "
-            "daemon: link ready"
+            f"and hole errors), board on {rig.emulator.host}, fast lockstep clock"
+            f"{_truth_line(params)}; daemon: link ready"
         )
         out("== uncalibrated (nominal SoftPot map, the drawing's geometry)")
         before = await _run_steps(rig, steps, None)
@@ -237,23 +258,31 @@ async def run_demo(
                 f"sweep, residual RMS <= {rms:.0f} µm, {sensors.board_s:.0f} s of robot time"
             )
             update, close = progress_callback("calibrate model", enabled=progress)
-            model = await model_to_file(
-                rig.client,
-                reference,
-                os.path.join(rig.workdir, "geometry.toml"),
-                poses=poses,
-                seed=seed,
-                progress=update,
-            )
-            close()
+            try:
+                model = await model_to_file(
+                    rig.client,
+                    reference,
+                    os.path.join(rig.workdir, "geometry.toml"),
+                    poses=poses,
+                    seed=seed,
+                    progress=update,
+                )
+            except CalibrationError as exc:
+                # the constant-curvature model cannot represent every robot (the mechanical
+                # truth): a refused fit leaves the drawing's model in force
+                model = None
+                out(f"== the model calibration was refused: {exc}")
+            finally:
+                close()
         finally:
             await reference.close()
-        f = model.fit
-        out(
-            f"== calibrated the model: {f.fit_residuals_mm.size} poses fitted, held-out tip RMS "
-            f"{f.rms_before_mm:.2f} mm → {f.rms_after_mm:.3f} mm, {model.board_s:.0f} s of "
-            "robot time"
-        )
+        if model is not None:
+            f = model.fit
+            out(
+                f"== calibrated the model: {f.fit_residuals_mm.size} poses fitted, held-out tip "
+                f"RMS {f.rms_before_mm:.2f} mm → {f.rms_after_mm:.3f} mm, {model.board_s:.0f} s "
+                "of robot time"
+            )
         out("== calibrated")
         results = await _run_steps(rig, steps, out)
     out("tip error (truth) per move, before → after calibration:")

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from daemon_rig import Rig
 
+from cablectl.daemon import controller as controller_module
 from cablectl.errors import ApiError
 from cablectl.rpc import ErrorCode
 
@@ -185,3 +186,22 @@ async def test_get_status_after_a_reply_shows_what_it_replied(ideal_fast_rig: Ri
         done = await rig.client.wait_until_arrived(60)
         assert done["arrived"] is True
         assert targets == pytest.approx([a["target_mm"] for a in done["status"]["axes"]])
+
+
+async def test_a_trajectory_that_does_not_start_in_time_is_a_timeout_and_is_stopped(
+    ideal_fast_rig: Rig, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Seen in the soak at load 20: the start never came within its limit, and the client got
+    an internal error with a traceback. Now: TIMEOUT, and the lead-in it set off is stopped."""
+    rig = ideal_fast_rig
+    monkeypatch.setattr(controller_module, "TRAJECTORY_START_SLACK_S", -1e6)  # expires at once
+    points = [{**p, "arcs": [[2.0, p["arcs"][0][1]], [3.0, 0.0]]} for p in rotating_bend(40.0)]
+    with pytest.raises(ApiError) as info:
+        await rig.client.follow_trajectory({"points": points})
+    assert info.value.code == ErrorCode.TIMEOUT
+    assert "did not start" in info.value.message
+    done = await rig.client.wait_until_arrived(30)
+    assert done["arrived"] is False
+    status = done["status"]
+    assert status["moving"] is False
+    assert status["last_move"]["cancelled"] is True

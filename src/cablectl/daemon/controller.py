@@ -76,7 +76,7 @@ from cablectl.robot import checks
 from cablectl.robot import kinematics as rk
 from cablectl.robot.description import RobotDescription
 from cablectl.robot.ik import solve_tip_position
-from cablectl.rpc import INVALID_PARAMS, NOT_READY, OUT_OF_RANGE, REJECTED, UNREACHABLE
+from cablectl.rpc import INVALID_PARAMS, NOT_READY, OUT_OF_RANGE, REJECTED, TIMEOUT, UNREACHABLE
 
 _log = structlog.get_logger("cablectl.controller")
 
@@ -87,6 +87,9 @@ _IN_FLIGHT = 1 << 62
 FIRST_SAMPLE_WAIT_S = 1.0
 #: How long get_status waits for the real-time process's state to show what it replied, s.
 STATE_CATCH_UP_S = 0.5
+#: How long past its lead-in a trajectory may take to start before follow_trajectory answers
+#: TIMEOUT (and stops it), s.
+TRAJECTORY_START_SLACK_S = 30.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -641,11 +644,12 @@ class Controller:
         # registered before the command goes out: the events may come before its reply
         started = self.expect_event("trajectory_started")
         ended = self.expect_event("move_ended")
+        scope: asyncio.Timeout | None = None
         try:
             result = await self._command_move(Follow(trajectory))
             move_id = self._awaited_move
-            timeout = float(result.get("lead_in_s", 0.0)) + 30.0
-            async with asyncio.timeout(timeout):
+            timeout = max(0.0, float(result.get("lead_in_s", 0.0)) + TRAJECTORY_START_SLACK_S)
+            async with asyncio.timeout(timeout) as scope:
                 while True:
                     await asyncio.wait((started, ended), return_when=asyncio.FIRST_COMPLETED)
                     if started.done():
@@ -661,6 +665,19 @@ class Controller:
                                 REJECTED, "the trajectory was cancelled before it started"
                             )
                         ended = self.expect_event("move_ended")
+        except TimeoutError:
+            if scope is None or not scope.expired():
+                raise
+            # The real-time process took the trajectory and never said it started (starved of
+            # the CPU, or the board went away meanwhile). The client hears an error: nothing
+            # may start moving after it, so the trajectory is stopped first.
+            with contextlib.suppress(Exception):
+                await self._request(Stop())
+            raise RpcError(
+                TIMEOUT,
+                f"the trajectory did not start within {timeout:.1f} s; it was stopped",
+                {"move_id": move_id},
+            ) from None
         finally:
             self.forget_event(started)
             self.forget_event(ended)

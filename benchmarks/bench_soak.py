@@ -2,6 +2,11 @@
 
     .venv/bin/python benchmarks/bench_soak.py [--seeds 20] [--targets 20] [--loads 0,1,2]
                                               [--workers 3] [--clock realtime|fast] [--json F]
+                                              [--robot-file examples/robots/ROBOT.toml]
+
+``--robot-file``: that robot (any segments, cables and boards: each board a pty of its own,
+the daemon a port per board) instead of today's two-segment robot; the figures then include
+the boards' clock alignment as the daemon reported it at the end of each seed's run.
 
 For each load level (that many CPU-bound processes spinning beside it on the machine), each
 seed's built robot of the emulator (``cablectl emulator --seed N``: SoftPot offsets, gains and
@@ -44,10 +49,12 @@ from cablectl.errors import CablectlError
 from cablectl.soak import soak_seed
 
 
-def _worker(args: tuple[int, int, str, bool, int]) -> dict[str, Any]:
-    seed, targets, clock, calibrated, rng_seed = args
+def _worker(args: tuple[int, int, str, bool, int, str | None]) -> dict[str, Any]:
+    seed, targets, clock, calibrated, rng_seed, robot_file = args
     try:
-        return asyncio.run(soak_seed(seed, targets, ClockMode(clock), calibrated, rng_seed))
+        return asyncio.run(
+            soak_seed(seed, targets, ClockMode(clock), calibrated, rng_seed, robot_file)
+        )
     except (CablectlError, OSError, RuntimeError, TimeoutError) as exc:
         return {"seed": seed, "calibrated": calibrated, "error": repr(exc), "moves": []}
 
@@ -102,6 +109,18 @@ def _summary(level: int, results: list[dict[str, Any]], wall_s: float, load: flo
         f"  chatter events {chatter}; refused targets {refused}; "
         f"faults latched between moves {len(latched)}"
     )
+    for r in results:
+        for b in r.get("boards", []):
+            c = b["clock"]
+            if b["board"] == 0 or c.get("offset_us") is None:
+                continue
+            skew = c.get("skew") or {}
+            lines.append(
+                f"  seed {r['seed']} board {b['board']}: offset {c['offset_us'] / 1e3:.3f} ms, "
+                f"rate {c['rate_ppm'] or 0.0:+.1f} ppm vs board 0, fit RMS "
+                f"{c['fit_residual_us'] or 0.0:.1f} us, skew p50 {skew.get('p50_us') or 0:.0f}"
+                f" us, max {skew.get('max_us') or 0:.0f} us"
+            )
     for m in (m for m in moves if m["how"] != "arrived"):
         lines.append(f"    {m['kind']:<14} {m['how']:<18} {m.get('why', '')[:150]}")
     for r in errors:
@@ -120,12 +139,14 @@ def main() -> None:
     ap.add_argument("--clock", choices=["realtime", "fast"], default="realtime")
     ap.add_argument("--rng-seed", type=int, default=1)
     ap.add_argument("--json", help="write every move's record here")
+    ap.add_argument("--robot-file", help="soak this robot description (default: today's robot)")
     args = ap.parse_args()
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     report: dict[str, Any] = {}
     ctx = multiprocessing.get_context("spawn")
     print(
         f"soak: {args.seeds} seeds x {args.targets} targets, clock {args.clock}, "
+        f"robot {args.robot_file or 'cablectl-2seg (built in)'}, "
         f"{args.workers} rigs at a time, {os.cpu_count()} CPUs",
         flush=True,
     )
@@ -139,7 +160,10 @@ def main() -> None:
             with ProcessPoolExecutor(
                 args.workers, mp_context=ctx, initializer=_die_with_parent
             ) as pool:
-                jobs = [(s, args.targets, args.clock, s % 2 == 1, args.rng_seed) for s in seeds]
+                jobs = [
+                    (s, args.targets, args.clock, s % 2 == 1, args.rng_seed, args.robot_file)
+                    for s in seeds
+                ]
                 results = list(pool.map(_worker, jobs))
             load = os.getloadavg()[0]
         finally:

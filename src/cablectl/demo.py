@@ -9,7 +9,8 @@ target vs reached per axis (the daemon's measurement and the emulator's ground t
 the tip error against the truth before vs after.
 
 With a robot description (``cablectl demo --robot-file examples/robots/cablectl-3seg.toml``)
-the emulator builds that robot and its board and the daemon drives it from the same file:
+the emulator builds that robot and its boards (``cablectl-3seg-2uno.toml``: two Unos, a pty
+each) and the daemon drives it from the same file:
 the sequence (each segment bent in turn, an S-shape over all segments, a tip target,
 straight) runs once with the per-axis report; the calibration procedures are the
 two-segment robot's, so that run is uncalibrated.
@@ -178,19 +179,31 @@ async def run_robot_file_demo(
     robot = RobotDescription.from_toml(robot_file)
     params = EmulatorParams(seed=seed, robot=robot)
     async with emulated_rig(params, robot_file=robot_file) as rig:
+        boards = ", ".join(
+            f"{robot.board_spec(b).model} of {e.board.board_channels} channels on {e.host}"
+            for b, e in enumerate(rig.emulator.boards)
+        )
         out(
             f"emulator: {robot.name} ({robot.segment_count} segments, {robot.cable_count} "
-            f"cables, a {params.channels}-channel board), built robot of seed {seed}, board on "
-            f"{rig.emulator.host}, fast lockstep clock; daemon on {robot_file}: link ready"
+            f"cables; board(s): {boards}), built robot of seed {seed}, fast lockstep clock; "
+            f"daemon on {robot_file}: link ready"
         )
         out("== uncalibrated (nominal SoftPot map, the description's geometry)")
         results = await _run_steps(rig, steps_for(robot), out)
+        status = await rig.client.get_status()
     worst = max(r.max_axis_error_mm for r in results)
     out(
         f"summary: {len(results)} moves, all arrived: {all(r.arrived for r in results)}; "
         f"worst cable error (measured) {worst:.3f} mm; worst tip error (truth) "
         f"{max(r.tip_error_mm for r in results):.2f} mm (uncalibrated)"
     )
+    for entry in (status.get("boards") or [])[1:]:
+        skew = entry["clock"].get("skew") or {}
+        out(
+            f"board {entry['board']}: {entry['link']['telemetry_frames']} samples, every "
+            f"acted-on cycle with board 0's ({skew.get('count', 0)}); on the fast lockstep "
+            "clock its clock alignment is not physical (cablectl emulator --realtime)"
+        )
     return results
 
 

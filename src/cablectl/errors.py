@@ -43,13 +43,13 @@ class VersionMismatchError(RemoteProtocolError):
 
 
 class ChannelCountMismatchError(RemoteProtocolError):
-    """The board has another number of channels than the robot description drives."""
+    """The board has fewer channels than the robot description's cables use on it."""
 
     def __init__(self, expected: int, reported: int) -> None:
         super().__init__(
             f"the board reports {reported} channels (IDENTIFY.channel_count) but the robot "
-            f"description drives {expected}: connect the board the robot file names, or fix "
-            "the actuator maps"
+            f"description uses {expected} of it (channel {expected - 1}): connect the board the "
+            "robot file names, or fix the actuator maps"
         )
         self.expected = expected
         self.reported = reported

@@ -4,6 +4,9 @@ Used by ``benchmarks/bench_soak.py`` (many seeds, real-time clock, under load) a
 quick test tier (a few seeds). Kinds: cable lengths, arcs (random, with a straight segment,
 with φ on a cable's axis), tips, and timed trajectories; all are shapes the robot can take
 (:func:`cablectl.calibration.procedures.model_poses`, within 60 % of the bend limits).
+With a robot description (``robot_file``: any segments, cables and boards) the shapes are
+drawn for it (:func:`random_description_shape`: every segment within 60 % of its bend limit,
+every actuator 6 mm inside its usable travel), and the rig is that robot on its boards.
 """
 
 from __future__ import annotations
@@ -23,11 +26,16 @@ from cablectl.emulator.plant import Plant
 from cablectl.errors import ApiError, LinkTimeoutError
 from cablectl.kinematics import RobotGeometry, arcs_to_actuator_lengths, tip_transform
 from cablectl.motion.simulate import bench_calibration as track_calibration
+from cablectl.robot import kinematics as rk
+from cablectl.robot.description import RobotDescription
 
 __all__ = [
     "KINDS",
     "bench_calibration",
+    "description_arcs",
+    "random_description_shape",
     "random_shape",
+    "send_description_target",
     "send_random_target",
     "shape_arcs",
     "soak_seed",
@@ -38,9 +46,9 @@ ON_AXIS = (0.0, math.pi / 3, 2 * math.pi / 3, math.pi, -math.pi / 3, -2 * math.p
 WAIT_EXTRA_S = 30.0
 
 
-def bench_calibration(seed: int) -> Calibration:
+def bench_calibration(seed: int, robot: RobotDescription | None = None) -> Calibration:
     """Each SoftPot track of the seed's built robot, fitted noise-free (a bench calibration)."""
-    return track_calibration(Plant(EmulatorParams(seed=seed)).sensors)
+    return track_calibration(Plant(EmulatorParams(seed=seed, robot=robot)).sensors)
 
 
 def random_shape(
@@ -56,6 +64,77 @@ def random_shape(
     elif kind == "arcs_on_axis":
         shape = [(k, float(ON_AXIS[int(rng.integers(len(ON_AXIS)))])) for k, _ in shape]
     return shape
+
+
+def random_description_shape(
+    rng: np.random.Generator, robot: RobotDescription, kind: str, *, margin_mm: float = 6.0
+) -> list[tuple[float, float]]:
+    """A random valid shape (per segment κ 1/m, φ rad) of a described robot for ``kind``."""
+    n = robot.segment_count
+    for _ in range(1000):
+        shape = []
+        for seg in robot.segments:
+            bend = float(rng.uniform(0.0, 0.6)) * seg.max_bend_rad
+            shape.append((bend / seg.rest_length_m, float(rng.uniform(-math.pi, math.pi))))
+        if kind == "arcs_straight":
+            shape[int(rng.integers(n))] = (0.0, float(rng.uniform(-math.pi, math.pi)))
+        elif kind == "arcs_on_axis":
+            # φ on the axis of a cable ending on that segment (its hole's angle there)
+            shape = [
+                (
+                    k,
+                    float(
+                        rng.choice(
+                            [
+                                c.route[j].angle_rad
+                                for c in robot.cables
+                                if c.ends_on_segment == j + 1
+                            ]
+                        )
+                    ),
+                )
+                for j, (k, _) in enumerate(shape)
+            ]
+        positions = rk.lengths_to_positions_mm(
+            rk.cable_lengths(description_arcs(robot, shape), robot), robot
+        )
+        usable = [c.actuator.usable_mm for c in robot.cables]
+        if all(
+            lo + margin_mm <= p <= hi - margin_mm
+            for p, (lo, hi) in zip(positions.tolist(), usable, strict=True)
+        ):
+            return shape
+    raise ValueError(f"no {kind} shape of {robot.name!r} within its actuators' travel")
+
+
+def description_arcs(robot: RobotDescription, shape: list[tuple[float, float]]) -> np.ndarray:
+    """Arcs (N, 3) ``(s, κ, φ)`` of a described robot for a shape."""
+    return np.array(
+        [[seg.rest_length_m, k, p] for seg, (k, p) in zip(robot.segments, shape, strict=True)]
+    )
+
+
+async def send_description_target(
+    rig: EmulatedRig, kind: str, rng: np.random.Generator, robot: RobotDescription
+) -> dict[str, Any]:
+    """Send one random target of ``kind`` to a described robot; return the daemon's reply."""
+    client = rig.client
+    if kind == "trajectory":
+        base = random_description_shape(rng, robot, "arcs")
+        points = []
+        for i in range(3):
+            k = [(kp[0] * (1.0 - 0.12 * i), kp[1] + 0.15 * i) for kp in base]
+            points.append({"t_s": 5.0 * i, "arcs": [list(kp) for kp in k]})
+        return await client.follow_trajectory({"points": points, "interpolation": "cubic"})
+    shape = random_description_shape(rng, robot, kind)
+    arcs = description_arcs(robot, shape)
+    if kind == "lengths":
+        lengths = rk.cable_lengths(arcs, robot) * 1e3
+        return await client.set_cable_lengths([float(v) for v in lengths])
+    if kind == "tip":
+        tip = rk.tip_transform(arcs)[:3, 3]
+        return await client.set_tip([float(v) for v in tip])
+    return await client.set_arcs(shape)
 
 
 def shape_arcs(geometry: RobotGeometry, shape: list[tuple[float, float]]) -> np.ndarray:
@@ -111,7 +190,12 @@ async def _wait_on_board_time(rig: EmulatedRig, limit_s: float) -> dict[str, Any
 
 
 async def soak_seed(
-    seed: int, targets: int, clock: ClockMode, calibrated: bool, rng_seed: int
+    seed: int,
+    targets: int,
+    clock: ClockMode,
+    calibrated: bool,
+    rng_seed: int,
+    robot_file: str | None = None,
 ) -> dict[str, Any]:
     """Run ``targets`` random targets on the built robot of ``seed``; every move's record.
 
@@ -124,12 +208,14 @@ async def soak_seed(
     """
     rng = np.random.default_rng([rng_seed, seed])
     geometry = RobotGeometry()
+    robot = None if robot_file is None else RobotDescription.from_toml(robot_file)
     moves: list[dict[str, Any]] = []
     refused: list[str] = []
-    async with emulated_rig(EmulatorParams(seed=seed), clock=clock) as rig:
+    params = EmulatorParams(seed=seed, robot=robot)
+    async with emulated_rig(params, clock=clock, robot_file=robot_file) as rig:
         if calibrated:
             path = os.path.join(rig.workdir, "softpots.toml")
-            bench_calibration(seed).save(path)
+            bench_calibration(seed, robot).save(path)
             await rig.client.rpc.call("load_calibration", {"path": path})
         latched: list[str] = []
         for n in range(targets):
@@ -139,7 +225,10 @@ async def soak_seed(
                 latched.append(f"before {kind}: {fault['cause']} on axis {fault['axis']}")
                 await rig.client.reset()
             try:
-                reply = await send_random_target(rig, kind, rng, geometry)
+                if robot is None:
+                    reply = await send_random_target(rig, kind, rng, geometry)
+                else:
+                    reply = await send_description_target(rig, kind, rng, robot)
             except ApiError as exc:
                 refused.append(f"{kind}: {exc}")
                 continue
@@ -191,6 +280,7 @@ async def soak_seed(
         motion = status.get("motion") or {}
         chatter_status = motion.get("chatter") or {}
         chatter = chatter_status.get("events", [0] * 6)
+        boards = status.get("boards") or []
     return {
         "seed": seed,
         "calibrated": calibrated,
@@ -199,4 +289,5 @@ async def soak_seed(
         "latched_between_moves": latched,
         "chatter_events": int(sum(chatter)),
         "chatter": chatter_status,
+        "boards": [{"board": b["board"], "clock": b["clock"]} for b in boards],
     }

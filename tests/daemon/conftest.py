@@ -8,6 +8,7 @@ import shutil
 import tempfile
 from collections.abc import AsyncIterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 from daemon_rig import Rig
@@ -17,6 +18,7 @@ from cablectl.client import CablectlClient
 from cablectl.daemon.app import Daemon
 from cablectl.daemon.config import ApiConfig, DaemonConfig
 from cablectl.emulator import BoardModel, BoardParams, ClockMode, Emulator, EmulatorParams
+from cablectl.emulator.group import build_boards, needs_pins
 from cablectl.robot.description import RobotDescription
 
 #: The board behind the pty: the Python model of the firmware, or the compiled firmware in
@@ -97,6 +99,65 @@ async def three_segment_rig() -> AsyncIterator[Rig]:
         yield r
 
 
+MEGA = str(Path(__file__).resolve().parents[2] / "examples/robots/cablectl-3seg-mega.toml")
+TWO_UNOS = str(Path(__file__).resolve().parents[2] / "examples/robots/cablectl-3seg-2uno.toml")
+
+
+@pytest.fixture
+async def mega_rig() -> AsyncIterator[Rig]:
+    """The three-segment robot on one Mega 2560 (12 channels, 9 used), deterministic clock."""
+    async for r in _rig(
+        ClockMode.FAST, lockstep_timeout_s=LOCKSTEP_PATIENCE_S, ideal=True, robot_file=MEGA
+    ):
+        yield r
+
+
+@pytest.fixture
+async def two_uno_rig() -> AsyncIterator[Rig]:
+    """The three-segment robot on two Unos (6 + 3 channels used), a pty each, deterministic
+    clock (the emulator advances both boards together and waits for the daemon's answer to
+    board 0's telemetry)."""
+    async for r in _rig(
+        ClockMode.FAST, lockstep_timeout_s=LOCKSTEP_PATIENCE_S, ideal=True, robot_file=TWO_UNOS
+    ):
+        yield r
+
+
+@pytest.fixture
+async def mega_firmware_rig() -> AsyncIterator[Rig]:
+    """As ``mega_rig``, the board the Mega 2560 build of the sketch in simavr."""
+    async for r in _rig(
+        ClockMode.FAST,
+        lockstep_timeout_s=LOCKSTEP_PATIENCE_S,
+        backend="firmware",
+        ideal=True,
+        robot_file=MEGA,
+    ):
+        yield r
+
+
+@pytest.fixture
+async def two_uno_firmware_rig() -> AsyncIterator[Rig]:
+    """As ``two_uno_rig``, each board the Uno build of the sketch in simavr (one simavr
+    process per board, stepped together by the emulator's FAST clock)."""
+    async for r in _rig(
+        ClockMode.FAST,
+        lockstep_timeout_s=LOCKSTEP_PATIENCE_S,
+        backend="firmware",
+        ideal=True,
+        robot_file=TWO_UNOS,
+    ):
+        yield r
+
+
+@pytest.fixture
+async def two_uno_realtime_rig() -> AsyncIterator[Rig]:
+    """The three-segment robot on two Unos in real time: their clocks (offset, drift) are the
+    robot file's, so that the daemon's clock alignment is against physical time."""
+    async for r in _rig(ClockMode.REALTIME, ideal=True, robot_file=TWO_UNOS):
+        yield r
+
+
 async def _require_real_time(emulator: Emulator[str]) -> None:
     """A real-time test on the firmware needs simavr to keep up: measure that first (one
     second of the emulator's own real-time factor) and skip, saying so, when it does not."""
@@ -129,15 +190,40 @@ async def _rig(
     make = EmulatorParams.ideal if ideal else EmulatorParams
     robot = None if robot_file is None else RobotDescription.from_toml(robot_file)
     params = make(seed=11, board=BoardParams(boot_delay_s=0.3), robot=robot)
-    board = make_board(backend, params)
-    emulator = Emulator.pty(
-        params,
-        link=link,
-        clock=clock,
-        lockstep_timeout_s=lockstep_timeout_s,
-        board=board,
-        tick_s=tick_s,
-    )
+    boards = 1 if robot is None else robot.board_count
+    ports: dict[str, Any] = {"port": link}
+    if boards > 1 or (robot is not None and needs_pins(robot)):
+        # a pty per board (link, link-1, ...), one plant, one clock
+        links = [link, *(f"{link}-{b}" for b in range(1, boards))]
+        ports = {"ports": tuple(links)} if boards > 1 else {"port": link}
+        group = None
+        if backend == "firmware":
+            assert robot is not None
+            from fwbuild import firmware_backend
+
+            builds = [
+                firmware_backend("mega" if robot.board_spec(b).model == "mega2560" else "uno")
+                for b in range(boards)
+            ]
+            group = build_boards(params, firmware=[e for e, _ in builds], simrun=builds[0][1])
+        emulator = Emulator.group(
+            params,
+            links=links,
+            clock=clock,
+            lockstep_timeout_s=lockstep_timeout_s,
+            tick_s=tick_s,
+            boards=group,
+        )
+    else:
+        board = make_board(backend, params)
+        emulator = Emulator.pty(
+            params,
+            link=link,
+            clock=clock,
+            lockstep_timeout_s=lockstep_timeout_s,
+            board=board,
+            tick_s=tick_s,
+        )
     await emulator.start()
     # On the FAST clock emulated time is not physical time (link_config_for), and the firmware
     # under simavr lets emulated time slip when the machine cannot keep up: a sample's age on
@@ -147,7 +233,7 @@ async def _rig(
         robot_file=robot_file,
         link=link_config_for(
             clock,
-            port=link,
+            **ports,
             handshake_timeout_s=handshake_timeout_s,
             backoff_min_s=0.1,
             backoff_max_s=0.5,

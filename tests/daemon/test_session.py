@@ -332,7 +332,8 @@ def test_a_refused_board_is_handshaken_when_it_announces_a_version_we_speak() ->
     assert [m.TYPE for _, m in board.got(reply)][-1] is MsgType.CONFIG
 
 
-def test_a_board_of_another_channel_count_is_refused_before_config() -> None:
+def test_a_board_with_fewer_channels_than_the_robot_uses_is_refused_before_config() -> None:
+    """protocol.md R-CHANNELS: a board without a channel the robot needs is never driven."""
     nine = BoardConfig(soft_min=(0,) * 9, soft_max=(16368,) * 9)
     session, board = Session(board_config=nine), Board()
     session.poll(0.0)
@@ -341,8 +342,39 @@ def test_a_board_of_another_channel_count_is_refused_before_config() -> None:
     assert isinstance(refused, BoardRefused)
     assert isinstance(refused.error, ChannelCountMismatchError)
     assert (refused.error.expected, refused.error.reported) == (9, 6)
+    assert "channel 8" in str(refused.error)
     assert session.state is LinkState.REFUSED
     assert not [m for _, m in board.got(reply) if m.TYPE is MsgType.CONFIG]
+    with pytest.raises(LocalProtocolError):
+        session.motor([0] * 9)
+
+
+def test_a_board_with_more_channels_gets_config_and_motor_padded_to_its_count() -> None:
+    """protocol.md R-CHANNELS: IDENTIFY.channel_count is used: nine cables on a Mega (12)."""
+    nine = BoardConfig(soft_min=(10,) * 9, soft_max=(16000,) * 9, invert_mask=0b100000001)
+    session, board = Session(board_config=nine), Board()
+    board.rx = FrameDecoder(Direction.HOST_TO_BOARD, channels=12)
+    session.poll(0.0)
+    mega = Identify(1, 0xC0FFEE, 12, 16368, 200, 4, 100, 1)
+    _, reply = session.receive(board.send(mega), 0.01)
+    [(_, _hello), (seq, config)] = board.got(reply)
+    assert isinstance(config, BoardConfig)
+    assert config.channels() == 12
+    assert config.soft_min == (10,) * 9 + (0,) * 3  # the unused channels: widest window
+    assert config.soft_max == (16000,) * 9 + (16368,) * 3
+    assert config.invert_mask == 0b100000001
+    events, _ = session.receive(board.send(Ack(seq, MsgType.CONFIG)), 0.02)
+    assert any(isinstance(e, LinkReady) for e in events)
+    [(_, motor)] = board.got(session.motor(list(range(1, 10))))
+    assert motor.duty == (*range(1, 10), 0, 0, 0)  # type: ignore[union-attr]
+    tele = Telemetry(1000, tuple(range(12)), (0,) * 12, 4, 0, 0, 0)
+    events, _ = session.receive(board.send(tele), 0.03)
+    [sample] = [e for e in events if isinstance(e, TelemetrySample)]
+    assert sample.telemetry.raw == tuple(range(12))  # decoded with the board's count
+    new_limits = BoardConfig(soft_min=(20,) * 9, soft_max=(15000,) * 9)
+    [(_, again)] = board.got(session.reconfigure(new_limits, 0.04))
+    assert isinstance(again, BoardConfig)
+    assert again.soft_min == (20,) * 9 + (0,) * 3
 
 
 def test_nine_channel_session_speaks_nine_channel_frames() -> None:

@@ -47,11 +47,15 @@ def test_built_robot_differs_from_the_drawing_by_its_seed() -> None:
     assert RobotModel.build(EmulatorParams(seed=3, robot=THREE)) == built
 
 
-def test_refuses_a_robot_the_model_board_cannot_wire() -> None:
+def test_refuses_a_robot_wired_to_a_channel_its_board_lacks() -> None:
     data = THREE.model_dump()
-    data["cables"][0]["actuator"]["board"] = 1
-    with pytest.raises(ConfigError, match="one board"):
-        EmulatorParams(robot=RobotDescription.model_validate(data))
+    data["boards"] = [{"model": "uno"}]  # six channels; the nine cables use 0-8
+    with pytest.raises(ConfigError, match=r"board 0 .uno, 6 channels.: its cables use channel 8"):
+        RobotDescription.from_dict(data)
+    data["cables"][0]["actuator"]["board"] = 2  # boards 0 and 2: a gap
+    data.pop("boards")
+    with pytest.raises(ConfigError, match="without a gap"):
+        RobotDescription.from_dict(data)
 
 
 async def test_nine_channel_board_speaks_nine_channel_frames() -> None:

@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from cablectl.cli.client import arc_pairs
+from cablectl.cli.daemon import load_config
 from cablectl.control import AxisGeometry, AxisMap
 from cablectl.daemon.config import DaemonConfig
+from cablectl.daemon.wiring import Wiring
 from cablectl.errors import ConfigError, UsageError
 from cablectl.kinematics import RobotGeometry, arcs_to_actuator_lengths
 from cablectl.robot import kinematics as rk
@@ -90,7 +93,44 @@ def test_print_config_of_a_robot_file_config_loads_back(tmp_path: Path) -> None:
     assert "# robot_file = ..." in DaemonConfig().to_toml()
 
 
-def test_a_robot_wired_other_than_one_board_in_order_is_refused() -> None:
-    # ftdcr-v4's tendons sit on other channels than their order: not mapped by the daemon yet
-    with pytest.raises(ConfigError, match=r"one board, cable k on its channel"):
-        DaemonConfig.from_toml(f'robot_file = "{ROBOTS / "ftdcr-v4.toml"}"\n')
+def test_a_robot_wired_out_of_order_is_mapped_cable_by_cable() -> None:
+    # ftdcr-v4's tendons sit on channels 1-9 out of their order: the daemon maps them
+    config = DaemonConfig.from_toml(f'robot_file = "{ROBOTS / "ftdcr-v4.toml"}"\n')
+    wiring = Wiring.of(config.robot())
+    assert wiring.channels_used == (10,)
+    assert [ch for _, ch in wiring.where] == [4, 3, 9, 5, 2, 8, 6, 1, 7]
+
+
+TWO_UNOS = ROBOTS / "cablectl-3seg-2uno.toml"
+
+
+def test_a_robot_on_two_boards_needs_a_port_for_each() -> None:
+    with pytest.raises(ConfigError, match=r"link.ports needs one serial device per board"):
+        DaemonConfig.from_toml(f'robot_file = "{TWO_UNOS}"\n')
+    with pytest.raises(ConfigError, match=r"names 3 ports"):
+        DaemonConfig.from_toml(
+            f'robot_file = "{TWO_UNOS}"\n[link]\nports = ["/dev/a", "/dev/b", "/dev/c"]\n'
+        )
+    with pytest.raises(ConfigError, match=r"both name board 0"):
+        DaemonConfig.from_toml('[link]\nport = "/dev/a"\nports = ["/dev/b"]\n')
+    config = DaemonConfig.from_toml(
+        f'robot_file = "{TWO_UNOS}"\n[link]\nports = ["/dev/uno-a", "/dev/uno-b"]\n'
+    )
+    assert [config.link.port_of(b) for b in (0, 1)] == ["/dev/uno-a", "/dev/uno-b"]
+    text = config.to_toml()
+    assert 'ports = [\n    "/dev/uno-a",' in text or 'ports = ["/dev/uno-a", "/dev/uno-b"]' in text
+    assert DaemonConfig.from_toml(text).link == config.link
+    # today's single port is board 0's, and a one-board robot needs nothing more
+    legacy = DaemonConfig.from_toml('[link]\nport = "/dev/ttyACM0"\n')
+    assert legacy.link.port_of(0) == "/dev/ttyACM0"
+    assert "# ports = ..." in legacy.to_toml()
+
+
+def test_cli_port_given_once_per_board(tmp_path: Path) -> None:
+    path = tmp_path / "d.toml"
+    path.write_text(f'robot_file = "{TWO_UNOS}"\n[link]\nports = ["/dev/x", "/dev/y"]\n')
+    args = argparse.Namespace(config=str(path), port=["/dev/p0", "/dev/p1"], socket=None)
+    config = load_config(args)
+    assert config.link.ports == ("/dev/p0", "/dev/p1")
+    one = load_config(argparse.Namespace(config=None, port=["/dev/ttyUSB3"], socket=None))
+    assert (one.link.port, one.link.ports) == ("/dev/ttyUSB3", None)

@@ -79,12 +79,19 @@ async def emulated_rig(
     link = os.path.join(workdir, "board")
     control = os.path.join(workdir, "ctl")
     lockstep = 1.0 if clock is ClockMode.FAST else None
-    emulator = Emulator.pty(params, link=link, clock=clock, lockstep_timeout_s=lockstep)
+    boards = 1 if params.robot is None else params.robot.board_count
+    if boards > 1:  # a pty per board, one clock (Emulator.group)
+        links = [link, *(f"{link}-{b}" for b in range(1, boards))]
+        emulator = Emulator.group(params, links=links, clock=clock, lockstep_timeout_s=lockstep)
+        ports: dict[str, Any] = {"ports": tuple(links)}
+    else:
+        emulator = Emulator.pty(params, link=link, clock=clock, lockstep_timeout_s=lockstep)
+        ports = {"port": link}
     await emulator.start()
     server = await serve_control(control, emulator)
     config = DaemonConfig(
         robot_file=robot_file,
-        link=link_config_for(clock, port=link),
+        link=link_config_for(clock, **ports),
         api=ApiConfig(socket=os.path.join(workdir, "api.sock")),
         board=BoardSettings(soft_limit_margin_mm=soft_limit_margin_mm),
     )

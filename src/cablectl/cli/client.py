@@ -199,6 +199,18 @@ def format_status(status: dict[str, Any]) -> str:
         f"{_fmt(link.get('crc_errors'), 0, 'd')}, lost {_fmt(link.get('frames_lost'), 0, 'd')}, "
         f"reconnects {reconnects}"
     )
+    boards = [_dict(b) for b in _list(status.get("boards"))]
+    for b in boards if len(boards) > 1 else []:
+        aligned = _dict(b.get("clock"))
+        skew = _dict(aligned.get("skew"))
+        axes = [a + 1 for a in _list(b.get("axes")) if isinstance(a, int)]
+        lines.append(
+            f"board {_text(b.get('board'))} {_text(b.get('name'))}: {_text(b.get('state'))}, "
+            f"{_text(b.get('channel_count'))} channels, axes {axes}; clock vs board 0 "
+            f"{_fmt(aligned.get('offset_us'), 0, '.1f')} µs, "
+            f"{_fmt(aligned.get('rate_ppm'), 0, '.1f')}"
+            f" ppm, skew p50 {_fmt(skew.get('p50_us'), 0, '.0f')} µs"
+        )
     fault = _dict(status.get("fault"))
     if fault:
         lines.append(

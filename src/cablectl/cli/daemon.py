@@ -17,7 +17,13 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         description="Own the board link, run the six position loops, serve the socket API.",
     )
     p.add_argument("--config", metavar="FILE", help="TOML configuration file")
-    p.add_argument("--port", metavar="PATH", help="serial port (overrides link.port)")
+    p.add_argument(
+        "--port",
+        metavar="PATH",
+        action="append",
+        help="serial port (overrides link.port); given once per board, board 0 first, for a "
+        "robot wired to several boards (overrides link.ports)",
+    )
     p.add_argument("--socket", metavar="PATH", help="API socket path (overrides api.socket)")
     p.add_argument(
         "--print-config",
@@ -31,9 +37,11 @@ def load_config(args: argparse.Namespace) -> DaemonConfig:
     """The configuration from ``--config`` with the command-line overrides applied."""
     config = DaemonConfig.load(args.config) if args.config else DaemonConfig()
     if args.port:
-        config = config.model_copy(
-            update={"link": config.link.model_copy(update={"port": args.port})}
-        )
+        ports: list[str] = list(args.port)
+        update: dict[str, object] = {"port": ports[0], "ports": None}
+        if len(ports) > 1:
+            update = {"port": None, "ports": tuple(ports)}
+        config = config.model_copy(update={"link": config.link.model_copy(update=update)})
     if args.socket:
         config = config.model_copy(
             update={"api": config.api.model_copy(update={"socket": args.socket})}

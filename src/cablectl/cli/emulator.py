@@ -4,7 +4,13 @@ On start it prints one JSON line to stdout and flushes it::
 
     {"pty": "/dev/pts/7", "link": "/tmp/cablectl-board" | null, "control": PATH | null,
      "seed": 0, "clock": "realtime", "speed": 1.0, "boot_delay_s": 1.0,
-     "backend": "model" | "firmware", "firmware": PATH.elf | null}
+     "backend": "model" | "firmware", "firmware": PATH.elf | null,
+     "boards": [{"board": 0, "pty": ..., "link": ..., "channels": 6}, ...]}
+
+A ``--robot-file`` robot wired to several boards (``actuator.board``) gets one pty per
+board, all on one robot plant and one clock: ``pty``/``link`` are board 0's, ``boards`` lists
+every board's (``--link`` once per board, board 0 first; given once, board B's link is
+``PATH-B``). Each board has its own clock (``[[boards]]`` ``clock_offset_us``, ``clock_ppm``).
 
 With ``--firmware PATH.elf`` the board runs the compiled sketch (``make -C firmware`` builds
 ``firmware/build/cablectl.elf``) in simavr instead of the Python model of the firmware, behind
@@ -27,6 +33,7 @@ from typing import Any
 
 from cablectl.emulator.board import LinkDirection
 from cablectl.emulator.control import serve_control
+from cablectl.emulator.group import build_boards, needs_pins
 from cablectl.emulator.params import (
     ActuatorParams,
     BoardParams,
@@ -36,7 +43,6 @@ from cablectl.emulator.params import (
 )
 from cablectl.emulator.runner import ClockMode, Emulator
 from cablectl.errors import ConfigError, UsageError
-from cablectl.protocol import CHANNELS
 from cablectl.robot.description import RobotDescription
 from cablectl.service.logging import configure_logging
 
@@ -52,7 +58,13 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--link", metavar="PATH", help="keep a symlink to the pty here (like udev)")
+    p.add_argument(
+        "--link",
+        metavar="PATH",
+        action="append",
+        help="keep a symlink to the pty here (like udev); once per board for a robot of "
+        "several boards (given once: PATH-1, PATH-2, ... for boards 1, 2, ...)",
+    )
     p.add_argument("--control", metavar="PATH", help="serve the JSON-RPC control socket here")
     p.add_argument(
         "--seed",
@@ -75,8 +87,10 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     p.add_argument(
         "--firmware",
         metavar="PATH.elf",
+        action="append",
         help="run this build of the sketch in simavr instead of the model firmware (an Uno or "
-        "a Mega 2560 ELF: the MCU is taken from the ELF)",
+        "a Mega 2560 ELF: the MCU is taken from the ELF); once per board of a robot of several "
+        "(given once: the same build on every board)",
     )
     p.add_argument(
         "--bootloader",
@@ -162,18 +176,39 @@ async def _serve(args: argparse.Namespace) -> int:
     else:
         clock, speed = ClockMode(args.clock or "realtime"), 1.0
     board = None
-    if args.firmware and params.channels != CHANNELS:
-        raise ConfigError(
-            f"--firmware runs the Uno's sketch ({CHANNELS} channels); the robot needs "
-            f"{params.channels}: use the model board"
-        )
-    if args.firmware:
+    robot = params.robot
+    boards = 1 if robot is None else robot.board_count
+    links: list[str | None] = list(args.link or [None])
+    if len(links) == 1 and boards > 1:
+        links += [None if links[0] is None else f"{links[0]}-{b}" for b in range(1, boards)]
+    if len(links) != boards:
+        raise UsageError(f"the robot has {boards} board(s): give --link once per board or once")
+    elfs: list[str] = list(args.firmware or [])
+    if elfs and len(elfs) == 1:
+        elfs *= boards
+    if elfs and len(elfs) != boards:
+        raise UsageError(f"the robot has {boards} board(s): give --firmware once per board or once")
+    group = None
+    if elfs and (boards > 1 or needs_pins(robot)):
+        group = build_boards(params, firmware=elfs)  # each board's sketch on the shared plant
+    elif elfs:
         from cablectl.emulator.simavr import SimavrBoard  # only with --firmware: ctypes, cc
 
-        board = SimavrBoard(args.firmware, params, powered=False, bootloader=args.bootloader)
-    emu = Emulator.pty(
-        params, link=args.link, clock=clock, speed=speed, tick_s=args.tick_s, board=board
-    )
+        board = SimavrBoard(elfs[0], params, powered=False, bootloader=args.bootloader)
+        if board.sim.channels < params.channels:
+            board.close()
+            raise ConfigError(
+                f"the sketch {elfs[0]} drives {board.sim.channels} channels; the robot "
+                f"needs {params.channels} (a Mega 2560 build has 12: make -C firmware BOARD=mega)"
+            )
+    if boards > 1 or group is not None:
+        emu = Emulator.group(
+            params, links=links, clock=clock, speed=speed, tick_s=args.tick_s, boards=group
+        )
+    else:
+        emu = Emulator.pty(
+            params, link=links[0], clock=clock, speed=speed, tick_s=args.tick_s, board=board
+        )
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -190,14 +225,23 @@ async def _serve(args: argparse.Namespace) -> int:
         _emit(
             {
                 "pty": path,
-                "link": args.link,
+                "link": links[0],
                 "control": args.control,
                 "seed": args.seed,
                 "clock": clock.value,
                 "speed": speed,
                 "boot_delay_s": params.board.boot_delay_s,
-                "backend": "firmware" if board is not None else "model",
-                "firmware": args.firmware,
+                "backend": "firmware" if elfs else "model",
+                "firmware": elfs[0] if len(set(elfs)) == 1 else (elfs or None),
+                "boards": [
+                    {
+                        "board": b,
+                        "pty": e.host,
+                        "link": e.link_path,
+                        "channels": e.board.board_channels,
+                    }
+                    for b, e in enumerate(emu.boards)
+                ],
             }
         )
         plugs = emu.plugs
@@ -206,7 +250,7 @@ async def _serve(args: argparse.Namespace) -> int:
                 await asyncio.wait_for(stop.wait(), 0.1)
             if emu.plugs != plugs and emu.plugged:
                 plugs = emu.plugs
-                _emit({"event": "replug", "pty": emu.host, "link": args.link})
+                _emit({"event": "replug", "pty": emu.host, "link": links[0]})
     finally:
         if server is not None:
             await server.aclose()

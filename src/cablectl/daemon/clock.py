@@ -60,11 +60,35 @@ class BoardClock:
         self._line: tuple[float, float, float] | None = None  # (t0, offset at t0, slope)
         self._recent: deque[tuple[float, float]] = deque()
         self._recent_s = recent_s
+        self._residual_us: float | None = None
 
     @property
     def wire_s(self) -> float:
         """Wire time of one telemetry frame, s."""
         return self._wire_s
+
+    @property
+    def wire_time_s(self) -> float:
+        """Wire time of one telemetry frame, s (settable: the board's frame size is known
+        once it identified)."""
+        return self._wire_s
+
+    @wire_time_s.setter
+    def wire_time_s(self, value: float) -> None:
+        self._wire_s = value
+
+    @property
+    def drift_ppm(self) -> float | None:
+        """The board clock's rate against the host's, ppm (None until the line is fitted)."""
+        line = self._line
+        # offset = host - board grows by (1 - board rate / host rate) per host second
+        return None if line is None else -line[2] * 1e6
+
+    @property
+    def fit_residual_us(self) -> float | None:
+        """RMS of the fitted buckets' minima about the line, µs (None until fitted): how
+        tightly the fastest deliveries pin the mapping."""
+        return self._residual_us
 
     def reset(self) -> None:
         """Forget everything (a new connection: the board's clock restarted)."""
@@ -74,6 +98,7 @@ class BoardClock:
         self._bucket_start = None
         self._bucket_min = None
         self._line = None
+        self._residual_us = None
 
     def observe(self, board_time_us: int, received_s: float) -> None:
         """Add one frame: its board stamp and the host time it was read."""
@@ -100,6 +125,13 @@ class BoardClock:
             self._bucket_start = received_s
             self._bucket_min = None
             self._line = self._fit()
+            line = self._line
+            if line is not None:
+                t0, base, slope = line
+                below = [o - (base + slope * (t - t0)) for t, o in self._buckets]
+                kept = [r for r in below if r < 0.5e-3]
+                if kept:
+                    self._residual_us = (sum(r * r for r in kept) / len(kept)) ** 0.5 * 1e6
 
     def _fit(self) -> tuple[float, float, float] | None:
         points = list(self._buckets)

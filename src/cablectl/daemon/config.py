@@ -61,8 +61,16 @@ class LinkConfig(BaseModel):
 
     port: str | None = Field(
         default=None,
-        description="Serial device path (e.g. /dev/ttyACM0 or a udev symlink); "
+        description="Serial device path (e.g. /dev/ttyACM0 or a udev symlink) of board 0; "
         "omitted: find the one board by USB VID/PID.",
+    )
+    ports: tuple[str, ...] | None = Field(
+        default=None,
+        min_length=1,
+        max_length=16,
+        description="One serial device path per board, board 0 first (the robot "
+        "description's actuator.board numbers them); omitted: port is board 0's, and a robot "
+        "of one board needs nothing more.",
     )
     baudrate: int = Field(default=DEFAULT_BAUD, gt=0, description="Baud rate (protocol.md §1.1).")
     handshake_timeout_s: float = Field(
@@ -77,8 +85,23 @@ class LinkConfig(BaseModel):
         default=None,
         gt=0,
         description="A sample older than this (from its instant on the board clock) is never "
-        "acted on, ms; omitted: two sample periods.",
+        "acted on, ms; omitted: two sample periods. With several boards also the most another "
+        "board's newest sample may precede the primary's (board 0's) on the common time base.",
     )
+
+    @model_validator(mode="after")
+    def _one_board_0(self) -> LinkConfig:
+        if self.port is not None and self.ports is not None and self.ports[0] != self.port:
+            raise ValueError(
+                f"port ({self.port}) and ports[0] ({self.ports[0]}) both name board 0: give one"
+            )
+        return self
+
+    def port_of(self, board: int) -> str | None:
+        """Board ``board``'s device path (None: board 0 found by USB VID/PID)."""
+        if self.ports is not None:
+            return self.ports[board] if board < len(self.ports) else None
+        return self.port if board == 0 else None
 
 
 class RealtimeConfig(BaseModel):
@@ -347,12 +370,18 @@ class DaemonConfig(BaseModel):
         """Make the loop's rate match the board's, its axes the robot's cables, and its target
         range the actuators' usable travel."""
         robot = self.robot()
-        wires = [(c.actuator.board, c.actuator.channel) for c in robot.cables]
-        if wires != [(0, i) for i in range(len(wires))]:
+        boards = robot.board_count
+        if boards > 1:
+            missing = [b for b in range(boards) if self.link.port_of(b) is None]
+            if missing:
+                raise ConfigError(
+                    f"robot {robot.name!r} is wired to {boards} boards: link.ports needs one "
+                    f"serial device per board (board 0 first); none for board(s) {missing}"
+                )
+        if self.link.ports is not None and len(self.link.ports) != boards:
             raise ConfigError(
-                f"robot {robot.name!r}: the daemon drives one board, cable k on its channel "
-                f"k - 1 (board 0, channels 0…{len(wires) - 1} in the cables' order), so far; "
-                f"this robot maps its cables to (board, channel) {wires}"
+                f"link.ports names {len(self.link.ports)} ports but robot {robot.name!r} is "
+                f"wired to {boards} board(s)"
             )
         usable = [c.actuator.usable_mm for c in robot.cables]
         update: dict[str, Any] = {

@@ -42,6 +42,8 @@ from cablectl.daemon.rtclient import RealtimeProcess
 from cablectl.daemon.status import (
     ArcStatus,
     AxisStatus,
+    BoardClockStatus,
+    BoardEntry,
     BoardStatus,
     ErrorEntry,
     FaultStatus,
@@ -814,7 +816,20 @@ class Controller:
             subscribers=subscribers,
             motion=MotionStatus(**slow.motion) if slow is not None and slow.motion else None,
             trajectory=state.trajectory if state is not None else None,
+            boards=None
+            if slow is None or not slow.boards
+            else [_board_entry(b) for b in slow.boards],
         )
+
+
+def _board_entry(data: dict[str, Any]) -> BoardEntry:
+    """One board's entry of the slow state as its status model."""
+    clock = dict(data["clock"])
+    if clock.get("skew") is not None:
+        clock["skew"] = LatencySummary(**clock["skew"])
+    return BoardEntry(
+        **{**data, "link": LinkStatus(**data["link"]), "clock": BoardClockStatus(**clock)}
+    )
 
 
 def _legacy_ik_geometry(config: DaemonConfig, robot: RobotDescription) -> RobotGeometry | None:

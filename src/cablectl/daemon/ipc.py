@@ -241,6 +241,8 @@ class SlowState:
     timing: dict[str, Any]
     motion: dict[str, Any] = field(default_factory=dict)
     """Chatter counters of the loops (get_status ``motion``)."""
+    boards: list[dict[str, Any]] = field(default_factory=list)
+    """Per board: link, identity, clock alignment (get_status ``boards``)."""
 
 
 Outgoing = Reply | Started | Event | LoopState | SlowState

@@ -73,7 +73,20 @@ _BACKLOG_FRAMES = 2
 _DRAIN_PASSES = 8
 
 
-__all__ = ["BoardLink", "CycleTiming", "LinkHandler", "LinkState", "LinkTiming", "Opener"]
+__all__ = [
+    "HELD",
+    "BoardLink",
+    "CycleTiming",
+    "LinkHandler",
+    "LinkState",
+    "LinkTiming",
+    "Opener",
+]
+
+HELD: tuple[int, ...] = ()
+"""What :meth:`LinkHandler.on_sample` returns for "no command from this sample, and the last
+one stands" (it is repeated on a lossy link as usual): a board whose MOTOR the board set
+writes itself, or a cycle that another board's stale sample keeps from being acted on."""
 
 
 class LinkHandler(Protocol):
@@ -83,7 +96,8 @@ class LinkHandler(Protocol):
         """The board is armed and configured; motor commands may flow."""
 
     def on_sample(self, sample: TelemetrySample) -> Sequence[int] | None:
-        """Handle one fresh telemetry sample; return the six duties to send, or None."""
+        """Handle one fresh telemetry sample; return the duties to send, None (send none,
+        repeat none), or :data:`HELD`."""
 
     def on_cycle_done(self) -> None:
         """The cycle's MOTOR (if any) is written: time for work off the latency path."""
@@ -160,6 +174,7 @@ class BoardLink:
         self._period_s = 1.0 / self._board_config.sample_rate_hz
         channels = self._board_config.channels()
         self._zero = (0,) * channels
+        self._baudrate = baudrate
         frame_bytes = Telemetry.payload_size(channels) + FRAME_OVERHEAD
         self._backlog_bytes = _BACKLOG_FRAMES * frame_bytes
         wire_s = frame_bytes * 10 / baudrate
@@ -175,6 +190,21 @@ class BoardLink:
         self._last_cmd_sample_s = 0.0
         self._last_cmd_write_s = 0.0
         self.command_repeats = 0
+
+    @property
+    def identify(self) -> Identify | None:
+        """The board's IDENTIFY on the open port (None: none yet, or no port open)."""
+        return self._session.identify if self._session is not None else None
+
+    @property
+    def period_s(self) -> float:
+        """The configured sample period, s."""
+        return self._period_s
+
+    @property
+    def max_sample_age_s(self) -> float:
+        """A sample older than this is never acted on, s."""
+        return self._timing.max_sample_age_s
 
     @property
     def state(self) -> LinkState:
@@ -205,6 +235,25 @@ class BoardLink:
         """Release the board's latches (emergency stop, sensor faults); False if not sent."""
         self._estop_wanted = False
         return self._write_with(lambda s, now: s.clear(now))
+
+    def write_motor(self, duty: Sequence[int], sample_host_s: float) -> bool:
+        """Write one MOTOR now (READY only), computed from a sample taken at host time
+        ``sample_host_s``: repeated on a lossy link as the link's own commands are."""
+        session = self._session
+        if session is None or session.state is not LinkState.READY:
+            return False
+        command = tuple(duty)
+        if not self._write_with(lambda s, _now: s.motor(command)):
+            return False
+        self._last_cmd = command
+        self._last_cmd_write_s = self._clock()
+        self._last_cmd_sample_s = sample_host_s
+        self.timing.cycles += 1
+        return True
+
+    def forget_command(self) -> None:
+        """Repeat no earlier command (there is nothing to command now)."""
+        self._last_cmd = None
 
     def send_zero(self) -> bool:
         """Send one all-zero MOTOR command now; False if the link is not READY."""
@@ -392,6 +441,8 @@ class BoardLink:
                 timing.stale_samples += 1  # too old to act on: wait for a fresh one
                 continue
             duty = handler.on_sample(newest)
+            if duty is HELD:
+                continue
             if duty is None:
                 self._last_cmd = None
             else:
@@ -420,6 +471,11 @@ class BoardLink:
                 self._last_cmd = None
                 handler.on_link_down("board rebooted")
         elif isinstance(event, LinkReady):
+            # the frames carry the board's channel count, which may exceed the robot's use
+            channels = event.identify.channel_count
+            frame_bytes = Telemetry.payload_size(channels) + FRAME_OVERHEAD
+            self._backlog_bytes = _BACKLOG_FRAMES * frame_bytes
+            self.board_clock.wire_time_s = frame_bytes * 10 / self._baudrate
             self._refused = False
             self.last_error = None
             self._reached_ready = True

@@ -15,7 +15,7 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, Protocol
 
 import structlog
 
@@ -39,11 +39,11 @@ from cablectl.daemon.ipc import (
     Stop,
     TuneAxis,
 )
-from cablectl.daemon.link import BoardLink, LinkState
+from cablectl.daemon.link import LinkState
 from cablectl.daemon.refusals import motion_refusal
 from cablectl.daemon.session import BoardFault, LinkEvent, TelemetrySample
 from cablectl.errors import UsageError
-from cablectl.protocol import FaultCode, Identify, StateFlag, Telemetry
+from cablectl.protocol import BoardConfig, Fault, FaultCode, Identify, StateFlag, Telemetry
 from cablectl.rpc import NOT_READY, OUT_OF_RANGE, REJECTED
 
 _log = structlog.get_logger("cablectl.rt")
@@ -52,6 +52,36 @@ _log = structlog.get_logger("cablectl.rt")
 RAIL_CLEAR_GRACE_US = 100_000
 #: A trajectory starts this long after the cycle that finds the axes at its first point, µs.
 TRAJECTORY_LEAD_US = 50_000
+
+
+class DriverLink(Protocol):
+    """What the loop driver commands: one board's link, or every board's (a board set)."""
+
+    @property
+    def state(self) -> LinkState:
+        """The link's state (``ready``: the loops may drive)."""
+        ...
+
+    @property
+    def last_error(self) -> str | None:
+        """Why the link last failed or was refused."""
+        ...
+
+    def estop(self) -> bool:
+        """Latch the emergency stop on the board(s)."""
+        ...
+
+    def clear(self) -> bool:
+        """Release the board(s)' latches."""
+        ...
+
+    def send_zero(self) -> bool:
+        """An all-zero MOTOR now."""
+        ...
+
+    def set_board_config(self, config: BoardConfig) -> None:
+        """A new CONFIG (cable order), now and on every connect."""
+        ...
 
 
 class CommandRefusedError(UsageError):
@@ -121,7 +151,7 @@ class LoopDriver:
         self.axes = config.axis_count
         self.loop = ControlLoop(config.control)
         self.calibration = config.calibration()
-        self.link: BoardLink | None = None
+        self.link: DriverLink | None = None
         self.estopped = False
         self.identify: Identify | None = None
         self.last_sample: TelemetrySample | None = None
@@ -151,7 +181,7 @@ class LoopDriver:
         # the old rail latch: they do not latch the fault again (a lasting one still does).
         self._rail_grace_until_us = 0
 
-    def attach(self, link: BoardLink) -> None:
+    def attach(self, link: DriverLink) -> None:
         """Use ``link`` for the commands that go straight to the board (estop, clear, zero)."""
         self.link = link
 
@@ -343,14 +373,29 @@ class LoopDriver:
             return
         if isinstance(event, BoardFault):
             f = event.fault
-            name = f.code.name if isinstance(f.code, FaultCode) else str(f.code)
-            if f.code == FaultCode.ESTOP_BUTTON:
-                self._button_estop()
-                return
-            if self.estopped and f.code in (FaultCode.WATCHDOG, FaultCode.ESTOP):
-                return  # expected while the emergency stop holds the outputs at zero
-            where = "board" if f.channel == 255 else f"channel {f.channel}"
-            self.note_error("board", f"fault {name} on {where} (detail {f.detail})")
+            self.on_board_fault(f, "board" if f.channel == 255 else f"channel {f.channel}")
+
+    def on_board_fault(self, fault: Fault, where: str) -> None:
+        """A FAULT from a board (``where``: the board, channel and axis it names)."""
+        name = fault.code.name if isinstance(fault.code, FaultCode) else str(fault.code)
+        if fault.code == FaultCode.ESTOP_BUTTON:
+            self._button_estop()
+            return
+        if self.estopped and fault.code in (FaultCode.WATCHDOG, FaultCode.ESTOP):
+            return  # expected while the emergency stop holds the outputs at zero
+        self.note_error("board", f"fault {name} on {where} (detail {fault.detail})")
+
+    def stop_all(self, reason: str) -> None:
+        """One board stopped its outputs by itself: stop every axis on every board now."""
+        if self.estopped:
+            return
+        driving = self.loop.mode != "idle" or self._pulse is not None or self._tune is not None
+        self._idle()
+        if self.link is not None:
+            self.link.send_zero()
+        if driving:
+            self.note_error("safety", f"{reason}: all axes on all boards stopped")
+        self._published()
 
     def _button_estop(self) -> None:
         """The board's hardware e-stop is pressed: hold the emergency stop here too."""
@@ -597,7 +642,7 @@ class LoopDriver:
             return (0,) * self.axes
         if elapsed >= pulse["duty_us"]:
             return (0,) * self.axes
-        return tuple(command.duty_permille if i == command.channel else 0 for i in range(6))
+        return tuple(command.duty_permille if i == command.channel else 0 for i in range(self.axes))
 
     def _end_pulse(self, why: str) -> None:
         pulse, self._pulse = self._pulse, None

@@ -28,6 +28,7 @@ from typing import Any
 
 import structlog
 
+from cablectl.daemon.boards import BoardSet
 from cablectl.daemon.config import DaemonConfig
 from cablectl.daemon.ipc import (
     Channel,
@@ -42,9 +43,10 @@ from cablectl.daemon.ipc import (
     Started,
     read_first_message,
 )
-from cablectl.daemon.link import BoardLink, LinkTiming, Opener
+from cablectl.daemon.link import LinkTiming, Opener
 from cablectl.daemon.rtcore import CommandRefusedError, LoopDriver
 from cablectl.daemon.stopsocket import serve_stop_socket, stop_socket_path
+from cablectl.daemon.wiring import Wiring
 from cablectl.errors import CablectlError, RpcError
 from cablectl.rpc import INTERNAL_ERROR, RpcServer
 from cablectl.transport import ByteStream
@@ -60,11 +62,12 @@ SHUTDOWN_CONFIRM_S = 0.5
 SLOW_STATE_INTERVAL_S = 0.2
 
 
-def serial_opener(config: DaemonConfig) -> Opener:
-    """Open the configured port, or look the board up by USB VID/PID on each attempt."""
+def serial_opener(config: DaemonConfig, board: int = 0) -> Opener:
+    """Open board ``board``'s configured port, or (board 0 of a one-board robot without
+    one) look the board up by USB VID/PID on each attempt."""
 
     async def open_port() -> ByteStream:
-        port = config.link.port or find_board_port()
+        port = config.link.port_of(board) or find_board_port()
         return await SerialStream.open(port, config.link.baudrate)
 
     return open_port
@@ -123,10 +126,14 @@ class RealtimeService:
             emit=self.channel.send,
         )
         lc = config.link
-        self.link = BoardLink(
-            serial_opener(config),
+        robot = config.robot()
+        wiring = Wiring.of(robot)
+        self.link = BoardSet(
+            wiring,
+            [serial_opener(config, b) for b in range(wiring.boards)],
             self.driver,
             board_config=config.board_config(self.driver.calibration),
+            names=[lc.port_of(b) or f"board {b}" for b in range(wiring.boards)],
             timing=LinkTiming(
                 handshake_timeout_s=lc.handshake_timeout_s,
                 telemetry_timeout_s=lc.telemetry_timeout_s,
@@ -197,7 +204,8 @@ class RealtimeService:
             timing["compute_time_max_us"] = driver.compute_time_max_s * 1e6
             timing["ipc_states_dropped"] = self.channel.dropped
             self.channel.send(
-                SlowState(link.stats(), timing, driver.motion_summary()), droppable=True
+                SlowState(link.stats(), timing, driver.motion_summary(), link.boards_summary()),
+                droppable=True,
             )
             await asyncio.sleep(SLOW_STATE_INTERVAL_S)
 

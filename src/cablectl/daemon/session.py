@@ -18,6 +18,7 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass, field
 
+from cablectl.daemon.wiring import pad_config, pad_duty
 from cablectl.errors import ChannelCountMismatchError, LocalProtocolError, VersionMismatchError
 from cablectl.protocol import (
     PROTOCOL_VERSION,
@@ -211,11 +212,15 @@ class HostSession:
     _time_before_silence: int | None = field(init=False, default=None)
     _silence_pending: bool = field(init=False, default=False)
     _handshake_since: float | None = field(init=False, default=None)
+    channels: int = field(init=False, default=0)
+    """The board's channel count (``IDENTIFY.channel_count``; until one came, the config's):
+    CONFIG and MOTOR are padded to it, TELEMETRY decoded with it (protocol.md R-CHANNELS)."""
 
     # -- outgoing -------------------------------------------------------------------------
 
     def __post_init__(self) -> None:
-        self._decoder.channels = self.board_config.channels()
+        self.channels = self.board_config.channels()
+        self._decoder.channels = self.channels
 
     def _send(self, message: Message) -> bytes:
         self.stats.frames_sent += 1
@@ -260,7 +265,7 @@ class HostSession:
         self.board_config = config
         if self.state is not LinkState.READY:
             return b""
-        self._pending[MsgType.CONFIG] = _Pending(config, now)
+        self._pending[MsgType.CONFIG] = _Pending(pad_config(config, self.channels), now)
         return self.poll(now)
 
     def restart(self, now: float) -> bytes:
@@ -289,9 +294,12 @@ class HostSession:
         return self.poll(now)
 
     def motor(self, duty: tuple[int, ...] | list[int]) -> bytes:
-        """Encode one MOTOR command; only allowed once the session is READY."""
+        """Encode one MOTOR command (zeros appended up to the board's channel count); only
+        allowed once the session is READY."""
         if self.state is not LinkState.READY:
             raise LocalProtocolError(f"cannot send MOTOR while the link is {self.state.value}")
+        if len(duty) != self.channels:
+            duty = pad_duty(duty, self.channels)
         return self._send(MotorCommand(tuple(duty)))
 
     def estop(self, now: float) -> bytes:
@@ -354,8 +362,8 @@ class HostSession:
                     events.append(BoardRefused(msg, error))
                     continue
                 expected = self.board_config.channels()
-                if msg.channel_count != expected:
-                    # the frames' LEN follows the channel count: never drive such a board
+                if msg.channel_count < expected:
+                    # a channel the robot needs is not there: never drive such a board
                     self.state = LinkState.REFUSED
                     self._pending.clear()
                     self.identify = msg
@@ -363,6 +371,10 @@ class HostSession:
                         BoardRefused(msg, ChannelCountMismatchError(expected, msg.channel_count))
                     )
                     continue
+                # the frames' LEN follows the board's channel count; the channels no cable
+                # uses are padded (CONFIG: widest soft window; MOTOR: duty 0)
+                self.channels = msg.channel_count
+                self._decoder.channels = msg.channel_count
                 events.extend(self._identified(msg, now, reply))
             elif isinstance(msg, Ack):
                 events.extend(self._acked(msg, now, reply))
@@ -421,7 +433,8 @@ class HostSession:
             # so the board is armed when CONFIG arrives whichever IDENTIFY this was.
             self.state = LinkState.CONFIGURING
             reply += self._send(Hello(PROTOCOL_VERSION))
-            self._pending[MsgType.CONFIG] = _Pending(self.board_config, now)
+            config = pad_config(self.board_config, self.channels)
+            self._pending[MsgType.CONFIG] = _Pending(config, now)
             reply += self.poll(now)
         return [BoardIdentified(msg, rebooted=False)]
 

@@ -82,6 +82,41 @@ class TimingStatus(BaseModel):
     ipc_states_dropped: int = 0
 
 
+class BoardClockStatus(BaseModel):
+    """One board's clock against the primary's (board 0) on the common time base."""
+
+    model_config = _MODEL
+    offset_us: float | None
+    """This board's clock minus the primary's at the same instant, as estimated, µs."""
+    rate_ppm: float | None
+    """This board's clock rate minus the primary's, ppm (None until both are fitted)."""
+    rate_vs_host_ppm: float | None
+    """This board's clock rate against the host's monotonic clock, ppm."""
+    fit_residual_us: float | None
+    """RMS of the fastest deliveries about the fitted mapping, µs."""
+    skew: LatencySummary | None
+    """Per acted-on cycle: the primary's sample instant minus this board's newest (µs)."""
+
+
+class BoardEntry(BaseModel):
+    """One board of the robot: its own link, identity, cables and clock (get_status boards)."""
+
+    model_config = _MODEL
+    board: int
+    name: str
+    state: str
+    channel_count: int | None
+    channels_used: int
+    build_id: str | None
+    axes: list[int]
+    board_time_us: int | None
+    last_error: str | None
+    link: LinkStatus
+    clock: BoardClockStatus
+    stale_cycles: int | None = None
+    """The primary only: cycles not acted on because another board's sample was too old."""
+
+
 class BoardStatus(BaseModel):
     """The board of the current connection."""
 
@@ -220,6 +255,8 @@ class Status(BaseModel):
     """Progress of the running (or last) trajectory: point index, tracking error per axis."""
     motion: MotionStatus | None = None
     """Chatter counters of the loops."""
+    boards: list[BoardEntry] | None = None
+    """Every board of the robot, board 0 (the primary) first (protocol.md §2.4)."""
 
 
 class TelemetrySnapshot(BaseModel):

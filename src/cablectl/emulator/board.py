@@ -32,9 +32,12 @@ from cablectl.protocol import ResetCause
 __all__ = [
     "HW_WATCHDOG_S",
     "RX_BUFFER_BYTES",
+    "SPARE_INPUT_RAW",
     "BoardModel",
+    "ChannelPins",
     "LinkDirection",
     "LinkNoise",
+    "PlantClock",
     "PowerState",
 ]
 
@@ -70,6 +73,57 @@ class LinkNoise:
             raise UsageError("link drop_rate and corrupt_rate must be in 0…1")
 
 
+SPARE_INPUT_RAW = 8184
+"""What a board channel no cable uses reads, raw: mid-scale, as if a fixed divider were fitted
+on the SoftPots' supply (the compiled firmware in simavr reads the same on a Mega's spare
+inputs)."""
+
+
+class PlantClock:
+    """The time the plant has been integrated to, shared by the boards that drive it."""
+
+    __slots__ = ("t",)
+
+    def __init__(self, t: float = 0.0) -> None:
+        self.t = t
+
+
+class ChannelPins:
+    """One board's pins on a plant of the robot's cables (several boards share one plant).
+
+    Channel ``k`` of the board drives and reads cable ``cable_of[k]`` (None: no cable on it:
+    it drives nothing and reads :data:`SPARE_INPUT_RAW`). ``duties`` is the plant's
+    per-cable duty, shared by every board's pins.
+    """
+
+    __slots__ = ("_cable_of", "_duties", "_plant")
+
+    def __init__(self, plant: Plant, cable_of: Sequence[int | None], duties: list[int]) -> None:
+        self._plant = plant
+        self._cable_of = tuple(cable_of)
+        self._duties = duties
+
+    @property
+    def channels(self) -> int:
+        """The board's channel count."""
+        return len(self._cable_of)
+
+    def apply(self, motor_duty: Sequence[int]) -> None:
+        """This board's duties onto its cables; the others' stay as their boards set them."""
+        for k, cable in enumerate(self._cable_of):
+            if cable is not None:
+                self._duties[cable] = motor_duty[k]
+        self._plant.apply(self._duties)
+
+    def read(self, oversample: int) -> tuple[int, ...]:
+        """This board's channels' readings (every SoftPot is sampled now), raw; a spare
+        input's divider hangs on the SoftPots' supply, so the hardware e-stop (which opens
+        it) reads 0 there too."""
+        raw = self._plant.read(oversample)
+        spare = 0 if self._plant.sensors.supply_open else SPARE_INPUT_RAW
+        return tuple(spare if c is None else raw[c] for c in self._cable_of)
+
+
 class _LinkCounters:
     __slots__ = ("corrupted", "dropped", "garbage", "ignored", "passed")
 
@@ -99,13 +153,25 @@ class BoardModel:
     max_catchup_s: float | None = None
 
     def __init__(
-        self, params: EmulatorParams | None = None, now: float = 0.0, *, powered: bool = True
+        self,
+        params: EmulatorParams | None = None,
+        now: float = 0.0,
+        *,
+        powered: bool = True,
+        plant: Plant | None = None,
+        pins: ChannelPins | None = None,
+        plant_clock: PlantClock | None = None,
     ) -> None:
         self.params = params or EmulatorParams()
-        self.plant = Plant(self.params)
+        #: The robot's actuators and SoftPots, one per cable (shared by a robot's boards).
+        self.plant = plant if plant is not None else Plant(self.params)
+        #: What this board's firmware drives and reads: the plant, or its channels' view.
+        self.pins: Plant | ChannelPins = pins if pins is not None else self.plant
+        #: This board's channel count (the plant's: one per cable, without ``pins``).
+        self.board_channels = pins.channels if pins is not None else self.plant.channels
         self.firmware: Firmware | None = None
         self._now = now
-        self._plant_time = now
+        self._plant_clock = plant_clock if plant_clock is not None else PlantClock(now)
         self._boot_done_at: float | None = None
         self._reset_cause = int(ResetCause.POWER_ON)
         self._sketch_start = now
@@ -156,13 +222,13 @@ class BoardModel:
         self.firmware = None
         self._boot_done_at = None
         self._hang_until = None
-        self.plant.apply((0,) * self.plant.channels)
+        self.pins.apply((0,) * self.board_channels)
 
     def _do_reset(self, at: float, cause: ResetCause) -> None:
         self._step_plant(at)
         self.firmware = None
         self._hang_until = None
-        self.plant.apply((0,) * self.plant.channels)
+        self.pins.apply((0,) * self.board_channels)
         self._reset_cause = int(cause)
         self._boot_done_at = at + self.params.board.boot_delay_s
         key = {
@@ -182,10 +248,19 @@ class BoardModel:
         elapsed_us = (board_us - b.clock_start_us) / (1.0 + b.clock_ppm * 1e-6)
         return self._sketch_start + elapsed_us * 1e-6
 
+    def board_time_at(self, t: float) -> int | None:
+        """This board's clock (µs, unwrapped) at true time ``t``; None while no sketch runs."""
+        return None if self.firmware is None else self._board_us(t)
+
+    @property
+    def _plant_time(self) -> float:
+        return self._plant_clock.t
+
     def _step_plant(self, t: float) -> None:
-        if t > self._plant_time:
-            self.plant.step(t - self._plant_time)
-            self._plant_time = t
+        clock = self._plant_clock
+        if t > clock.t:
+            self.plant.step(t - clock.t)
+            clock.t = t
 
     def _sync_plant(self) -> None:
         self._step_plant(self._now)
@@ -249,11 +324,11 @@ class BoardModel:
         self._sketch_start = at
         self.boots += 1
         self.firmware = Firmware(
-            self.plant,
+            self.pins,
             build_id=self.params.board.build_id,
             reset_cause=self._reset_cause,
             start_us=self.params.board.clock_start_us,
-            channels=self.plant.channels,
+            channels=self.board_channels,
         )
         self.firmware.start()
         self._collect()

@@ -3,13 +3,16 @@
 Methods (params → result):
 
 * ``get_truth`` → ``{"positions_mm": [C], "cable_lengths_mm": [C], "arcs": [[s, kappa, phi]×N],
-  "tip_transform": 4×4 (m), "tip_position_m": [3], "board_time_us": int|null, "time_s": float}``
+  "tip_transform": 4×4 (m), "tip_position_m": [3], "board_time_us": int|null, "time_s": float,
+  "boards": [{"board", "board_time_us", "clock_ppm", "clock_start_us", "channel_count",
+  "pty", "link"}]}`` (``boards``: every board's clock at the same true instant)
 * ``inject_fault`` :class:`~cablectl.emulator.faults.FaultSpec` (``{"kind": ..., "channel"?,
   "rate"?, "direction"?, "count"?, "loss_fraction"?, "drift_mm_s"?, "duration_s"?}``)
   → ``{"faults": active faults, "port": port info}``
 * ``clear_faults`` → ``{"faults": active faults}`` (a pulled cable stays pulled: use ``replug``)
-* ``unplug`` / ``replug`` → port info ``{"plugged", "pty", "link", "plugs"}``
-* ``reset`` → port info (press the board's reset button: it reboots, cause EXTERNAL)
+* ``unplug`` / ``replug`` ``{"board"?: B}`` → port info ``{"plugged", "pty", "link", "plugs"}``
+* ``reset`` ``{"board"?: B}`` → port info (press the board's reset button: it reboots, cause
+  EXTERNAL)
 * ``set_positions`` ``{"positions_mm": [C]}`` → truth (teleport the rods, for test set-up)
 * ``get_stats`` → board, decoder and link counters (see :meth:`BoardModel.stats`)
 """
@@ -27,7 +30,49 @@ from cablectl.errors import UsageError
 from cablectl.protocol import MAX_CHANNELS, ResetCause
 from cablectl.rpc import ClientContext, Dispatcher, ErrorCode, NoParams, RpcServer, serve_unix
 
-__all__ = ["SetPositions", "build_control_dispatcher", "port_info", "serve_control"]
+__all__ = [
+    "BoardParam",
+    "SetPositions",
+    "board_info",
+    "build_control_dispatcher",
+    "port_info",
+    "serve_control",
+]
+
+
+class BoardParam(BaseModel):
+    """Params of ``unplug``/``replug``/``reset``: which board (default 0)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    board: int = Field(default=0, ge=0, le=15)
+
+
+def _board(emu: Emulator[Any], board: int) -> Emulator[Any]:
+    boards = emu.boards
+    if board >= len(boards):
+        raise UsageError(f"board {board}: the robot has {len(boards)} board(s)")
+    return boards[board]
+
+
+def board_info(emu: Emulator[Any]) -> list[dict[str, Any]]:
+    """Every board: its clock now (all at one true instant), clock parameters and port."""
+    times = emu.board_times_us()
+    out = []
+    for b, (e, t) in enumerate(zip(emu.boards, times, strict=True)):
+        host: Any = e.host if e.plugged else None
+        out.append(
+            {
+                "board": b,
+                "board_time_us": t,
+                "clock_ppm": e.params.board.clock_ppm,
+                "clock_start_us": e.params.board.clock_start_us,
+                "channel_count": e.board.board_channels,
+                "pty": host if isinstance(host, str) else None,
+                "link": e.link_path,
+            }
+        )
+    return out
 
 
 class SetPositions(BaseModel):
@@ -58,7 +103,9 @@ def build_control_dispatcher(emu: Emulator[Any]) -> Dispatcher:
 
     @dispatcher.method("get_truth")
     async def get_truth(params: NoParams, ctx: ClientContext) -> dict[str, Any]:
-        return emu.truth().as_dict()
+        result = emu.truth().as_dict()
+        result["boards"] = board_info(emu)
+        return result
 
     @dispatcher.method("inject_fault")
     async def inject_fault(params: FaultSpec, ctx: ClientContext) -> dict[str, Any]:
@@ -71,19 +118,22 @@ def build_control_dispatcher(emu: Emulator[Any]) -> Dispatcher:
         return {"faults": emu.board.active_faults()}
 
     @dispatcher.method("unplug")
-    async def unplug(params: NoParams, ctx: ClientContext) -> dict[str, Any]:
-        await emu.unplug()
-        return port_info(emu)
+    async def unplug(params: BoardParam, ctx: ClientContext) -> dict[str, Any]:
+        board = _board(emu, params.board)
+        await board.unplug()
+        return port_info(board)
 
     @dispatcher.method("replug")
-    async def replug(params: NoParams, ctx: ClientContext) -> dict[str, Any]:
-        await emu.replug()
-        return port_info(emu)
+    async def replug(params: BoardParam, ctx: ClientContext) -> dict[str, Any]:
+        board = _board(emu, params.board)
+        await board.replug()
+        return port_info(board)
 
     @dispatcher.method("reset")
-    async def reset(params: NoParams, ctx: ClientContext) -> dict[str, Any]:
-        emu.board.reset(emu.now(), ResetCause.EXTERNAL)
-        return port_info(emu)
+    async def reset(params: BoardParam, ctx: ClientContext) -> dict[str, Any]:
+        board = _board(emu, params.board)
+        board.board.reset(emu.now(), ResetCause.EXTERNAL)
+        return port_info(board)
 
     @dispatcher.method("set_positions")
     async def set_positions(params: SetPositions, ctx: ClientContext) -> dict[str, Any]:

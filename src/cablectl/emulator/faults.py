@@ -67,8 +67,17 @@ class FaultSpec(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     kind: FaultKind
-    channel: int | None = Field(default=None, ge=0, le=5)
-    other_channel: int | None = Field(default=None, ge=0, le=5)
+    channel: int | None = Field(
+        default=None, ge=0, le=15, description="the robot's cable (axis) index"
+    )
+    other_channel: int | None = Field(default=None, ge=0, le=15)
+    board: int = Field(
+        default=0,
+        ge=0,
+        le=15,
+        description="which board a link or board fault (corrupt, drop, garbage, silent, hang, "
+        "unplug, replug) hits, for a robot of several boards",
+    )
     rate: float | None = Field(default=None, ge=0.0, le=1.0)
     direction: LinkDirection | None = None
     count: int = Field(default=64, ge=0, le=65536)

@@ -188,8 +188,9 @@ class EmulatorParams:
     geometry: RobotGeometry = field(default_factory=RobotGeometry)
     """The drawing the robot is built to (the build errors are applied to it)."""
     robot: RobotDescription | None = None
-    """A robot description to build instead of ``geometry`` (any segments and cables: one
-    board channel per cable, its actuator map's channel); None: today's two-segment robot."""
+    """A robot description to build instead of ``geometry`` (any segments and cables, each
+    on its actuator map's board and channel: :mod:`cablectl.emulator.group`); None: today's
+    two-segment robot."""
     max_physics_step_s: float = 0.005
     """Longest physics integration step (the speed lag is integrated exactly within a step;
     the step bounds the error of the load model, end stops and backlash)."""
@@ -202,7 +203,7 @@ class EmulatorParams:
 
     @property
     def channels(self) -> int:
-        """The board's channel count: one per cable of ``robot``, else the Uno's six."""
+        """The plant's channel count: one per cable of ``robot``, else the Uno's six."""
         return CHANNELS if self.robot is None else self.robot.cable_count
 
     @classmethod
@@ -304,13 +305,14 @@ def _built_holes(geometry: RobotGeometry, rng: random.Random, e: BuildErrorParam
 
 
 def _check_emulated_actuators(robot: RobotDescription, stroke_mm: float) -> None:
-    """The emulated board has one channel per cable, 0 … C-1, and the emulator's stroke."""
-    channels = sorted((c.actuator.board, c.actuator.channel) for c in robot.cables)
-    if channels != [(0, i) for i in range(robot.cable_count)]:
-        raise ConfigError(
-            f"the emulator drives one board with channels 0…{robot.cable_count - 1}, one per "
-            f"cable; {robot.name!r} maps its cables to (board, channel) {channels}"
-        )
+    """Every cable on a board channel that board has, and the emulator's stroke."""
+    for b in range(robot.board_count):
+        have = robot.board_spec(b).channel_count
+        if robot.channels_used(b) > min(have, MAX_CHANNELS):
+            raise ConfigError(
+                f"board {b} has {have} channels; {robot.name!r} wires a cable to channel "
+                f"{robot.channels_used(b) - 1} of it"
+            )
     for c in robot.cables:
         a = c.actuator
         if a.min_mm != 0.0 or a.stroke_mm != stroke_mm:
@@ -318,8 +320,6 @@ def _check_emulated_actuators(robot: RobotDescription, stroke_mm: float) -> None
                 f"cable {c.name!r}: the emulator's actuators travel 0…{stroke_mm:g} mm, its "
                 f"actuator map {a.min_mm:g}…{a.min_mm + a.stroke_mm:g} mm"
             )
-    if len(channels) > MAX_CHANNELS:
-        raise ConfigError(f"a board has at most {MAX_CHANNELS} channels")
 
 
 def _built_description(

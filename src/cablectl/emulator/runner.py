@@ -28,13 +28,14 @@ import collections
 import contextlib
 import enum
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, Generic, Protocol, Self, TypeVar, runtime_checkable
 
 import structlog
 
 from cablectl.emulator.board import BoardModel
 from cablectl.emulator.faults import FaultKind, FaultSpec, apply_board_fault, fault_from_kwargs
+from cablectl.emulator.group import build_boards
 from cablectl.emulator.params import EmulatorParams
 from cablectl.emulator.truth import Truth
 from cablectl.errors import LinkError, UsageError
@@ -189,9 +190,16 @@ class Emulator(Generic[HostT]):
         yields_per_tick: int = 1,
         lockstep_timeout_s: float | None = None,
         board: BoardModel | None = None,
+        leader: Emulator[Any] | None = None,
     ) -> None:
         self.params = board.params if board is not None else params or EmulatorParams()
-        self.clock = ClockMode(clock)
+        self.clock: ClockMode = ClockMode(clock) if leader is None else leader.clock
+        #: Another board of the same robot whose clock this one runs on (None: its own).
+        self._leader = leader
+        #: The robot's other boards, which run on this one's clock (board 1 first).
+        self.followers: list[Emulator[Any]] = []
+        if leader is not None:
+            leader.followers.append(self)
         if speed <= 0 or tick_s <= 0 or yields_per_tick < 1:
             raise UsageError("need speed > 0, tick_s > 0 and yields_per_tick >= 1")
         self.speed = speed if self.clock is ClockMode.PACED else 1.0
@@ -208,7 +216,14 @@ class Emulator(Generic[HostT]):
         self._rx = asyncio.Event()
         #: The device: the model board, or another backend (e.g. the firmware in simavr,
         #: :class:`~cablectl.emulator.simavr.SimavrBoard`), created unpowered.
-        self.board = board if board is not None else BoardModel(self.params, 0.0, powered=False)
+        if board is None:
+            built = build_boards(self.params)
+            if len(built) > 1:
+                raise UsageError(
+                    f"the robot is wired to {len(built)} boards: use Emulator.group (a port each)"
+                )
+            board = built[0]
+        self.board = board
         self._ports = ports
         self._stream: ByteStream | None = None
         self._host: HostT | None = None
@@ -256,6 +271,43 @@ class Emulator(Generic[HostT]):
         """An emulator on a pty; ``host`` is the slave path, ``link`` a stable symlink to it."""
         return Emulator(params, PtyPortFactory(link), **kwargs)
 
+    @classmethod
+    def group(
+        cls,
+        params: EmulatorParams,
+        *,
+        links: Sequence[str | os.PathLike[str] | None] | None = None,
+        boards: Sequence[BoardModel] | None = None,
+        **kwargs: Any,
+    ) -> Emulator[str]:
+        """Every board of ``params.robot`` on a pty each, on one plant and one clock.
+
+        Returns board 0's emulator (the *leader*: it keeps the clock; ``followers`` are the
+        others, board 1 first); ``links`` are the boards' stable symlinks. On the FAST clock
+        the leader advances every board together, one tick at a time, and waits for the
+        host's answer to its own (the primary's) telemetry: the host's cycle steps on the
+        primary's samples and writes every board's command then. ``boards``: the boards to
+        serve (default :func:`~cablectl.emulator.group.build_boards`: the model firmware).
+        """
+        boards = list(boards) if boards is not None else build_boards(params)
+        names = list(links) if links is not None else [None] * len(boards)
+        if len(names) != len(boards):
+            raise UsageError(f"{len(boards)} boards need {len(boards)} links, got {len(names)}")
+        leader = Emulator(None, PtyPortFactory(names[0]), board=boards[0], **kwargs)
+        for board, link in zip(boards[1:], names[1:], strict=True):
+            Emulator(None, PtyPortFactory(link), board=board, leader=leader, **kwargs)
+        return leader
+
+    @property
+    def boards(self) -> list[Emulator[Any]]:
+        """This board's emulator and its followers' (board 0 first)."""
+        return [self, *self.followers]
+
+    def board_times_us(self) -> list[int | None]:
+        """Every board's clock (µs, unwrapped) at one true instant, now (board 0 first)."""
+        now = self.now()
+        return [e.board.board_time_at(now) for e in self.boards]
+
     # ------------------------------------------------------------------ lifecycle
 
     @property
@@ -277,6 +329,8 @@ class Emulator(Generic[HostT]):
 
     def now(self) -> float:
         """Emulated time in seconds since :meth:`start`."""
+        if self._leader is not None:
+            return self._leader.now()
         if self.clock is ClockMode.FAST:
             return self._fast_now
         loop = asyncio.get_running_loop()
@@ -300,11 +354,18 @@ class Emulator(Generic[HostT]):
         if self.clock is ClockMode.REALTIME and isinstance(self.board, FreeRunningBoard):
             self._board_fd = self.board.run_free()
         host = self._plug()
-        self._main = asyncio.create_task(self._run(), name="emulator-clock")
+        if self._leader is None or self.clock is not ClockMode.FAST:
+            # a follower on the FAST clock is advanced by its leader, in the leader's passes
+            self._main = asyncio.create_task(self._run(), name="emulator-clock")
+        for follower in self.followers:
+            await follower.start()
         return host
 
     async def stop(self) -> None:
-        """Stop serving, close the port and remove any symlink."""
+        """Stop serving, close the port and remove any symlink (every follower's too)."""
+        for follower in self.followers:
+            if follower._running:
+                await follower.stop()
         self._running = False
         for task in (self._main, self._reader):
             if task is not None:
@@ -438,6 +499,9 @@ class Emulator(Generic[HostT]):
                         self._send(self.board.receive(pending, advanced_to))
                 self._rx.clear()
             self._send(self.board.advance(now))
+            for follower in self.followers:
+                if follower._main is None:
+                    follower._follow(now, advanced_to)
             advanced_to = now
             if self.clock is not ClockMode.FAST:
                 # where the board is: a free-running one may be behind the emulated clock;
@@ -479,11 +543,25 @@ class Emulator(Generic[HostT]):
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self._wake.wait(), wait_s / self.speed)
 
+    def _follow(self, now: float, pending_at: float) -> None:
+        """A follower on the FAST clock, in its leader's pass: what the host sent reaches the
+        board (at ``pending_at``, the pass before), then the board runs up to ``now``."""
+        stream = self._stream
+        if stream is not None and not stream.is_closed:
+            with contextlib.suppress(LinkError):
+                pending = stream.read_nowait()
+                if pending:
+                    self._send(self.board.receive(pending, pending_at))
+        self._send(self.board.advance(now))
+
     # ------------------------------------------------------------------ control
 
     def truth(self) -> Truth:
         """The robot's true state now."""
-        self._send(self.board.advance(self.now()))
+        now = self.now()
+        self._send(self.board.advance(now))
+        for follower in self.followers:
+            follower._send(follower.board.advance(now))
         return self.board.truth()
 
     def stats(self) -> dict[str, Any]:
@@ -498,6 +576,8 @@ class Emulator(Generic[HostT]):
         stream = self._stream
         if isinstance(stream, PtyMasterStream):
             stats["pty_tx_dropped"] = stream.tx_dropped
+        if self.followers:
+            stats["boards"] = [e.stats() for e in self.followers]
         return stats
 
     async def inject_fault(self, spec: FaultSpec | str | FaultKind, **fields: Any) -> None:
@@ -506,6 +586,12 @@ class Emulator(Generic[HostT]):
             spec = fault_from_kwargs(spec, **fields)
         elif fields:
             raise UsageError("give either a FaultSpec or a kind with fields, not both")
+        if spec.board and spec.kind in _BOARD_KINDS:
+            boards = self.boards
+            if spec.board >= len(boards):
+                raise UsageError(f"board {spec.board}: the robot has {len(boards)} board(s)")
+            await boards[spec.board].inject_fault(spec.model_copy(update={"board": 0}))
+            return
         if spec.kind is FaultKind.UNPLUG:
             await self.unplug()
         elif spec.kind is FaultKind.REPLUG:
@@ -518,6 +604,20 @@ class Emulator(Generic[HostT]):
         """Repair every injected board and link fault (a pulled cable stays pulled)."""
         self._send(self.board.advance(self.now()))  # what happened before, under the fault
         self.board.clear_faults()
+        for follower in self.followers:
+            follower.clear_faults()
+
+
+_BOARD_KINDS = {
+    FaultKind.CORRUPT,
+    FaultKind.DROP,
+    FaultKind.GARBAGE,
+    FaultKind.SILENT,
+    FaultKind.HANG,
+    FaultKind.UNPLUG,
+    FaultKind.REPLUG,
+}
+"""Faults of one board or its link (the others are the shared plant's, by cable)."""
 
 
 class RealtimeMeter:

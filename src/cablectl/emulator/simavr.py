@@ -40,7 +40,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from cablectl.emulator.board import BoardModel
+from cablectl.emulator.board import BoardModel, ChannelPins, PlantClock
 from cablectl.emulator.firmware import BoardState, Firmware
 from cablectl.emulator.params import ADC_COUNTS_MAX, EmulatorParams
 from cablectl.emulator.plant import Plant
@@ -427,6 +427,59 @@ class SimrunProcess:
                 SimrunProcess._open = None
 
 
+class _SensorsView:
+    """A board's SoftPots of a shared plant: its channel k is cable ``cables[k]``."""
+
+    def __init__(self, sensors: Any, cables: tuple[int, ...]) -> None:
+        self._sensors = sensors
+        self._cables = cables
+
+    @property
+    def params(self) -> Any:
+        """The SoftPot figures."""
+        return self._sensors.params
+
+    def wiper_fraction(self, channel: int, position_mm: float) -> float:
+        """Cable ``cables[channel]``'s wiper voltage as a fraction of the supply."""
+        return float(self._sensors.wiper_fraction(self._cables[channel], position_mm))
+
+
+class _ActuatorsView:
+    """A board's actuators of a shared plant, in its channel order."""
+
+    def __init__(self, actuators: Any, cables: tuple[int, ...]) -> None:
+        self._actuators = actuators
+        self._cables = cables
+
+    @property
+    def positions_mm(self) -> tuple[float, ...]:
+        """Its cables' rod positions, mm."""
+        rods = self._actuators.positions_mm
+        return tuple(rods[c] for c in self._cables)
+
+    @property
+    def speeds_mm_s(self) -> tuple[float, ...]:
+        """Its cables' drive speeds, mm/s."""
+        speeds = self._actuators.speeds_mm_s
+        return tuple(speeds[c] for c in self._cables)
+
+
+class CablesView:
+    """One board's part of a robot's plant (several boards), as the sketch in simavr sees a
+    plant: channel k is cable ``cables[k]`` (channels 0 … k−1 used, the rest spare inputs);
+    its outputs go through the board's :class:`~cablectl.emulator.board.ChannelPins`."""
+
+    def __init__(self, plant: Plant, cables: tuple[int, ...], pins: ChannelPins) -> None:
+        self.channels = len(cables)
+        self.sensors = _SensorsView(plant.sensors, cables)
+        self.actuators = _ActuatorsView(plant.actuators, cables)
+        self._pins = pins
+
+    def apply(self, motor_duty: Sequence[int]) -> None:
+        """The board's duties onto its cables."""
+        self._pins.apply(motor_duty)
+
+
 class SimavrFirmware(Firmware):
     """One run of the real sketch in simavr, seen through the interface of :class:`Firmware`.
 
@@ -437,7 +490,7 @@ class SimavrFirmware(Firmware):
     def __init__(
         self,
         sim: SimrunProcess,
-        plant: Plant,
+        plant: Plant | CablesView,
         params: EmulatorParams,
         *,
         reset_cause: int,
@@ -448,7 +501,11 @@ class SimavrFirmware(Firmware):
         priority: str = "nice",
     ) -> None:
         super().__init__(
-            plant, build_id=0, reset_cause=reset_cause, start_us=start_us, channels=sim.channels
+            plant,  # type: ignore[arg-type]  # only its apply() is used by Firmware's base
+            build_id=0,
+            reset_cause=reset_cause,
+            start_us=start_us,
+            channels=sim.channels,
         )
         self.realtime = realtime
         """The sketch runs by itself in real time (simrun's thread), not stepped in lockstep."""
@@ -657,6 +714,10 @@ class SimavrBoard(BoardModel):
         powered: bool = True,
         simrun: Path | None = None,
         bootloader: str = "none",
+        plant: Plant | None = None,
+        pins: ChannelPins | None = None,
+        plant_clock: PlantClock | None = None,
+        cables: Sequence[int] | None = None,
     ) -> None:
         params = params or EmulatorParams()
         self.priority = os.environ.get("CABLECTL_SIMAVR_PRIORITY", "fifo")
@@ -673,7 +734,18 @@ class SimavrBoard(BoardModel):
         self.sim.bootloader(bootloader)
         self.realtime = False
         """The sketch runs in real time by itself (:meth:`run_free`), else in lockstep."""
-        super().__init__(params, now, powered=powered)
+        self._view: CablesView | None = None
+        if pins is not None and plant is not None and cables is not None:
+            if pins.channels != self.sim.channels:
+                self.sim.close()
+                raise UsageError(
+                    f"the sketch {elf} drives {self.sim.channels} channels; this board of the "
+                    f"robot has {pins.channels}"
+                )
+            self._view = CablesView(plant, tuple(cables), pins)
+        super().__init__(
+            params, now, powered=powered, plant=plant, pins=pins, plant_clock=plant_clock
+        )
 
     def run_free(self) -> int:
         """From the next sketch start on, let simavr run the sketch in real time by itself.
@@ -734,7 +806,7 @@ class SimavrBoard(BoardModel):
         self.boots += 1
         fw = SimavrFirmware(
             self.sim,
-            self.plant,
+            self.plant if self._view is None else self._view,
             self.params,
             reset_cause=self._reset_cause,
             start_us=self.params.board.clock_start_us,

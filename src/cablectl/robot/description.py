@@ -9,6 +9,10 @@ One frozen model, loaded from TOML, says everything about a robot that the softw
   ``{radius_m, angle_rad | angle_deg}`` per segment from the base up to the one it ends on,
   the angle measured in that segment's no-twist frame), an optional length offset, and its
   ``[cables.actuator]``: board, channel, sign, zero, stroke and end-stop margin (mm);
+* optional ``[[boards]]``, board 0 first: the hardware the actuators are wired to (``model``
+  ``"uno"``, 6 channels; ``"mega2560"``, 12; ``"model"``, the emulator's model board of
+  ``channels`` channels) and, for the emulator, its clock's offset and drift; omitted: one
+  model board per ``board`` number the cables name, with as many channels as they use;
 * optional ``[mechanics]``: what a calibration from motion capture adds beyond the geometry
   (base pose of the tracker frame, the marker offset, per-cable slack and hysteresis).
 
@@ -31,10 +35,12 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from cablectl.errors import ConfigError
 
 __all__ = [
+    "BOARD_MODELS",
     "MAX_SEGMENTS",
     "MODEL_BASES",
     "MODEL_OPTIONS",
     "ActuatorMap",
+    "BoardSpec",
     "CableHole",
     "CableMechanics",
     "CableSpec",
@@ -139,6 +145,44 @@ class ActuatorMap(BaseModel):
             self.min_mm + self.end_stop_margin_mm,
             self.min_mm + self.stroke_mm - self.end_stop_margin_mm,
         )
+
+
+BOARD_MODELS: dict[str, int | None] = {"uno": 6, "mega2560": 12, "model": None}
+"""Board models and their channel counts (None: as many as ``channels`` says)."""
+
+
+class BoardSpec(BaseModel):
+    """One board of the robot: its model, channel count and (emulator) clock error."""
+
+    model_config = _FROZEN
+
+    model: Literal["uno", "mega2560", "model"] = "model"
+    channels: int | None = Field(
+        default=None, ge=1, le=16, description="the model's count if omitted (uno 6, mega 12)"
+    )
+    name: str = Field(default="", description="metadata: e.g. the board's udev name")
+    clock_offset_us: int = Field(
+        default=0, ge=0, lt=2**32, description="emulator only: micros() at its sketch start"
+    )
+    clock_ppm: float = Field(
+        default=0.0, gt=-1e4, lt=1e4, description="emulator only: its clock's rate error, ppm"
+    )
+
+    @model_validator(mode="after")
+    def _channels_of_model(self) -> BoardSpec:
+        fixed = BOARD_MODELS[self.model]
+        if fixed is None and self.channels is None:
+            raise ValueError('a "model" board needs its channel count (channels = N)')
+        if fixed is not None and self.channels not in (None, fixed):
+            raise ValueError(f"an {self.model} has {fixed} channels, not {self.channels}")
+        return self
+
+    @property
+    def channel_count(self) -> int:
+        """How many channels the board has."""
+        count = BOARD_MODELS[self.model] if self.channels is None else self.channels
+        assert count is not None  # checked by the validator
+        return count
 
 
 class CableSpec(BaseModel):
@@ -249,6 +293,9 @@ class RobotDescription(BaseModel):
     name: str = Field(default="robot", min_length=1)
     segments: tuple[SegmentSpec, ...] = Field(min_length=1, max_length=MAX_SEGMENTS)
     cables: tuple[CableSpec, ...] = Field(min_length=3)
+    boards: tuple[BoardSpec, ...] = Field(
+        default=(), max_length=16, description="board 0 first; omitted: implied by the cables"
+    )
     mechanics: Mechanics = Mechanics()
 
     @field_validator("cables")
@@ -296,6 +343,24 @@ class RobotDescription(BaseModel):
                     f"the holes of the cables ending on segment {j} lie on one line: "
                     "their lengths cannot tell every bend apart"
                 )
+        used = sorted({c.actuator.board for c in self.cables})
+        if used != list(range(len(used))):
+            raise ValueError(
+                f"the cables name boards {used}: number the boards 0, 1, ... without a gap "
+                "(every board drives at least one cable)"
+            )
+        if self.boards:
+            if len(self.boards) != len(used):
+                raise ValueError(
+                    f"[[boards]] lists {len(self.boards)} boards but the cables use {len(used)}"
+                )
+            for b, spec in enumerate(self.boards):
+                need = self.channels_used(b)
+                if need > spec.channel_count:
+                    raise ValueError(
+                        f"board {b} ({spec.model}, {spec.channel_count} channels): its cables "
+                        f"use channel {need - 1}"
+                    )
         ratio = self.mechanics.log10_stiffness_ratio
         if ratio and len(ratio) != n:
             raise ValueError(
@@ -318,6 +383,23 @@ class RobotDescription(BaseModel):
     def cable_count(self) -> int:
         """Number of cables C."""
         return len(self.cables)
+
+    @property
+    def board_count(self) -> int:
+        """Number of boards the actuators are wired to."""
+        return 1 + max(c.actuator.board for c in self.cables)
+
+    def channels_used(self, board: int) -> int:
+        """How many channels of ``board`` the cables need: its highest channel + 1."""
+        return 1 + max(
+            (c.actuator.channel for c in self.cables if c.actuator.board == board), default=-1
+        )
+
+    def board_spec(self, board: int) -> BoardSpec:
+        """The ``[[boards]]`` entry of ``board``, or a model board of the channels used."""
+        if self.boards:
+            return self.boards[board]
+        return BoardSpec(model="model", channels=self.channels_used(board))
 
     def cable_mechanics(self) -> tuple[CableMechanics, ...]:
         """Per cable its mechanics (defaults when the file gives none)."""
@@ -361,6 +443,8 @@ class RobotDescription(BaseModel):
     def to_toml_str(self) -> str:
         """Serialise to TOML in SI/radian fields (None fields left out)."""
         data = self.model_dump(exclude_none=True)
+        if not data.get("boards"):
+            data.pop("boards", None)
         for seg in data["segments"]:
             if seg.get("sections") is None:
                 seg["sections"] = "continuous"

@@ -119,11 +119,16 @@ async def _board_duties(rig: Rig) -> list[list[int]]:
     return [list(b["applied_duty"] or []) for b in boards]
 
 
-async def _wait_all_zero(rig: Rig, limit_s: float = 1.0) -> float:
-    """Emulated seconds until every output of every board is zero (or the limit)."""
+async def _wait_stopped(rig: Rig, limit_s: float = 2.0) -> float:
+    """Emulated seconds until the move is cancelled and every output of every board is zero.
+
+    (Outputs at zero alone can be the profile waiting for axes whose board went quiet.)
+    """
     start = rig.emulator.now()
     while rig.emulator.now() - start < limit_s:
-        if not any(any(d) for d in await _board_duties(rig)):
+        status = await rig.client.get_status()
+        zero = not any(any(d) for d in await _board_duties(rig))
+        if zero and (status.get("last_move") or {}).get("cancelled"):
             return rig.emulator.now() - start
         await asyncio.sleep(0.002)
     return rig.emulator.now() - start
@@ -142,7 +147,7 @@ async def test_one_board_lost_stops_every_axis_on_both(two_uno_rig: Rig) -> None
     rig = two_uno_rig
     await _moving(rig)
     await rig.emulator.inject_fault("unplug", board=1)
-    stopped_s = await _wait_all_zero(rig)
+    stopped_s = await _wait_stopped(rig)
     positions = rig.emulator.truth().positions_mm
     await rig.sleep_emulated(0.5)
     coasting = max(
@@ -173,7 +178,7 @@ async def test_a_board_reset_stops_both_and_the_estop_reaches_both(two_uno_rig: 
     rig = two_uno_rig
     await _moving(rig)
     rig.emulator.followers[0].board.reset(rig.emulator.now())  # board 1's reset button
-    stopped_s = await _wait_all_zero(rig)
+    stopped_s = await _wait_stopped(rig)
     print(f"board 1 reset mid-move: every output zero {stopped_s:.3f} s later")
     assert stopped_s < 0.3
     status = await rig.client.get_status()

@@ -224,11 +224,12 @@ class RealtimeStats:
 class SimrunProcess:
     """One simulated MCU with the ELF loaded: simrun's command lines (see simrun.c) as methods.
 
-    In-process through ctypes; the library holds one MCU, so one instance may be open at a time.
+    In-process through ctypes. The library holds one MCU in its globals, so each instance open
+    at the same time (the boards of a robot of several) loads its own copy of it.
     """
 
     _lock = threading.Lock()
-    _open: SimrunProcess | None = None
+    _busy: set[Path] = set()  # noqa: RUF012  (the libraries in use, shared by the class)
 
     def __init__(self, elf: Path, simrun: Path | None = None, *, seed: int = 0) -> None:
         self.elf = Path(elf)
@@ -237,7 +238,14 @@ class SimrunProcess:
         self._spin = _elf_symbol(self.elf, _SPIN_SYMBOL)
         self._loop = _elf_symbol(self.elf, _LOOP_SYMBOL)
         self._micros_addr = _elf_symbol(self.elf, "timer0_overflow_count") & 0xFFFF
-        lib = ctypes.CDLL(str(simrun or build_simrun()))
+        with SimrunProcess._lock:
+            self._lib_path = _free_library(Path(simrun or build_simrun()))
+            SimrunProcess._busy.add(self._lib_path)
+        try:
+            lib = ctypes.CDLL(str(self._lib_path))
+        except OSError:
+            self._release()
+            raise
         lib.simrun_open.argtypes = [ctypes.c_char_p]
         lib.simrun_open.restype = ctypes.c_int
         lib.simrun_command.argtypes = [ctypes.c_char_p]
@@ -248,12 +256,9 @@ class SimrunProcess:
         lib.simrun_rt_fd.restype = ctypes.c_int
         lib.simrun_rt_now_us.argtypes = []
         lib.simrun_rt_now_us.restype = ctypes.c_ulonglong
-        with SimrunProcess._lock:
-            if SimrunProcess._open is not None:
-                raise UsageError("one firmware board per process: close the other one first")
-            if lib.simrun_open(str(self.elf).encode()) != 0:
-                raise UsageError(f"simavr cannot load {self.elf}")
-            SimrunProcess._open = self
+        if lib.simrun_open(str(self.elf).encode()) != 0:
+            self._release()
+            raise UsageError(f"simavr cannot load {self.elf}")
         self._lib: ctypes.CDLL | None = lib
         self.t_us = 0
         info = json.loads(self._cmd("info")[0])
@@ -423,8 +428,27 @@ class SimrunProcess:
         lib, self._lib = self._lib, None
         if lib is not None:
             lib.simrun_close()
-            with SimrunProcess._lock:
-                SimrunProcess._open = None
+            self._release()
+
+    def _release(self) -> None:
+        with SimrunProcess._lock:
+            SimrunProcess._busy.discard(self._lib_path)
+
+
+def _free_library(path: Path) -> Path:
+    """``path``, or a copy of it beside it that no open instance uses (a copy loads with
+    globals of its own: another MCU). Call with the class lock held."""
+    k = 0
+    while True:
+        candidate = path if k == 0 else path.with_name(f"{path.stem}.{k}{path.suffix}")
+        if candidate not in SimrunProcess._busy:
+            break
+        k += 1
+    if k and not candidate.exists():
+        tmp = candidate.with_name(f".{candidate.name}.{os.getpid()}")
+        shutil.copyfile(path, tmp)
+        os.replace(tmp, candidate)
+    return candidate
 
 
 class _SensorsView:

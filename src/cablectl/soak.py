@@ -48,7 +48,8 @@ WAIT_EXTRA_S = 30.0
 
 def bench_calibration(seed: int, robot: RobotDescription | None = None) -> Calibration:
     """Each SoftPot track of the seed's built robot, fitted noise-free (a bench calibration)."""
-    return track_calibration(Plant(EmulatorParams(seed=seed, robot=robot)).sensors)
+    plant = Plant(EmulatorParams(seed=seed, robot=robot))
+    return track_calibration(plant.sensors, plant.channels)
 
 
 def random_shape(

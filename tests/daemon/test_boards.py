@@ -325,16 +325,24 @@ async def test_estop_and_clear_go_to_every_board(two_unos: Rig) -> None:
     assert all(any(isinstance(m, Clear) for m in b.received) for b in rig.ends)
 
 
-async def test_a_board_watchdog_fault_stops_all_and_an_estop_on_one_holds_all(
+async def test_a_board_watchdog_zeroes_all_a_reset_stops_all_an_estop_on_one_holds_all(
     two_unos: Rig,
 ) -> None:
     rig = two_unos
     for _ in range(3):
         await _cycle(rig)
-    rig.ends[1].send(Fault(FaultCode.WATCHDOG, Fault.BOARD_CHANNEL, 0, 0))
+    assert any(rig.ends[0].motors()[-1].duty)
+    rig.ends[1].send(Fault(FaultCode.WATCHDOG, Fault.BOARD_CHANNEL, 100, 0))
+    await _settle()
+    assert rig.ends[0].motors()[-1].duty == (0,) * 6  # board 0 zeroed with board 1
+    assert rig.driver.faults[-1][1] == "board 1 (board 1) (every board zeroed)"
+    assert rig.driver.stops == []  # the move goes on at the next sample, all boards together
+    await _cycle(rig)
+    assert any(rig.ends[0].motors()[-1].duty)
+    rig.ends[1].send(Fault(FaultCode.HW_RESET, Fault.BOARD_CHANNEL, 0, 0))
     await _settle()
     assert rig.driver.stops
-    assert "board 1" in rig.driver.stops[0]
+    assert "HW_RESET on board 1" in rig.driver.stops[0]
     rig.ends[1].send(Fault(FaultCode.ESTOP_BUTTON, Fault.BOARD_CHANNEL, 0, 0))
     await _settle()
     await _settle()

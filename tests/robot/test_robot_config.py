@@ -11,6 +11,7 @@ import pytest
 from cablectl.cli.client import arc_pairs
 from cablectl.cli.daemon import load_config
 from cablectl.control import AxisGeometry, AxisMap
+from cablectl.daemon.app import Daemon
 from cablectl.daemon.config import DaemonConfig
 from cablectl.daemon.wiring import Wiring
 from cablectl.errors import ConfigError, UsageError
@@ -105,8 +106,11 @@ TWO_UNOS = ROBOTS / "cablectl-3seg-2uno.toml"
 
 
 def test_a_robot_on_two_boards_needs_a_port_for_each() -> None:
+    unported = DaemonConfig.from_toml(f'robot_file = "{TWO_UNOS}"\n')  # --port may follow
     with pytest.raises(ConfigError, match=r"link.ports needs one serial device per board"):
-        DaemonConfig.from_toml(f'robot_file = "{TWO_UNOS}"\n')
+        unported.require_ports()
+    with pytest.raises(ConfigError, match=r"link.ports needs one serial device per board"):
+        Daemon(unported)
     with pytest.raises(ConfigError, match=r"names 3 ports"):
         DaemonConfig.from_toml(
             f'robot_file = "{TWO_UNOS}"\n[link]\nports = ["/dev/a", "/dev/b", "/dev/c"]\n'
@@ -115,7 +119,7 @@ def test_a_robot_on_two_boards_needs_a_port_for_each() -> None:
         DaemonConfig.from_toml('[link]\nport = "/dev/a"\nports = ["/dev/b"]\n')
     config = DaemonConfig.from_toml(
         f'robot_file = "{TWO_UNOS}"\n[link]\nports = ["/dev/uno-a", "/dev/uno-b"]\n'
-    )
+    ).require_ports()
     assert [config.link.port_of(b) for b in (0, 1)] == ["/dev/uno-a", "/dev/uno-b"]
     text = config.to_toml()
     assert 'ports = [\n    "/dev/uno-a",' in text or 'ports = ["/dev/uno-a", "/dev/uno-b"]' in text
@@ -132,5 +136,10 @@ def test_cli_port_given_once_per_board(tmp_path: Path) -> None:
     args = argparse.Namespace(config=str(path), port=["/dev/p0", "/dev/p1"], socket=None)
     config = load_config(args)
     assert config.link.ports == ("/dev/p0", "/dev/p1")
+    # a config that names no ports, given them on the command line
+    bare = tmp_path / "bare.toml"
+    bare.write_text(f'robot_file = "{TWO_UNOS}"\n')
+    args = argparse.Namespace(config=str(bare), port=["/dev/p0", "/dev/p1"], socket=None)
+    assert load_config(args).require_ports().link.port_of(1) == "/dev/p1"
     one = load_config(argparse.Namespace(config=None, port=["/dev/ttyUSB3"], socket=None))
     assert (one.link.port, one.link.ports) == ("/dev/ttyUSB3", None)

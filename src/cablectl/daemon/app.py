@@ -48,7 +48,7 @@ class Daemon:
     """One running daemon (also usable in-process, e.g. by tests and the demo)."""
 
     def __init__(self, config: DaemonConfig, *, lower_own_priority: bool = False) -> None:
-        self.config = config.synced()
+        self.config = config.synced().require_ports()
         self.controller = Controller(self.config)
         self.dispatcher, self.subscriptions = build_dispatcher(
             self.controller, max_subscribe_hz=self.config.api.max_subscribe_hz

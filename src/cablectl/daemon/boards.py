@@ -20,8 +20,10 @@
   the primary's sample instant minus the other board's, both on the host clock (µs,
   p50/p99/max): ``boards_summary`` (``get_status.boards``, protocol.md §2.4).
 * **Together**: the loops run only while every board is ready (``state`` is the least
-  advanced board's); a board lost, rebooted or silent, one whose watchdog tripped, or one
-  from which no sample came for ``safety.repeat_hold_ms`` of the primary's clock (a command
+  advanced board's); a board whose command watchdog tripped has every other board zeroed at
+  once (the loops go on at the next sample, every board together, as one board's do after
+  its watchdog); a board lost, rebooted (``HW_RESET``) or silent, or one from which no sample
+  came for ``safety.repeat_hold_ms`` of the primary's clock (a command
   is repeated unchanged that long on a lossy link; a board that reset is silent in its
   bootloader) stops every axis on every board at once (zero duty, the move cancelled);
   e-stop, stop, clear and a new CONFIG go to every board.
@@ -48,8 +50,8 @@ __all__ = ["BoardSet", "DriverSide"]
 
 _log = structlog.get_logger("cablectl.boards")
 
-#: Board faults after which that board's outputs are zero: every other board stops too.
-_STOPS_THE_BOARD = (FaultCode.WATCHDOG, FaultCode.HW_RESET)
+#: Board faults after which the move cannot go on: every axis on every board stops.
+_STOPS_THE_BOARD = (FaultCode.HW_RESET,)
 
 _ORDER = (
     LinkState.DISCONNECTED,
@@ -423,6 +425,12 @@ class BoardSet:
                 where = f"board {b} ({self.names[b]}) channel {channel} (axis {axis})"
             else:
                 where = f"channel {channel} (axis {axis})"
+        if several and self._driving and fault.code == FaultCode.WATCHDOG:
+            # Its outputs are at zero until its next MOTOR: so are every other board's, now.
+            # The loops go on at the next sample, every board together, as one board's do
+            # after its watchdog (a host stall trips every board's at once).
+            self.send_zero()
+            where += " (every board zeroed)"
         self._driver.on_board_fault(fault, where)
         if several and self._driving:
             if fault.code in (FaultCode.ESTOP, FaultCode.ESTOP_BUTTON):

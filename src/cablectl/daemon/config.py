@@ -371,13 +371,6 @@ class DaemonConfig(BaseModel):
         range the actuators' usable travel."""
         robot = self.robot()
         boards = robot.board_count
-        if boards > 1:
-            missing = [b for b in range(boards) if self.link.port_of(b) is None]
-            if missing:
-                raise ConfigError(
-                    f"robot {robot.name!r} is wired to {boards} boards: link.ports needs one "
-                    f"serial device per board (board 0 first); none for board(s) {missing}"
-                )
         if self.link.ports is not None and len(self.link.ports) != boards:
             raise ConfigError(
                 f"link.ports names {len(self.link.ports)} ports but robot {robot.name!r} is "
@@ -400,6 +393,19 @@ class DaemonConfig(BaseModel):
             return self
         control = ControlConfig.model_validate({**self.control.model_dump(), **update})
         return self.model_copy(update={"control": control})
+
+    def require_ports(self) -> DaemonConfig:
+        """Check that every board of the robot has a port (a daemon about to start); return
+        the config. (Not checked at load: ``cablectl daemon --port A --port B`` comes later.)"""
+        robot = self.robot()
+        boards = robot.board_count
+        missing = [b for b in range(boards) if self.link.port_of(b) is None]
+        if boards > 1 and missing:
+            raise ConfigError(
+                f"robot {robot.name!r} is wired to {boards} boards: link.ports needs one "
+                f"serial device per board (board 0 first); none for board(s) {missing}"
+            )
+        return self
 
     def robot(self) -> RobotDescription:
         """The robot this daemon drives: ``robot_file``, or the legacy tables converted.

@@ -135,8 +135,9 @@ class EmulatedPlant:
         return self.plant.actuators.positions_mm
 
 
-def bench_calibration(sensors: WiperTrack) -> Calibration:
-    """Each SoftPot track fitted to its noise-free, unquantised response (0…150 mm).
+def bench_calibration(sensors: WiperTrack, channels: int = 6) -> Calibration:
+    """Each of ``channels`` SoftPot tracks fitted to its noise-free, unquantised response
+    (0…150 mm).
 
     What a bench calibration that averages many dithered readings would give.
     """
@@ -149,7 +150,7 @@ def bench_calibration(sensors: WiperTrack) -> Calibration:
             AxisCalibration.fit(
                 [sensors.wiper_fraction(i, float(p)) * full for p in ref], ref, segments=60
             )
-            for i in range(6)
+            for i in range(channels)
         )
     )
 

@@ -315,6 +315,27 @@ async def test_a_board_lost_stops_every_axis_on_every_board(two_unos: Rig) -> No
     assert len(rig.driver.samples) == stepped  # nothing is stepped while one board is down
 
 
+async def test_a_host_stall_that_reads_the_primarys_backlog_first_stops_nothing(
+    two_unos: Rig,
+) -> None:
+    rig = two_unos
+    for _ in range(5):
+        await _cycle(rig)
+    # the host was off the CPU for 300 ms: both boards' frames waited; board 0's are read first
+    start = rig.clock.t
+    rig.clock.t += 0.3
+    b0, b1 = rig.ends
+    b0.send(*(b0.telemetry(start + 0.005 * k) for k in range(1, 61)))
+    await _settle()
+    b1.send(*(b1.telemetry(start + 0.005 * k - 0.0033) for k in range(1, 61)))
+    await _settle()
+    for _ in range(5):
+        await _cycle(rig)
+    assert rig.driver.stops == []
+    assert rig.driver.downs == []
+    assert any(rig.ends[0].motors()[-1].duty)  # driving on
+
+
 async def test_estop_and_clear_go_to_every_board(two_unos: Rig) -> None:
     rig = two_unos
     assert rig.boards.estop() is True

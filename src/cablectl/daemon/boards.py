@@ -46,12 +46,15 @@ from cablectl.daemon.stats import LatencyRecorder
 from cablectl.daemon.wiring import Wiring
 from cablectl.protocol import BoardConfig, Fault, FaultCode, Identify
 
-__all__ = ["BoardSet", "DriverSide"]
+__all__ = ["QUIET_CONFIRM_CYCLES", "BoardSet", "DriverSide"]
 
 _log = structlog.get_logger("cablectl.boards")
 
 #: Board faults after which the move cannot go on: every axis on every board stops.
 _STOPS_THE_BOARD = (FaultCode.HW_RESET,)
+
+#: A board found quiet at this many primary samples in a row (after the first) stops all.
+QUIET_CONFIRM_CYCLES = 2
 
 _ORDER = (
     LinkState.DISCONNECTED,
@@ -159,6 +162,9 @@ class BoardSet:
         #: Per board: the primary's clock (µs) when its latest sample came (None: none yet).
         self._heard_at_us: list[int | None] = [None] * n
         self._quiet_stopped = [False] * n
+        #: Per board: primary cycles in a row it has been found quiet (a confirmation: after a
+        #: host stall the primary's backlog can be read before this board's).
+        self._quiet_cycles = [0] * n
         #: Per board (the primary's unused): primary instant − this board's, per acted cycle.
         self.skew = [LatencyRecorder(8192) for _ in range(n)]
         #: Cycles not acted on because another board's newest sample was too old.
@@ -303,6 +309,7 @@ class BoardSet:
         self._newest = [None] * len(self.links)
         self._heard_at_us = [None] * len(self.links)
         self._quiet_stopped = [False] * len(self.links)
+        self._quiet_cycles = [0] * len(self.links)
 
     def _ready(self, b: int, identify: Identify) -> None:
         self._ready_boards[b] = True
@@ -332,6 +339,7 @@ class BoardSet:
             primary = self._newest[0]
             self._heard_at_us[b] = None if primary is None else primary.board_time_us
             self._quiet_stopped[b] = False
+            self._quiet_cycles[b] = 0
         self._newest_host_s[b] = time.monotonic() if host is None else host
         if not self._driving:
             return self._zero[b]  # not every board is ready: nothing moves
@@ -368,9 +376,13 @@ class BoardSet:
                 self._heard_at_us[b] = sample.board_time_us if heard is None else heard
                 return self._zero[0]  # no sample of it since it became ready: hold still
             quiet_us = sample.board_time_us - heard
-            if quiet_us > hold_us and not self._quiet_stopped[b]:
-                # counted on the primary's clock (meaningful on any emulator clock): a board
-                # unheard for longer than a command is repeated unchanged stops all of them
+            if quiet_us > hold_us:
+                self._quiet_cycles[b] += 1
+            if self._quiet_cycles[b] > QUIET_CONFIRM_CYCLES and not self._quiet_stopped[b]:
+                # counted on the primary's clock (meaningful on any emulator clock) and
+                # confirmed over a few more of its samples (by then a backlog of this board's
+                # after a host stall has been read): a board unheard for longer than a command
+                # is repeated unchanged stops all of them
                 self._quiet_stopped[b] = True
                 self.send_zero()
                 self._driver.stop_all(

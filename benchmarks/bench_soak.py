@@ -75,7 +75,9 @@ def _spin() -> None:
         pass
 
 
-def _summary(level: int, results: list[dict[str, Any]], wall_s: float, load: float) -> str:
+def _summary(
+    level: int, results: list[dict[str, Any]], wall_s: float, load: float, clock: str = "realtime"
+) -> str:
     moves = [m for r in results for m in r["moves"]]
     ended = [m for m in moves if m["how"] not in ("hang", "no_answer")]
     hows: dict[str, int] = {}
@@ -109,7 +111,7 @@ def _summary(level: int, results: list[dict[str, Any]], wall_s: float, load: flo
         f"  chatter events {chatter}; refused targets {refused}; "
         f"faults latched between moves {len(latched)}"
     )
-    for r in results:
+    for r in results if clock == "realtime" else []:  # emulated time is no host time on fast
         for b in r.get("boards", []):
             c = b["clock"]
             if b["board"] == 0 or c.get("offset_us") is None:
@@ -170,7 +172,7 @@ def main() -> None:
             for p in spinners:
                 p.terminate()
                 p.join()
-        print(_summary(level, results, time.monotonic() - wall, load), flush=True)
+        print(_summary(level, results, time.monotonic() - wall, load, args.clock), flush=True)
         report[str(level)] = results
         failed |= any(m["how"] in ("hang", "no_answer") for r in results for m in r["moves"])
         failed |= any("error" in r for r in results)

@@ -53,7 +53,7 @@ def _worker(args: tuple[int, int, str, bool, int, str | None]) -> dict[str, Any]
     seed, targets, clock, calibrated, rng_seed, robot_file = args
     try:
         return asyncio.run(
-            soak_seed(seed, targets, ClockMode(clock), calibrated, rng_seed, robot_file)
+            soak_seed(seed, targets, ClockMode(clock), calibrated, rng_seed, robot_file=robot_file)
         )
     except (CablectlError, OSError, RuntimeError, TimeoutError) as exc:
         return {"seed": seed, "calibrated": calibrated, "error": repr(exc), "moves": []}

@@ -136,8 +136,7 @@ class EmulatedPlant:
 
 
 def bench_calibration(sensors: WiperTrack, channels: int = 6) -> Calibration:
-    """Each of ``channels`` SoftPot tracks fitted to its noise-free, unquantised response
-    (0…150 mm).
+    """Each SoftPot track (``channels`` of them) fitted to its noise-free response (0…150 mm).
 
     What a bench calibration that averages many dithered readings would give.
     """

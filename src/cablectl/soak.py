@@ -202,6 +202,7 @@ async def soak_seed(
         motion = status.get("motion") or {}
         chatter_status = motion.get("chatter") or {}
         chatter = chatter_status.get("events", [0])
+        boards = status.get("boards") or []
     return {
         "seed": seed,
         "calibrated": calibrated,
@@ -210,4 +211,5 @@ async def soak_seed(
         "latched_between_moves": latched,
         "chatter_events": int(sum(chatter)),
         "chatter": chatter_status,
+        "boards": [{"board": b["board"], "clock": b["clock"]} for b in boards],
     }

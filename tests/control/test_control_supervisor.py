@@ -75,6 +75,30 @@ def test_a_late_move_that_still_gets_closer_is_left_alone() -> None:
     assert t is None
 
 
+@pytest.mark.parametrize(("plan_s", "limit_s"), [(1.0, 20.0), (60.0, 30.0)])
+def test_a_move_that_creeps_on_past_its_deadline_faults_there(
+    plan_s: float, limit_s: float
+) -> None:
+    """Seen in the soak at load 20: host stalls tripped the board's watchdog again and again,
+    each time the axes crept on a little (progress, by the window's measure) and the move ran
+    on 30 s past its plan. The deadline ends it: the plan + 20 s, or + half the plan."""
+    sup = MoveSupervisor()
+    cfg = MonitorConfig()
+    assert limit_s == max(cfg.no_progress_deadline_s, cfg.no_progress_deadline_fraction * plan_s)
+    # 0.1 mm closer every second: more than no_progress_mm per window, never arriving.
+    t, msg, axis = run(
+        sup,
+        lambda t: [0.0, 0.0, 0.0, max(0.5, 30.0 - 0.1 * t), 0.0, 0.0],
+        end_s=plan_s,
+        until_s=plan_s + limit_s + 5.0,
+    )
+    assert t is not None
+    assert plan_s + limit_s <= t <= plan_s + limit_s + 2 * P
+    assert axis == 3
+    assert msg is not None
+    assert f"has not arrived by its limit of {limit_s:g} s" in msg
+
+
 @pytest.mark.parametrize("seed", range(8))
 def test_sensor_noise_is_not_progress(seed: int) -> None:
     # Chattering in place: ±0.3 mm sample to sample (and SoftPot noise) around 2 mm short.

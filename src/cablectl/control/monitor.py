@@ -24,8 +24,9 @@ Two watchers of the whole move beside them:
 - :class:`MoveSupervisor` — **no_progress**: every move ends. Once a move has run past its
   planned end by ``no_progress_grace_s``, it must keep getting closer to its target: an axis
   outside the settle tolerance that has not come ``no_progress_mm`` closer for
-  ``no_progress_window_s`` is a fault. Judged against the plan made at the start, never
-  against a profile that slows down or waits.
+  ``no_progress_window_s`` is a fault, and so is a move that creeps on past its deadline
+  (``no_progress_deadline_s`` past the plan, or ``no_progress_deadline_fraction`` of it).
+  Judged against the plan made at the start, never against a profile that slows down or waits.
 - :class:`ChatterDetector` — sign flips of each axis's commanded duty at the loop rate; a burst
   of ``chatter_flips`` within ``chatter_window_s`` is a chatter event (reported, counted).
 
@@ -90,6 +91,20 @@ class MonitorConfig(BaseModel):
         gt=0,
         description="Past the grace, this long without getting closer to the target is a "
         "no_progress fault, s (the PID's last tenths of a millimetre on a lossy link are slow).",
+    )
+    no_progress_deadline_s: float = Field(
+        default=20.0,
+        gt=0,
+        description="A move still not arrived this long past its planned end (or "
+        "``no_progress_deadline_fraction`` of its plan, if longer) is a no_progress fault "
+        "however it creeps, s: a time-optimal plan at the measured top speed leaves a sound "
+        "robot seconds late, never this (a starved host, a failing actuator).",
+    )
+    no_progress_deadline_fraction: float = Field(
+        default=0.5,
+        gt=0,
+        description="The deadline past the planned end as a fraction of the plan's length, "
+        "when that is longer than ``no_progress_deadline_s``.",
     )
     no_progress_mm: float = Field(
         default=0.05,
@@ -373,21 +388,31 @@ class MoveSupervisor:
                     self._last_progress = now
         if now < move_end_s + cfg.no_progress_grace_s:
             return None
-        if now - self._last_progress < cfg.no_progress_window_s:
+        late = now - move_end_s
+        limit = max(
+            cfg.no_progress_deadline_s,
+            cfg.no_progress_deadline_fraction * (move_end_s - move_start_s),
+        )
+        overdue = late >= limit
+        if not overdue and now - self._last_progress < cfg.no_progress_window_s:
             return None
         out = [i for i, f in enumerate(self._dist) if f > tolerance_mm]
         if not out:  # every axis in tolerance, yet the move never settles: name the worst
             out = [max(range(len(self._dist)), key=self._dist.__getitem__)]
-        late = now - move_end_s
         names = ", ".join(str(i) for i in out)
         worst = max(self._dist[i] for i in out)
         self._start = None
+        why = (
+            f"has not arrived by its limit of {limit:g} s past it"
+            if overdue
+            else f"has come no closer to its target for {cfg.no_progress_window_s:g} s"
+        )
         return AxisFinding(
             out[0],
             "no_progress",
             "fault",
-            f"axes {names}: the move is {late:.2f} s past its plan and has come no closer to "
-            f"its target for {cfg.no_progress_window_s:g} s (up to {worst:.2f} mm away)",
+            f"axes {names}: the move is {late:.2f} s past its plan and {why} "
+            f"(up to {worst:.2f} mm away)",
         )
 
 

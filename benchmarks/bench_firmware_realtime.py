@@ -33,6 +33,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -122,6 +123,7 @@ async def run(
             start = (await ctl.call("get_truth"))["positions_mm"]
             before = controller.status()
             lag0 = len((await ctl.call("get_stats"))["realtime"]["recent_lag_ms"])
+            t_cmd = time.time()
             await controller.set_arcs(SHAPES[i % len(SHAPES)])
             await asyncio.wait_for(controller.idle.wait(), 60)
             await asyncio.sleep(0.3)
@@ -137,6 +139,16 @@ async def run(
                 f"  move {SHAPES[i % len(SHAPES)]}: {took:.3f} s on the board clock vs minimum "
                 f"{minimum:.3f} s ({took / minimum:.3f}x; plan {planned or float('nan'):.3f} s)"
             )
+            if move is None or move.arrived_board_time_us is None:
+                # say why a move has no arrival time: which move, cancelled or not, the fault
+                new = [f"{e.source}: {e.message}" for e in after.errors if e.time_unix_s > t_cmd]
+                print(
+                    f"    NOT ARRIVED: move {move.move_id if move else None} "
+                    f"(before {before.last_move.move_id if before.last_move else None}), "
+                    f"cancelled {move.cancelled if move else None}, mode {after.mode}, "
+                    f"fault {after.fault}, "
+                    f"new errors {new or 'none'}"
+                )
             # what a slow move would come from: samples the loop did not act on, host gaps
             # that made it re-plan, the board falling behind the wall clock
             print(

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
+from fake_clock import FakeClock
 
 from cablectl.daemon.boards import BoardSet
 from cablectl.daemon.link import LinkState, LinkTiming
@@ -45,16 +46,6 @@ from cablectl.transport.memory import MemoryStream, memory_pair
 
 T = 5.0
 ROBOTS = Path(__file__).resolve().parents[2] / "examples/robots"
-
-
-class FakeClock:
-    """Host time the test sets."""
-
-    def __init__(self) -> None:
-        self.t = 1000.0
-
-    def __call__(self) -> float:
-        return self.t
 
 
 @dataclass

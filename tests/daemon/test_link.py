@@ -15,6 +15,7 @@ from collections.abc import AsyncIterator, Sequence
 from dataclasses import dataclass, field
 
 import pytest
+from fake_clock import FakeClock
 
 from cablectl.daemon.link import BoardLink, LinkState, LinkTiming
 from cablectl.daemon.session import LinkEvent, TelemetrySample
@@ -39,23 +40,6 @@ from cablectl.transport import ByteStream
 from cablectl.transport.memory import MemoryStream, memory_pair
 
 T = 5.0
-
-
-class FakeClock:
-    """Host time the test sets: the link reads exactly ``t`` whenever it looks."""
-
-    def __init__(self) -> None:
-        self.t = 1000.0
-
-    def __call__(self) -> float:
-        return self.t
-
-    async def run_for(self, seconds: float, step_s: float = 0.005) -> None:
-        """Let ``seconds`` of host time pass in small steps (no stall), yielding meanwhile."""
-        end = self.t + seconds
-        while self.t < end:
-            self.t = min(end, self.t + step_s)
-            await asyncio.sleep(0.001)
 
 
 @dataclass

@@ -8,7 +8,8 @@ from collections.abc import AsyncIterator
 from dataclasses import dataclass
 
 import pytest
-from test_link import FakeClock, ScriptedBoard, _settle, _wait_for
+from fake_clock import FakeClock
+from test_link import ScriptedBoard, _settle, _wait_for
 
 from cablectl.control.calibration import Calibration
 from cablectl.daemon.config import DaemonConfig

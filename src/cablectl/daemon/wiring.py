@@ -18,7 +18,7 @@ the wire protocol works per board in its channels (protocol.md §1.4, R-CHANNELS
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from cablectl.errors import ConfigError
 from cablectl.protocol import ADC_MAX, MAX_CHANNELS, BoardConfig, StateFlag, Telemetry
@@ -35,15 +35,10 @@ def pad_config(config: BoardConfig, channels: int) -> BoardConfig:
     if channels < have:
         raise ConfigError(f"a CONFIG of {have} channels cannot be cut to {channels}")
     extra = channels - have
-    return BoardConfig(
-        sample_rate_hz=config.sample_rate_hz,
-        oversample=config.oversample,
-        watchdog_ms=config.watchdog_ms,
-        rail_low=config.rail_low,
-        rail_high=config.rail_high,
+    return replace(
+        config,
         soft_min=(*config.soft_min, *(0,) * extra),
         soft_max=(*config.soft_max, *(ADC_MAX,) * extra),
-        invert_mask=config.invert_mask,
     )
 
 
@@ -115,15 +110,8 @@ class Wiring:
             soft_max[ch] = config.soft_max[cable]
             if config.invert_mask >> cable & 1:
                 invert |= 1 << ch
-        return BoardConfig(
-            sample_rate_hz=config.sample_rate_hz,
-            oversample=config.oversample,
-            watchdog_ms=config.watchdog_ms,
-            rail_low=config.rail_low,
-            rail_high=config.rail_high,
-            soft_min=tuple(soft_min),
-            soft_max=tuple(soft_max),
-            invert_mask=invert,
+        return replace(
+            config, soft_min=tuple(soft_min), soft_max=tuple(soft_max), invert_mask=invert
         )
 
     def board_duty(self, duty: Sequence[int], board: int, channels: int) -> tuple[int, ...]:

@@ -38,6 +38,7 @@ from cablectl.protocol import (
     Identify,
     Message,
     MotorCommand,
+    StateFlag,
     Telemetry,
 )
 from cablectl.robot.description import RobotDescription
@@ -61,6 +62,7 @@ class Board:
     armed: asyncio.Event = field(default_factory=asyncio.Event)
     mute: bool = False
     raw: tuple[int, ...] = ()
+    flags: int = int(StateFlag.ARMED)
     task: asyncio.Task[None] | None = None
 
     def start(self) -> None:
@@ -80,7 +82,7 @@ class Board:
 
     def telemetry(self, host_s: float, rail_mask: int = 0) -> Telemetry:
         zeros = (0,) * self.channels
-        return Telemetry(self.board_us(host_s), self.raw, zeros, 4, rail_mask, 0, 0)
+        return Telemetry(self.board_us(host_s), self.raw, zeros, self.flags, rail_mask, 0, 0)
 
     async def _serve(self) -> None:
         decoder = FrameDecoder(Direction.HOST_TO_BOARD, self.channels)
@@ -112,6 +114,7 @@ class Driver:
         self.downs: list[str] = []
         self.faults: list[tuple[int, str]] = []
         self.stops: list[str] = []
+        self.skipped: list[int] = []
         self.duty = tuple(10 * (i + 1) for i in range(cables))
 
     def on_link_ready(self, identify: Identify) -> None:
@@ -124,6 +127,9 @@ class Driver:
 
     def on_cycle_done(self) -> None:
         pass
+
+    def on_cycle_skipped(self, board_time_us: int) -> None:
+        self.skipped.append(board_time_us)
 
     def on_link_event(self, event: LinkEvent) -> None:
         pass
@@ -278,8 +284,27 @@ async def test_another_boards_stale_sample_keeps_the_cycle_from_being_acted_on(
     assert rig.boards.stale_cycles >= 2
     assert len(rig.driver.samples) - stepped == 4 - rig.boards.stale_cycles
     assert rig.boards.links[0].timing.stale_samples == rig.boards.stale_cycles
+    # a cycle not acted on is still handed to the driver (its move supervisor), on board 0's
+    # clock: a move whose samples stay unusable must still end
+    assert len(rig.driver.skipped) == rig.boards.stale_cycles
+    assert rig.driver.skipped[-1] == rig.ends[0].board_us(rig.clock.t)  # the newest primary
     await _cycle(rig)
     assert len(rig.driver.samples) > stepped  # fresh again: stepped again
+
+
+async def test_a_board_that_never_samples_after_it_is_ready_stops_every_axis(
+    two_unos: Rig,
+) -> None:
+    rig = two_unos
+    # board 1 identified and took its CONFIG, then sends no telemetry at all: the loops hold
+    # still for it, and not for ever
+    for _ in range(60):  # 300 ms, under the link's 0.5 s telemetry timeout
+        await _cycle(rig, secondary=False)
+    assert rig.driver.samples == []  # nothing was stepped without board 1
+    assert rig.driver.stops
+    assert rig.driver.stops[0].startswith("no sample from board 1")
+    assert rig.driver.downs == []
+    assert len(rig.driver.skipped) >= 50  # and every held cycle was watched
 
 
 async def test_a_board_lost_stops_every_axis_on_every_board(two_unos: Rig) -> None:
@@ -359,6 +384,35 @@ async def test_a_board_watchdog_zeroes_all_a_reset_stops_all_an_estop_on_one_hol
     await _settle()
     await _settle()
     assert any(isinstance(m, EStop) for m in rig.ends[0].received)  # fanned out
+
+
+async def test_a_board_whose_flags_show_a_tripped_watchdog_holds_every_board_at_zero(
+    two_unos: Rig,
+) -> None:
+    rig = two_unos
+    for _ in range(3):
+        await _cycle(rig)
+    assert any(rig.ends[0].motors()[-1].duty)
+    # board 1's watchdog tripped and its FAULT was lost: its flags say so
+    rig.ends[1].flags = int(StateFlag.ARMED | StateFlag.WATCHDOG)
+    await _cycle(rig)
+    assert rig.ends[0].motors()[-1].duty == (0,) * 6  # board 0 held with it
+    assert rig.ends[1].motors()[-1].duty == (0,) * 6  # and board 1 sent a MOTOR that re-arms it
+    assert rig.boards.watchdog_holds == 1
+    rig.ends[1].flags = int(StateFlag.ARMED)  # that MOTOR reached it
+    await _cycle(rig)
+    assert any(rig.ends[0].motors()[-1].duty)  # every board drives on together
+    assert rig.driver.stops == []
+    # ... and a board that never hears its commands again stops every axis, named
+    rig.ends[1].flags = int(StateFlag.ARMED | StateFlag.WATCHDOG)
+    for _ in range(40):  # 200 ms
+        await _cycle(rig)
+    assert all(m.duty == (0,) * 6 for m in rig.ends[0].motors()[-30:])
+    assert rig.driver.stops
+    assert "watchdog of board 1" in rig.driver.stops[0]
+    assert "stays tripped" in rig.driver.stops[0]
+    assert len(rig.driver.stops) == 1
+    assert len(rig.driver.skipped) >= 30  # the held cycles were watched
 
 
 async def test_a_fault_on_a_channel_no_cable_uses_is_not_monitored(two_unos: Rig) -> None:

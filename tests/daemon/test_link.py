@@ -98,6 +98,7 @@ class RecordingHandler:
 
     def __init__(self) -> None:
         self.samples: list[TelemetrySample] = []
+        self.skipped: list[int] = []
         self.ready = asyncio.Event()
         self.downs: list[str] = []
         self.duty = (100, 0, 0, 0, 0, -100)
@@ -111,6 +112,9 @@ class RecordingHandler:
 
     def on_cycle_done(self) -> None:
         pass
+
+    def on_cycle_skipped(self, board_time_us: int) -> None:
+        self.skipped.append(board_time_us)
 
     def on_link_event(self, event: LinkEvent) -> None:
         pass

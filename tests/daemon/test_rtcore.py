@@ -16,7 +16,8 @@ from cablectl.daemon.config import DaemonConfig
 from cablectl.daemon.ipc import EStop, Event, LoadCalibration, LoopState, MoveTo, Reset, Stop
 from cablectl.daemon.link import BoardLink, LinkState, LinkTiming
 from cablectl.daemon.rtcore import CommandRefusedError, LoopDriver
-from cablectl.protocol import Fault, FaultCode, Telemetry
+from cablectl.protocol import EStop as EStopMessage
+from cablectl.protocol import Fault, FaultCode, StateFlag, Telemetry
 from cablectl.rpc import ErrorCode
 from cablectl.transport import ByteStream
 from cablectl.transport.memory import memory_pair
@@ -34,10 +35,12 @@ class Rig:
     states: list[LoopState]
     events: list[Event]
 
-    async def sample(self, raw: tuple[int, ...] = (MID_RAW,) * 6, rail_mask: int = 0) -> None:
+    async def sample(
+        self, raw: tuple[int, ...] = (MID_RAW,) * 6, rail_mask: int = 0, flags: int = 0
+    ) -> None:
         self.clock.t += 0.005
         self.board.board_us = round((self.clock.t - self.board.origin_s) * 1e6)
-        self.board.send(Telemetry(self.board.board_us, raw, (0,) * 6, 0, rail_mask, 0, 0))
+        self.board.send(Telemetry(self.board.board_us, raw, (0,) * 6, flags, rail_mask, 0, 0))
         await _settle()
 
 
@@ -201,3 +204,37 @@ async def test_a_move_right_after_a_new_calibration_starts_from_the_last_sample(
     assert result["move_id"] >= 1
     await rig.sample()
     assert any(rig.board.motors()[-1].duty)
+
+
+async def test_a_move_whose_samples_are_never_acted_on_still_ends_in_a_fault(rig: Rig) -> None:
+    rig.driver.execute(MoveTo((80.0,) * 6))
+    await rig.sample()
+    assert rig.states[-1].moving
+    # from now on no sample is usable (too old, or held for another board): the loops do not
+    # step, so only the skipped cycles can end the move — on the board's clock
+    t_us = rig.board.board_us
+    for _ in range(10_000):  # 50 s of board time at most
+        t_us += 5000
+        rig.driver.on_cycle_skipped(t_us)
+        if rig.driver.fault is not None:
+            break
+    fault = rig.driver.fault
+    assert fault is not None, "the move never ended"
+    assert fault.cause == "no_progress"
+    assert (t_us - rig.board.board_us) * 1e-6 < 25.0  # by the deadline at the latest
+    ended = [e for e in rig.events if e.kind == "move_ended"]
+    assert ended
+    assert ended[-1].fields["arrived"] is False
+    assert not rig.states[-1].moving
+
+
+async def test_the_e_stop_button_seen_in_telemetry_latches_the_emergency_stop_everywhere(
+    rig: Rig,
+) -> None:
+    rig.driver.execute(MoveTo((80.0,) * 6))
+    await rig.sample()
+    # the button's FAULT was lost: its flag in the telemetry is all the host sees
+    await rig.sample(raw=(0,) * 6, flags=int(StateFlag.ARMED | StateFlag.ESTOP_BUTTON))
+    assert rig.driver.estopped
+    assert any(isinstance(m, EStopMessage) for m in rig.board.received)  # latched on the link
+    assert not rig.states[-1].moving

@@ -44,7 +44,7 @@ from cablectl.daemon.link import HELD, BoardLink, LinkTiming, Opener
 from cablectl.daemon.session import BoardFault, LinkEvent, LinkState, TelemetrySample
 from cablectl.daemon.stats import LatencyRecorder
 from cablectl.daemon.wiring import Wiring
-from cablectl.protocol import BoardConfig, Fault, FaultCode, Identify
+from cablectl.protocol import BoardConfig, Fault, FaultCode, Identify, StateFlag
 
 __all__ = ["QUIET_CONFIRM_CYCLES", "BoardSet", "DriverSide"]
 
@@ -76,6 +76,9 @@ class DriverSide(Protocol):
 
     def on_cycle_done(self) -> None:
         """The cycle's commands are written."""
+
+    def on_cycle_skipped(self, board_time_us: int) -> None:
+        """A primary sample (``board_time_us``) was not acted on: watch the move anyway."""
 
     def on_link_event(self, event: LinkEvent) -> None:
         """Any other event of a board (faults come through :meth:`on_board_fault`)."""
@@ -109,6 +112,11 @@ class _Port:
         """This board's cycle is written (the primary's: the loops' cycle)."""
         if self._index == 0:
             self._boards._cycle_done()
+
+    def on_cycle_skipped(self, board_time_us: int) -> None:
+        """A sample of this board was not acted on (the primary's: a skipped loops' cycle)."""
+        if self._index == 0:
+            self._boards._driver.on_cycle_skipped(board_time_us)
 
     def on_link_event(self, event: LinkEvent) -> None:
         """Another event of this board."""
@@ -165,6 +173,13 @@ class BoardSet:
         #: Per board: primary cycles in a row it has been found quiet (a confirmation: after a
         #: host stall the primary's backlog can be read before this board's).
         self._quiet_cycles = [0] * n
+        self._primary_us: int | None = None
+        #: Per board: the primary's clock (µs) since when its flags show a tripped watchdog.
+        self._tripped_since_us: list[int | None] = [None] * n
+        self._trip_stopped = [False] * n
+        #: Cycles every board was held at zero for a board's tripped command watchdog.
+        self.watchdog_holds = 0
+        """Board time of the primary's newest sample the loops' cycle looked at."""
         #: Per board (the primary's unused): primary instant − this board's, per acted cycle.
         self.skew = [LatencyRecorder(8192) for _ in range(n)]
         #: Cycles not acted on because another board's newest sample was too old.
@@ -308,6 +323,7 @@ class BoardSet:
         """A connection began or ended somewhere: no sample from before counts."""
         self._newest = [None] * len(self.links)
         self._heard_at_us = [None] * len(self.links)
+        self._primary_us = None
         self._quiet_stopped = [False] * len(self.links)
         self._quiet_cycles = [0] * len(self.links)
 
@@ -368,14 +384,17 @@ class BoardSet:
         at = self._newest_host_s[0]
         max_age = self.links[0].max_sample_age_s
         hold_us = self._timing.repeat_hold_s * 1e6
+        now_us = sample.board_time_us
+        self._primary_us = now_us
         samples = [sample.telemetry]
+        waiting = stale = False
+        # every board is checked for silence, whatever another board's sample is like
         for b in range(1, n):
             other = self._newest[b]
             heard = self._heard_at_us[b]
-            if other is None or heard is None:
-                self._heard_at_us[b] = sample.board_time_us if heard is None else heard
-                return self._zero[0]  # no sample of it since it became ready: hold still
-            quiet_us = sample.board_time_us - heard
+            if heard is None:
+                heard = self._heard_at_us[b] = now_us
+            quiet_us = now_us - heard
             if quiet_us > hold_us:
                 self._quiet_cycles[b] += 1
             if self._quiet_cycles[b] > QUIET_CONFIRM_CYCLES and not self._quiet_stopped[b]:
@@ -388,13 +407,23 @@ class BoardSet:
                 self._driver.stop_all(
                     f"no sample from board {b} ({self.names[b]}) for {quiet_us / 1e3:.0f} ms"
                 )
+            if other is None:
+                waiting = True  # no sample of it since it became ready: hold still
+                continue
             skew = at - self._newest_host_s[b]
             if skew > max_age:
-                self.stale_cycles += 1
-                self.links[0].timing.stale_samples += 1
-                return HELD
+                stale = True
+                continue
             self.skew[b].record(skew)
             samples.append(other.telemetry)
+        if waiting:
+            return self._zero[0]
+        if stale:
+            self.stale_cycles += 1
+            self.links[0].timing.stale_samples += 1
+            return HELD  # the link watches the move on (on_cycle_skipped)
+        if self._watchdog_held(now_us, hold_us):
+            return HELD
         merged = wiring.merge(samples, sample.board_time_us)
         duty = self._driver.on_sample(
             TelemetrySample(sample.board_time_us, merged, sample.seq, sample.frames_lost_before)
@@ -408,10 +437,46 @@ class BoardSet:
             self.links[b].write_motor(wiring.board_duty(duty, b, wiring.channels_used[b]), at)
         return wiring.board_duty(duty, 0, wiring.channels_used[0])
 
+    def _watchdog_held(self, now_us: int, hold_us: float) -> bool:
+        """Whether a board's command watchdog is tripped now: then every board is held at 0.
+
+        Read from every board's own flags each cycle, not only from its one FAULT (which a
+        lossy link can lose): a tripped board's outputs are 0 until a MOTOR reaches it, so every
+        other board's are too, and an all-zero MOTOR goes to each (which re-arms a board that
+        hears it). A board still tripped after ``hold_us`` of the primary's clock does not hear
+        its commands: every axis is stopped, naming it.
+        """
+        if self._estop_sent:
+            return False  # nothing is commanded while the emergency stop holds
+        tripped = False
+        for b, newest in enumerate(self._newest):
+            if newest is None or not newest.telemetry.state_flags & StateFlag.WATCHDOG:
+                self._tripped_since_us[b] = None
+                continue
+            tripped = True
+            since = self._tripped_since_us[b]
+            if since is None:
+                self._tripped_since_us[b] = now_us
+            elif now_us - since > hold_us and not self._trip_stopped[b]:
+                self._trip_stopped[b] = True
+                self._driver.stop_all(
+                    f"the command watchdog of board {b} ({self.names[b]}) stays tripped for "
+                    f"{(now_us - since) / 1e3:.0f} ms: its commands do not reach it"
+                )
+        if not tripped:
+            self._trip_stopped = [False] * len(self.links)
+            return False
+        self.send_zero()
+        self.watchdog_holds += 1
+        return True
+
     def _cycle_done(self) -> None:
         if self._stepped:
             self._stepped = False
             self._driver.on_cycle_done()
+        elif self._driving and self._primary_us is not None:
+            # a cycle that held still for another board: the move is watched all the same
+            self._driver.on_cycle_skipped(self._primary_us)
 
     def _event(self, b: int, event: LinkEvent) -> None:
         if not isinstance(event, BoardFault):

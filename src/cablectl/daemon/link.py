@@ -102,6 +102,9 @@ class LinkHandler(Protocol):
     def on_cycle_done(self) -> None:
         """The cycle's MOTOR (if any) is written: time for work off the latency path."""
 
+    def on_cycle_skipped(self, board_time_us: int) -> None:
+        """A sample was not acted on (too old, or :data:`HELD`): watch the move anyway."""
+
     def on_link_event(self, event: LinkEvent) -> None:
         """Any other event: faults, acks, nacks, pongs."""
 
@@ -439,9 +442,12 @@ class BoardLink:
                 taken_at = now
             if now - taken_at > max_age:
                 timing.stale_samples += 1  # too old to act on: wait for a fresh one
+                # ... but a move must still end if fresh ones never come
+                handler.on_cycle_skipped(newest.board_time_us)
                 continue
             duty = handler.on_sample(newest)
             if duty is HELD:
+                handler.on_cycle_skipped(newest.board_time_us)
                 continue
             if duty is None:
                 self._last_cmd = None

@@ -319,18 +319,35 @@ class LoopDriver:
                     break
                 self.note_error("monitor", f"warning: {finding.message}", axis=finding.axis)
             if self.fault is None:
-                ended = self.supervisor.step(
-                    sample.board_time_us * 1e-6,
-                    moving=st.moving and self._pulse is None and self._tune is None,
-                    move_start_s=st.move_start_s,
-                    move_end_s=st.move_end_s,
-                    positions_mm=positions,
-                    targets_mm=st.targets_mm,
-                    tolerance_mm=self.config.control.settle_tolerance_mm,
-                )
-                if ended is not None:
-                    self._latch(ended, sample.board_time_us)
+                self._supervise(sample.board_time_us, st, positions)
         self._published(None if self.fault is not None else st)
+
+    def _supervise(self, board_time_us: int, st: ControlStatus, positions: Sequence[float]) -> None:
+        """The move supervisor's cycle: latch ``no_progress`` when the move does not arrive."""
+        ended = self.supervisor.step(
+            board_time_us * 1e-6,
+            moving=st.moving and self._pulse is None and self._tune is None,
+            move_start_s=st.move_start_s,
+            move_end_s=st.move_end_s,
+            positions_mm=positions,
+            targets_mm=st.targets_mm,
+            tolerance_mm=self.config.control.settle_tolerance_mm,
+        )
+        if ended is not None:
+            self._latch(ended, board_time_us)
+
+    def on_cycle_skipped(self, board_time_us: int) -> None:
+        """A sample not acted on (too old, or another board's is): the move is watched on.
+
+        The loops do not step, so the axes' positions stand still here: a move whose samples
+        stay unusable ends as ``no_progress`` like any other that does not arrive.
+        """
+        positions = self.positions_mm
+        if positions is None or self.fault is not None:
+            return
+        self._supervise(board_time_us, self.loop.status(), positions)
+        if self.fault is not None:
+            self._published(None)
 
     def _watch_chatter(self, now: float, duty: Sequence[int]) -> None:
         """Count duty sign flips; say so (at most every warning interval) when they burst."""
@@ -403,6 +420,9 @@ class LoopDriver:
             return
         self.estopped = True
         self._idle()
+        if self.link is not None:
+            # every board latches it (R-BOARDS-FANOUT), whether or not its FAULT came through
+            self.link.estop()
         self.note_error(
             "board",
             "hardware e-stop button pressed: the board stopped every axis; release it, then reset",

@@ -367,6 +367,8 @@ def test_a_board_with_more_channels_gets_config_and_motor_padded_to_its_count() 
     assert any(isinstance(e, LinkReady) for e in events)
     [(_, motor)] = board.got(session.motor(list(range(1, 10))))
     assert motor.duty == (*range(1, 10), 0, 0, 0)  # type: ignore[union-attr]
+    with pytest.raises(LocalProtocolError, match="13 duties for a board of 12 channels"):
+        session.motor([0] * 13)  # more duties than the board has channels: the caller's bug
     tele = Telemetry(1000, tuple(range(12)), (0,) * 12, 4, 0, 0, 0)
     events, _ = session.receive(board.send(tele), 0.03)
     [sample] = [e for e in events if isinstance(e, TelemetrySample)]

@@ -143,3 +143,26 @@ def test_cli_port_given_once_per_board(tmp_path: Path) -> None:
     assert load_config(args).require_ports().link.port_of(1) == "/dev/p1"
     one = load_config(argparse.Namespace(config=None, port=["/dev/ttyUSB3"], socket=None))
     assert (one.link.port, one.link.ports) == ("/dev/ttyUSB3", None)
+
+
+def test_cli_port_given_once_replaces_board_0s_and_keeps_the_others(tmp_path: Path) -> None:
+    path = tmp_path / "d.toml"
+    path.write_text(f'robot_file = "{TWO_UNOS}"\n[link]\nports = ["/dev/x", "/dev/y"]\n')
+    args = argparse.Namespace(config=str(path), port=["/dev/p0"], socket=None)
+    config = load_config(args).require_ports()
+    assert [config.link.port_of(b) for b in (0, 1)] == ["/dev/p0", "/dev/y"]
+
+
+def test_two_boards_on_one_device_are_refused(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match=r"ports names /dev/a for more than one board"):
+        DaemonConfig.from_toml(f'robot_file = "{TWO_UNOS}"\n[link]\nports = ["/dev/a", "/dev/a"]\n')
+    # a udev-style symlink and the device it names are one device too
+    device = tmp_path / "ttyACM0"
+    device.write_text("")
+    link = tmp_path / "cablectl-uno-b"
+    link.symlink_to(device)
+    config = DaemonConfig.from_toml(
+        f'robot_file = "{TWO_UNOS}"\n[link]\nports = ["{device}", "{link}"]\n'
+    )
+    with pytest.raises(ConfigError, match=r"boards 0 and 1 are both on"):
+        config.require_ports()

@@ -22,7 +22,8 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         metavar="PATH",
         action="append",
         help="serial port (overrides link.port); given once per board, board 0 first, for a "
-        "robot wired to several boards (overrides link.ports)",
+        "robot wired to several boards (overrides link.ports); once with link.ports set: "
+        "board 0's only",
     )
     p.add_argument("--socket", metavar="PATH", help="API socket path (overrides api.socket)")
     p.add_argument(
@@ -41,6 +42,9 @@ def load_config(args: argparse.Namespace) -> DaemonConfig:
         update: dict[str, object] = {"port": ports[0], "ports": None}
         if len(ports) > 1:
             update = {"port": None, "ports": tuple(ports)}
+        elif config.link.ports is not None:
+            # once, with a config of several boards: board 0's port, the others' kept
+            update = {"port": None, "ports": (ports[0], *config.link.ports[1:])}
         config = config.model_copy(update={"link": config.link.model_copy(update=update)})
     if args.socket:
         config = config.model_copy(

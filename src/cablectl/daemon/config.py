@@ -26,6 +26,7 @@ count, the actuator map, the board's channels and the target checks all come fro
 from __future__ import annotations
 
 import math
+import os
 import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -43,6 +44,7 @@ from pydantic import (
 
 from cablectl.control import AxisGeometry, AxisMap, Calibration, ControlConfig
 from cablectl.control.monitor import MonitorConfig
+from cablectl.daemon.wiring import Wiring
 from cablectl.errors import ConfigError
 from cablectl.kinematics import DEFAULT_ARC_LENGTH_TOLERANCE_M, RobotGeometry
 from cablectl.protocol import ADC_MAX, DEFAULT_BAUD, BoardConfig
@@ -95,6 +97,10 @@ class LinkConfig(BaseModel):
             raise ValueError(
                 f"port ({self.port}) and ports[0] ({self.ports[0]}) both name board 0: give one"
             )
+        if self.ports is not None:
+            twice = sorted({p for p in self.ports if self.ports.count(p) > 1})
+            if twice:
+                raise ValueError(f"ports names {', '.join(twice)} for more than one board")
         return self
 
     def port_of(self, board: int) -> str | None:
@@ -376,6 +382,7 @@ class DaemonConfig(BaseModel):
                 f"link.ports names {len(self.link.ports)} ports but robot {robot.name!r} is "
                 f"wired to {boards} board(s)"
             )
+        Wiring.of(robot)  # its limits, at load (not in the real-time process at start-up)
         usable = [c.actuator.usable_mm for c in robot.cables]
         update: dict[str, Any] = {
             "sample_rate_hz": float(self.board.sample_rate_hz),
@@ -405,6 +412,19 @@ class DaemonConfig(BaseModel):
                 f"robot {robot.name!r} is wired to {boards} boards: link.ports needs one "
                 f"serial device per board (board 0 first); none for board(s) {missing}"
             )
+        # two names (a udev symlink and its tty) for one device would have two links drive it
+        seen: dict[str, int] = {}
+        for b in range(boards):
+            port = self.link.port_of(b)
+            if port is None:
+                continue
+            device = os.path.realpath(port)
+            if device in seen:
+                raise ConfigError(
+                    f"boards {seen[device]} and {b} are both on {device} "
+                    f"({self.link.port_of(seen[device])}, {port}): one device per board"
+                )
+            seen[device] = b
         return self
 
     def robot(self) -> RobotDescription:

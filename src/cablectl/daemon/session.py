@@ -298,7 +298,11 @@ class HostSession:
         allowed once the session is READY."""
         if self.state is not LinkState.READY:
             raise LocalProtocolError(f"cannot send MOTOR while the link is {self.state.value}")
-        if len(duty) != self.channels:
+        if len(duty) > self.channels:
+            raise LocalProtocolError(
+                f"a MOTOR of {len(duty)} duties for a board of {self.channels} channels"
+            )
+        if len(duty) < self.channels:
             duty = pad_duty(duty, self.channels)
         return self._send(MotorCommand(tuple(duty)))
 

@@ -10,6 +10,7 @@ Example::
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 from collections.abc import AsyncIterator, Mapping, Sequence
@@ -17,7 +18,7 @@ from types import TracebackType
 from typing import Any, Self
 
 from cablectl.daemon.stopsocket import StopMethod, urgent_call
-from cablectl.errors import UsageError
+from cablectl.errors import CablectlError, LinkTimeoutError, UsageError
 from cablectl.rpc import RpcClient
 
 #: Environment variable naming the daemon's socket (overrides the default path).
@@ -125,11 +126,18 @@ class CablectlClient:
         The daemon first moves to the first point, then runs ``t_s = 0`` at the returned
         ``start_board_time_us``; ``{"start_board_time_us", "duration_s", "points"}``. The
         answer comes once the lead-in has arrived (a full stroke takes 26 s, and the daemon
-        gives the lead-in its plan + 30 s), so the wait is longer than a plain call's.
+        gives the lead-in its plan + 30 s), so the wait is longer than a plain call's. If no
+        answer comes within ``timeout_s`` the trajectory is stopped (``stop``) before the
+        :class:`~cablectl.errors.LinkTimeoutError` is raised: nothing moves after an error.
         """
-        result: dict[str, Any] = await self.rpc.call(
-            "follow_trajectory", dict(params), timeout=timeout_s
-        )
+        try:
+            result: dict[str, Any] = await self.rpc.call(
+                "follow_trajectory", dict(params), timeout=timeout_s
+            )
+        except LinkTimeoutError:
+            with contextlib.suppress(CablectlError):
+                await self.rpc.call("stop", {})
+            raise
         return result
 
     async def tune_axis(

@@ -200,8 +200,17 @@ async def test_a_trajectory_that_does_not_start_in_time_is_a_timeout_and_is_stop
         await rig.client.follow_trajectory({"points": points})
     assert info.value.code == ErrorCode.TIMEOUT
     assert "did not start" in info.value.message
+    data = info.value.data
+    assert isinstance(data, dict)
+    assert data["stopped"] is True
     done = await rig.client.wait_until_arrived(30)
     assert done["arrived"] is False
     status = done["status"]
     assert status["moving"] is False
     assert status["last_move"]["cancelled"] is True
+    # and the trajectory does not go on after the error reply (its lead-in alone is tens of
+    # mm): the axes hold where the stop left them, within the hold loop's settling
+    before = [a["position_mm"] for a in (await rig.client.get_status())["axes"]]
+    await rig.sleep_emulated(2.0)
+    after = [a["position_mm"] for a in (await rig.client.get_status())["axes"]]
+    assert after == pytest.approx(before, abs=0.5)

@@ -673,12 +673,17 @@ class Controller:
             # The real-time process took the trajectory and never said it started (starved of
             # the CPU, or the board went away meanwhile). The client hears an error: nothing
             # may start moving after it, so the trajectory is stopped first.
-            with contextlib.suppress(Exception):
+            stopped = True
+            try:
                 await self._request(Stop())
+            except (RpcError, TimeoutError) as exc:  # said in the reply, not hidden
+                stopped = False
+                _log.warning("trajectory_stop_failed", move_id=move_id, error=str(exc))
             raise RpcError(
                 TIMEOUT,
-                f"the trajectory did not start within {timeout:.1f} s; it was stopped",
-                {"move_id": move_id},
+                f"the trajectory did not start within {timeout:.1f} s; "
+                + ("it was stopped" if stopped else "stopping it failed too: send stop or estop"),
+                {"move_id": move_id, "stopped": stopped},
             ) from None
         finally:
             self.forget_event(started)

@@ -11,6 +11,7 @@ import pytest
 from daemon_rig import Rig
 
 from cablectl.daemon import controller as controller_module
+from cablectl.daemon import diagnostics as diagnostics_module
 from cablectl.errors import ApiError
 from cablectl.rpc import ErrorCode
 
@@ -78,6 +79,26 @@ async def test_stop_cancels_a_running_trajectory(ideal_fast_rig: Rig) -> None:
     assert done["arrived"] is False
     status = done["status"]
     assert status["trajectory"] is None or status["trajectory"]["cancelled"] or not status["moving"]
+
+
+async def test_a_relay_experiment_that_does_not_end_in_time_is_a_timeout_and_is_stopped(
+    ideal_fast_rig: Rig, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    rig = ideal_fast_rig
+    monkeypatch.setattr(diagnostics_module, "MAX_TUNE_S", 0.05)  # the experiment takes longer
+    with pytest.raises(ApiError) as info:
+        await rig.client.tune_axis(axis=0, cycles=6)
+    assert info.value.code == ErrorCode.TIMEOUT
+    data = info.value.data
+    assert isinstance(data, dict)
+    assert data == {"axis": 0, "stopped": True}
+    status = await rig.client.get_status()
+    assert status["moving"] is False
+    assert status["mode"] == "idle"
+    before = [a["position_mm"] for a in status["axes"]]
+    await rig.sleep_emulated(1.0)
+    after = [a["position_mm"] for a in (await rig.client.get_status())["axes"]]
+    assert after == pytest.approx(before, abs=0.2)  # the relay does not go on
 
 
 async def test_tune_axis_records_a_relay_limit_cycle(ideal_fast_rig: Rig) -> None:

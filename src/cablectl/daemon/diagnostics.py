@@ -22,7 +22,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from cablectl.daemon.controller import Controller
 from cablectl.daemon.ipc import Pulse, TuneAxis
 from cablectl.motion.tune import TuneAxisParams
-from cablectl.rpc import OUT_OF_RANGE, ClientContext, Dispatcher, RpcError
+from cablectl.rpc import OUT_OF_RANGE, TIMEOUT, ClientContext, Dispatcher, RpcError
 
 __all__ = [
     "MAX_PULSE_DUTY_PERMILLE",
@@ -87,10 +87,26 @@ async def pulse_axis(
         try:
             event = await asyncio.wait_for(asyncio.shield(done), deadline)
         except TimeoutError:
-            return {"channel": channel, "duty_permille": duty_permille, "ended": "timeout"}
+            # the real-time side never said it ended: make sure it has, whatever it was doing
+            stopped = await _stop_quietly(controller)
+            return {
+                "channel": channel,
+                "duty_permille": duty_permille,
+                "ended": "timeout",
+                "stopped": stopped,
+            }
     finally:
         controller.forget_event(done)
     return dict(event.fields)
+
+
+async def _stop_quietly(controller: Controller) -> bool:
+    """Stop every axis after a diagnostic that did not report its end; whether confirmed."""
+    try:
+        await controller.stop()
+    except (RpcError, TimeoutError):
+        return False
+    return True
 
 
 #: Longest a relay experiment may take before the API gives up waiting, s.
@@ -103,7 +119,16 @@ async def tune_axis(controller: Controller, params: TuneAxisParams) -> dict[str,
     done = controller.expect_event("tune_done")  # registered before the command goes out
     try:
         await controller.rt.request(TuneAxis(params))
-        event = await asyncio.wait_for(asyncio.shield(done), MAX_TUNE_S)
+        try:
+            event = await asyncio.wait_for(asyncio.shield(done), MAX_TUNE_S)
+        except TimeoutError:
+            stopped = await _stop_quietly(controller)
+            raise RpcError(
+                TIMEOUT,
+                f"the relay experiment did not end within {MAX_TUNE_S:g} s; "
+                + ("it was stopped" if stopped else "stopping it failed too: send stop or estop"),
+                {"axis": params.axis, "stopped": stopped},
+            ) from None
     finally:
         controller.forget_event(done)
     return dict(event.fields)

@@ -745,6 +745,10 @@ class LoopDriver:
 
     def _stop(self) -> dict[str, Any]:
         sample = self.last_sample
+        if self._pulse is not None or self._tune is not None:
+            # a diagnostic drives one axis raw, outside the loops: stop ends it, all at zero
+            self._idle()
+            return {"stopping": False, "idle": True}
         self._cancel_move()
         self._pending_trajectory = None
         if sample is None or self.positions_mm is None:

@@ -4,7 +4,7 @@ Each board is a few lines on the project's codec (as in test_link.py): it answer
 handshake, sends exactly the telemetry the test asks for on a board clock of its own (an
 origin and a rate error against the host clock, both set by the test), and records what the
 host sends. The loop driver is a recording fake. These are the conformance tests of the
-several-boards rules of protocol.md §2.4 and §2.8.
+several-boards rules of protocol.md §2.9.
 """
 
 from __future__ import annotations

@@ -18,7 +18,7 @@
 * **Alignment, measured**: per other board, its clock's offset and rate against the
   primary's (µs, ppm), the RMS of each mapping's fit, and the *skew* of every acted-on cycle:
   the primary's sample instant minus the other board's, both on the host clock (µs,
-  p50/p99/max): ``boards_summary`` (``get_status.boards``, protocol.md §2.4).
+  p50/p99/max): ``boards_summary`` (``get_status.boards``, protocol.md §2.9).
 * **Together**: the loops run only while every board is ready (``state`` is the least
   advanced board's); a board whose command watchdog tripped has every other board zeroed at
   once (the loops go on at the next sample, every board together, as one board's do after
@@ -258,8 +258,9 @@ class BoardSet:
             out["state"] = self.state.value
             return out
         total: dict[str, object] = {}
-        for link in self.links:
-            for key, value in link.stats().items():
+        every = [link.stats() for link in self.links]
+        for stats in every:
+            for key, value in stats.items():
                 if isinstance(value, int) and not isinstance(value, bool):
                     before = total.get(key, 0)
                     assert isinstance(before, int)
@@ -268,7 +269,7 @@ class BoardSet:
                     total.setdefault(key, value)
         total["state"] = self.state.value
         total["last_error"] = self.last_error
-        rtts = [link.stats().get("rtt_max_ms") for link in self.links]
+        rtts = [stats.get("rtt_max_ms") for stats in every]
         known = [r for r in rtts if isinstance(r, float | int)]
         total["rtt_max_ms"] = max(known) if known else None
         return total

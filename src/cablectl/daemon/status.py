@@ -256,7 +256,7 @@ class Status(BaseModel):
     motion: MotionStatus | None = None
     """Chatter counters of the loops."""
     boards: list[BoardEntry] | None = None
-    """Every board of the robot, board 0 (the primary) first (protocol.md §2.4)."""
+    """Every board of the robot, board 0 (the primary) first (protocol.md §2.9)."""
 
 
 class TelemetrySnapshot(BaseModel):

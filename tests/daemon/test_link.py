@@ -242,7 +242,7 @@ async def test_late_cycles_are_counted_from_the_sample_instant(rig: Rig) -> None
     rig.board.send(rig.board.telemetry(late))
     await _settle()
     assert rig.link.timing.late_cycles == 1
-    assert rig.link.command_age.max_s == pytest.approx(0.007 + rig.link.board_clock.wire_s)
+    assert rig.link.command_age.max_s == pytest.approx(0.007 + rig.link.board_clock.wire_time_s)
 
 
 async def test_a_host_stall_is_reported_and_does_not_drop_the_link(rig: Rig) -> None:

@@ -26,7 +26,8 @@ def test_the_example_robots_wiring() -> None:
     assert unos.cables_on(1) == ((6, 0), (7, 1), (8, 2))
     assert unos.cable_at(1, 2) == 8
     assert unos.cable_at(1, 3) is None
-    assert unos.board_of_cable(5) == 0
+    assert unos.where[5][0] == 0
+    assert unos.cables_on(0) == tuple((i, i) for i in range(6))
 
 
 def test_board_config_takes_each_boards_cables_with_their_invert_bits() -> None:

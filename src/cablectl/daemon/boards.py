@@ -150,6 +150,7 @@ class BoardSet:
             list(names) if names is not None else [f"board {b}" for b in range(len(openers))]
         )
         self._timing = timing or LinkTiming()
+        self._clock = clock
         self.links = [
             BoardLink(
                 opener,
@@ -357,7 +358,7 @@ class BoardSet:
             self._heard_at_us[b] = None if primary is None else primary.board_time_us
             self._quiet_stopped[b] = False
             self._quiet_cycles[b] = 0
-        self._newest_host_s[b] = time.monotonic() if host is None else host
+        self._newest_host_s[b] = self._clock() if host is None else host
         if not self._driving:
             return self._zero[b]  # not every board is ready: nothing moves
         if b != 0:

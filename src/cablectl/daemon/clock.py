@@ -63,11 +63,6 @@ class BoardClock:
         self._residual_us: float | None = None
 
     @property
-    def wire_s(self) -> float:
-        """Wire time of one telemetry frame, s."""
-        return self._wire_s
-
-    @property
     def wire_time_s(self) -> float:
         """Wire time of one telemetry frame, s (settable: the board's frame size is known
         once it identified)."""

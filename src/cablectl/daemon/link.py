@@ -200,11 +200,6 @@ class BoardLink:
         return self._session.identify if self._session is not None else None
 
     @property
-    def period_s(self) -> float:
-        """The configured sample period, s."""
-        return self._period_s
-
-    @property
     def max_sample_age_s(self) -> float:
         """A sample older than this is never acted on, s."""
         return self._timing.max_sample_age_s

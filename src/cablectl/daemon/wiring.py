@@ -18,7 +18,7 @@ the wire protocol works per board in its channels (protocol.md §1.4, R-CHANNELS
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 from cablectl.errors import ConfigError
 from cablectl.protocol import ADC_MAX, MAX_CHANNELS, BoardConfig, StateFlag, Telemetry
@@ -55,6 +55,15 @@ class Wiring:
     """Per cable (robot order): ``(board, channel)``."""
     channels_used: tuple[int, ...]
     """Per board: its highest used channel + 1 (what its CONFIG and MOTOR need at least)."""
+    _on: tuple[tuple[tuple[int, int], ...], ...] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        # per board, its (cable, channel) pairs: looked up every cycle on the loops' path
+        on = tuple(
+            tuple((i, ch) for i, (b, ch) in enumerate(self.where) if b == board)
+            for board in range(len(self.channels_used))
+        )
+        object.__setattr__(self, "_on", on)
 
     @classmethod
     def of(cls, robot: RobotDescription) -> Wiring:
@@ -82,11 +91,7 @@ class Wiring:
 
     def cables_on(self, board: int) -> tuple[tuple[int, int], ...]:
         """``(cable, channel)`` of every cable on ``board``, in cable order."""
-        return tuple((i, ch) for i, (b, ch) in enumerate(self.where) if b == board)
-
-    def board_of_cable(self, cable: int) -> int:
-        """The board cable ``cable`` is wired to."""
-        return self.where[cable][0]
+        return self._on[board]
 
     def cable_at(self, board: int, channel: int) -> int | None:
         """The cable on ``board``'s ``channel``, or None if no cable uses it."""

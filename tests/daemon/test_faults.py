@@ -152,7 +152,7 @@ async def test_a_lossy_link_rides_through_a_move(rig: Rig, kind: str) -> None:
     # Real time: riding through losses is about host timing (command repetition), which the
     # deterministic clock does not model.
     emu0 = rig.emulator.stats()["sent"]["watchdog_trips"]
-    stalls0 = (await rig.client.get_status())["timing"]["host_stalls"]
+    stalls0 = (await rig.client.get_status())["timing"]["host_stalls_past_watchdog"]
     await rig.emulator.inject_fault(kind, rate=0.05)
     try:
         await rig.client.set_arcs(BEND)
@@ -167,7 +167,7 @@ async def test_a_lossy_link_rides_through_a_move(rig: Rig, kind: str) -> None:
     # that a busy machine kept silent for the watchdog's 100 ms is stopped, as it must be:
     # only those stalls may trip it (one trip at 5 % loss beside two CPU-bound processes).
     timing = done["status"]["timing"]
-    silent = timing["host_stalls"] - stalls0 if timing["host_stall_max_ms"] >= 100.0 else 0
+    silent = timing["host_stalls_past_watchdog"] - stalls0  # during this move, each >= 100 ms
     assert trips <= silent, f"{trips} board watchdog trips at 5 % byte {kind}: {timing}"
     assert done["status"]["link"]["command_repeats"] > 0
     assert done["status"]["loop"]["replans"] <= 1  # no stop-and-go

@@ -255,7 +255,15 @@ async def test_a_host_stall_is_reported_and_does_not_drop_the_link(rig: Rig) -> 
     assert rig.link.state is LinkState.READY
     assert rig.link.timing.host_stalls >= 1
     assert rig.link.timing.host_stall_max_s == pytest.approx(0.8, abs=0.05)
+    assert rig.link.timing.host_stalls_past_watchdog == 1  # 800 ms >= the board's 100 ms
     assert rig.handler.downs == []
+    # a stall shorter than the board's watchdog is counted, but not as one that trips it
+    stalls = rig.link.timing.host_stalls
+    rig.clock.t += 0.07
+    await asyncio.sleep(0.05)
+    await _stream_fresh(rig, 5)
+    assert rig.link.timing.host_stalls == stalls + 1
+    assert rig.link.timing.host_stalls_past_watchdog == 1
 
 
 async def test_a_silent_board_is_stopped_and_awaited_on_the_same_port(rig: Rig) -> None:

@@ -143,6 +143,8 @@ class CycleTiming:
     backlog_samples: int = 0
     host_stalls: int = 0
     host_stall_max_s: float = 0.0
+    host_stalls_past_watchdog: int = 0
+    """Host stalls at least as long as the board's command watchdog (each trips it)."""
     last_host_stall_s: float | None = None
 
 
@@ -287,6 +289,7 @@ class BoardLink:
             "backlog_samples": t.backlog_samples,
             "host_stalls": t.host_stalls,
             "host_stall_max_ms": t.host_stall_max_s * 1e3,
+            "host_stalls_past_watchdog": t.host_stalls_past_watchdog,
             "last_host_stall_ms": None
             if t.last_host_stall_s is None
             else t.last_host_stall_s * 1e3,
@@ -563,6 +566,8 @@ class BoardLink:
         timing.host_stalls += 1
         timing.last_host_stall_s = gap_s
         timing.host_stall_max_s = max(timing.host_stall_max_s, gap_s)
+        if gap_s * 1e3 >= self._board_config.watchdog_ms:
+            timing.host_stalls_past_watchdog += 1
         self._stall_end = now
         self._last_cmd = None  # made before the stall: never re-sent after it
         _log.warning("host_stall", stall_ms=round(gap_s * 1e3, 1))

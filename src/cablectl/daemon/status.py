@@ -70,6 +70,8 @@ class TimingStatus(BaseModel):
     """Samples superseded by a newer one read at the same time (drained, not acted on)."""
     host_stalls: int = 0
     host_stall_max_ms: float = 0.0
+    host_stalls_past_watchdog: int = 0
+    """Host stalls at least the board's ``watchdog_ms`` long: each trips its watchdog."""
     last_host_stall_ms: float | None = None
     period_ms: float | None = None
     max_sample_age_ms: float | None = None

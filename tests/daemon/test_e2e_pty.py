@@ -70,12 +70,15 @@ async def test_moves_reach_targets_fast_and_without_overshoot(fast_rig: Rig) -> 
         true_start = rig.emulator.truth().positions_mm
         track: list[tuple[float, ...]] = []
         reply = await rig.client.set_arcs(kappa_phi)
-        waiting = asyncio.create_task(rig.client.wait_until_arrived(60))
+        # a wall-clock bound against a hang only: the firmware in simavr on the lockstep clock
+        # of a busy machine takes far more wall time than the 7-8 s of board time a move takes
+        waiting = asyncio.create_task(rig.client.wait_until_arrived(600))
         while not waiting.done():  # the true positions at (nearly) every emulated millisecond
             track.append(rig.emulator.truth().positions_mm)
             await asyncio.sleep(0)
         done = waiting.result()
-        assert done["arrived"] is True
+        status = done["status"]
+        assert done["arrived"] is True, (status["moving"], status["fault"], status["errors"])
         move = done["status"]["last_move"]
         assert move["start_board_time_us"] == reply["start_board_time_us"]
         goal = reply["lengths_mm"]

@@ -1,6 +1,7 @@
 """Motion-capture benchmark: the calibration models on the FTDCR v4 recordings.
 
 Run: .venv/bin/python benchmarks/bench_mocap.py [--data DIR] [--models a,b] [--evals N]
+[--ridges r1,r2] [--holdout-only]
 
 Reads ``train.csv`` and ``val.csv`` from DIR (default ``../shared/reference/tdcr-mocap/
 ftdcr_v4`` relative to the repository root, or ``$CABLECTL_MOCAP_DIR/ftdcr_v4``). The
@@ -10,8 +11,12 @@ pretensioned regime the other patterns never visit) are left out of every fit un
 80 % of train (by time) scored on its last 20 % (the model-selection holdout: the choice of
 model and ridge is made on it, not on the validation file), then a fit to all of train
 scored once on the validation file (each fit starting from the previous model's where they
-share parameters). Prints the fit RMSE on train, the holdout RMSE, the validation RMSE,
-median and p95 (tip position error, mm) and the time. Then the IK success rate of the
+share parameters). A model with ``+residual`` reuses its physics stage's fits when that
+model was fitted before it in the same run (list it first), and its ridge is chosen on the
+holdout among ``--ridges``. ``--holdout-only``: the model-selection fits alone (no fit to
+all of train, the validation file not read), for trying candidates without looking at it.
+Prints the fit RMSE on train, the holdout RMSE, the validation RMSE, median and p95 (tip
+position error, mm) and the time. Then the IK success rate of the
 N-segment solver on reachable targets (1, 2 and 3 segments of FTDCR v4, and today's robot).
 """
 
@@ -26,8 +31,12 @@ import numpy as np
 
 from cablectl.calibration.mocap import (
     BENCHMARK_MODELS,
+    DEFAULT_RESIDUAL_RIDGE,
     MocapFit,
     fit_recording,
+    fit_residual,
+    parse_mocap_model,
+    physics_model,
     read_recording,
     select_samples,
     split_by_time,
@@ -79,6 +88,14 @@ def main() -> int:
     parser.add_argument("--holdout", type=float, default=0.2, help="last fraction of train")
     parser.add_argument("--keep-tendon-pulls", action="store_true")
     parser.add_argument("--ik-targets", type=int, default=10000)
+    parser.add_argument(
+        "--ridges",
+        default=str(DEFAULT_RESIDUAL_RIDGE),
+        help="the +residual ridges to choose from on the holdout (comma-separated)",
+    )
+    parser.add_argument(
+        "--holdout-only", action="store_true", help="fit the first 80 %% only, score the holdout"
+    )
     args = parser.parse_args()
     robot = RobotDescription.from_toml(ROBOT)
     if not (args.data / "train.csv").exists():
@@ -87,7 +104,7 @@ def main() -> int:
         return 1
     start = time.perf_counter()
     train = read_recording(args.data / "train.csv", robot)
-    val = read_recording(args.data / "val.csv", robot)
+    val = None if args.holdout_only else read_recording(args.data / "val.csv", robot)
     every = train.tips_m.shape[0]
     if not args.keep_tendon_pulls:
         train = select_samples(train, exclude_labels=("tendon",))
@@ -96,45 +113,72 @@ def main() -> int:
         f"FTDCR v4: train {every} samples, {train.tips_m.shape[0]} fitted "
         f"({every - train.tips_m.shape[0]} single-tendon pulls left out), model selection on "
         f"its last {100 * args.holdout:.0f} % ({held.tips_m.shape[0]}), "
-        f"validation {val.tips_m.shape[0]}"
+        f"validation {'not read' if val is None else val.tips_m.shape[0]}"
     )
     print(
         "| model | fit RMSE (train) | holdout RMSE (last 20 % of train) | validation RMSE "
         "| median | p95 | time |"
     )
     print("| --- | --- | --- | --- | --- | --- | --- |")
-    fits: dict[str, tuple[MocapFit, MocapFit]] = {}
+    fits: dict[str, tuple[MocapFit, MocapFit | None]] = {}
+    ridges = [float(r) for r in args.ridges.split(",")]
     for model in args.models.split(","):
         t0 = time.perf_counter()
-        # start where the richest fit tried so far whose name this model extends ended
-        base = max(
-            (m for m in fits if set(m.split("+")) <= set(model.split("+"))), key=len, default=None
-        )
-        prev_sel, prev_full = fits[base] if base is not None else (None, None)
-        sel = fit_recording(
-            robot,
-            first,
-            validation=held,
-            model=model,
-            max_evaluations=args.evals,
-            start=prev_sel,
-        )
-        full = fit_recording(
-            robot,
-            train,
-            validation=val,
-            model=model,
-            max_evaluations=args.evals,
-            start=prev_full,
-        )
+        physics = physics_model(model)
+        note = ""
+        if "residual" in parse_mocap_model(model)[2] and physics in fits:
+            # the physics stage as fitted for its own row; the ridge chosen on the holdout
+            phys_sel, phys_full = fits[physics]
+            tried = [fit_residual(robot, model, phys_sel, first, held, r) for r in ridges]
+            score = [t.validation.rmse_mm if t.validation else np.inf for t in tried]
+            best = int(np.argmin(score))
+            sel = tried[best]
+            full = None
+            if phys_full is not None:
+                full = fit_residual(robot, model, phys_full, train, val, ridges[best])
+            note = f" (ridge {ridges[best]:g}; physics of its row)"
+        else:
+            # start where the richest fit tried so far whose name this model extends ended
+            base = max(
+                (m for m in fits if set(m.split("+")) <= set(model.split("+"))),
+                key=len,
+                default=None,
+            )
+            prev_sel, prev_full = fits[base] if base is not None else (None, None)
+            sel = fit_recording(
+                robot,
+                first,
+                validation=held,
+                model=model,
+                max_evaluations=args.evals,
+                start=prev_sel,
+            )
+            full = None
+            if val is not None:
+                full = fit_recording(
+                    robot,
+                    train,
+                    validation=val,
+                    model=model,
+                    max_evaluations=args.evals,
+                    start=prev_full,
+                )
         fits[model] = (sel, full)
         dt = time.perf_counter() - t0
-        h, v = sel.validation, full.validation
+        h = sel.validation
         assert h is not None
+        if full is None:
+            print(
+                f"| {model}{note} | {sel.train.rmse_mm:.2f} mm (first 80 %) | {h.rmse_mm:.2f} mm "
+                f"| | | | {dt:.0f} s |",
+                flush=True,
+            )
+            continue
+        v = full.validation
         assert v is not None
         print(
-            f"| {model} | {full.train.rmse_mm:.2f} mm | {h.rmse_mm:.2f} mm | {v.rmse_mm:.2f} mm "
-            f"| {v.median_mm:.2f} mm | {v.p95_mm:.2f} mm | {dt:.0f} s |",
+            f"| {model}{note} | {full.train.rmse_mm:.2f} mm | {h.rmse_mm:.2f} mm "
+            f"| {v.rmse_mm:.2f} mm | {v.median_mm:.2f} mm | {v.p95_mm:.2f} mm | {dt:.0f} s |",
             flush=True,
         )
     print(f"total {time.perf_counter() - start:.0f} s")

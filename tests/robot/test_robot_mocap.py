@@ -18,12 +18,14 @@ from cablectl.calibration.mocap import (
     MODELS,
     MocapFit,
     Recording,
+    bend_features,
     bend_play,
     description_model,
     error_stats,
     fit_recording,
     fit_residual,
     initial_parameters,
+    lag_features,
     play_operator,
     predict_tips_m,
     predict_with_description,
@@ -121,8 +123,13 @@ def test_every_model_predicts_and_its_fit_round_trips(model: str, tmp_path: Path
     assert fit.description.mechanics.model == description_model(model)
     again = RobotDescription.from_toml_str(fit.description.to_toml_str())
     assert again == fit.description
-    # the fitted file alone (and, for the calibration-only options, the report's
-    # parameters) predicts what the fit did
+    # the fitted file alone predicts what the fit did (and the report's parameters agree)
+    np.testing.assert_allclose(
+        predict_with_description(again, rec),
+        predict_tips_m(d, model, fit.parameters, rec),
+        rtol=0,
+        atol=1e-9,
+    )
     np.testing.assert_allclose(
         predict_with_description(again, rec, model=model, calibration=fit.parameters),
         predict_tips_m(d, model, fit.parameters, rec),
@@ -352,10 +359,19 @@ def test_split_and_select() -> None:
 def test_calibration_options_need_their_parameters() -> None:
     d = RobotDescription.from_toml(FTDCR)
     rec = _synthetic("cc", _truth("cc"), 40, seed=7)
-    fit = fit_recording(d, rec, model="cc-cable+release", max_evaluations=1)
-    assert fit.description.mechanics.model == "cc-cable"
+    fit = fit_recording(d, rec, model="cc-cable+measured+release", max_evaluations=1)
+    assert fit.description.mechanics.model == "cc-cable+release"
+    # a file of the physics alone (as written before [mechanics] held the release gains)
+    plain = fit_recording(d, rec, model="cc-cable", max_evaluations=1)
     with pytest.raises(ConfigError, match="needs the parameters"):
-        predict_with_description(fit.description, rec, model="cc-cable+release")
+        predict_with_description(plain.description, rec, model="cc-cable+release")
+    with pytest.raises(ConfigError, match="has 2 values"):
+        predict_with_description(
+            plain.description,
+            rec,
+            model="cc-cable+release",
+            calibration={"release_gain": [1.0, 1.0]},
+        )
     with pytest.raises(ConfigError, match="not the description's"):
         predict_with_description(fit.description, rec, model="cc+release")
     with pytest.raises(ConfigError, match="distinct"):
@@ -417,3 +433,183 @@ def test_slack_model_a_released_tendon_does_not_push() -> None:
     assert moved[1] < 1.0  # the hinge is smoothed over 20 um: a trace of pull remains
     assert moved[2] > 5.0
     assert moved[3] > 1.2 * moved[2]
+
+
+def _write_csv(path: Path, rec: Recording, cols: list[str]) -> None:
+    lines = [",".join(["timestamp", "pattern_label", *cols, "tip_x", "tip_y", "tip_z"])]
+    for t, lab, p, tip in zip(
+        rec.timestamps_s, rec.labels, rec.positions_mm, rec.tips_m * 1e3, strict=True
+    ):
+        lines.append(",".join([repr(float(t)), lab, *map(repr, p.tolist()), *map(repr, tip)]))
+    path.write_text("\n".join(lines) + "\n")
+
+
+def _slice(rec: Recording, sl: slice) -> Recording:
+    return Recording(rec.timestamps_s[sl], rec.labels[sl], rec.positions_mm[sl], rec.tips_m[sl])
+
+
+def _cli_fit_reproduces_its_validation(train: Recording, val: Recording, tmp_path: Path) -> None:
+    """``calibrate model`` with the default model; the written file alone gives its figures."""
+    d = RobotDescription.from_toml(FTDCR)
+    cols = [str(c.actuator.column) for c in d.cables]
+    _write_csv(tmp_path / "train.csv", train, cols)
+    _write_csv(tmp_path / "val.csv", val, cols)
+    out = tmp_path / "fitted.toml"
+    args = ["calibrate", "model", "--robot-file", str(FTDCR)]
+    args += ["--reference", f"csv:{tmp_path / 'train.csv'}"]
+    args += ["--validate", f"csv:{tmp_path / 'val.csv'}", "--out", str(out)]
+    assert main([*args, "--max-evaluations", "3"]) == 0
+    report = json.loads(out.with_suffix(".json").read_text())
+    assert report["model"] == DEFAULT_MODEL
+    fitted = RobotDescription.from_toml(out)
+    assert fitted.mechanics.model == description_model(DEFAULT_MODEL)
+    # the release gains and the residual weights are in the file, not only in the report
+    assert [cm.release_gain for cm in fitted.cable_mechanics()] == report["parameters"][
+        "release_gain"
+    ]
+    w = np.array(fitted.mechanics.residual_bend_rad)
+    np.testing.assert_array_equal(w.ravel(), report["parameters"]["residual_w"])
+    assert np.any(w != 0.0)
+    again = error_stats(
+        predict_with_description(fitted, read_recording(tmp_path / "val.csv", fitted)),
+        val.tips_m,
+    )
+    for key in ("rmse_mm", "median_mm", "p95_mm", "max_mm"):
+        assert getattr(again, key) == pytest.approx(report["validation"][key], rel=1e-9, abs=0)
+
+
+def test_cli_fitted_file_reproduces_the_validation_synthetic(tmp_path: Path) -> None:
+    truth = _truth("cc")
+    _cli_fit_reproduces_its_validation(
+        _synthetic("cc", truth, 90, seed=21), _synthetic("cc", truth, 30, seed=22), tmp_path
+    )
+
+
+@_REAL
+def test_cli_fitted_file_reproduces_the_validation_real_slice(tmp_path: Path) -> None:
+    d = RobotDescription.from_toml(FTDCR)
+    train = select_samples(
+        read_recording(MOCAP_DIR / "ftdcr_v4" / "train.csv", d), exclude_labels=("tendon",)
+    )
+    val = read_recording(MOCAP_DIR / "ftdcr_v4" / "val.csv", d)
+    # single segments 1 and 2 (the start of train), the first same-direction bends of val
+    _cli_fit_reproduces_its_validation(
+        _slice(train, slice(0, 240, 2)), _slice(val, slice(0, 40)), tmp_path
+    )
+
+
+_OLD_MECHANICS = """
+[mechanics]
+base_position_m = [0.001, -0.002, 0.003]
+base_rotation_vector_rad = [0.01, 0.02, 3.0]
+marker_offset_m = 0.0045
+model = "linear+links+hysteresis"
+links_m = [0.001, 0.002, 0.003]
+log10_bend_weight = [-2.0, -2.5, -3.0]
+"""
+
+
+def test_a_file_without_the_new_mechanics_fields_still_loads_and_predicts() -> None:
+    text = FTDCR.read_text().split("[mechanics]")[0] + _OLD_MECHANICS
+    for _ in range(9):
+        text += "\n[[mechanics.cables]]\ngain = 0.9\nslack_mm = 0.0\nhysteresis_mm = 0.7\n"
+    old = RobotDescription.from_toml_str(text)
+    mech = old.mechanics
+    assert mech.model == "linear+links+hysteresis"
+    assert mech.residual_bend_rad == ()
+    assert mech.bend_play_rad == ()
+    assert {cm.release_gain for cm in old.cable_mechanics()} == {1.0}
+    rec = _synthetic("cc", _truth("cc"), 30, seed=23)
+    plain = predict_with_description(old, rec)
+    assert plain.shape == (30, 3)
+    assert np.all(np.isfinite(plain))
+    # the old way: the report's parameters give the calibration-only blocks
+    model = "linear+links+hysteresis+measured+release+residual"
+    extra = initial_parameters(old, model)
+    extra["release_gain"] = np.full(9, 1.5)
+    rng = np.random.default_rng(24)
+    extra["residual_w"] = rng.normal(0.0, 0.01, extra["residual_w"].shape)
+    old_way = predict_with_description(old, rec, model=model, calibration=extra)
+    assert np.max(np.abs(old_way - plain)) > 1e-4
+    # ... the same as a file that carries them itself
+    data = old.model_dump()
+    data["mechanics"]["model"] = description_model(model)
+    for cm in data["mechanics"]["cables"]:
+        cm["release_gain"] = 1.5
+    rows = extra["residual_w"].reshape(-1, 6)
+    data["mechanics"]["residual_bend_rad"] = [list(r) for r in rows]
+    new = RobotDescription.from_toml_str(RobotDescription.model_validate(data).to_toml_str())
+    np.testing.assert_allclose(predict_with_description(new, rec), old_way, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"model": "linear+residual"}, "needs mechanics.residual_bend_rad"),
+        ({"model": "linear+bendplay"}, "needs mechanics.bend_play_rad"),
+        ({"model": "linear+memory"}, "need the residual option"),
+        ({"bend_play_rad": [0.01, 0.01]}, "one value per segment"),
+        ({"bend_play_rad": [0.01, -0.01, 0.0]}, ">= 0"),
+        ({"residual_bend_rad": [[0.0] * 4]}, "rows of 2 per segment"),
+        ({"residual_bend_rad": [[0.0] * 6, [0.0] * 5]}, "same length"),
+        ({"residual_play_mm": [1.0, 0.0]}, "must be > 0"),
+        ({"residual_lag_s": [-1.0]}, ">= 0"),
+        ({"model": "linear+creep"}, "need the residual option"),
+    ],
+)
+def test_the_new_mechanics_fields_are_validated(change: dict[str, object], message: str) -> None:
+    data = RobotDescription.from_toml(FTDCR).model_dump()
+    data["mechanics"] |= change
+    with pytest.raises(ConfigError, match=message):
+        RobotDescription.from_dict(data)
+
+
+def test_the_residual_size_must_match_its_features() -> None:
+    d = RobotDescription.from_toml(FTDCR)
+    data = d.model_dump()
+    data["mechanics"] |= {"model": "cc-cable+residual", "residual_bend_rad": [[0.0] * 6] * 5}
+    rec = _synthetic("cc", _truth("cc"), 10, seed=25)
+    with pytest.raises(ConfigError, match="residual_w has 30 values, the model needs 168"):
+        predict_with_description(RobotDescription.from_dict(data), rec)
+    data["mechanics"]["residual_bend_rad"] = [[0.0] * 6] * 28
+    assert predict_with_description(RobotDescription.from_dict(data), rec).shape == (10, 3)
+
+
+def test_memory_features_are_plays_of_several_widths_and_the_load_release() -> None:
+    d = np.array([[0.0, 0.0], [3.0, -2.0], [2.0, -2.0], [-1.0, 1.0]])
+    phi = residual_features(d, (1.0, 4.0), load_release=True)
+    assert phi.shape == (4, 1 + 2 * 2 + 2 * 2 + 2)
+    np.testing.assert_allclose(phi[:, :7], residual_features(d, (1.0,)))
+    # the 4 mm play: d - play(d, 4) over 2 mm; column 0 goes 0, 3 -> +1 (edge), 2 -> 0.5 ...
+    np.testing.assert_allclose(phi[:, 7], [0.0, 1.0, 0.5, -1.0])
+    np.testing.assert_allclose(phi[:, 8], [0.0, -1.0, -1.0, 0.5])
+    # a release under the load of the other's pull: 3 mm out while 2 mm in, over 25 mm^2
+    np.testing.assert_allclose(phi[:, 9], [0.0, 3.0 * 2.0 / 25, 2.0 * 2.0 / 25, 0.0])
+    np.testing.assert_allclose(phi[:, 10], [0.0, 0.0, 0.0, 1.0 * 1.0 / 25])
+
+
+def test_bend_features_memory_and_capstan() -> None:
+    b = np.zeros((3, 2, 2))
+    b[1, 0] = [0.3, 0.0]
+    b[2, 0] = [0.3, 0.4]
+    b[:, 1] = [[0.0, 0.0], [0.1, 0.2], [-0.2, 0.0]]
+    f = bend_features(b, (0.1,), capstan=True)
+    assert f.shape == (3, 4 + 2)
+    mem = (b - bend_play(b, np.full(2, 0.1))) / 0.1
+    np.testing.assert_allclose(f[:, :4], mem.reshape(3, 4))
+    assert np.all(np.linalg.norm(mem, axis=-1) <= 1.0 + 1e-12)
+    # segment 2's bend times the size of segment 1's
+    np.testing.assert_allclose(f[:, 4:], [[0.0, 0.0], [0.03, 0.06], [-0.1, 0.0]])
+    assert bend_features(b).shape == (3, 0)
+
+
+def test_lag_features_are_the_displacement_less_its_first_order_lag() -> None:
+    d = np.array([[0.0], [2.0], [2.0], [2.0]])
+    ts = np.array([0.0, 1.0, 2.0, 12.0])
+    f = lag_features(d, ts, (1.0, 10.0))
+    assert f.shape == (4, 2)
+    k1, k10 = np.exp(-1.0), np.exp(-0.1)
+    # a step: the follower closes (1 - exp(-dt / tau)) of the gap each sample
+    np.testing.assert_allclose(f[:, 0], [0.0, 2.0 * k1, 2.0 * k1 * k1, 2.0 * k1 * k1 * k1**10])
+    np.testing.assert_allclose(f[:3, 1], [0.0, 2.0 * k10, 2.0 * k10 * k10])
+    assert lag_features(d, ts, ()).shape == (4, 0)

@@ -55,8 +55,9 @@ models, from the simplest to the one that explains the data best:
     the play the cable is on, so the same actuator positions reach different tips on a pull
     and on a release.
 
-Options only the calibration knows (:data:`CALIBRATION_OPTIONS`; their parameters are in
-the fit's report until ``[mechanics]`` has fields for them):
+Options whose code is this module's (:data:`CALIBRATION_OPTIONS`; ``measured`` bounds the
+fit, the others are part of the forward model and the fitted ``[mechanics]`` carries their
+parameters):
 
 ``+measured``
     The geometry stays near the description's: segment lengths within 10 %, the marker
@@ -73,10 +74,18 @@ the fit's report until ``[mechanics]`` has fields for them):
     A linear bend correction per segment on :func:`residual_features` (a constant, each
     actuator's displacement, its paid-out part, its direction memory), fitted by
     ridge-regularised Gauss-Newton with the physics model fixed (:func:`fit_residual`).
+    Its feature groups (``RESIDUAL_GROUPS``, each needs ``residual``): ``+memory`` direction
+    memories of several widths (:data:`MEMORY_PLAY_MM`: a Prandtl-Ishlinskii sum of plays
+    per actuator, its weights fitted), ``+loadrelease`` a release under the load of the
+    other tendons, ``+creep`` each actuator less its first-order lags (:func:`lag_features`,
+    :data:`CREEP_LAG_S`: a robot that creeps after its cables), ``+bendmemory`` per segment
+    the memory of its bend (:data:`BEND_MEMORY_RAD`) and ``+capstan`` the products
+    ``b_j |b_i|`` of the bends of segments ``i < j`` (:func:`bend_features`).
 
-The fitted description carries the geometry (hole angles, length offsets) and the extras in
-``[mechanics]``; :func:`predict_with_description` evaluates a fitted description (a file)
-on a recording, :func:`predict_tips_m` a model with explicit parameters.
+The fitted description carries the geometry (hole angles, length offsets) and everything
+else the forward model needs in ``[mechanics]``; :func:`predict_with_description` evaluates
+a fitted description (a file) on a recording, :func:`predict_tips_m` a model with explicit
+parameters.
 """
 
 from __future__ import annotations
@@ -93,7 +102,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import least_squares
 
 from cablectl.errors import ConfigError, KinematicsError
-from cablectl.robot.description import RobotDescription, parse_model
+from cablectl.robot.description import RESIDUAL_GROUPS, RobotDescription, parse_model
 from cablectl.robot.kinematics import (
     RoutedModel,
     arcs_to_u,
@@ -110,17 +119,22 @@ __all__ = [
     "BENCHMARK_MODELS",
     "CALIBRATION_OPTIONS",
     "DEFAULT_MODEL",
+    "DEFAULT_RESIDUAL_RIDGE",
+    "FIT_ONLY_OPTIONS",
     "MODELS",
     "ErrorStats",
     "MocapFit",
     "Recording",
+    "bend_features",
     "bend_play",
     "description_model",
     "error_stats",
     "fit_recording",
     "fit_residual",
     "initial_parameters",
+    "lag_features",
     "parse_mocap_model",
+    "physics_model",
     "play_operator",
     "predict_tips_m",
     "predict_with_description",
@@ -152,6 +166,7 @@ MODELS = (
     "cc-cable+coupling+links+hysteresis+measured+release+residual",
     "linear+measured+slack",
     "linear+links+hysteresis+measured+release+residual",
+    "linear+links+hysteresis+release+bendplay+residual+memory+loadrelease+bendmemory+capstan+creep",
 )
 """The models the tests try; any ``base+options`` of :func:`parse_mocap_model` is accepted."""
 BENCHMARK_MODELS = (
@@ -172,12 +187,24 @@ BENCHMARK_MODELS = (
 before and left out: see the README)."""
 DEFAULT_MODEL = "linear+links+hysteresis+measured+release+residual"
 """The model ``calibrate model --robot-file`` fits unless told: the best on the holdout."""
+DEFAULT_RESIDUAL_RIDGE = 1e-5
+"""The ``+residual`` stage's ridge (relative to the normal matrix's mean diagonal): the best
+on the holdout."""
 _PER_SEGMENT = ("cc", "cc-inextensible")
-CALIBRATION_OPTIONS = ("measured", "slack", "release", "bendplay", "residual")
-"""Options only the calibration knows (their parameters are in the fit's report, not yet in
-the description's ``[mechanics]``): ``bendplay`` is the friction deadband of every segment's
-bend, see :func:`bend_play`."""
-
+CALIBRATION_OPTIONS = (
+    "measured",
+    "slack",
+    "release",
+    "bendplay",
+    "residual",
+    *RESIDUAL_GROUPS,
+)
+"""Options whose code is the calibration's (this module): ``measured`` only bounds the fit;
+the others are part of the forward model, and the fitted description's ``[mechanics]``
+carries their parameters (``bendplay`` is the friction deadband of every segment's bend,
+see :func:`bend_play`)."""
+FIT_ONLY_OPTIONS = ("measured",)
+"""Options that shape the fit (bounds) and not the forward model: not in a fitted file."""
 
 _CALIBRATION_BLOCKS = frozenset(
     {"release_gain", "bend_play_mrad", "residual_w", "release_slack_mm", "log_cable_stiffness"}
@@ -196,14 +223,22 @@ def parse_mocap_model(name: str) -> tuple[str, frozenset[str], frozenset[str]]:
     kept = "+".join(p for p in parts if p not in CALIBRATION_OPTIONS)
     try:
         base, options = parse_model(kept)
+        parse_model(description_model(name))
     except ValueError as exc:
         raise ConfigError(str(exc)) from exc
     return base, options, frozenset(extras)
 
 
 def description_model(name: str) -> str:
-    """The part of a model name that a description's ``[mechanics] model`` can hold."""
-    return "+".join(p for p in name.split("+") if p not in CALIBRATION_OPTIONS)
+    """The part of a model name that a description's ``[mechanics] model`` holds: all but
+    :data:`FIT_ONLY_OPTIONS`."""
+    return "+".join(p for p in name.split("+") if p not in FIT_ONLY_OPTIONS)
+
+
+def physics_model(name: str) -> str:
+    """The model without its residual stage (``residual`` and its feature groups)."""
+    stage = {"residual", *RESIDUAL_GROUPS}
+    return "+".join(p for p in name.split("+") if p not in stage)
 
 
 @dataclass(frozen=True, slots=True)
@@ -336,28 +371,125 @@ def bend_play(bend_rad: ArrayLike, radius_rad: ArrayLike) -> FloatArray:
 
 RESIDUAL_PLAY_MM = 1.0
 """The play width of the residual's direction feature, mm."""
+MEMORY_PLAY_MM = (0.25, 0.5, 1.0, 2.0, 4.0)
+"""``+memory``: the widths of the actuators' direction memories, mm (over the fitted plays,
+0-2 mm, and beyond: a Prandtl-Ishlinskii sum of plays whose weights the residual fits)."""
+CREEP_LAG_S = (1.0, 4.0, 16.0)
+"""``+creep``: the time constants of the actuators' lags, s (samples are 0.55 s apart)."""
+BEND_MEMORY_RAD = (0.03, 0.1)
+"""``+bendmemory``: the radii of the segments' bend memories, rad (the tip's hysteresis,
+about 5 mm over 187 mm, is 0.03 rad)."""
 
 
-def residual_features(displacement_mm: ArrayLike) -> FloatArray:
-    """The features of the ``+residual`` bend correction: what the robot knows at run time.
+def residual_features(
+    displacement_mm: ArrayLike,
+    play_mm: tuple[float, ...] = (RESIDUAL_PLAY_MM,),
+    *,
+    load_release: bool = False,
+) -> FloatArray:
+    """The actuator features of the ``+residual`` bend correction: what the robot knows.
 
     Parameters
     ----------
     displacement_mm : array-like, shape (T, C)
         Every actuator's displacement from its zero, mm, in time order.
+    play_mm : tuple of float, length W
+        The widths of the direction memories, mm (``+memory``: several).
+    load_release : bool
+        ``+loadrelease``: add per actuator its released part times the pull of all the
+        others (``max(d_c, 0) sum_{c' != c} max(-d_c', 0) / 25 mm^2``): a release under load.
 
     Returns
     -------
-    ndarray, shape (T, 1 + 3 C)
-        A constant, the displacements, their released (positive) parts (both over 5 mm) and
-        each actuator's direction memory ``(d - play(d, 1 mm)) / 0.5 mm`` in [-1, 1] (+1
-        after a release, -1 after a pull).
+    ndarray, shape (T, 1 + 2 C + W C [+ C])
+        A constant, the displacements, their released (positive) parts (both over 5 mm),
+        for each width ``w`` each actuator's direction memory ``(d - play(d, w)) / (w / 2)``
+        in [-1, 1] (+1 after a release, -1 after a pull) and, with ``load_release``, the
+        load terms.
     """
     d = np.asarray(displacement_mm, dtype=np.float64)
-    width = np.full(d.shape[1], RESIDUAL_PLAY_MM)
-    memory = (d - play_operator(d, width)) / (0.5 * RESIDUAL_PLAY_MM)
     ones = np.ones((d.shape[0], 1))
-    out: FloatArray = np.concatenate([ones, d / 5.0, np.maximum(d, 0.0) / 5.0, memory], axis=1)
+    parts = [ones, d / 5.0, np.maximum(d, 0.0) / 5.0]
+    for w in play_mm:
+        parts.append((d - play_operator(d, np.full(d.shape[1], w))) / (0.5 * w))
+    if load_release:
+        pull = np.maximum(-d, 0.0)
+        others = np.sum(pull, axis=1, keepdims=True) - pull
+        parts.append(np.maximum(d, 0.0) * others / 25.0)
+    out: FloatArray = np.concatenate(parts, axis=1)
+    return out
+
+
+def lag_features(
+    displacement_mm: ArrayLike, timestamps_s: ArrayLike, lags_s: tuple[float, ...]
+) -> FloatArray:
+    """The ``+creep`` features: how far each actuator is ahead of a slow follower of it.
+
+    Parameters
+    ----------
+    displacement_mm : array-like, shape (T, C)
+        Every actuator's displacement from its zero, mm, in time order.
+    timestamps_s : array-like, shape (T,)
+        The samples' times, s (non-decreasing).
+    lags_s : tuple of float, length K
+        Time constants, s.
+
+    Returns
+    -------
+    ndarray, shape (T, K C)
+        Per time constant ``tau`` the displacement less its first-order lag
+        ``y += (1 - exp(-dt / tau)) (d - y)`` (from ``y = d[0]``), mm: a robot that creeps
+        after its cables (viscoelastic backbone and tendons) is that far behind.
+    """
+    d = np.asarray(displacement_mm, dtype=np.float64)
+    ts = np.asarray(timestamps_s, dtype=np.float64)
+    parts = [np.zeros((d.shape[0], 0))]
+    dt = np.diff(ts, prepend=ts[:1])
+    for tau in lags_s:
+        keep = np.exp(-dt / tau)
+        y = d[0].copy()
+        out = np.empty_like(d)
+        for t in range(d.shape[0]):
+            y = keep[t] * y + (1.0 - keep[t]) * d[t]
+            out[t] = y
+        parts.append(d - out)
+    result: FloatArray = np.concatenate(parts, axis=1)
+    return result
+
+
+def bend_features(
+    bends_rad: ArrayLike, memory_rad: tuple[float, ...] = (), *, capstan: bool = False
+) -> FloatArray:
+    """The bend features of the ``+residual`` correction, from the physics model's bends.
+
+    Parameters
+    ----------
+    bends_rad : array-like, shape (T, N, 2)
+        Every segment's bend vector ``s (kx, ky)``, rad, in time order, before the residual.
+    memory_rad : tuple of float, length R
+        ``+bendmemory``: per radius ``r`` each segment's bend memory
+        ``(b - bend_play(b, r)) / r`` (a unit-bounded vector: where the bend came from).
+    capstan : bool
+        ``+capstan``: for every pair ``i < j`` the bend of segment ``j`` times the size of
+        segment ``i``'s, ``b_j |b_i|`` (friction of the bent segments below on the cables
+        that pass them, growing with their bend: the same-direction bends).
+
+    Returns
+    -------
+    ndarray, shape (T, 2 N R [+ N (N - 1)])
+    """
+    b = np.asarray(bends_rad, dtype=np.float64)
+    t, n, _ = b.shape
+    parts = [np.zeros((t, 0))]
+    for r in memory_rad:
+        mem = (b - bend_play(b, np.full(n, r))) / r
+        parts.append(mem.reshape(t, 2 * n))
+    if capstan:
+        size = np.sqrt(np.sum(b * b, axis=-1))
+        for i in range(n):
+            for j in range(i + 1, n):
+                parts.append(b[:, j, :] * size[:, i, None])
+    out: FloatArray = np.concatenate(parts, axis=1)
     return out
 
 
@@ -661,6 +793,9 @@ class _Problem:
     description: RobotDescription
     model: str
     layout: _Layout = field(init=False)
+    play_widths: tuple[float, ...] = field(init=False)
+    bend_radii: tuple[float, ...] = field(init=False)
+    lags_s: tuple[float, ...] = field(init=False)
     base: str = field(init=False)
     options: frozenset[str] = field(init=False)
     extras: frozenset[str] = field(init=False)
@@ -737,8 +872,31 @@ class _Problem:
             blocks.append(
                 _Block("release_gain", np.ones(c), np.zeros(c), np.full(c, 4.0), np.full(c, 0.1))
             )
+        # the residual's memories: the file's when it was fitted with this model
+        own = mech.model == description_model(self.model)
+        self.play_widths = (
+            mech.residual_play_mm
+            if own and mech.residual_play_mm
+            else MEMORY_PLAY_MM
+            if "memory" in self.extras
+            else (RESIDUAL_PLAY_MM,)
+        )
+        self.bend_radii = (
+            mech.residual_bend_memory_rad
+            if own and mech.residual_bend_memory_rad
+            else BEND_MEMORY_RAD
+            if "bendmemory" in self.extras
+            else ()
+        )
+        self.lags_s = (
+            mech.residual_lag_s
+            if own and mech.residual_lag_s
+            else CREEP_LAG_S
+            if "creep" in self.extras
+            else ()
+        )
         if "residual" in self.extras:
-            size = (1 + 3 * c) * 2 * n
+            size = self.feature_count() * 2 * n
             blocks.append(
                 _Block(
                     "residual_w",
@@ -759,6 +917,35 @@ class _Problem:
                 )
             )
         self.layout = _Layout(tuple(blocks))
+
+    def feature_count(self) -> int:
+        """How many features the residual correction has (:meth:`features`)."""
+        n, c = self.description.segment_count, self.description.cable_count
+        return (
+            1
+            + 2 * c
+            + c * len(self.play_widths)
+            + (c if "loadrelease" in self.extras else 0)
+            + c * len(self.lags_s)
+            + 2 * n * len(self.bend_radii)
+            + (n * (n - 1) if "capstan" in self.extras else 0)
+        )
+
+    def features(
+        self, displacement_mm: FloatArray, timestamps_s: FloatArray, physics_arcs: FloatArray
+    ) -> FloatArray:
+        """The residual's features (T, F): the actuators' and the physics bends'."""
+        phi = residual_features(
+            displacement_mm, self.play_widths, load_release="loadrelease" in self.extras
+        )
+        if self.lags_s:
+            phi = np.concatenate([phi, lag_features(displacement_mm, timestamps_s, self.lags_s)], 1)
+        if self.bend_radii or "capstan" in self.extras:
+            u = arcs_to_u(physics_arcs)
+            bends = u[..., 1:] * u[..., :1]
+            extra = bend_features(bends, self.bend_radii, capstan="capstan" in self.extras)
+            phi = np.concatenate([phi, extra], axis=1)
+        return phi
 
     def _angles(self, p: dict[str, FloatArray]) -> FloatArray:
         if "cable_angle_rad" in p:
@@ -839,7 +1026,7 @@ class _Problem:
             u = arcs_to_u(arcs)
             s = u[..., :1]
             w = p["residual_w"].reshape(-1, 2 * m.segment_count)
-            extra = residual_features(disp_raw) @ w
+            extra = self.features(disp_raw, rec.timestamps_s, arcs) @ w
             u[..., 1:] += extra.reshape(u.shape[0], m.segment_count, 2) / s
             arcs = u_to_arcs(u)
         return arcs
@@ -876,6 +1063,23 @@ class _Problem:
             {"gain": float(g), "slack_mm": float(max(s, 0.0)), "hysteresis_mm": float(w)}
             for g, s, w in zip(gains, slack, play, strict=True)
         ]
+        if "release_gain" in p:
+            for cab_mech, g in zip(mech["cables"], p["release_gain"], strict=True):
+                cab_mech["release_gain"] = float(g)
+        if "release_slack_mm" in p:
+            for cab_mech, s_mm, k in zip(
+                mech["cables"], p["release_slack_mm"], p["log_cable_stiffness"], strict=True
+            ):
+                cab_mech["slack_length_mm"] = float(s_mm)
+                cab_mech["log10_stiffness"] = float(k)
+        if "bend_play_mrad" in p:
+            mech["bend_play_rad"] = [float(v) * 1e-3 for v in p["bend_play_mrad"]]
+        if "residual_w" in p:
+            rows = np.asarray(p["residual_w"]).reshape(-1, 2 * d.segment_count)
+            mech["residual_bend_rad"] = [[float(v) for v in row] for row in rows]
+            mech["residual_play_mm"] = list(self.play_widths)
+            mech["residual_bend_memory_rad"] = list(self.bend_radii)
+            mech["residual_lag_s"] = list(self.lags_s)
         # negative fitted slack is a cable crimped short: an offset, not slack
         for cab, s in zip(data["cables"], slack, strict=True):
             cab["length_offset_m"] = float(min(s, 0.0)) * 1e-3 + cab["length_offset_m"]
@@ -990,7 +1194,7 @@ def fit_recording(
     max_evaluations: int = 100,
     start: MocapFit | None = None,
     robust_scale_mm: float | None = None,
-    residual_ridge: float = 1e-5,
+    residual_ridge: float = DEFAULT_RESIDUAL_RIDGE,
     progress: Callable[[int, float], None] | None = None,
 ) -> MocapFit:
     """Fit ``model`` (one of :data:`MODELS`) to ``train``; score it on ``validation``.
@@ -1004,7 +1208,7 @@ def fit_recording(
     """
     _, _, extras = parse_mocap_model(model)
     if "residual" in extras:
-        physics = "+".join(o for o in model.split("+") if o != "residual")
+        physics = physics_model(model)
         first = fit_recording(
             description,
             train,
@@ -1086,11 +1290,11 @@ def fit_residual(
     p = problem.layout.split(x)
     n = description.segment_count
     disp = train.positions_mm - routed_model(description).zero_mm
-    phi = residual_features(disp)
+    base_arcs = problem.arcs({k: v for k, v in p.items() if k != "residual_w"}, train, key=0)
+    phi = problem.features(disp, train.timestamps_s, base_arcs)
     t, f = phi.shape
     w = np.zeros((f, 2 * n))
     p["residual_w"] = w.ravel()
-    base_arcs = problem.arcs({k: v for k, v in p.items() if k != "residual_w"}, train, key=0)
     u0 = arcs_to_u(base_arcs)
     s = u0[..., :1]
     b0 = u0[..., 1:] * s
@@ -1187,11 +1391,16 @@ def predict_with_description(
     model: str | None = None,
     calibration: Mapping[str, ArrayLike] | None = None,
 ) -> FloatArray:
-    """Marker positions (T, 3) [m], tracker frame, of a fitted description (its ``[mechanics]``
-    say the model and the extras; the geometry is already in its segments and routes).
+    """Marker positions (T, 3) [m], tracker frame, of a fitted description: the forward model.
 
-    ``model`` (default the description's) may add :data:`CALIBRATION_OPTIONS`, whose
-    parameter blocks ``calibration`` gives (the fit's report holds them)."""
+    Its ``[mechanics]`` say the model and hold every parameter it needs (the geometry is
+    already in its segments and routes), so ``predict_with_description(fitted, recording)``
+    reproduces the fit. ``model`` may name the fitted model with :data:`FIT_ONLY_OPTIONS`;
+    for a file written before ``[mechanics]`` carried the calibration's blocks (its model
+    without :data:`CALIBRATION_OPTIONS`), ``model`` adds them and ``calibration`` (the fit
+    report's ``parameters``) gives their blocks. Raises :class:`ConfigError` when a block is
+    missing or of the wrong size.
+    """
     mech = fitted.mechanics
     n, c = fitted.segment_count, fitted.cable_count
     cables = fitted.cable_mechanics()
@@ -1222,7 +1431,16 @@ def predict_with_description(
         "play_mm": [cm.hysteresis_mm for cm in cables],
     }
     name = mech.model if model is None else model
-    if description_model(name) != mech.model:
+    legacy = "+".join(p for p in name.split("+") if p not in CALIBRATION_OPTIONS)
+    if description_model(name) == mech.model:
+        values |= {
+            "release_gain": [cm.release_gain for cm in cables],
+            "release_slack_mm": [cm.slack_length_mm for cm in cables],
+            "log_cable_stiffness": [cm.log10_stiffness for cm in cables],
+            "bend_play_mrad": np.array(mech.bend_play_rad) * 1e3,
+            "residual_w": np.array(mech.residual_bend_rad, dtype=np.float64).ravel(),
+        }
+    elif legacy != mech.model:
         raise ConfigError(f"model {name!r} is not the description's {mech.model!r}")
     values |= {k: v for k, v in (calibration or {}).items() if k in _CALIBRATION_BLOCKS}
     problem = _Problem(fitted, name)
@@ -1230,4 +1448,10 @@ def predict_with_description(
     missing = needed - set(values)
     if missing:
         raise ConfigError(f"model {name!r} needs the parameters {sorted(missing)}")
+    for b in problem.layout.blocks:
+        size = int(np.size(values[b.name]))
+        if size != b.init.size:
+            raise ConfigError(
+                f"model {name!r}: {b.name} has {size} values, the model needs {b.init.size}"
+            )
     return predict_tips_m(fitted, name, {k: v for k, v in values.items() if k in needed}, recording)

@@ -24,10 +24,11 @@ from cablectl.errors import ConfigError, UsageError
 from cablectl.robot.description import RobotDescription
 
 RUNTIME_NOTE = (
-    "the fitted TOML holds the geometry, base pose, marker offset, per-cable gains and play; "
-    "the model's calibration-only blocks (release_gain, bend_play_mrad, residual_w) are in "
-    "'parameters' here: cablectl.calibration.mocap.predict_with_description(fitted, recording, "
-    "model=report['model'], calibration=report['parameters']) evaluates them"
+    "the fitted TOML holds everything the forward model needs ([mechanics]: the model, base "
+    "pose, marker offset, per-cable gain, play, release gain and slack, per-segment terms, the "
+    "residual's weights and memory widths; the geometry in the segments and routes): "
+    "cablectl.calibration.mocap.predict_with_description(RobotDescription.from_toml(OUT), "
+    "recording) reproduces the errors reported here; 'parameters' lists the same blocks"
 )
 """What the report says about using the fit at run time."""
 

@@ -14,7 +14,9 @@ One frozen model, loaded from TOML, says everything about a robot that the softw
   ``channels`` channels) and, for the emulator, its clock's offset and drift; omitted: one
   model board per ``board`` number the cables name, with as many channels as they use;
 * optional ``[mechanics]``: what a calibration from motion capture adds beyond the geometry
-  (base pose of the tracker frame, the marker offset, per-cable slack and hysteresis).
+  (base pose of the tracker frame, the marker offset, the model and every parameter its
+  forward model needs: per-cable gain, hysteresis, release gain, slack; per-segment terms;
+  the residual bend correction's weights), so that a fitted file alone reproduces the fit.
 
 Actuator convention: position ``p = zero_mm + sign * 1000 * (L_zero - L)`` with ``L_zero`` the
 cable's actuator-side length at the straight shape (rest length plus ``length_offset_m``): with
@@ -39,6 +41,7 @@ __all__ = [
     "MAX_SEGMENTS",
     "MODEL_BASES",
     "MODEL_OPTIONS",
+    "RESIDUAL_GROUPS",
     "ActuatorMap",
     "BoardSpec",
     "CableHole",
@@ -213,8 +216,29 @@ class CableSpec(BaseModel):
 
 MODEL_BASES = ("cc", "cc-inextensible", "cc-cable", "linear", "statics")
 """How a calibrated description turns actuator positions into a shape (calibration/mocap.py)."""
-MODEL_OPTIONS = ("routing", "coupling", "friction", "gravity", "twist", "links", "hysteresis")
-"""What may be added to a model base, joined by ``+`` in this order (``cc-cable+hysteresis``)."""
+MODEL_OPTIONS = (
+    "routing",
+    "coupling",
+    "friction",
+    "gravity",
+    "twist",
+    "links",
+    "hysteresis",
+    "slack",
+    "release",
+    "bendplay",
+    "residual",
+    "memory",
+    "bendmemory",
+    "capstan",
+    "loadrelease",
+    "creep",
+)
+"""What may be added to a model base, joined by ``+`` (``cc-cable+hysteresis``); from
+``slack`` on the options of the motion-capture calibration, whose run-time parameters are
+the ``[mechanics]`` fields named after them (calibration/mocap.py)."""
+RESIDUAL_GROUPS = ("memory", "bendmemory", "capstan", "loadrelease", "creep")
+"""Options that add features to the ``residual`` bend correction (they need ``residual``)."""
 
 
 def parse_model(name: str) -> tuple[str, frozenset[str]]:
@@ -227,6 +251,8 @@ def parse_model(name: str) -> tuple[str, frozenset[str]]:
         raise ValueError(
             f"model options must be distinct, from {', '.join(MODEL_OPTIONS)}; got {options}"
         )
+    if any(o in RESIDUAL_GROUPS for o in options) and "residual" not in options:
+        raise ValueError(f"the options {', '.join(RESIDUAL_GROUPS)} need the residual option")
     return base, frozenset(options)
 
 
@@ -238,6 +264,18 @@ class CableMechanics(BaseModel):
     slack_mm: float = Field(default=0.0, ge=0.0, le=50.0)
     hysteresis_mm: float = Field(default=0.0, ge=0.0, le=50.0, description="play width")
     gain: float = Field(default=1.0, gt=0.0, le=5.0, description="effective / commanded")
+    release_gain: float = Field(
+        default=1.0, ge=0.0, le=5.0, description="+release: on the paid-out part, over gain"
+    )
+    slack_length_mm: float = Field(
+        default=0.0,
+        ge=-50.0,
+        le=50.0,
+        description="linear+slack: path beyond the actuator's length before it pulls",
+    )
+    log10_stiffness: float = Field(
+        default=0.0, ge=-10.0, le=10.0, description="linear+slack: relative tendon stiffness"
+    )
 
 
 class Mechanics(BaseModel):
@@ -277,11 +315,52 @@ class Mechanics(BaseModel):
     log10_stiffness_ratio: tuple[float, ...] = Field(
         default=(), description="statics: per segment log10(k_cable / EI) [1/m^2]"
     )
+    bend_play_rad: tuple[float, ...] = Field(
+        default=(), description="+bendplay: per segment the deadband radius of its bend"
+    )
+    residual_play_mm: tuple[float, ...] = Field(
+        default=(), description="+residual: widths of the actuators' direction memories"
+    )
+    residual_bend_memory_rad: tuple[float, ...] = Field(
+        default=(), description="+bendmemory: radii of the segments' bend memories"
+    )
+    residual_lag_s: tuple[float, ...] = Field(
+        default=(), description="+creep: time constants of the actuators' lags"
+    )
+    residual_bend_rad: tuple[tuple[float, ...], ...] = Field(
+        default=(),
+        description="+residual: per feature a row of 2N bend corrections (x, y per segment)",
+    )
 
     @field_validator("model")
     @classmethod
     def _known_model(cls, value: str) -> str:
         parse_model(value)
+        return value
+
+    @field_validator(
+        "bend_play_rad", "residual_play_mm", "residual_bend_memory_rad", "residual_lag_s"
+    )
+    @classmethod
+    def _positive_finite(cls, value: tuple[float, ...]) -> tuple[float, ...]:
+        if not all(math.isfinite(v) and v >= 0.0 for v in value):
+            raise ValueError("must be finite and >= 0")
+        return value
+
+    @field_validator("residual_play_mm", "residual_bend_memory_rad", "residual_lag_s")
+    @classmethod
+    def _nonzero_width(cls, value: tuple[float, ...]) -> tuple[float, ...]:
+        if any(v == 0.0 for v in value):
+            raise ValueError("a memory width must be > 0")
+        return value
+
+    @field_validator("residual_bend_rad")
+    @classmethod
+    def _finite_rows(cls, value: tuple[tuple[float, ...], ...]) -> tuple[tuple[float, ...], ...]:
+        if not all(math.isfinite(v) for row in value for v in row):
+            raise ValueError("must be finite")
+        if len({len(row) for row in value}) > 1:
+            raise ValueError("every row needs the same length (2 per segment)")
         return value
 
 
@@ -367,6 +446,22 @@ class RobotDescription(BaseModel):
                 f"mechanics.log10_stiffness_ratio needs one value per segment ({n}), "
                 f"got {len(ratio)}"
             )
+        mech = self.mechanics
+        if mech.bend_play_rad and len(mech.bend_play_rad) != n:
+            raise ValueError(
+                f"mechanics.bend_play_rad needs one value per segment ({n}), "
+                f"got {len(mech.bend_play_rad)}"
+            )
+        if mech.residual_bend_rad and len(mech.residual_bend_rad[0]) != 2 * n:
+            raise ValueError(
+                f"mechanics.residual_bend_rad needs rows of 2 per segment ({2 * n}), "
+                f"got {len(mech.residual_bend_rad[0])}"
+            )
+        _, options = parse_model(mech.model)
+        if "residual" in options and not mech.residual_bend_rad:
+            raise ValueError(f"mechanics.model {mech.model!r} needs mechanics.residual_bend_rad")
+        if "bendplay" in options and not mech.bend_play_rad:
+            raise ValueError(f"mechanics.model {mech.model!r} needs mechanics.bend_play_rad")
         m = self.mechanics.cables
         if m and len(m) != len(self.cables):
             raise ValueError(

@@ -594,12 +594,16 @@ def test_bend_features_memory_and_capstan() -> None:
     b[2, 0] = [0.3, 0.4]
     b[:, 1] = [[0.0, 0.0], [0.1, 0.2], [-0.2, 0.0]]
     f = bend_features(b, (0.1,), capstan=True)
-    assert f.shape == (3, 4 + 2)
+    assert f.shape == (3, 4 + 6)
     mem = (b - bend_play(b, np.full(2, 0.1))) / 0.1
     np.testing.assert_allclose(f[:, :4], mem.reshape(3, 4))
     assert np.all(np.linalg.norm(mem, axis=-1) <= 1.0 + 1e-12)
-    # segment 2's bend times the size of segment 1's
-    np.testing.assert_allclose(f[:, 4:], [[0.0, 0.0], [0.03, 0.06], [-0.1, 0.0]])
+    # segment 1's bend times its size, segment 2's times segment 1's size, then its own
+    np.testing.assert_allclose(f[:, 4:6], [[0.0, 0.0], [0.09, 0.0], [0.15, 0.2]])
+    np.testing.assert_allclose(f[:, 6:8], [[0.0, 0.0], [0.03, 0.06], [-0.1, 0.0]])
+    np.testing.assert_allclose(
+        f[:, 8:], [[0.0, 0.0], np.array([0.1, 0.2]) * np.hypot(0.1, 0.2), [-0.04, 0.0]]
+    )
     assert bend_features(b).shape == (3, 0)
 
 

@@ -80,7 +80,7 @@ parameters):
     other tendons, ``+creep`` each actuator less its first-order lags (:func:`lag_features`,
     :data:`CREEP_LAG_S`: a robot that creeps after its cables), ``+bendmemory`` per segment
     the memory of its bend (:data:`BEND_MEMORY_RAD`) and ``+capstan`` the products
-    ``b_j |b_i|`` of the bends of segments ``i < j`` (:func:`bend_features`).
+    ``b_j |b_i|`` of the bends of segments ``i <= j`` (:func:`bend_features`).
 
 The fitted description carries the geometry (hole angles, length offsets) and everything
 else the forward model needs in ``[mechanics]``; :func:`predict_with_description` evaluates
@@ -376,9 +376,11 @@ MEMORY_PLAY_MM = (0.25, 0.5, 1.0, 2.0, 4.0)
 0-2 mm, and beyond: a Prandtl-Ishlinskii sum of plays whose weights the residual fits)."""
 CREEP_LAG_S = (1.0, 4.0, 16.0)
 """``+creep``: the time constants of the actuators' lags, s (samples are 0.55 s apart)."""
-BEND_MEMORY_RAD = (0.03, 0.1)
+BEND_MEMORY_RAD = (0.03, 0.1, 0.3)
 """``+bendmemory``: the radii of the segments' bend memories, rad (the tip's hysteresis,
-about 5 mm over 187 mm, is 0.03 rad)."""
+about 5 mm over 187 mm, is 0.03 rad; 0.3 rad remembers the direction of the last large
+bend; chosen on the holdout over (0.03,), (0.1,), (0.03, 0.1), (0.01, 0.03, 0.1) and
+(0.02, 0.05, 0.1, 0.2))."""
 
 
 def residual_features(
@@ -470,13 +472,14 @@ def bend_features(
         ``+bendmemory``: per radius ``r`` each segment's bend memory
         ``(b - bend_play(b, r)) / r`` (a unit-bounded vector: where the bend came from).
     capstan : bool
-        ``+capstan``: for every pair ``i < j`` the bend of segment ``j`` times the size of
-        segment ``i``'s, ``b_j |b_i|`` (friction of the bent segments below on the cables
-        that pass them, growing with their bend: the same-direction bends).
+        ``+capstan``: for every pair ``i <= j`` the bend of segment ``j`` times the size of
+        segment ``i``'s, ``b_j |b_i|``: for ``i < j`` friction of the bent segments below
+        on the cables that pass them, growing with their bend (the same-direction bends),
+        for ``i = j`` a segment that stiffens as it bends.
 
     Returns
     -------
-    ndarray, shape (T, 2 N R [+ N (N - 1)])
+    ndarray, shape (T, 2 N R [+ N (N + 1)])
     """
     b = np.asarray(bends_rad, dtype=np.float64)
     t, n, _ = b.shape
@@ -487,7 +490,7 @@ def bend_features(
     if capstan:
         size = np.sqrt(np.sum(b * b, axis=-1))
         for i in range(n):
-            for j in range(i + 1, n):
+            for j in range(i, n):
                 parts.append(b[:, j, :] * size[:, i, None])
     out: FloatArray = np.concatenate(parts, axis=1)
     return out
@@ -928,7 +931,7 @@ class _Problem:
             + (c if "loadrelease" in self.extras else 0)
             + c * len(self.lags_s)
             + 2 * n * len(self.bend_radii)
-            + (n * (n - 1) if "capstan" in self.extras else 0)
+            + (n * (n + 1) if "capstan" in self.extras else 0)
         )
 
     def features(

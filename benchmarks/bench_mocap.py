@@ -90,7 +90,7 @@ def main() -> int:
     parser.add_argument("--ik-targets", type=int, default=10000)
     parser.add_argument(
         "--ridges",
-        default=str(DEFAULT_RESIDUAL_RIDGE),
+        default=",".join(str(r) for r in (1e-6, 1e-5, 1e-4, DEFAULT_RESIDUAL_RIDGE, 1e-2)),
         help="the +residual ridges to choose from on the holdout (comma-separated)",
     )
     parser.add_argument(

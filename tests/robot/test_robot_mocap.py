@@ -440,7 +440,9 @@ def _write_csv(path: Path, rec: Recording, cols: list[str]) -> None:
     for t, lab, p, tip in zip(
         rec.timestamps_s, rec.labels, rec.positions_mm, rec.tips_m * 1e3, strict=True
     ):
-        lines.append(",".join([repr(float(t)), lab, *map(repr, p.tolist()), *map(repr, tip)]))
+        lines.append(
+            ",".join([repr(float(t)), lab, *map(repr, p.tolist()), *map(repr, tip.tolist())])
+        )
     path.write_text("\n".join(lines) + "\n")
 
 

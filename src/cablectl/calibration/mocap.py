@@ -182,14 +182,21 @@ BENCHMARK_MODELS = (
     "linear+links+hysteresis+measured+slack",
     "linear+links+hysteresis+measured+release",
     "linear+links+hysteresis+measured+release+residual",
+    "linear+links+hysteresis+measured+release+residual+memory",
+    "linear+links+hysteresis+measured+release+residual+loadrelease",
+    "linear+links+hysteresis+measured+release+residual+creep",
+    "linear+links+hysteresis+measured+release+residual+bendmemory",
+    "linear+links+hysteresis+measured+release+residual+capstan",
+    "linear+links+hysteresis+measured+release+residual+bendmemory+capstan",
+    "linear+links+hysteresis+measured+release+residual+bendmemory+loadrelease+capstan",
 )
 """The models ``benchmarks/bench_mocap.py`` compares (the slow ``statics`` ones were tried
 before and left out: see the README)."""
-DEFAULT_MODEL = "linear+links+hysteresis+measured+release+residual"
+DEFAULT_MODEL = "linear+links+hysteresis+measured+release+residual+bendmemory+capstan"
 """The model ``calibrate model --robot-file`` fits unless told: the best on the holdout."""
-DEFAULT_RESIDUAL_RIDGE = 1e-5
+DEFAULT_RESIDUAL_RIDGE = 1e-3
 """The ``+residual`` stage's ridge (relative to the normal matrix's mean diagonal): the best
-on the holdout."""
+for :data:`DEFAULT_MODEL` on the holdout among 1e-6 ... 1e-2."""
 _PER_SEGMENT = ("cc", "cc-inextensible")
 CALIBRATION_OPTIONS = (
     "measured",

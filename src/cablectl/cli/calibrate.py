@@ -74,8 +74,10 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
                 default=None,
                 help="with --robot-file: BASE[+OPTION...], BASE one of cc, cc-inextensible, "
                 "cc-cable, linear, statics; OPTIONs routing, coupling, friction, gravity, links, "
-                "hysteresis, measured, slack, release, bendplay, residual (default "
-                "linear+links+hysteresis+measured+release+residual; see calibration/mocap.py)",
+                "hysteresis, measured, slack, release, bendplay, residual and the residual's "
+                "memory, loadrelease, creep, bendmemory, capstan (default "
+                "linear+links+hysteresis+measured+release+residual+bendmemory+capstan; see "
+                "calibration/mocap.py)",
             )
             q.add_argument(
                 "--exclude-label",

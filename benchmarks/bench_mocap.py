@@ -1,7 +1,7 @@
 """Motion-capture benchmark: the calibration models on the FTDCR v4 recordings.
 
 Run: .venv/bin/python benchmarks/bench_mocap.py [--data DIR] [--models a,b] [--evals N]
-[--ridges r1,r2] [--holdout-only]
+[--ridges r1,r2] [--holdout-only] [--coverage]
 
 Reads ``train.csv`` and ``val.csv`` from DIR (default ``../shared/reference/tdcr-mocap/
 ftdcr_v4`` relative to the repository root, or ``$CABLECTL_MOCAP_DIR/ftdcr_v4``). The
@@ -15,6 +15,8 @@ share parameters). A model with ``+residual`` reuses its physics stage's fits wh
 model was fitted before it in the same run (list it first), and its ridge is chosen on the
 holdout among ``--ridges``. ``--holdout-only``: the model-selection fits alone (no fit to
 all of train, the validation file not read), for trying candidates without looking at it.
+``--coverage``: afterwards, a diagnosis that fits on the validation file (never a choice):
+each ``+residual`` model's residual fitted to all validation patterns but one, scored on it.
 Prints the fit RMSE on train, the holdout RMSE, the validation RMSE, median and p95 (tip
 position error, mm) and the time. Then the IK success rate of the
 N-segment solver on reachable targets (1, 2 and 3 segments of FTDCR v4, and today's robot).
@@ -24,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import time
 from pathlib import Path
 
@@ -33,6 +36,7 @@ from cablectl.calibration.mocap import (
     BENCHMARK_MODELS,
     DEFAULT_RESIDUAL_RIDGE,
     MocapFit,
+    Recording,
     fit_recording,
     fit_residual,
     parse_mocap_model,
@@ -80,6 +84,35 @@ def _ik(count: int) -> None:
         )
 
 
+def _coverage(robot: RobotDescription, model: str, physics: MocapFit, val: Recording) -> None:
+    """Diagnosis, after the choice: ``model``'s residual fitted on the validation file itself.
+
+    On the physics fitted to train, the residual is fitted to all validation patterns but
+    one and scored on that one, for every pattern (``_hold`` samples go with their pattern):
+    how well the features predict three-segment bends when they have seen others.
+    """
+    patterns = np.array([re.sub(r"_hold$", "", lab) for lab in val.labels])
+
+    def part(mask: np.ndarray) -> Recording:
+        labels = tuple(lab for lab, k in zip(val.labels, mask, strict=True) if k)
+        return Recording(val.timestamps_s[mask], labels, val.positions_mm[mask], val.tips_m[mask])
+
+    print(f"\ncoverage check of {model} (diagnosis only: fitted on the validation file):")
+    for ridge in (DEFAULT_RESIDUAL_RIDGE, 10 * DEFAULT_RESIDUAL_RIDGE):
+        squares = 0.0
+        for name in sorted(set(patterns)):
+            out = patterns == name
+            fit = fit_residual(robot, model, physics, part(~out), part(out), ridge)
+            assert fit.validation is not None
+            squares += fit.validation.rmse_mm**2 * int(out.sum())
+        whole = fit_residual(robot, model, physics, val, None, ridge)
+        rmse = float(np.sqrt(squares / patterns.size))
+        print(
+            f"ridge {ridge:g}: each of {len(set(patterns))} patterns predicted from the others "
+            f"{rmse:.2f} mm RMSE; all fitted {whole.train.rmse_mm:.2f} mm"
+        )
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=_default_data())
@@ -95,6 +128,12 @@ def main() -> int:
     )
     parser.add_argument(
         "--holdout-only", action="store_true", help="fit the first 80 %% only, score the holdout"
+    )
+    parser.add_argument(
+        "--coverage",
+        action="store_true",
+        help="then fit each +residual model's residual on the validation file's other patterns "
+        "and score the one left out (a diagnosis, never a choice)",
     )
     args = parser.parse_args()
     robot = RobotDescription.from_toml(ROBOT)
@@ -182,6 +221,13 @@ def main() -> int:
             flush=True,
         )
     print(f"total {time.perf_counter() - start:.0f} s")
+    if args.coverage and val is not None:
+        for model, (_, full) in fits.items():
+            physics = physics_model(model)
+            if full is not None and physics != model and physics in fits:
+                phys_full = fits[physics][1]
+                assert phys_full is not None
+                _coverage(robot, model, phys_full, val)
     _ik(args.ik_targets)
     return 0
 

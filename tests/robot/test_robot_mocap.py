@@ -619,3 +619,15 @@ def test_lag_features_are_the_displacement_less_its_first_order_lag() -> None:
     np.testing.assert_allclose(f[:, 0], [0.0, 2.0 * k1, 2.0 * k1 * k1, 2.0 * k1 * k1 * k1**10])
     np.testing.assert_allclose(f[:3, 1], [0.0, 2.0 * k10, 2.0 * k10 * k10])
     assert lag_features(d, ts, ()).shape == (4, 0)
+
+
+@pytest.mark.parametrize("option", ["coupling", "friction"])
+def test_linear_uses_coupling_and_friction(option: str) -> None:
+    d = RobotDescription.from_toml(FTDCR)
+    model = f"linear+{option}"
+    rec = _synthetic("cc", _truth("cc"), 30, seed=26)
+    p = initial_parameters(d, model)
+    base = predict_tips_m(d, model, {**p, option: np.zeros_like(p[option])}, rec)
+    moved = predict_tips_m(d, model, {**p, option: np.full_like(p[option], 0.5)}, rec)
+    # fitted with linear, the block must act on the shape (it once did nothing there)
+    assert np.max(np.linalg.norm(moved - base, axis=1)) > 1e-3

@@ -1005,6 +1005,11 @@ class _Problem:
                 )
             else:
                 arcs = _linear_arcs(change, m, p["log_bend_weight"], gravity)
+            # as with cc: the segments' coupling and the friction of the bent ones below
+            if "coupling" in p:
+                arcs = _couple(arcs, p["coupling"])
+            if "friction" in p:
+                arcs = _attenuate(arcs, p["friction"])
         elif self.base.startswith("cc"):
             change = -m.sign * 1e-3 * gain * disp
             arcs = (

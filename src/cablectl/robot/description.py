@@ -329,7 +329,7 @@ class Mechanics(BaseModel):
     )
     residual_bend_rad: tuple[tuple[float, ...], ...] = Field(
         default=(),
-        description="+residual: per feature a row of 2N bend corrections (x, y per segment)",
+        description="+residual: per feature a row of 2N bends (x, y per segment), rad per unit",
     )
 
     @field_validator("model")

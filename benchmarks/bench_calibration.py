@@ -36,6 +36,8 @@ from cablectl.calibration.procedures import Robot, model_poses
 from cablectl.calibration.references import EmulatorReference
 from cablectl.calibration.run import model_to_file, sensors_to_file
 from cablectl.control.calibration import RAW_FULL_SCALE, Calibration
+from cablectl.control.monitor import MonitorConfig
+from cablectl.daemon.config import SafetyConfig
 from cablectl.emulator import EmulatorParams
 from cablectl.emulator.mechanics import MechanicsParams
 from cablectl.emulator.params import TruthKind
@@ -90,7 +92,7 @@ def map_error(
     sensors = rig.emulator.board.plant.sensors
     p = np.linspace(lo_mm, hi_mm, 301)
     out = []
-    for ch in range(6):
+    for ch in range(len(cal.axes)):
         raw = [sensors.wiper_fraction(ch, v) * RAW_FULL_SCALE for v in p]
         out.append(float(np.max(np.abs(cal.axes[ch].raw_to_mm_array(raw) - p))))
     return np.array(out)
@@ -151,7 +153,10 @@ async def main(seed: int, count: int, truth: TruthKind, mount: str, hardstops: b
     )
     if not hardstops:
         return
-    async with emulated_rig(params) as rig:
+    # the run's settings (calibrate_hardstops checks them): soft limits outside the stroke,
+    # and a stall monitor that lets a rod rest on its stop while it is read
+    safety = SafetyConfig(monitor=MonitorConfig(stall_window_s=3.0))
+    async with emulated_rig(params, soft_limit_margin_mm=-8.0, safety=safety) as rig:
         hs = await calibrate_hardstops(rig.client)
         hard_map = map_error(rig, hs.calibration)
     print("SoftPot map error over the stroke, max |calibrated − true| per axis:")

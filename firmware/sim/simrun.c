@@ -53,13 +53,24 @@
  *   rxlog                  {"rx_us": [us, ...]}: since the last call, when the UART receive
  *                          interrupt was entered (a byte complete), at most 4096
  *   microsaddr <addr>      data address of the core's timer0_overflow_count (for adclog)
+ *   clock <main byte address> <overflows>  the board's clock offset: at every sketch start,
+ *                          when the PC first reaches main() (the C runtime has cleared .bss,
+ *                          the core's init() has not started Timer0 yet), timer0_overflow_count
+ *                          (`microsaddr`) is set to <overflows>, so that the sketch's micros()
+ *                          starts at 1024 us per overflow instead of 0 (a board whose clock was
+ *                          not reset with the others'); 0 overflows: none
  *   inputs <c0..c5> <sigma> <r0..r5>  as `adcc`, and each input then moves at r counts per us
  *                          from now on (for at most 20 ms): each conversion reads its own time
- *   rt 1 <lag_us> <notify_us> [<priority>] | rt 0   run the MCU in real time by itself
+ *   rt 1 <lag_us> <notify_us> [<priority> [<ppm>]] | rt 0   run the MCU in real time by itself
  *                          (run/step refused meanwhile; pin changes are logged), or stop it
  *                          where it is; priority of the pacing thread: 0 as the process's,
  *                          1 (default) nice -5, 2 SCHED_FIFO 10 (each where allowed, else the
- *                          next lower); `rx` and `inputs` then go through a mailbox
+ *                          next lower); ppm: the board's clock rate error, its crystal's (the
+ *                          MCU runs 16 (1 + ppm 1e-6) cycles per wall-clock us; default 0);
+ *                          `rx` and `inputs` then go through a mailbox
+ *   rtclock                {"anchor_ns", "anchor_cycle", "slipped_cycles", "rate"}: real time,
+ *                          the board's cycle at CLOCK_MONOTONIC ns is anchor_cycle + (ns -
+ *                          anchor_ns) 16e-3 rate - slipped_cycles (where the pacing keeps it)
  *   xhold <us>             (tests) hold the real-time mailbox for us, as a host thread that
  *                          was preempted while it held it: the board must run on meanwhile
  *   poll                   what the real-time board did since the last poll: the `step` reply
@@ -184,6 +195,11 @@ static int hanging;
 static uint64_t hang_until;
 static uint32_t hang_saved_pc;
 static uint32_t hang_spin_pc;
+
+/* the board clock's offset (`clock`): timer0_overflow_count at main() */
+static uint32_t clock_main_pc;
+static uint32_t clock_overflows;
+static int clock_pending; /* at this sketch start, main() not reached yet */
 
 /* outputs */
 static int outlog;
@@ -480,6 +496,7 @@ static void after_reset(void) {
     }
     hanging = 0;
     last_mux = -1;
+    clock_pending = clock_overflows != 0;
     ++resets;
     /* avr_reset() restores the extint module's strict level-trigger mode: every cycle would
      * poll D2/D3 again (10x slower after the first reset) */
@@ -527,6 +544,11 @@ static int simulate(uint64_t cycles) {
             last_cycle = avr->cycle;
             if (avr->pc == rx_vector_pc && rx_isr_len < MAX_ADCLOG) {
                 rx_isr_log[rx_isr_len++] = now_cycles();
+            }
+            if (clock_pending && avr->pc == clock_main_pc && micros_addr) {
+                for (int k = 0; k < 4; ++k)
+                    avr->data[micros_addr + k] = (uint8_t)(clock_overflows >> (8 * k));
+                clock_pending = 0;
             }
             if (hanging && now_cycles() >= hang_until && avr->pc == hang_spin_pc &&
                 avr->sreg[S_I]) {
@@ -576,6 +598,7 @@ static int rt_waiting; /* commands waiting for the MCU's lock (atomic) */
 static int rt_fd = -1;
 static uint64_t rt_anchor_ns, rt_anchor_cycle, rt_slipped_cycles, rt_max_lag_cycles;
 static uint64_t rt_notify_cycles, rt_lag_peak_cycles;
+static double rt_rate = 1.0; /* board cycles per nominal cycle: 1 + ppm 1e-6 (`rt 1 ...`) */
 static uint64_t rt_busy_ns, rt_run_ns0, rt_wake_late_ns, rt_slice_max_ns, rt_yield_ns;
 static unsigned rt_slips;
 static int rt_nice, rt_fifo, rt_prio_wanted, rt_prio_applied = -1;
@@ -614,9 +637,16 @@ static struct timespec ts_of(uint64_t ns) {
     return ts;
 }
 
-/* the board cycle the wall clock asks for at `ns` */
+/* the board cycle the wall clock asks for at `ns` (the board's clock runs at rt_rate) */
 static uint64_t rt_target(uint64_t ns, uint64_t slipped) {
-    return rt_anchor_cycle + (ns - rt_anchor_ns) * CYCLES_PER_US / 1000u - slipped;
+    const double cycles = (double)(ns - rt_anchor_ns) * CYCLES_PER_US / 1000.0 * rt_rate;
+    return rt_anchor_cycle + (uint64_t)cycles - slipped;
+}
+
+/* the wall clock (ns) at which the board reaches `cycle` (the inverse of rt_target) */
+static uint64_t rt_when(uint64_t cycle, uint64_t slipped) {
+    const double cycles = (double)(cycle + slipped - rt_anchor_cycle);
+    return rt_anchor_ns + (uint64_t)(cycles * 1000.0 / CYCLES_PER_US / rt_rate);
 }
 
 /* The pacing thread's priority: 0 leave it, 1 nice -5, 2 SCHED_FIFO (each where allowed,
@@ -770,8 +800,7 @@ static void *rt_main(void *arg) {
         uint64_t wake;
         if (rt_exchange_out(window_peak, 0)) {
             window_peak = 0;
-            wake = rt_anchor_ns + (cur + RT_TICK_US * CYCLES_PER_US + rt_slipped_cycles -
-                                   rt_anchor_cycle) * 1000u / CYCLES_PER_US;
+            wake = rt_when(cur + RT_TICK_US * CYCLES_PER_US, rt_slipped_cycles);
         } else {
             wake = ns + 50000u;
         }
@@ -786,7 +815,8 @@ static void *rt_main(void *arg) {
     return NULL;
 }
 
-/* `rt 1 <lag_us> <notify_us> [<priority 0|1|2>]` / `rt 0`; called with the MCU's lock held */
+/* `rt 1 <lag_us> <notify_us> [<priority 0|1|2> [<ppm>]]` / `rt 0`; called with the MCU's lock
+ * held */
 static int rt_command(void) {
     char *on = strtok(NULL, " \t\r\n");
     if (!on) return 0;
@@ -797,8 +827,12 @@ static int rt_command(void) {
     char *lag = strtok(NULL, " \t\r\n");
     char *notify = strtok(NULL, " \t\r\n");
     char *prio = strtok(NULL, " \t\r\n");
+    char *ppm = strtok(NULL, " \t\r\n");
     if (!lag || !notify) return 0;
     rt_prio_wanted = prio ? atoi(prio) : 1;
+    const double rate = 1.0 + (ppm ? strtod(ppm, NULL) : 0.0) * 1e-6;
+    if (!(rate > 0.9 && rate < 1.1)) return 0;
+    rt_rate = rate;
     if (rt_fd < 0) rt_fd = eventfd(0, EFD_NONBLOCK | EFD_CLOEXEC);
     if (rt_fd < 0) {
         outf("err eventfd: %s\n", strerror(errno));
@@ -948,6 +982,13 @@ static int command(char *line) {
     if (!strcmp(cmd, "rt")) return rt_command();
     if (!strcmp(cmd, "poll")) return poll_command();
     if (!strcmp(cmd, "xhold")) return rt_xhold();
+    if (!strcmp(cmd, "rtclock")) {  /* the pacing: board cycle = rt_target(CLOCK_MONOTONIC) */
+        outf("{\"anchor_ns\":%llu,\"anchor_cycle\":%llu,\"slipped_cycles\":%llu,"
+             "\"rate\":%.12f}\n",
+             (unsigned long long)rt_anchor_ns, (unsigned long long)rt_anchor_cycle,
+             (unsigned long long)rt_slipped_cycles, rt_rate);
+        return 1;
+    }
     if (!strcmp(cmd, "inputs")) {  /* inputs <c0..c5> <sigma> <r0..r5>: as poll's */
         char *c0 = next_arg();
         if (!c0) return 0;
@@ -1175,6 +1216,15 @@ static int command(char *line) {
              (unsigned long long)(uart0 ? uart0->cycles_per_byte : 0));
         return 1;
     }
+    if (!strcmp(cmd, "clock")) {
+        char *main_pc = next_arg();
+        char *overflows = next_arg();
+        if (!main_pc || !overflows) return 0;
+        clock_main_pc = (uint32_t)strtoul(main_pc, NULL, 0);
+        clock_overflows = (uint32_t)strtoul(overflows, NULL, 0);
+        if (now_cycles() == 0) clock_pending = clock_overflows != 0; /* the power-on start */
+        return 1;
+    }
     if (!strcmp(cmd, "microsaddr")) {
         char *arg = next_arg();
         if (!arg) return 0;
@@ -1308,6 +1358,9 @@ int simrun_open(const char *elf) {
     acq_start_len = conv_len = 0;
     prev_conv_ch = -2;
     micros_addr = 0;
+    clock_main_pc = clock_overflows = 0;
+    clock_pending = 0;
+    rt_rate = 1.0;
     rx_isr_len = 0;
     adc_use_counts = 0;
     adc_sigma = 0;

@@ -140,14 +140,18 @@ class CablectlClient:
         hysteresis_mm: float = 0.1,
         cycles: int = 6,
         timeout_s: float = 60.0,
+        board: int = 0,
     ) -> dict[str, Any]:
-        """Relay experiment on one axis; the recorded trace ``{"time_s", "position_mm", …}``."""
-        params = {
+        """Relay experiment on the axis wired to ``board``'s channel ``axis``; the recorded
+        trace ``{"time_s", "position_mm", …}`` and the axis's ``cable``, ``board``, ``channel``."""
+        params: dict[str, Any] = {
             "axis": axis,
             "relay_duty_permille": relay_duty_permille,
             "hysteresis_mm": hysteresis_mm,
             "cycles": cycles,
         }
+        if board:  # left out for board 0: what a daemon of one board takes
+            params["board"] = board
         result: dict[str, Any] = await self.rpc.call("tune_axis", params, timeout=timeout_s)
         return result
 
@@ -183,15 +187,23 @@ class CablectlClient:
         return result
 
     async def pulse_axis(
-        self, channel: int, duty_permille: int, duration_s: float, settle_s: float = 0.3
+        self,
+        channel: int,
+        duty_permille: int,
+        duration_s: float,
+        settle_s: float = 0.3,
+        *,
+        board: int = 0,
     ) -> dict[str, Any]:
-        """Diagnostic: raw duty on one board channel (0…5) for ``duration_s``, then zero."""
-        params = {
+        """Diagnostic: raw duty on ``board``'s ``channel`` for ``duration_s``, then zero."""
+        params: dict[str, Any] = {
             "channel": channel,
             "duty_permille": duty_permille,
             "duration_s": duration_s,
             "settle_s": settle_s,
         }
+        if board:  # left out for board 0: what a daemon of one board takes
+            params["board"] = board
         result: dict[str, Any] = await self.rpc.call(
             "pulse_axis", params, timeout=duration_s + settle_s + 10.0
         )

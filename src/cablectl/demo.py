@@ -13,10 +13,12 @@ mechanical robot instead of the constant-curvature one (:mod:`cablectl.emulator.
 
 With a robot description (``cablectl demo --robot-file examples/robots/cablectl-3seg.toml``)
 the emulator builds that robot and its boards (``cablectl-3seg-2uno.toml``: two Unos, a pty
-each) and the daemon drives it from the same file:
-the sequence (each segment bent in turn, an S-shape over all segments, a tip target,
-straight) runs once with the per-axis report, uncalibrated (``cablectl calibrate sensors``
-and ``model`` work on that robot too, over the daemon: the README's Calibration).
+each) and the daemon drives it from the same file: the same demo on that robot, its sequence
+made for its segments (each bent in turn, an S-shape over all of them, a tip target,
+straight): uncalibrated, then the SoftPots and the model calibrated (a shorter sweep and
+fewer poses than ``cablectl calibrate``'s defaults, :data:`ROBOT_FILE_POINTS` and
+:data:`ROBOT_FILE_POSES`: enough for the fit, as the tests find, in a fraction of the time),
+then again with the per-axis report and the tip error before vs after.
 """
 
 from __future__ import annotations
@@ -39,6 +41,12 @@ from cablectl.emulator.mechanics import MechanicsParams
 from cablectl.emulator.params import TruthKind
 from cablectl.robot import kinematics as rk
 from cablectl.robot.description import RobotDescription
+
+ROBOT_FILE_POINTS = 16
+"""Sweep points on the cone of a robot file's SoftPot calibration in the demo (+4 radial)."""
+ROBOT_FILE_POSES = 48
+"""Model poses of a robot file's calibration in the demo (three quarters fitted: 108
+residuals for the three-segment robot's 45 parameters)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -190,8 +198,13 @@ async def run_robot_file_demo(
     out: Callable[[str], None] = print,
     truth: TruthKind = "cc",
     mechanics: MechanicsParams | None = None,
+    points: int = ROBOT_FILE_POINTS,
+    poses: int | None = ROBOT_FILE_POSES,
+    progress: bool | None = None,
 ) -> list[StepResult]:
-    """The sequence of :func:`steps_for` on the built robot of a description, uncalibrated."""
+    """The demo on the built robot of a description: the sequence of :func:`steps_for`
+    uncalibrated, the SoftPots and the model calibrated, the sequence again; return the
+    results of every step after calibration."""
     robot = RobotDescription.from_toml(robot_file)
     params = EmulatorParams(
         seed=seed, robot=robot, truth=truth, mechanics=mechanics or MechanicsParams()
@@ -207,14 +220,11 @@ async def run_robot_file_demo(
             f"{_truth_line(params)}; daemon on {robot_file}: link ready"
         )
         out("== uncalibrated (nominal SoftPot map, the description's geometry)")
-        results = await _run_steps(rig, steps_for(robot), out)
+        before, results = await _calibrated_sequence(
+            rig, steps_for(robot), out, seed=seed, points=points, poses=poses, progress=progress
+        )
         status = await rig.client.get_status()
-    worst = max(r.max_axis_error_mm for r in results)
-    out(
-        f"summary: {len(results)} moves, all arrived: {all(r.arrived for r in results)}; "
-        f"worst cable error (measured) {worst:.3f} mm; worst tip error (truth) "
-        f"{max(r.tip_error_mm for r in results):.2f} mm (uncalibrated)"
-    )
+    _summary(before, results, out)
     for entry in (status.get("boards") or [])[1:]:
         skew = entry["clock"].get("skew") or {}
         out(
@@ -223,6 +233,84 @@ async def run_robot_file_demo(
             "clock its clock alignment is not physical (cablectl emulator --realtime)"
         )
     return results
+
+
+async def _calibrated_sequence(
+    rig: EmulatedRig,
+    steps: tuple[Step, ...],
+    out: Callable[[str], None],
+    *,
+    seed: int,
+    points: int,
+    poses: int | None,
+    progress: bool | None,
+) -> tuple[list[StepResult], list[StepResult]]:
+    """The sequence uncalibrated (a line per move), both calibrations against the emulator's
+    instruments, the sequence again (the per-axis report); both runs' results."""
+    before = await _run_steps(rig, steps, None)
+    for r in before:
+        out(f"   {r.step.name:<16} tip error {r.tip_error_mm:6.2f} mm")
+    reference = await EmulatorReference.connect(rig.control_socket, seed=seed)
+    try:
+        update, close = progress_callback("calibrate sensors", enabled=progress)
+        sensors = await sensors_to_file(
+            rig.client,
+            reference,
+            os.path.join(rig.workdir, "softpots.toml"),
+            points=points,
+            progress=update,
+        )
+        close()
+        rms = max(f.rms_mm for f in sensors.fits) * 1e3
+        out(
+            f"== calibrated the SoftPots: {sensors.raw.shape[0]} points of a coordinated "
+            f"sweep, residual RMS <= {rms:.0f} µm, {sensors.board_s:.0f} s of robot time"
+        )
+        update, close = progress_callback("calibrate model", enabled=progress)
+        try:
+            model = await model_to_file(
+                rig.client,
+                reference,
+                os.path.join(rig.workdir, "geometry.toml"),
+                poses=poses,
+                seed=seed,
+                progress=update,
+            )
+        except CalibrationError as exc:
+            # the constant-curvature model cannot represent every robot (the mechanical
+            # truth): a refused fit leaves the drawing's model in force
+            model = None
+            out(f"== the model calibration was refused: {exc}")
+        finally:
+            close()
+    finally:
+        await reference.close()
+    if model is not None:
+        f = model.fit
+        out(
+            f"== calibrated the model: {f.fit_residuals_mm.size} poses fitted, held-out tip "
+            f"RMS {f.rms_before_mm:.2f} mm → {f.rms_after_mm:.3f} mm, {model.board_s:.0f} s "
+            "of robot time"
+        )
+    out("== calibrated")
+    results = await _run_steps(rig, steps, out)
+    return before, results
+
+
+def _summary(
+    before: list[StepResult], results: list[StepResult], out: Callable[[str], None]
+) -> None:
+    out("tip error (truth) per move, before → after calibration:")
+    for b, a in zip(before, results, strict=True):
+        out(f"   {a.step.name:<16} {b.tip_error_mm:6.2f} mm → {a.tip_error_mm:6.3f} mm")
+    worst = max(r.max_axis_error_mm for r in results)
+    tip_before = max(r.tip_error_mm for r in before)
+    tip_after = max(r.tip_error_mm for r in results)
+    out(
+        f"summary: {len(results)} moves, all arrived: {all(r.arrived for r in results)}; "
+        f"worst cable error (measured) {worst:.3f} mm; worst tip error (truth) "
+        f"{tip_before:.2f} mm before, {tip_after:.3f} mm after calibration"
+    )
 
 
 async def run_demo(
@@ -250,62 +338,8 @@ async def run_demo(
             f"{_truth_line(params)}; daemon: link ready"
         )
         out("== uncalibrated (nominal SoftPot map, the drawing's geometry)")
-        before = await _run_steps(rig, steps, None)
-        for r in before:
-            out(f"   {r.step.name:<16} tip error {r.tip_error_mm:6.2f} mm")
-        reference = await EmulatorReference.connect(rig.control_socket, seed=seed)
-        try:
-            update, close = progress_callback("calibrate sensors", enabled=progress)
-            sensors = await sensors_to_file(
-                rig.client,
-                reference,
-                os.path.join(rig.workdir, "softpots.toml"),
-                points=points,
-                progress=update,
-            )
-            close()
-            rms = max(f.rms_mm for f in sensors.fits) * 1e3
-            out(
-                f"== calibrated the SoftPots: {sensors.raw.shape[0]} points of a coordinated "
-                f"sweep, residual RMS <= {rms:.0f} µm, {sensors.board_s:.0f} s of robot time"
-            )
-            update, close = progress_callback("calibrate model", enabled=progress)
-            try:
-                model = await model_to_file(
-                    rig.client,
-                    reference,
-                    os.path.join(rig.workdir, "geometry.toml"),
-                    poses=poses,
-                    seed=seed,
-                    progress=update,
-                )
-            except CalibrationError as exc:
-                # the constant-curvature model cannot represent every robot (the mechanical
-                # truth): a refused fit leaves the drawing's model in force
-                model = None
-                out(f"== the model calibration was refused: {exc}")
-            finally:
-                close()
-        finally:
-            await reference.close()
-        if model is not None:
-            f = model.fit
-            out(
-                f"== calibrated the model: {f.fit_residuals_mm.size} poses fitted, held-out tip "
-                f"RMS {f.rms_before_mm:.2f} mm → {f.rms_after_mm:.3f} mm, {model.board_s:.0f} s "
-                "of robot time"
-            )
-        out("== calibrated")
-        results = await _run_steps(rig, steps, out)
-    out("tip error (truth) per move, before → after calibration:")
-    for b, a in zip(before, results, strict=True):
-        out(f"   {a.step.name:<16} {b.tip_error_mm:6.2f} mm → {a.tip_error_mm:6.3f} mm")
-    worst = max(r.max_axis_error_mm for r in results)
-    tip_before = max(r.tip_error_mm for r in before)
-    tip_after = max(r.tip_error_mm for r in results)
-    out(
-        f"summary: {len(results)} moves, all arrived: {all(r.arrived for r in results)}; "
-        f"worst cable error (measured) {worst:.3f} mm; worst tip error (truth) "
-        f"{tip_before:.2f} mm before, {tip_after:.3f} mm after calibration"
-    )
+        before, results = await _calibrated_sequence(
+            rig, steps, out, seed=seed, points=points, poses=poses, progress=progress
+        )
+    _summary(before, results, out)
     return results

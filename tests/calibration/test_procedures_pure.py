@@ -8,13 +8,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cablectl.calibration.hardstops import SHRINK, end_shape, shrunk
+from cablectl.calibration.hardstops import SHRINK, end_shape, overshoot_mm, shrunk
 from cablectl.calibration.procedures import model_poses, shape_positions_mm, sweep_plan
 from cablectl.calibration.progress import Progress
 from cablectl.calibration.references import CsvReference, ManualReference, parse_reference
 from cablectl.control.calibration import Calibration
 from cablectl.errors import ConfigError, UsageError
 from cablectl.kinematics import RobotGeometry, within_limits
+from cablectl.robot import kinematics as rk
+from cablectl.robot.description import RobotDescription
 
 
 def arcs_of(geometry: RobotGeometry, shape: tuple[tuple[float, float], ...]) -> np.ndarray:
@@ -77,10 +79,72 @@ def test_hardstop_shapes_push_one_rod_only(axis: int, pull: bool) -> None:
     assert abs(nominal_end - p[axis]) > 8.0
 
 
+THREE = RobotDescription.from_toml(
+    Path(__file__).resolve().parents[2] / "examples" / "robots" / "cablectl-3seg.toml"
+)
+
+
+def _first_segments(n: int) -> RobotDescription:
+    """``cablectl-3seg.toml`` cut to its first ``n`` segments (and the cables ending there)."""
+    return RobotDescription(
+        name=f"cablectl-{n}seg",
+        segments=THREE.segments[:n],
+        cables=tuple(c for c in THREE.cables if c.ends_on_segment <= n),
+    )
+
+
+@pytest.mark.parametrize("segments", [1, 2, 3])
+def test_hardstop_shapes_of_any_robot_push_one_rod_to_each_end(segments: int) -> None:
+    """On 1, 2 and 3 segments (3, 6, 9 cables, through up to three segments, 2 mm end-stop
+    margins): each cable's end shapes are valid, put its actuator at the ends of its usable
+    travel and keep every other one 16 mm inside its stroke, and a target there lies past
+    the stop on the temporary map."""
+    robot = _first_segments(segments)
+    limits = rk.bend_limits_rad(robot)
+    moved: set[int] = set()
+    for axis, cable in enumerate(robot.cables):
+        lo, hi = cable.actuator.usable_mm
+        for high in (True, False):
+            shape = end_shape(robot, axis, high)
+            assert len(shape) == segments
+            arcs = np.zeros((1, segments, 3))
+            arcs[0, :, 0] = [s.rest_length_m for s in robot.segments]
+            arcs[0, :, 1:] = shape
+            assert rk.within_bend_limits(arcs, robot)[0]
+            assert (rk.bend_angles(arcs)[0] <= 0.95 * limits + 1e-12).all()
+            p = shape_positions_mm(robot, list(shape))[0]
+            assert p[axis] == pytest.approx(hi if high else lo, abs=1e-6)
+            assert lo - 1e-9 <= p[axis] <= hi + 1e-9  # never beyond: refused
+            others = np.delete(p, axis)
+            assert others.min() >= 16 - 1e-9
+            assert others.max() <= 150 - 16 + 1e-9
+            assert overshoot_mm(robot, axis, high) > 6.0
+            moved.update(j for j, (k, _) in enumerate(shape) if k)
+    assert moved == set(range(segments))  # every segment bent by some end shape
+
+
+def test_hardstop_shapes_of_a_reversed_actuator_swap_the_ends() -> None:
+    """With ``sign = -1`` a pull lowers the position: the high end is a release."""
+    robot = _first_segments(2)
+    data = robot.model_dump()
+    data["cables"][4]["actuator"]["sign"] = -1
+    flipped = RobotDescription.model_validate(data)
+    for high in (True, False):
+        p = shape_positions_mm(flipped, list(end_shape(flipped, 4, high)))[0]
+        assert p[4] == pytest.approx(148.0 if high else 2.0, abs=1e-6)
+        # the same bend as the other end of the unflipped cable
+        same = end_shape(robot, 4, not high)
+        np.testing.assert_allclose(end_shape(flipped, 4, high), same, atol=1e-9)
+
+
 def test_shrunk_map() -> None:
     cal = shrunk(Calibration.nominal(), 75.0)
     raw = Calibration.nominal().mm_to_raw([0.0, 75.0, 150.0, 10.0, 20.0, 30.0])
     assert cal.raw_to_mm(raw)[:3] == pytest.approx([7.5, 75.0, 142.5])
+    per_axis = shrunk(Calibration.nominal(3), [75.0, 0.0, 150.0])
+    assert per_axis.raw_to_mm(Calibration.nominal(3).mm_to_raw([150.0, 100.0, 50.0])) == (
+        pytest.approx((142.5, 90.0, 60.0))
+    )
 
 
 async def test_csv_reference(tmp_path: Path) -> None:

@@ -8,13 +8,15 @@ built robot (seed 7) and moves the tip with the result.
 
 from __future__ import annotations
 
+import asyncio
 import math
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from cablectl.calibration.emulated import emulated_rig, tip_errors_mm
+from cablectl.calibration.emulated import EmulatedRig, emulated_rig, tip_errors_mm
+from cablectl.calibration.hardstops import hardstops_to_file
 from cablectl.calibration.model_fit import (
     fit_description,
     parameter_count,
@@ -29,6 +31,10 @@ from cablectl.calibration.procedures import (
 )
 from cablectl.calibration.references import CsvReference, EmulatorReference, ManualReference
 from cablectl.calibration.run import model_to_file, sensors_to_file
+from cablectl.cli import main
+from cablectl.control.calibration import RAW_FULL_SCALE, Calibration
+from cablectl.control.monitor import MonitorConfig
+from cablectl.daemon.config import SafetyConfig
 from cablectl.emulator import EmulatorParams
 from cablectl.emulator.params import RobotModel
 from cablectl.errors import ApiError, ConfigError
@@ -195,3 +201,107 @@ async def test_calibrate_the_three_segment_robot_through_the_daemon(tmp_path: Pa
         with pytest.raises(ApiError, match="not a calibration"):
             await rig.client.rpc.call("load_geometry", {"path": str(other)})
         assert await rig.client.rpc.call("get_robot") == in_force.model_dump(mode="json")
+
+
+TWO_UNOS = ROBOT_FILE.parent / "cablectl-3seg-2uno.toml"
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1200)
+async def test_calibrate_the_robot_on_two_unos_from_the_command_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``cablectl calibrate sensors`` and ``model`` on the same robot wired to two Unos (cables
+    7-9 on board 1): every rod, board 1's too, read within 0.1 mm of the truth after the
+    SoftPots, and the tip lands within a millimetre after both."""
+    robot = RobotDescription.from_toml(TWO_UNOS)
+    params = EmulatorParams(seed=7, robot=robot)
+    goals = ([0.05, -0.02, 0.56], [-0.08, 0.06, 0.52])
+    async with emulated_rig(params, robot_file=str(TWO_UNOS)) as rig:
+        assert len(rig.emulator.boards) == 2
+        before = await tip_errors_mm(rig, goals)
+        common = [
+            "--socket",
+            rig.daemon.socket_path,
+            "--reference",
+            f"emulator:{rig.control_socket}",
+        ]
+        common += ["--seed", "3", "--no-progress"]
+        argv = [
+            "calibrate",
+            "sensors",
+            *common,
+            "--out",
+            str(tmp_path / "s.toml"),
+            "--points",
+            "16",
+        ]
+        code = await asyncio.to_thread(main, argv)
+        out, err = capsys.readouterr()
+        assert code == 0, out + err
+        print(out.strip())
+        _, measured = await Robot(rig.client).samples(20)
+        rods = np.abs(measured - np.array(rig.emulator.truth().positions_mm))
+        assert measured.shape == (9,)
+        assert rods.max() < 0.1, rods
+        argv = ["calibrate", "model", *common, "--out", str(tmp_path / "m.toml"), "--poses", "48"]
+        code = await asyncio.to_thread(main, argv)
+        out, err = capsys.readouterr()
+        assert code == 0, out + err
+        print(out.strip())
+        in_force = RobotDescription.model_validate(await rig.client.rpc.call("get_robot"))
+        assert any(c.length_offset_m for c in in_force.cables)
+        assert [c.actuator for c in in_force.cables] == [c.actuator for c in robot.cables]
+        errors = await tip_errors_mm(rig, goals)
+        print(
+            "two Unos set_tip, tip from the goal on the truth before → after calibration: "
+            + ", ".join(f"{b:.2f} → {a:.3f} mm" for b, a in zip(before, errors, strict=True))
+        )
+        assert max(errors) < 1.0, errors
+        assert max(errors) < 0.2 * min(before), (before, errors)
+
+
+def _map_error_mm(rig: EmulatedRig, calibration: Calibration) -> np.ndarray:
+    """Per axis, max |calibrated − true| over the stroke (noise-free SoftPot readings)."""
+    sensors = rig.emulator.board.plant.sensors
+    p = np.linspace(0.0, 150.0, 151)
+    return np.array(
+        [
+            np.max(
+                np.abs(
+                    axis.raw_to_mm_array(
+                        [sensors.wiper_fraction(ch, v) * RAW_FULL_SCALE for v in p]
+                    )
+                    - p
+                )
+            )
+            for ch, axis in enumerate(calibration.axes)
+        ]
+    )
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1200)
+async def test_hardstops_on_the_three_segment_robot_on_two_unos(tmp_path: Path) -> None:
+    """``--reference hardstops`` on nine cables through up to three segments on two boards:
+    every rod driven into both its stops by end shapes of its own, the two-point lines
+    better than the nominal map on every axis (the track's nonlinearity stays)."""
+    robot = RobotDescription.from_toml(TWO_UNOS)
+    params = EmulatorParams(seed=7, robot=robot)
+    # the rods rest on their stops for the reading: a stall only after 3 s of it
+    safety = SafetyConfig(monitor=MonitorConfig(stall_window_s=3.0))
+    async with emulated_rig(
+        params, robot_file=str(TWO_UNOS), soft_limit_margin_mm=-8.0, safety=safety
+    ) as rig:
+        run = await hardstops_to_file(rig.client, tmp_path / "hs.toml")
+        nominal = _map_error_mm(rig, Calibration.nominal(9))
+        fitted = _map_error_mm(rig, run.calibration)
+        status = await rig.client.get_status()
+    print(
+        f"hardstops, two Unos: {run.board_s:.0f} s robot, {run.wall_s:.0f} s wall; map error "
+        f"per axis nominal {np.round(nominal, 2).tolist()} → {np.round(fitted, 2).tolist()} mm"
+    )
+    assert len(run.raw_low) == len(run.raw_high) == 9
+    assert status["fault"] is None
+    assert (fitted < nominal).all(), (nominal, fitted)
+    assert fitted.max() < 2.5

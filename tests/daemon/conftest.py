@@ -158,6 +158,14 @@ async def two_uno_realtime_rig() -> AsyncIterator[Rig]:
         yield r
 
 
+@pytest.fixture
+async def two_uno_firmware_realtime_rig() -> AsyncIterator[Rig]:
+    """As ``two_uno_realtime_rig``, each board the Uno build of the sketch in simavr, paced
+    against the wall clock at its own rate (the robot file's clock offset and ppm)."""
+    async for r in _rig(ClockMode.REALTIME, backend="firmware", ideal=True, robot_file=TWO_UNOS):
+        yield r
+
+
 _REALTIME_TEST_LAG_MS = 10.0
 
 

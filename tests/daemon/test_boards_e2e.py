@@ -12,7 +12,8 @@ slow tier) the boards' clock alignment against the emulator's truth.
 from __future__ import annotations
 
 import asyncio
-from collections.abc import Callable
+import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -223,12 +224,12 @@ async def test_mega_moves_within_the_bars(mega_rig: Rig) -> None:
         await _coordinated_move(mega_rig, kappa_phi, "Mega")
 
 
-@pytest.mark.slow
-async def test_the_boards_clocks_are_aligned_in_real_time(two_uno_realtime_rig: Rig) -> None:
-    """Board 1's clock starts 2.5 s after board 0's and runs 500 ppm faster (the robot
-    file's -150 and +350 ppm): the daemon's offset and rate of board 1 against board 0,
-    against the emulator's boards read at one true instant."""
-    rig = two_uno_realtime_rig
+async def _alignment(
+    rig: Rig, label: str, true_times_us: Callable[[], Sequence[float | None]]
+) -> tuple[dict[str, Any], float, float]:
+    """The daemon's clock of board 1 against board 0 and its error against the truth
+    (``true_times_us``: both boards' clocks at one true instant, now): (clock, offset error
+    µs, true rate ppm)."""
     # the rate needs the fit over several 0.5 s buckets: wait for it
     await _status_until(
         rig,
@@ -240,7 +241,7 @@ async def test_the_boards_clocks_are_aligned_in_real_time(two_uno_realtime_rig: 
     )
     await rig.sleep_emulated(4.0)  # a longer fit: 16 buckets span 8 s
     status = await rig.client.get_status()
-    truth = rig.emulator.board_times_us()
+    truth = true_times_us()
     clock = status["boards"][1]["clock"]
     assert truth[0] is not None
     assert truth[1] is not None
@@ -252,15 +253,53 @@ async def test_the_boards_clocks_are_aligned_in_real_time(two_uno_realtime_rig: 
     true_offset_us = truth[1] - truth[0] - rate * (truth[0] - then_us)
     error_us = clock["offset_us"] - true_offset_us
     print(
-        f"two Unos, real time: board 1 offset {clock['offset_us']:.1f} us (true "
+        f"{label}, real time: board 1 offset {clock['offset_us']:.1f} us (true "
         f"{true_offset_us:.1f} us, error {error_us:+.1f} us), rate {clock['rate_ppm']:+.1f} "
-        f"ppm (true {rate * 1e6:+.1f}), fit RMS {clock['fit_residual_us']:.1f} us, skew p50 "
-        f"{clock['skew']['p50_us']:.0f} us p99 {clock['skew']['p99_us']:.0f} us, stale "
-        f"cycles {status['boards'][0]['stale_cycles']}"
+        f"ppm (true {rate * 1e6:+.1f}, error {clock['rate_ppm'] - rate * 1e6:+.1f}), fit RMS "
+        f"{clock['fit_residual_us']:.1f} us, skew p50 {clock['skew']['p50_us']:.0f} us p99 "
+        f"{clock['skew']['p99_us']:.0f} us, stale cycles {status['boards'][0]['stale_cycles']}"
     )
+    return clock, error_us, rate
+
+
+@pytest.mark.slow
+async def test_the_boards_clocks_are_aligned_in_real_time(two_uno_realtime_rig: Rig) -> None:
+    """Board 1's clock starts 2.5 s after board 0's and runs 500 ppm faster (the robot
+    file's -150 and +350 ppm): the daemon's offset and rate of board 1 against board 0,
+    against the emulator's boards read at one true instant."""
+    rig = two_uno_realtime_rig
+    clock, error_us, rate = await _alignment(rig, "two Unos", rig.emulator.board_times_us)
     assert abs(error_us) < 250.0
     assert clock["rate_ppm"] == pytest.approx(rate * 1e6, abs=60.0)
     assert abs(clock["skew"]["p50_us"]) < 5000.0
+
+
+@pytest.mark.slow
+async def test_two_uno_firmwares_clocks_are_aligned_in_real_time(
+    two_uno_firmware_realtime_rig: Rig,
+) -> None:
+    """The same on the compiled sketch in simavr: each board's micros() starts at the robot
+    file's offset and its MCU runs at its ppm against the wall clock (simrun's pacing, the
+    firmware unchanged); the truth is where the pacing keeps each board at one instant of
+    the host's monotonic clock."""
+    from cablectl.emulator.simavr import SimavrBoard
+
+    rig = two_uno_firmware_realtime_rig
+    boards = [e.board for e in rig.emulator.boards]
+    assert all(isinstance(b, SimavrBoard) for b in boards)
+
+    def paced() -> list[float | None]:
+        now_ns = time.monotonic_ns()
+        return [b.paced_clock_us(now_ns) for b in boards if isinstance(b, SimavrBoard)]
+
+    # the sketch's own clock carries the offset (2.5 s, to a Timer0 overflow of 1024 µs)
+    first = paced()
+    assert first[0] is not None
+    assert first[1] is not None
+    assert first[1] - first[0] == pytest.approx(2_499_584 - 0.0017e6, abs=20_000)
+    clock, error_us, rate = await _alignment(rig, "two Unos (simavr)", paced)
+    assert abs(error_us) < 250.0
+    assert clock["rate_ppm"] == pytest.approx(rate * 1e6, abs=60.0)
 
 
 @pytest.mark.slow
@@ -277,3 +316,37 @@ async def test_two_uno_firmwares_in_simavr_move_nine_cables(two_uno_firmware_rig
     status = await _status_until(two_uno_firmware_rig, _boards_ready)
     assert [b["channel_count"] for b in status["boards"]] == [6, 6]
     await _coordinated_move(two_uno_firmware_rig, MOVES[0], "two Unos (simavr)", QUICK_BAR)
+
+
+async def test_twenty_cables_on_two_megas_move_together(tmp_path: Path) -> None:
+    """More cables than one board's u16 masks hold (protocol.md §1): five segments of four
+    cables on two Megas (12 + 8 channels), through the daemon, a bend of every segment."""
+    from test_wiring import twenty_cables
+
+    from cablectl.calibration.emulated import emulated_rig
+    from cablectl.calibration.procedures import Robot
+    from cablectl.emulator import BoardParams, EmulatorParams
+
+    robot = twenty_cables()
+    path = tmp_path / "twenty.toml"
+    robot.save_toml(path)
+    params = EmulatorParams.ideal(seed=11, board=BoardParams(boot_delay_s=0.3), robot=robot)
+    async with emulated_rig(params, robot_file=str(path)) as rig:
+        status = await rig.client.get_status()
+        assert len(status["axes"]) == 20
+        assert [b["channels_used"] for b in status["boards"]] == [12, 8]
+        kappa_phi = [(2.5, 0.3 * j) for j in range(5)]
+        reply = await rig.client.set_arcs(kappa_phi)
+        done = await rig.client.wait_until_arrived(120)
+        assert done["arrived"] is True, (done["status"]["fault"], done["status"]["errors"])
+        await Robot(rig.client).wait_board_s(0.3)
+        truth = rig.emulator.truth()
+        errors = [
+            abs(t - g) for t, g in zip(truth.cable_lengths_mm, reply["lengths_mm"], strict=True)
+        ]
+        travel = [abs(p - 75.0) for p in truth.positions_mm]
+        print(
+            f"20 cables on two Megas: travel up to {max(travel):.1f} mm, error {max(errors):.3f} mm"
+        )
+        assert max(travel[12:]) > 5.0  # board 1's cables moved too
+        assert max(errors) <= ARRIVAL_MM, errors

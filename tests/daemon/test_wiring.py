@@ -6,7 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from cablectl.daemon.wiring import Wiring, pad_config, pad_duty
+from cablectl.daemon.config import DaemonConfig
+from cablectl.daemon.wiring import CableConfig, Wiring, pad_config, pad_duty
 from cablectl.errors import ConfigError
 from cablectl.protocol import BoardConfig, StateFlag, Telemetry
 from cablectl.robot.description import RobotDescription
@@ -82,12 +83,78 @@ def test_board_duty_and_merge_are_inverse_and_drop_unused_channels() -> None:
     assert not flags & StateFlag.ARMED
 
 
-def test_too_many_cables_for_one_sample_are_refused() -> None:
-    data = _robot("cablectl-3seg.toml").model_dump()
-    cable = data["cables"][0]
-    data["cables"] = [*data["cables"]] + [
-        {**cable, "name": f"extra{k}", "actuator": {**cable["actuator"], "board": 1, "channel": k}}
-        for k in range(8)
-    ]
-    with pytest.raises(ConfigError, match="at most 16 cables"):
-        Wiring.of(RobotDescription.model_validate(data))
+def twenty_cables() -> RobotDescription:
+    """Five segments of four cables each on two Megas: cables 1-12 on board 0, 13-20 on
+    board 1 (more cables than one board's u16 masks hold)."""
+    segments = [{"rest_length_m": 0.12, "sections": 5, "max_bend_deg": 90} for _ in range(5)]
+    cables = []
+    for j in range(5):
+        radius = 0.05 - 0.008 * j
+        for k in range(4):
+            i = 4 * j + k
+            cables.append(
+                {
+                    "name": f"c{i + 1}",
+                    "ends_on_segment": j + 1,
+                    "route": [
+                        {"radius_m": radius, "angle_deg": 90 * k + 20 * j} for _ in range(j + 1)
+                    ],
+                    "actuator": {
+                        "board": i // 12,
+                        "channel": i % 12,
+                        "zero_mm": 75.0,
+                        "stroke_mm": 150.0,
+                        "end_stop_margin_mm": 2.0,
+                    },
+                }
+            )
+    return RobotDescription.model_validate(
+        {
+            "name": "twenty-cables",
+            "boards": [{"model": "mega2560"}, {"model": "mega2560"}],
+            "segments": segments,
+            "cables": cables,
+        }
+    )
+
+
+def test_more_cables_than_one_boards_masks_split_over_the_boards() -> None:
+    """20 cables on two boards: the cable-order CONFIG and the merged sample are not wire
+    messages, each board's part is (12 and 8 channels), and cable 20's bits are bit 19."""
+    robot = twenty_cables()
+    wiring = Wiring.of(robot)
+    assert (wiring.cables, wiring.channels_used) == (20, (12, 8))
+    config = CableConfig(
+        sample_rate_hz=200,
+        oversample=4,
+        watchdog_ms=100,
+        rail_low=64,
+        rail_high=16304,
+        soft_min=tuple(100 + i for i in range(20)),
+        soft_max=tuple(16000 - i for i in range(20)),
+        invert_mask=(1 << 19) | (1 << 12) | 1,
+    )
+    first, second = wiring.board_config(config, 0), wiring.board_config(config, 1)
+    assert first.channels() == 12
+    assert second.channels() == 8
+    assert second.soft_min == tuple(112 + k for k in range(8))
+    assert (first.invert_mask, second.invert_mask) == (1, 0b1000_0001)
+    assert first.validation_error() is None
+    assert second.validation_error() is None
+    a = Telemetry(5, tuple(range(12)), (0,) * 12, StateFlag.ARMED, 0b1, 0, 1)
+    b = Telemetry(9, tuple(range(100, 112)), (0,) * 12, StateFlag.ARMED, 0b1000_0000, 0b1, 2)
+    merged = wiring.merge([a, b], 5)
+    assert merged.raw == (*range(12), *range(100, 108))
+    assert merged.rail_mask == 1 | 1 << 19
+    assert merged.limit_mask == 1 << 12
+
+
+def test_a_daemon_config_of_twenty_cables(tmp_path: Path) -> None:
+    path = tmp_path / "twenty.toml"
+    twenty_cables().save_toml(path)
+    config = DaemonConfig.from_toml(f'robot_file = "{path}"\n')
+    assert config.axis_count == 20
+    cable_order = config.board_config(config.calibration())
+    assert cable_order.channels() == 20
+    wiring = Wiring.of(config.robot())
+    assert [wiring.board_config(cable_order, b).channels() for b in (0, 1)] == [12, 8]

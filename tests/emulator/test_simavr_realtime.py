@@ -260,3 +260,60 @@ def test_a_host_thread_holding_the_mailbox_does_not_hold_the_board_back() -> Non
         sim.realtime(False)
     finally:
         sim.close()
+
+
+def _stamps(sim: SimrunProcess) -> list[int]:
+    """The board times of the sketch's telemetry over its first 80 ms (handshake at 20 ms)."""
+    decoder = FrameDecoder(Direction.BOARD_TO_HOST)
+    sim.set_inputs([511.5] * CHANNELS, 0.0)
+    sim.step(20_000)
+    sim.send(FrameEncoder().encode(Hello()))
+    return [t.board_time_us for t in _telemetry(decoder, sim.step(60_000).tx)]
+
+
+def test_a_clock_offset_starts_the_sketchs_own_micros_there() -> None:
+    """A board whose clock was not reset with the others' (the robot file's clock_offset_us):
+    the same sketch, inputs and steps, its stamps later by the offset to a Timer0 overflow."""
+    elf, simrun = firmware_backend()
+    plain = SimrunProcess(elf, simrun, seed=3)
+    try:
+        reference = _stamps(plain)
+    finally:
+        plain.close()
+    shifted = SimrunProcess(elf, simrun, seed=3)
+    try:
+        assert shifted.clock_offset(2_500_000) == 2_499_584  # 2441 overflows of 1024 µs
+        stamps = _stamps(shifted)
+        shifted.reset(1)  # and again at every sketch start
+        again = _stamps(shifted)
+    finally:
+        shifted.close()
+    assert len(reference) >= 8
+    assert [s - r for s, r in zip(stamps, reference, strict=True)] == [2_499_584] * len(stamps)
+    assert [s - r for s, r in zip(again, reference, strict=True)] == [2_499_584] * len(again)
+    with pytest.raises(UsageError):
+        shifted.clock_offset(2**32)
+
+
+def test_a_clock_rate_paces_the_board_at_its_ppm() -> None:
+    """Real time at +5 % (a clock_ppm of 50,000): the pacing puts the board 1.05 µs on per µs
+    of the host's monotonic clock, and the board is never ahead of where it puts it."""
+    elf, simrun = firmware_backend()
+    sim = SimrunProcess(elf, simrun)
+    try:
+        sim.set_inputs([511.5] * CHANNELS, 0.0)
+        sim.step(0)
+        sim.realtime(True, max_lag_us=20_000, notify_us=5_000, clock_ppm=50_000.0)
+        a_ns = time.monotonic_ns()
+        time.sleep(0.2)
+        b_ns = time.monotonic_ns()
+        result, _ = sim.poll()
+        assert result.t_us <= sim.paced_us(time.monotonic_ns()) + 2_000
+        assert sim.paced_us(b_ns) - sim.paced_us(a_ns) == pytest.approx(
+            (b_ns - a_ns) / 1e3 * 1.05, abs=0.01
+        )
+        sim.realtime(False)
+        with pytest.raises(UsageError):
+            sim.realtime(True, clock_ppm=2e5)
+    finally:
+        sim.close()

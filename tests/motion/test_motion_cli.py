@@ -211,5 +211,10 @@ def test_tune_simulate_prints_gains_and_writes_the_plot(
         assert fig["overshoot_mm"] < 0.15
         assert math.isfinite(fig["settling_time_s"])
     assert png.read_bytes()[:4] == b"\x89PNG"
-    assert main(["tune", "--axis", "7", "--simulate"]) == 1
-    assert "channel 0-5" in capsys.readouterr().err
+    # a cable beyond the sixth (a nine-cable robot's): the plant model's axes are alike
+    assert main(["tune", "--axis", "8", "--simulate", "--json", "--plot", ""]) == 0
+    assert json.loads(capsys.readouterr().out)["axis"] == 8
+    assert main(["tune", "--axis", "16", "--simulate"]) == 1
+    assert "channel 0-15" in capsys.readouterr().err
+    assert main(["tune", "--axis", "1", "--board", "1", "--simulate"]) == 1
+    assert "no --board" in capsys.readouterr().err

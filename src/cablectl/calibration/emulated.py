@@ -21,7 +21,13 @@ from typing import Any
 
 from cablectl.client import CablectlClient
 from cablectl.daemon.app import Daemon
-from cablectl.daemon.config import ApiConfig, BoardSettings, DaemonConfig, LinkConfig
+from cablectl.daemon.config import (
+    ApiConfig,
+    BoardSettings,
+    DaemonConfig,
+    LinkConfig,
+    SafetyConfig,
+)
 from cablectl.emulator import ClockMode, Emulator, EmulatorParams
 from cablectl.emulator.control import serve_control
 
@@ -66,6 +72,7 @@ async def emulated_rig(
     clock: ClockMode = ClockMode.FAST,
     soft_limit_margin_mm: float = 1.0,
     robot_file: str | None = None,
+    safety: SafetyConfig | None = None,
 ) -> AsyncIterator[EmulatedRig]:
     """Start the emulator (pty + control socket) and the daemon on it; stop both after.
 
@@ -74,7 +81,7 @@ async def emulated_rig(
     sweeps keep every rod 6.5 mm inside the nominal stroke, which covers what an
     uncalibrated SoftPot misreads. ``robot_file`` is the daemon's robot description (the
     emulator's is ``params.robot``: pass the same). The daemon's link settings are
-    :func:`link_config_for`'s.
+    :func:`link_config_for`'s; ``safety``: its safety settings (default: the defaults).
     """
     workdir = tempfile.mkdtemp(prefix="cbl-", dir="/tmp")  # AF_UNIX paths are short
     link = os.path.join(workdir, "board")
@@ -95,6 +102,7 @@ async def emulated_rig(
         link=link_config_for(clock, **ports),
         api=ApiConfig(socket=os.path.join(workdir, "api.sock")),
         board=BoardSettings(soft_limit_margin_mm=soft_limit_margin_mm),
+        **({} if safety is None else {"safety": safety}),
     )
     daemon = Daemon(config)
     served = asyncio.create_task(daemon.run(), name="emulated-daemon")

@@ -1,20 +1,27 @@
 """SoftPot calibration without a gauge: the rods' end stops (``--reference hardstops``).
 
 The only lengths known without an instrument are the stroke ends: every rod stops
-mechanically at 0 and at 150 mm. The procedure drives each rod into both of its stops, reads
-the SoftPot there, and fits the straight line through the two points per axis (mounting
-offset and gain). How it stays safe:
+mechanically at both ends of its travel (``min_mm`` and ``min_mm + stroke_mm`` of its
+actuator map; 0 and 150 mm on today's robot). The procedure drives each rod into both of its
+stops, reads the SoftPot there, and fits the straight line through the two points per axis
+(mounting offset and gain). It takes the robot the daemon drives (``get_robot``): any number
+of segments, cables and boards. How it stays safe:
 
 * every target is a valid shape of the inextensible robot (``set_arcs``, checked by the
-  daemon), chosen so that *one* rod is driven 8 mm past its stop while the others stay at
-  least 16 mm inside their strokes; the daemon's coordinated profile slows every axis
+  daemon), chosen so that *one* rod is driven past its stop while the others stay at
+  least 16 mm inside their strokes (:func:`end_shape`: the segments the cable passes bent
+  toward its hole, or away from it, its own segment first and then the ones below, as far
+  as it takes); the daemon's coordinated profile slows every axis
   together as soon as one lags (``slowdown_error_mm`` 0.5 mm, stalled at ``stall_error_mm``
   2 mm), so at a stop the shape is at most ~2 mm off a valid one, for the fraction of a
   second the reading takes; the next target follows at once;
-* to reach past the stops, a temporary calibration that reads every rod 10 % nearer
-  mid-stroke is put in force for the run (the daemon's targets stay within 0…150 mm of it);
-  the board's soft limits must leave room: the daemon must run with
-  ``board.soft_limit_margin_mm`` ≤ −8, i.e. the soft limits outside the stroke (checked).
+* to reach past the stops, a temporary calibration that reads every rod 10 % nearer its
+  straight-shape position (``zero_mm``) is put in force for the run: a target at the end of
+  the usable travel (the actuator map's end-stop margin inside the stroke) then lies
+  :data:`MIN_OVERSHOOT_MM` or more past the stop (8 mm with no margin, 6 mm with 2 mm, on
+  today's stroke; checked); the board's soft limits must leave room: the daemon must run
+  with ``board.soft_limit_margin_mm`` ≤ −8, i.e. the soft limits outside the stroke
+  (checked).
 
 Accuracy: the two points fix offset and gain to about the stop's repeatability (here 0.02
 mm); the track's nonlinearity stays in the map (up to ±1.5 mm in the emulator, the
@@ -30,6 +37,7 @@ import math
 import os
 import tempfile
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -37,75 +45,131 @@ from cablectl.calibration.files import atomic_write_text
 from cablectl.calibration.procedures import (
     CalibrationError,
     Robot,
+    Shape,
     ensure_ready,
     shape_positions_mm,
+    straight,
     utc_now,
 )
 from cablectl.client import CablectlClient
 from cablectl.control.calibration import AxisCalibration, Calibration, CalibrationMetadata
-from cablectl.kinematics import RobotGeometry
+from cablectl.robot import kinematics as rk
+from cablectl.robot.description import RobotDescription
+from cablectl.robot.legacy import Robot as RobotSpec
+from cablectl.robot.legacy import as_description
 
 __all__ = [
+    "MIN_OVERSHOOT_MM",
     "MIN_SOFT_LIMIT_MARGIN_MM",
     "HardstopRun",
     "calibrate_hardstops",
     "end_shape",
     "hardstops_to_file",
+    "overshoot_mm",
     "shrunk",
 ]
 
 MIN_SOFT_LIMIT_MARGIN_MM = 8.0
 SHRINK = 0.9
-"""The temporary map reads positions this factor nearer mid-stroke (reach past the stops)."""
+"""The temporary map reads positions this factor nearer their straight-shape position (reach
+past the stops)."""
+MIN_OVERSHOOT_MM = 4.0
+"""How far past its stop a target at the end of the usable travel must lie on the temporary
+map (the stop must be met well before the target: the stall there is what is detected)."""
 _OTHERS_INSIDE_MM = 16.0
+_BEND_FRACTION = 0.95
+"""Of its bend limit, the most an end shape bends a segment."""
 _TRAVEL_RAW = 2500.0  # ~30 mm
 _STILL_RAW = 40.0  # ~0.5 mm: the SoftPot noise (sigma ~4 raw at oversample 4) stays below
 
-Shape = tuple[tuple[float, float], tuple[float, float]]
 
+def end_shape(robot: RobotSpec, axis: int, high: bool) -> Shape:
+    """A valid shape putting ``axis``'s actuator at an end of its usable travel (``high``:
+    ``min_mm + stroke_mm`` less the end-stop margin, else ``min_mm`` plus it) and every other
+    actuator at least 16 mm inside its stroke.
 
-def end_shape(geometry: RobotGeometry, axis: int, pull: bool) -> Shape:
-    """A valid shape putting ``axis`` at a stroke end (pull: 150 mm) and the rest inside."""
-    g1, g2 = geometry.segments
-    sigma = (g1.cable_angles_rad if axis < 3 else g2.cable_angles_rad)[axis % 3]
-    phi = sigma if pull else sigma + math.pi
-    stroke = geometry.stroke_m * 1e3
-    goal = stroke if pull else 0.0
-    # segment-2 cables: segment 2 near its limit and segment 1 as much as needed
-    theta2_max = 0.9 * g2.max_bend_rad
+    The segments the cable passes bend toward its hole in each (shortening it) or away from
+    it, its own segment first up to :data:`_BEND_FRACTION` of its limit, then the one below,
+    and so on down to the base, as far as the cable needs: the cables ending on the segments
+    below move only once the upper ones cannot do it alone. Returns one ``(kappa, phi)`` per
+    segment; :class:`CalibrationError` if no such shape reaches the end or one would push
+    another rod near its own stop.
+    """
+    d = as_description(robot)
+    m = rk.routed_model(d)
+    n = d.segment_count
+    cable = d.cables[axis]
+    act = cable.actuator
+    goal = act.usable_mm[1] if high else act.usable_mm[0]
+    shorten = high == (act.sign > 0)
+    phis = [
+        (cable.route[i].angle_rad + (0.0 if shorten else math.pi)) % (2 * math.pi)
+        if i < cable.ends_on_segment
+        else 0.0
+        for i in range(n)
+    ]
+    order = range(cable.ends_on_segment - 1, -1, -1)  # its own segment first, base last
+    limits = rk.bend_limits_rad(m) * _BEND_FRACTION
+    toward = 1.0 if high else -1.0
 
     def shape(scale: float) -> Shape:
-        if axis < 3:
-            return ((scale * g1.max_bend_rad / g1.rest_length_m, phi), (0.0, 0.0))
-        theta2 = min(scale * 2.0, 1.0) * theta2_max
-        theta1 = max(0.0, scale * 2.0 - 1.0) * g1.max_bend_rad
-        return ((theta1 / g1.rest_length_m, phi), (theta2 / g2.rest_length_m, phi))
+        theta = [0.0] * n
+        for k, seg in enumerate(order):
+            theta[seg] = min(max(scale * len(order) - k, 0.0), 1.0) * float(limits[seg])
+        return tuple((theta[i] / float(m.rest_length_m[i]), phis[i]) for i in range(n))
 
-    def reach(scale: float) -> float:
-        s = shape(scale)
-        return float(shape_positions_mm(geometry, [s[0], s[1]])[0][axis])
+    def beyond(scale: float) -> float:
+        """How far past the goal the cable's actuator is (> 0: past it), mm."""
+        return toward * (float(shape_positions_mm(d, list(shape(scale)))[0][axis]) - goal)
 
+    where = f"axis {axis} ({cable.name})"
+    if beyond(1.0) < 0:
+        raise CalibrationError(
+            f"{where}: no shape within {_BEND_FRACTION:.0%} of the bend limits takes it to its "
+            f"{'high' if high else 'low'} stroke end"
+        )
     lo, hi = 0.0, 1.0
-    if (reach(hi) - goal) * (1 if pull else -1) < 0:
-        raise CalibrationError(f"axis {axis}: no valid shape reaches its stroke end")
     for _ in range(50):
         mid = 0.5 * (lo + hi)
-        lo, hi = (lo, mid) if (reach(mid) - goal) * (1 if pull else -1) >= 0 else (mid, hi)
-    result = shape(hi)
-    p = shape_positions_mm(geometry, [result[0], result[1]])[0]
-    others = [v for i, v in enumerate(p) if i != axis]
-    if min(others) < _OTHERS_INSIDE_MM or max(others) > stroke - _OTHERS_INSIDE_MM:
-        raise CalibrationError(f"axis {axis}: its end shape would push other rods near theirs")
+        lo, hi = (lo, mid) if beyond(mid) >= 0 else (mid, hi)
+    # the goal, not past it: the daemon refuses a target beyond the usable travel
+    result = shape(lo)
+    p = shape_positions_mm(d, list(result))[0]
+    for i, c in enumerate(d.cables):
+        if i == axis:
+            continue
+        low, top = c.actuator.min_mm, c.actuator.min_mm + c.actuator.stroke_mm
+        if not low + _OTHERS_INSIDE_MM <= p[i] <= top - _OTHERS_INSIDE_MM:
+            raise CalibrationError(
+                f"{where}: its end shape would push axis {i} ({c.name}) to {p[i]:.1f} mm, "
+                f"within {_OTHERS_INSIDE_MM:g} mm of its own stop"
+            )
     return result
 
 
-def shrunk(calibration: Calibration, mid_mm: float) -> Calibration:
-    """``calibration`` reading every position ``SHRINK`` times as far from ``mid_mm``."""
+def shrunk(calibration: Calibration, mid_mm: float | Sequence[float]) -> Calibration:
+    """``calibration`` reading every position ``SHRINK`` times as far from ``mid_mm`` (one
+    value for every axis, or one per axis)."""
+    n = len(calibration.axes)
+    mids = [float(mid_mm)] * n if isinstance(mid_mm, int | float) else [float(v) for v in mid_mm]
+    if len(mids) != n:
+        raise CalibrationError(f"shrunk: {len(mids)} centres for {n} axes")
     axes = tuple(
-        AxisCalibration(raw=a.raw, mm=tuple(mid_mm + SHRINK * (m - mid_mm) for m in a.mm))
-        for a in calibration.axes
+        AxisCalibration(raw=a.raw, mm=tuple(c + SHRINK * (v - c) for v in a.mm))
+        for a, c in zip(calibration.axes, mids, strict=True)
     )
     return Calibration(axes=axes, note="temporary: hardstops calibration in progress")
+
+
+def overshoot_mm(robot: RobotDescription, axis: int, high: bool) -> float:
+    """How far past its stop a target at the end of ``axis``'s usable travel lies on the
+    temporary map (:func:`shrunk` about its ``zero_mm``), mm."""
+    act = robot.cables[axis].actuator
+    lo, hi = act.usable_mm
+    stop = act.min_mm + act.stroke_mm if high else act.min_mm
+    target = hi if high else lo
+    true = act.zero_mm + (target - act.zero_mm) / SHRINK
+    return (true - stop) if high else (stop - true)
 
 
 @dataclass(slots=True)
@@ -156,9 +220,11 @@ async def _into_stop(robot: Robot, shape: Shape, axis: int) -> float:
 async def calibrate_hardstops(
     client: CablectlClient, *, progress: object | None = None
 ) -> HardstopRun:
-    """Drive every rod into both stops; fit the line through (raw at 0, 0), (raw at 150, 150).
+    """Drive every rod into both stops; fit the line through (raw at its low stop, min_mm)
+    and (raw at its high stop, min_mm + stroke_mm), per axis.
 
-    The robot ends straight, on the *nominal* map until the caller loads the result.
+    The robot (the daemon's ``get_robot``: any segments, cables, boards) ends straight, on
+    the *nominal* map until the caller loads the result.
     """
     wall0 = time.monotonic()
     robot = Robot(client)
@@ -170,14 +236,25 @@ async def calibrate_hardstops(
             f"hardstops needs the daemon's board.soft_limit_margin_mm <= "
             f"-{MIN_SOFT_LIMIT_MARGIN_MM} (it is {margin}; negative puts the board's soft "
             "limits outside the stroke): they would stop the rods before their end stops. "
-            "It also needs safety.end_stop_margin_mm = 0 and a stall monitor that lets a rod "
-            "rest on its stop (safety.monitor.stall_window_s long); set them for the "
-            "calibration run and restart"
+            "It also needs a stall monitor that lets a rod rest on its stop "
+            "(safety.monitor.stall_window_s long); set them for the calibration run and restart"
         )
-    geometry = await robot.geometry()
+    description = RobotDescription.model_validate(await client.rpc.call("get_robot"))
+    n = description.cable_count
+    for axis in range(n):
+        for at_high in (True, False):
+            short = overshoot_mm(description, axis, at_high)
+            if short < MIN_OVERSHOOT_MM:
+                name = description.cables[axis].name
+                raise CalibrationError(
+                    f"axis {axis} ({name}): a target at the end of its usable travel lies only "
+                    f"{short:.1f} mm past its stop on the temporary map (need "
+                    f"{MIN_OVERSHOOT_MM:g}): lower its actuator's end_stop_margin_mm (or the "
+                    "daemon's safety.end_stop_margin_mm) for the calibration run"
+                )
+    shapes = [[end_shape(description, axis, at) for at in (True, False)] for axis in range(n)]
     board_id = await robot.board_id()
-    stroke = geometry.stroke_m * 1e3
-    temp = shrunk(Calibration.nominal(), geometry.zero_position_m * 1e3)
+    temp = shrunk(Calibration.nominal(n), [c.actuator.zero_mm for c in description.cables])
     fd, temp_path = tempfile.mkstemp(prefix="cablectl-hardstops-", suffix=".toml")
     os.close(fd)
     atomic_write_text(temp_path, temp.to_toml())
@@ -185,34 +262,39 @@ async def calibrate_hardstops(
     high: list[float] = []
     try:
         await client.rpc.call("load_calibration", {"path": temp_path})
-        for axis in range(6):
-            for pull, into in ((True, high), (False, low)):
-                into.append(await _into_stop(robot, end_shape(geometry, axis, pull), axis))
+        for axis in range(n):
+            for shape, into in zip(shapes[axis], (high, low), strict=True):
+                into.append(await _into_stop(robot, shape, axis))
                 if callable(progress):
-                    progress(len(low) + len(high), 12)
-            await robot.move([(0.0, 0.0), (0.0, 0.0)])
+                    progress(len(low) + len(high), 2 * n)
+            await robot.move(straight(description))
     except BaseException:
         # never leave the temporary (shrunk) map in force: back to the nominal one
-        atomic_write_text(temp_path, Calibration.nominal().to_toml())
+        atomic_write_text(temp_path, Calibration.nominal(n).to_toml())
         await client.stop()
         await client.rpc.call("load_calibration", {"path": temp_path})
         raise
     finally:
         os.unlink(temp_path)
     axes = []
-    for axis in range(6):
+    for axis, cable in enumerate(description.cables):
         lo_raw, hi_raw = low[axis], high[axis]
-        if not hi_raw - lo_raw > 1000:
-            raise CalibrationError(f"axis {axis}: the stops read {lo_raw} and {hi_raw}: wiring?")
-        axes.append(AxisCalibration(raw=(lo_raw, hi_raw), mm=(0.0, stroke)))
+        if not abs(hi_raw - lo_raw) > 1000:
+            raise CalibrationError(
+                f"axis {axis} ({cable.name}, board {cable.actuator.board} channel "
+                f"{cable.actuator.channel}): the stops read {lo_raw} and {hi_raw}: wiring?"
+            )
+        ends = (cable.actuator.min_mm, cable.actuator.min_mm + cable.actuator.stroke_mm)
+        knots = sorted(((lo_raw, ends[0]), (hi_raw, ends[1])))  # a reversed strip reads down
+        axes.append(AxisCalibration(raw=tuple(r for r, _ in knots), mm=tuple(v for _, v in knots)))
     meta = CalibrationMetadata(
         board_id=board_id,
         created_utc=utc_now(),
         method="hardstops: two points per axis (both end stops); nonlinearity not corrected",
         reference="hardstops",
-        points=12,
-        residual_rms_mm=(0.0,) * 6,
-        residual_max_mm=(0.0,) * 6,
+        points=2 * n,
+        residual_rms_mm=(0.0,) * n,
+        residual_max_mm=(0.0,) * n,
     )
     return HardstopRun(
         Calibration(axes=tuple(axes), metadata=meta),

@@ -10,7 +10,9 @@ When everything matches, a closed-loop move puts the cables back at their starti
 ``--write-config FILE`` writes the daemon configuration with ``control.duty_sign`` corrected;
 swapped channels have no configuration fix (rewire them), so then nothing is written.
 
-Axes are numbered 1…6 as in ``cablectl status``; the board channel is the axis number − 1.
+Axes are numbered 1…C (one per cable) as in ``cablectl status``. Each axis's output is
+pulsed where the robot description wires it, ``(board, channel)`` (on today's robot board 0,
+channel = axis − 1), and the report names every axis's cable, board and channel.
 """
 
 from __future__ import annotations
@@ -55,12 +57,12 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         "jog",
         help="move one actuator a little (its cable length by --mm)",
         description="Change one cable's length by a few mm, slowly (a timed trajectory whose "
-        "peak speed is --speed-mm-s, starting and ending at rest), the other five held at "
+        "peak speed is --speed-mm-s, starting and ending at rest), the other cables held at "
         "their current targets (or measured lengths). The daemon checks every point of it "
         "(stroke, backbone, bend) before anything moves. Exit status as for move.",
     )
     add_client_args(p)
-    p.add_argument("--axis", type=_axis, required=True, help="axis (cable) 1…6")
+    p.add_argument("--axis", type=_axis, required=True, help="axis (cable) 1…C")
     p.add_argument(
         "--mm",
         type=finite("mm"),
@@ -176,7 +178,7 @@ def _jog(args: argparse.Namespace) -> int:
         print(
             f"jog: axis {args.axis} cable {args.mm:+.3f} mm to {lengths[args.axis - 1]:.3f} mm "
             f"at up to {args.speed_mm_s:g} mm/s in {reply.get('duration_s', 0.0):.1f} s "
-            "(the other five held)"
+            "(the others held)"
         )
         done = await client.wait_until_arrived(args.timeout)
         print(format_status(done.get("status") or {}))
@@ -191,8 +193,29 @@ def _jog(args: argparse.Namespace) -> int:
 
 
 @dataclass(frozen=True, slots=True)
+class Output:
+    """Where one axis's actuator is wired: its cable, board and channel."""
+
+    cable: str
+    board: int
+    channel: int
+
+    def __str__(self) -> str:
+        return f"{self.cable} on board {self.board} channel {self.channel}"
+
+
+def outputs_of(robot: dict[str, Any]) -> tuple[Output, ...]:
+    """Per axis (cable order) where it is wired, from ``get_robot``'s description."""
+    out = []
+    for c in robot.get("cables") or []:
+        actuator = c.get("actuator") or {}
+        out.append(Output(str(c["name"]), int(actuator.get("board", 0)), int(actuator["channel"])))
+    return tuple(out)
+
+
+@dataclass(frozen=True, slots=True)
 class ChannelFinding:
-    """What pulsing one output showed (axes 1…6)."""
+    """What pulsing one output showed (axes 1…C)."""
 
     axis: int
     sensor: int | None
@@ -203,6 +226,8 @@ class ChannelFinding:
     """How far that sensor moved during the positive pulse, mm."""
     configured_sign: int
     note: str = ""
+    output: Output | None = None
+    """Where the pulsed output is wired (None: board 0, channel = axis − 1)."""
 
     @property
     def ok(self) -> bool:
@@ -223,7 +248,7 @@ class WiringReport:
 
     @property
     def channel_map(self) -> tuple[int | None, ...]:
-        """Per output (axis 1…6), the axis whose sensor it moves."""
+        """Per output (axis 1…C), the axis whose sensor it moves."""
         return tuple(f.sensor for f in self.findings)
 
     @property
@@ -238,13 +263,21 @@ class WiringReport:
         return tuple(f.sign or 1 for f in self.findings)
 
     def problems(self) -> list[str]:
-        """One sentence per mismatch, naming the axes and what to do."""
+        """One sentence per mismatch, naming the axes, where they are wired, what to do."""
         out: list[str] = []
         seen: set[int] = set()
         by_axis = {f.axis: f for f in self.findings}
+
+        def wired(*axes: int) -> str:
+            known = [str(o) for a in axes if (o := by_axis[a].output) is not None]
+            return f" [{'; '.join(known)}]" if known else ""
+
         for f in self.findings:
             if f.sensor is None:
-                out.append(f"axis {f.axis}: no sensor moved ({f.note or 'motor not driven?'})")
+                out.append(
+                    f"axis {f.axis}: no sensor moved ({f.note or 'motor not driven?'})"
+                    + wired(f.axis)
+                )
             elif f.sensor != f.axis and f.axis not in seen:
                 other = by_axis.get(f.sensor)
                 if other is not None and other.sensor == f.axis:
@@ -252,19 +285,20 @@ class WiringReport:
                     out.append(
                         f"axes {f.axis} and {f.sensor} are swapped: output {f.axis} moves "
                         f"sensor {f.sensor} and output {f.sensor} moves sensor {f.axis} "
-                        "(swap their motor or sensor wires back)"
+                        "(swap their motor or sensor wires back)" + wired(f.axis, f.sensor)
                     )
                 else:
-                    out.append(f"axis {f.axis}: output {f.axis} moves sensor {f.sensor}")
+                    where = wired(f.axis, f.sensor) if f.sensor in by_axis else wired(f.axis)
+                    out.append(f"axis {f.axis}: output {f.axis} moves sensor {f.sensor}{where}")
             if f.sensor is not None and f.sign is not None and f.sign != f.configured_sign:
                 way = "lowers" if f.sign < 0 else "raises"
                 out.append(
                     f"axis {f.axis}: a positive duty {way} the position, but control.duty_sign "
                     f"is {f.configured_sign:+d} (reversed motor: swap its motor leads, or set "
-                    f"duty_sign {f.sign:+d})"
+                    f"duty_sign {f.sign:+d})" + wired(f.axis)
                 )
             if f.note and f.sensor is not None:
-                out.append(f"axis {f.axis}: {f.note}")
+                out.append(f"axis {f.axis}: {f.note}" + wired(f.axis))
         return out
 
 
@@ -278,11 +312,13 @@ def analyse_pulses(
     configured_signs: Sequence[int],
     *,
     min_travel_mm: float = MIN_TRAVEL_MM,
+    outputs: Sequence[Output] | None = None,
 ) -> WiringReport:
     """Find the map and signs from each output's positive (forth) and negative (back) pulse.
 
-    ``forth_mm[i]``/``back_mm[i]`` are the six sensors' position changes (mm) when output
-    ``i`` was pulsed with a positive, then a negative duty.
+    ``forth_mm[i]``/``back_mm[i]`` are every sensor's position change (mm) when the output
+    of axis ``i`` was pulsed with a positive, then a negative duty; ``outputs[i]`` is where
+    that output is wired (named in the report).
     """
     findings = []
     n = len(forth_mm)
@@ -315,6 +351,7 @@ def analyse_pulses(
                 travel_mm=None if sensor is None else travel,
                 configured_sign=int(configured_signs[i]),
                 note=note,
+                output=None if outputs is None else outputs[i],
             )
         )
     return WiringReport(tuple(findings))
@@ -322,14 +359,22 @@ def analyse_pulses(
 
 def format_report(report: WiringReport) -> str:
     """The map and signs found against the configured ones, as a table."""
-    lines = ["output  moves sensor  travel_mm  sign found  sign configured  verdict"]
+    width = max([5, *(len(f.output.cable) for f in report.findings if f.output)])
+    lines = [
+        f"output  {'cable':<{width}}  board  channel  moves sensor  travel_mm  sign found  "
+        "sign configured  verdict"
+    ]
     for f in report.findings:
         travel = "—" if f.travel_mm is None else f"{f.travel_mm:+.3f}"
         sensor = "—" if f.sensor is None else str(f.sensor)
         sign = "—" if f.sign is None else f"{f.sign:+d}"
+        o = f.output
+        cable, board, channel = (
+            ("—", "—", "—") if o is None else (o.cable, str(o.board), str(o.channel))
+        )
         lines.append(
-            f"{f.axis:>6}  {sensor:>12}  {travel:>9}  {sign:>10}  {f.configured_sign:>+15d}  "
-            f"{'ok' if f.ok else 'MISMATCH'}"
+            f"{f.axis:>6}  {cable:<{width}}  {board:>5}  {channel:>7}  {sensor:>12}  "
+            f"{travel:>9}  {sign:>10}  {f.configured_sign:>+15d}  {'ok' if f.ok else 'MISMATCH'}"
         )
     return "\n".join(lines)
 
@@ -352,18 +397,24 @@ async def check_wiring(
     config = await client.get_config()
     n = len(start.get("axes") or []) or AXES
     signs = config.get("control", {}).get("duty_sign") or [1] * n
+    outputs = outputs_of(await client.rpc.call("get_robot"))
+    if len(outputs) != n:
+        raise CablectlError(
+            f"the daemon's robot has {len(outputs)} cables but its status {n} axes; "
+            "wiring not checked"
+        )
     forth: list[list[Any]] = []
     back: list[list[Any]] = []
-    for channel in range(n):
+    for axis, output in enumerate(outputs):
         for duty, into in ((duty_permille, forth), (-duty_permille, back)):
-            result = await client.pulse_axis(channel, duty, duration_s)
+            result = await client.pulse_axis(output.channel, duty, duration_s, board=output.board)
             if result.get("ended") != "completed":
                 raise CablectlError(
-                    f"pulse of axis {channel + 1} ended early ({result.get('ended')}); "
-                    "wiring not checked"
+                    f"pulse of axis {axis + 1} ({output}) ended early "
+                    f"({result.get('ended')}); wiring not checked"
                 )
             into.append(list(result.get("delta_mm") or [None] * n))
-    report = analyse_pulses(forth, back, signs)
+    report = analyse_pulses(forth, back, signs, outputs=outputs)
     if report.ok and return_to_start:
         await _return_to(client, start)
     return report

@@ -22,7 +22,8 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     p.add_argument(
         "--robot-file",
         metavar="ROBOT.toml",
-        help="run the sequence on this robot description (examples/robots/), uncalibrated",
+        help="run the demo on this robot description (examples/robots/): its boards, a "
+        "sequence for its segments, both calibrations",
     )
     add_truth_arguments(p)
     p.add_argument("--verbose", action="store_true", help="show the daemon's log")

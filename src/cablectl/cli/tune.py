@@ -1,9 +1,12 @@
 """``cablectl tune --axis N``: relay-feedback auto-tune of one axis, with a step-response plot.
 
 On the robot (default) it asks the daemon to run the relay experiment — the daemon API
-method ``tune_axis {"axis", "relay_duty_permille", "hysteresis_mm", "cycles"}``, which
-returns the recorded trace ``{"time_s": […], "position_mm": […], "duty": […],
-"setpoint_mm": S}`` — and analyses it here (:mod:`cablectl.motion.tune`). With
+method ``tune_axis {"axis", "relay_duty_permille", "hysteresis_mm", "cycles", "board"}``
+(``--axis`` is the output channel of ``--board``, board 0 by default: on a robot of one
+board, the axis as before), which returns the recorded trace ``{"time_s": […],
+"position_mm": […], "duty": […], "setpoint_mm": S}`` and the axis it ran on (its index in
+the robot's cable order, the key of ``control.axis_gains``, and its cable's name) — and
+analyses it here (:mod:`cablectl.motion.tune`). With
 ``--simulate`` the experiment runs on the control core's plant model instead (no
 daemon). Either way it proposes gains (``--rule``, Tyreus–Luyben by default), compares
 the step response of the proposed and the shipped default gains on the plant model
@@ -31,6 +34,7 @@ from cablectl.motion.tune import (
     simulate_relay,
     simulate_step,
 )
+from cablectl.protocol import MAX_CHANNELS
 
 __all__ = ["register", "relay_from_reply"]
 
@@ -38,7 +42,15 @@ __all__ = ["register", "relay_from_reply"]
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add ``tune``."""
     p = subparsers.add_parser("tune", help="relay-feedback auto-tune of one axis")
-    p.add_argument("--axis", type=int, required=True, help="channel 0-5")
+    p.add_argument(
+        "--axis", type=int, required=True, help="output channel of --board (0-5 on an Uno)"
+    )
+    p.add_argument(
+        "--board",
+        type=int,
+        default=0,
+        help="the board of a robot of several (default 0; not with --simulate)",
+    )
     p.add_argument("--simulate", action="store_true", help="on the plant model, no daemon")
     p.add_argument("--relay-duty", type=float, default=400.0, help="relay amplitude, ‰")
     p.add_argument("--hysteresis-mm", type=float, default=0.1, help="relay hysteresis, mm")
@@ -90,8 +102,15 @@ def _fig_dict(f: StepFigures) -> dict[str, float]:
 
 
 def _tune(args: argparse.Namespace) -> int:
-    if not 0 <= args.axis < 6:
-        raise UsageError("--axis must be a channel 0-5")
+    if not 0 <= args.axis < MAX_CHANNELS:
+        raise UsageError(f"--axis must be a channel 0-{MAX_CHANNELS - 1}")
+    if not 0 <= args.board < 16:
+        raise UsageError("--board must be 0-15")
+    if args.simulate and args.board:
+        raise UsageError("--simulate runs on the plant model, which has no boards: no --board")
+    axis = args.axis
+    where = f"axis {axis}"
+    wired: dict[str, Any] = {}
     if args.simulate:
         result, relay = simulate_relay(
             args.axis,
@@ -109,9 +128,18 @@ def _tune(args: argparse.Namespace) -> int:
                     relay_duty_permille=args.relay_duty,
                     hysteresis_mm=args.hysteresis_mm,
                     cycles=args.cycles,
+                    board=args.board,
                 )
 
-        result, relay = relay_from_reply(asyncio.run(call()), args)
+        reply = asyncio.run(call())
+        result, relay = relay_from_reply(reply, args)
+        axis = int(reply.get("axis", args.axis))
+        wired = {k: reply[k] for k in ("cable", "board", "channel") if k in reply}
+        if "cable" in reply:
+            where = (
+                f"axis {axis} = {reply['cable']} on board {reply.get('board', args.board)} "
+                f"channel {reply.get('channel', args.axis)}"
+            )
     rule: TuningRule = args.rule
     default = PidGains()
     proposed = result.gains(rule, default)
@@ -124,7 +152,8 @@ def _tune(args: argparse.Namespace) -> int:
             relay,
         )
     report = {
-        "axis": args.axis,
+        "axis": axis,
+        **wired,
         "source": "plant model" if args.simulate else "daemon tune_axis",
         "relay": result.as_dict(),
         "rule": rule,
@@ -138,7 +167,7 @@ def _tune(args: argparse.Namespace) -> int:
         print(json.dumps(report))
         return 0
     print(
-        f"axis {args.axis} ({report['source']}): limit cycle {result.amplitude_mm:.3f} mm,"
+        f"{where} ({report['source']}): limit cycle {result.amplitude_mm:.3f} mm,"
         f" period {result.period_s * 1e3:.0f} ms -> Ku {result.ultimate_gain:.0f} ‰/mm"
     )
     print(f"{'gains':>16}  {'kp':>8}  {'ki':>8}  {'kd':>7}")
@@ -151,7 +180,7 @@ def _tune(args: argparse.Namespace) -> int:
             f" ({f.overshoot_percent:.0f} %)  settling {f.settling_time_s * 1e3:5.0f} ms"
         )
     print(
-        f"[control.axis_gains.{args.axis}] kp = {proposed.kp:.1f}, ki = {proposed.ki:.1f},"
+        f"[control.axis_gains.{axis}] kp = {proposed.kp:.1f}, ki = {proposed.ki:.1f},"
         f" kd = {proposed.kd:.1f}"
     )
     if args.plot:

@@ -43,7 +43,7 @@ import structlog
 from cablectl.daemon.link import HELD, BoardLink, LinkTiming, Opener
 from cablectl.daemon.session import BoardFault, LinkEvent, LinkState, TelemetrySample
 from cablectl.daemon.stats import LatencyRecorder
-from cablectl.daemon.wiring import Wiring
+from cablectl.daemon.wiring import CableConfig, Wiring
 from cablectl.protocol import BoardConfig, Fault, FaultCode, Identify
 
 __all__ = ["QUIET_CONFIRM_CYCLES", "BoardSet", "DriverSide"]
@@ -128,7 +128,7 @@ class BoardSet:
         openers: Sequence[Opener],
         driver: DriverSide,
         *,
-        board_config: BoardConfig,
+        board_config: CableConfig | BoardConfig,
         timing: LinkTiming | None = None,
         baudrate: int = 250000,
         clock: Callable[[], float] = time.monotonic,
@@ -222,7 +222,7 @@ class BoardSet:
         sent = [link.send_zero() for link in self.links]
         return all(sent)
 
-    def set_board_config(self, config: BoardConfig) -> None:
+    def set_board_config(self, config: CableConfig | BoardConfig) -> None:
         """A new cable-order CONFIG: each board its channels' part, now and on connect."""
         for b, link in enumerate(self.links):
             link.set_board_config(self.wiring.board_config(config, b))

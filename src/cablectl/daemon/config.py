@@ -43,9 +43,10 @@ from pydantic import (
 
 from cablectl.control import AxisGeometry, AxisMap, Calibration, ControlConfig
 from cablectl.control.monitor import MonitorConfig
+from cablectl.daemon.wiring import CableConfig
 from cablectl.errors import ConfigError
 from cablectl.kinematics import DEFAULT_ARC_LENGTH_TOLERANCE_M, RobotGeometry
-from cablectl.protocol import ADC_MAX, DEFAULT_BAUD, BoardConfig
+from cablectl.protocol import ADC_MAX, DEFAULT_BAUD
 from cablectl.robot.description import RobotDescription
 from cablectl.robot.kinematics import routed_model
 from cablectl.robot.legacy import description_from_geometry
@@ -501,8 +502,9 @@ class DaemonConfig(BaseModel):
             )
         return calibration
 
-    def board_config(self, calibration: Calibration) -> BoardConfig:
-        """The CONFIG message for the board, soft limits converted to raw units."""
+    def board_config(self, calibration: Calibration) -> CableConfig:
+        """The boards' CONFIG in cable order, soft limits converted to raw units (each
+        board's message: :meth:`~cablectl.daemon.wiring.Wiring.board_config`)."""
         b = self.board
         soft_min: list[int] = []
         soft_max: list[int] = []
@@ -522,7 +524,7 @@ class DaemonConfig(BaseModel):
             raises_reading = (self.control.duty_sign[i] > 0) == axis.increasing
             if not raises_reading:
                 invert |= 1 << i
-        return BoardConfig(
+        return CableConfig(
             sample_rate_hz=b.sample_rate_hz,
             oversample=b.oversample,
             watchdog_ms=b.watchdog_ms,

@@ -72,9 +72,10 @@ class Follow:
 
 @dataclass(frozen=True, slots=True)
 class Pulse:
-    """Raw duty on one channel for ``duration_s`` (board time), then zero (bring-up checks)."""
+    """Raw duty on one axis for ``duration_s`` (board time), then zero (bring-up checks)."""
 
-    channel: int
+    axis: int
+    """The axis (cable index) whose output is pulsed: the API maps (board, channel) to it."""
     duty_permille: int
     duration_s: float
     settle_s: float
@@ -86,6 +87,8 @@ class TuneAxis:
 
     params: Any
     """A :class:`cablectl.motion.tune.TuneAxisParams`."""
+    axis: int
+    """The axis (cable index) wired to ``params.board``'s channel ``params.axis``."""
 
 
 @dataclass(frozen=True, slots=True)

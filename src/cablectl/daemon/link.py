@@ -56,6 +56,7 @@ from cablectl.daemon.session import (
     TelemetrySample,
 )
 from cablectl.daemon.stats import LatencyRecorder
+from cablectl.daemon.wiring import CableConfig
 from cablectl.errors import CablectlError, LinkTimeoutError
 from cablectl.protocol import FRAME_OVERHEAD, BoardConfig, Identify, Telemetry
 from cablectl.transport import ByteStream
@@ -217,8 +218,11 @@ class BoardLink:
 
     # -- commands from the layer above ---------------------------------------------------------
 
-    def set_board_config(self, config: BoardConfig) -> None:
-        """Configure the board with ``config`` now (while ready) and on every connect."""
+    def set_board_config(self, config: CableConfig | BoardConfig) -> None:
+        """Configure the board with ``config`` now (while ready) and on every connect (a
+        cable-order config: this board drives the robot's cables on channels 0, 1, …)."""
+        if isinstance(config, CableConfig):
+            config = config.as_board_config()
         self._board_config = config
         self._write_with(lambda s, now: s.reconfigure(config, now))
 

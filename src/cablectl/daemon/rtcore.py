@@ -42,6 +42,7 @@ from cablectl.daemon.ipc import (
 from cablectl.daemon.link import LinkState
 from cablectl.daemon.refusals import motion_refusal
 from cablectl.daemon.session import BoardFault, LinkEvent, TelemetrySample
+from cablectl.daemon.wiring import CableConfig
 from cablectl.errors import UsageError
 from cablectl.protocol import BoardConfig, Fault, FaultCode, Identify, StateFlag, Telemetry
 from cablectl.rpc import NOT_READY, OUT_OF_RANGE, REJECTED
@@ -79,7 +80,7 @@ class DriverLink(Protocol):
         """An all-zero MOTOR now."""
         ...
 
-    def set_board_config(self, config: BoardConfig) -> None:
+    def set_board_config(self, config: CableConfig | BoardConfig) -> None:
         """A new CONFIG (cable order), now and on every connect."""
         ...
 
@@ -473,7 +474,7 @@ class LoopDriver:
             elif isinstance(command, Pulse):
                 result = self._start_pulse(command)
             elif isinstance(command, TuneAxis):
-                result = self._start_tune(command.params)
+                result = self._start_tune(command.params, command.axis)
             elif isinstance(command, LoadCalibration):
                 result = self._load_calibration(command.calibration)
             elif isinstance(command, Stop):
@@ -619,6 +620,10 @@ class LoopDriver:
             )
         if self._pulse is not None:
             raise CommandRefusedError(REJECTED, "another diagnostic pulse is running")
+        if not 0 <= command.axis < self.axes:
+            raise CommandRefusedError(
+                OUT_OF_RANGE, f"no axis {command.axis}: the robot has {self.axes}"
+            )
         self._idle()  # a holding loop would fight the pulse
         self._pulse = {
             "command": command,
@@ -642,7 +647,7 @@ class LoopDriver:
             return (0,) * self.axes
         if elapsed >= pulse["duty_us"]:
             return (0,) * self.axes
-        return tuple(command.duty_permille if i == command.channel else 0 for i in range(self.axes))
+        return tuple(command.duty_permille if i == command.axis else 0 for i in range(self.axes))
 
     def _end_pulse(self, why: str) -> None:
         pulse, self._pulse = self._pulse, None
@@ -659,7 +664,7 @@ class LoopDriver:
             return [None if x is None or y is None else y - x for x, y in zip(a, b, strict=True)]
 
         result = {
-            "channel": command.channel,
+            "axis": command.axis,
             "duty_permille": command.duty_permille,
             "duration_s": command.duration_s,
             "ended": why,
@@ -690,14 +695,16 @@ class LoopDriver:
 
     # -- relay auto-tune -------------------------------------------------------------------
 
-    def _start_tune(self, params: Any) -> dict[str, Any]:
+    def _start_tune(self, params: Any, axis: int) -> dict[str, Any]:
         self._require_motion_allowed()
         if self.loop.moving or self._pulse is not None or self._tune is not None:
             raise CommandRefusedError(REJECTED, "the robot is busy; stop it before tuning")
+        if not 0 <= axis < self.axes:
+            raise CommandRefusedError(OUT_OF_RANGE, f"no axis {axis}: the robot has {self.axes}")
         positions = self.positions_mm
         assert positions is not None  # with last_sample
         self._idle()
-        self._tune = (params.axis, params.experiment(positions[params.axis]))
+        self._tune = (axis, params.experiment(positions[axis]))
         return {"started": True}
 
     def _tune_duty(self, sample: TelemetrySample) -> tuple[int, ...]:

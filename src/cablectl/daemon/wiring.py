@@ -13,6 +13,12 @@ the wire protocol works per board in its channels (protocol.md §1.4, R-CHANNELS
 * :meth:`Wiring.merge` puts the boards' samples back into one cable-order sample: readings,
   applied duties, the rail and soft-limit bits of the used channels only (an unused channel
   is not monitored: a Mega's free inputs float or read 0).
+
+The cable-order CONFIG is a :class:`CableConfig`, not a wire message: a board has at most
+:data:`~cablectl.protocol.MAX_CHANNELS` channels (its masks are u16, protocol.md §1), the
+robot as many cables as its boards have channels together. The merged sample is a
+:class:`~cablectl.protocol.Telemetry` of all the cables, built without the wire's checks;
+its masks are Python integers of one bit per cable.
 """
 
 from __future__ import annotations
@@ -24,7 +30,48 @@ from cablectl.errors import ConfigError
 from cablectl.protocol import ADC_MAX, MAX_CHANNELS, BoardConfig, StateFlag, Telemetry
 from cablectl.robot.description import RobotDescription
 
-__all__ = ["Wiring", "pad_config", "pad_duty"]
+__all__ = ["CableConfig", "Wiring", "pad_config", "pad_duty"]
+
+
+@dataclass(frozen=True, slots=True)
+class CableConfig:
+    """The boards' CONFIG in cable order (one soft window and invert bit per cable): what
+    :meth:`Wiring.board_config` cuts into each board's :class:`BoardConfig`."""
+
+    sample_rate_hz: int
+    oversample: int
+    watchdog_ms: int
+    rail_low: int
+    rail_high: int
+    soft_min: tuple[int, ...]
+    """Per cable, raw units."""
+    soft_max: tuple[int, ...]
+    """Per cable, raw units."""
+    invert_mask: int
+    """Bit ``i``: cable ``i``'s direction is inverted on its board."""
+
+    def channels(self) -> int:
+        """How many cables it configures."""
+        return len(self.soft_min)
+
+    def as_board_config(self) -> BoardConfig:
+        """The CONFIG of one board whose channel ``i`` drives cable ``i`` (at most
+        :data:`~cablectl.protocol.MAX_CHANNELS` cables)."""
+        if self.channels() > MAX_CHANNELS:
+            raise ConfigError(
+                f"{self.channels()} cables on one board: a board has at most {MAX_CHANNELS} "
+                "channels (R-CHANNELS)"
+            )
+        return BoardConfig(
+            sample_rate_hz=self.sample_rate_hz,
+            oversample=self.oversample,
+            watchdog_ms=self.watchdog_ms,
+            rail_low=self.rail_low,
+            rail_high=self.rail_high,
+            soft_min=self.soft_min,
+            soft_max=self.soft_max,
+            invert_mask=self.invert_mask,
+        )
 
 
 def pad_config(config: BoardConfig, channels: int) -> BoardConfig:
@@ -68,11 +115,6 @@ class Wiring:
         used = tuple(robot.channels_used(b) for b in range(robot.board_count))
         if any(n > MAX_CHANNELS for n in used):
             raise ConfigError(f"a board has at most {MAX_CHANNELS} channels (R-CHANNELS)")
-        if len(where) > MAX_CHANNELS:
-            raise ConfigError(
-                f"the loops drive at most {MAX_CHANNELS} cables (one sample of all of them); "
-                f"{robot.name!r} has {len(where)}"
-            )
         return cls(where, used)
 
     @property
@@ -100,7 +142,7 @@ class Wiring:
                 return i
         return None
 
-    def board_config(self, config: BoardConfig, board: int) -> BoardConfig:
+    def board_config(self, config: CableConfig | BoardConfig, board: int) -> BoardConfig:
         """The cable-order ``config`` (one value per cable) for ``board``'s used channels."""
         if config.channels() != self.cables:
             raise ConfigError(

@@ -31,7 +31,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from cablectl.emulator.faults import FaultSpec
 from cablectl.emulator.runner import Emulator
 from cablectl.errors import UsageError
-from cablectl.protocol import MAX_CHANNELS, ResetCause
+from cablectl.protocol import ResetCause
 from cablectl.rpc import ClientContext, Dispatcher, ErrorCode, NoParams, RpcServer, serve_unix
 
 __all__ = [
@@ -84,9 +84,7 @@ class SetPositions(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    positions_mm: list[float] = Field(
-        min_length=1, max_length=MAX_CHANNELS, description="one per channel"
-    )
+    positions_mm: list[float] = Field(min_length=1, max_length=64, description="one per cable")
 
 
 def port_info(emu: Emulator[Any]) -> dict[str, Any]:

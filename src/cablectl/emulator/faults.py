@@ -68,9 +68,9 @@ class FaultSpec(BaseModel):
 
     kind: FaultKind
     channel: int | None = Field(
-        default=None, ge=0, le=15, description="the robot's cable (axis) index"
+        default=None, ge=0, le=63, description="the robot's cable (axis) index"
     )
-    other_channel: int | None = Field(default=None, ge=0, le=15)
+    other_channel: int | None = Field(default=None, ge=0, le=63)
     board: int = Field(
         default=0,
         ge=0,
@@ -88,11 +88,11 @@ class FaultSpec(BaseModel):
     @model_validator(mode="after")
     def _needs(self) -> FaultSpec:
         if self.kind in _CHANNEL_KINDS and self.channel is None:
-            raise ValueError(f"fault {self.kind.value!r} needs a channel (0…5)")
+            raise ValueError(f"fault {self.kind.value!r} needs a channel (the cable's index)")
         if self.kind is FaultKind.SWAP_CHANNELS and (
             self.other_channel is None or self.other_channel == self.channel
         ):
-            raise ValueError("fault 'swap_channels' needs other_channel (0…5) unlike channel")
+            raise ValueError("fault 'swap_channels' needs other_channel (a cable) unlike channel")
         if self.kind in _RATE_KINDS and self.rate is None:
             raise ValueError(f"fault {self.kind.value!r} needs a rate (0…1 per byte)")
         return self
@@ -137,7 +137,9 @@ def apply_board_fault(board: BoardModel, spec: FaultSpec, now: float) -> bytes:
     else:
         raise UsageError(f"fault {kind.value!r} is handled by the emulator runner, not the board")
     if kind in (FaultKind.SWAP_CHANNELS, FaultKind.REVERSE_MOTOR) and board.firmware is not None:
-        board.plant.apply(board.firmware.applied)  # rewired now, not at the next output change
+        # rewired now, not at the next output change (through the board's pins: on a robot
+        # of several boards the plant drives every board's cables)
+        board.pins.apply(board.firmware.applied)
     return out
 
 

@@ -24,6 +24,13 @@ inputs with their rates of change at the actuators' present speeds (each convers
 extrapolates to its own time). Python's scheduling then no longer holds the board back; a
 board more than ``catchup_s`` behind the wall clock lets time slip, and the runner's meter
 reports where simavr actually is.
+
+Clock error: a board's ``clock_start_us`` and ``clock_ppm`` (the robot description's
+``[[boards]]`` table, as the model boards take them) act on the sketch's own micros(), the
+firmware unchanged: simrun sets the Arduino core's Timer0 overflow count when the sketch
+reaches main() (the offset, in steps of :data:`MICROS_PER_OVERFLOW`: the start is rounded down
+to one), and in real time paces the MCU at ``1 + clock_ppm·1e-6`` of the wall clock's rate. In
+lockstep the board model already runs the MCU ``clock_ppm`` faster or slower than true time.
 """
 
 from __future__ import annotations
@@ -36,7 +43,7 @@ import shutil
 import subprocess
 import threading
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -61,6 +68,8 @@ from cablectl.protocol import (
 
 __all__ = [
     "BOOTLOADERS",
+    "CYCLES_PER_US",
+    "MICROS_PER_OVERFLOW",
     "PACING_PRIORITIES",
     "RT_NOTIFY_US",
     "STEP_US",
@@ -74,6 +83,8 @@ __all__ = [
     "simavr_available",
 ]
 
+CYCLES_PER_US = 16
+"""The simulated MCU's clock (16 MHz, the Uno's and the Mega's), cycles per µs."""
 STEP_US = 1000
 """Longest lockstep step: the physics sees the pins and the firmware sees the SoftPots at least
 this often (≤ 6 µm of actuator travel at full speed)."""
@@ -83,12 +94,16 @@ sensor inputs are refreshed, the pins read); bytes sent, pin changes and resets 
 BOOTLOADERS = ("none", "optiboot44", "optiboot6", "optiboot8", "stk500v2")
 SPARE_INPUT_COUNTS = 511.5
 """What a board input with no actuator behind it reads, in ADC counts (mid-scale)."""
+MICROS_PER_OVERFLOW = 1024
+"""micros() per Timer0 overflow at 16 MHz (prescaler 64, 256 counts): the step of a clock
+offset given to the sketch."""
 PACING_PRIORITIES = ("none", "nice", "fifo")
 """Priorities of simrun's pacing thread, lowest first (``$CABLECTL_SIMAVR_PRIORITY``)."""
 
 SIMAVR_HEADER = Path("/usr/include/simavr/sim_avr.h")
 _SPIN_SYMBOL = "__stop_program"  # avr-libc's endless loop after main(): a parking spot
 _LOOP_SYMBOL = "loop"
+_MAIN_SYMBOL = "main"
 
 
 def find_simrun_source() -> Path | None:
@@ -238,6 +253,7 @@ class SimrunProcess:
         self._spin = _elf_symbol(self.elf, _SPIN_SYMBOL)
         self._loop = _elf_symbol(self.elf, _LOOP_SYMBOL)
         self._micros_addr = _elf_symbol(self.elf, "timer0_overflow_count") & 0xFFFF
+        self._main = _elf_symbol(self.elf, _MAIN_SYMBOL)
         with SimrunProcess._lock:
             self._lib_path = _free_library(Path(simrun or build_simrun()))
             SimrunProcess._busy.add(self._lib_path)
@@ -307,6 +323,15 @@ class SimrunProcess:
             changes=changes,
         )
 
+    def clock_offset(self, start_us: int) -> int:
+        """From the next reset on, start the sketch's micros() at ``start_us`` rounded down to
+        a Timer0 overflow (:data:`MICROS_PER_OVERFLOW`); return the start it gets, µs."""
+        if not 0 <= start_us < 2**32:
+            raise UsageError("a clock offset is 0 <= start_us < 2**32")
+        overflows = start_us // MICROS_PER_OVERFLOW
+        self._cmd(f"clock {self._main} {overflows}")
+        return overflows * MICROS_PER_OVERFLOW
+
     def realtime(
         self,
         on: bool,
@@ -314,6 +339,7 @@ class SimrunProcess:
         max_lag_us: int = 20000,
         notify_us: int = RT_NOTIFY_US,
         priority: str = "nice",
+        clock_ppm: float = 0.0,
     ) -> None:
         """Let simrun's own thread run the MCU in real time (CLOCK_MONOTONIC), or stop it.
 
@@ -321,15 +347,27 @@ class SimrunProcess:
         :meth:`poll`. A board more than ``max_lag_us`` behind the wall clock lets time slip.
         ``priority`` of the pacing thread (one of :data:`PACING_PRIORITIES`, each where
         allowed, else the next lower): ``none`` the process's own, ``nice`` nice -5, ``fifo``
-        SCHED_FIFO 10.
+        SCHED_FIFO 10. ``clock_ppm``: the board's clock runs that much fast (its MCU at
+        ``16 (1 + clock_ppm·1e-6)`` cycles per wall-clock µs).
         """
         if on:
             if priority not in PACING_PRIORITIES:
                 raise UsageError(f"priority must be one of {', '.join(PACING_PRIORITIES)}")
+            if not abs(clock_ppm) < 1e5:
+                raise UsageError("|clock_ppm| must be below 1e5")
             level = PACING_PRIORITIES.index(priority)
-            self._cmd(f"rt 1 {int(max_lag_us)} {int(notify_us)} {level}")
+            self._cmd(f"rt 1 {int(max_lag_us)} {int(notify_us)} {level} {clock_ppm:.6f}")
         else:
             self._cmd("rt 0")
+
+    def paced_us(self, mono_ns: int) -> float:
+        """Real time: where the pacing keeps the board at ``CLOCK_MONOTONIC`` instant
+        ``mono_ns`` (µs as :attr:`t_us`; the board is there or, lagging, behind it)."""
+        (line,) = self._cmd("rtclock")
+        clock = json.loads(line)
+        elapsed_ns = mono_ns - int(clock["anchor_ns"])
+        cycles = elapsed_ns * CYCLES_PER_US / 1000.0 * float(clock["rate"])
+        return (int(clock["anchor_cycle"]) + cycles - int(clock["slipped_cycles"])) / CYCLES_PER_US
 
     def wake_fd(self) -> int:
         """An eventfd, readable when the real-time board has news for :meth:`poll`."""
@@ -570,7 +608,12 @@ class SimavrFirmware(Firmware):
             self._duty = [0] * self.channels
             self.board_us = self.now_us
             self._send_inputs()
-            self._sim.realtime(True, max_lag_us=self._max_lag_us, priority=self._priority)
+            self._sim.realtime(
+                True,
+                max_lag_us=self._max_lag_us,
+                priority=self._priority,
+                clock_ppm=self._params.board.clock_ppm,
+            )
 
     # ------------------------------------------------------------------ time
 
@@ -611,6 +654,11 @@ class SimavrFirmware(Firmware):
         """Real time: the most the board was behind the wall clock since the last call, µs."""
         peak, self._peak_lag_us = self._peak_lag_us, 0
         return peak
+
+    def paced_board_us(self, mono_ns: int) -> float:
+        """Real time: the board's clock (µs) where simrun's pacing keeps it at
+        ``CLOCK_MONOTONIC`` instant ``mono_ns``."""
+        return self._sim.paced_us(mono_ns) + self._origin_us - self._sim_origin
 
     def _exchange(self) -> None:
         result, self.rt_stats = self._sim.poll()
@@ -756,6 +804,10 @@ class SimavrBoard(BoardModel):
             )
         self.sim = SimrunProcess(Path(elf), simrun, seed=params.seed)
         self.sim.bootloader(bootloader)
+        # the sketch's micros() starts where the model board's clock would, to 1024 µs: the
+        # board's bookkeeping (its clock at a true instant, the plant's time) takes that start
+        start_us = self.sim.clock_offset(params.board.clock_start_us)
+        params = replace(params, board=replace(params.board, clock_start_us=start_us))
         self.realtime = False
         """The sketch runs in real time by itself (:meth:`run_free`), else in lockstep."""
         self._view: CablesView | None = None
@@ -801,6 +853,15 @@ class SimavrBoard(BoardModel):
         if isinstance(fw, SimavrFirmware) and fw.realtime:
             return max(self._true_time(fw.live_board_us()), self._sketch_start)
         return self._now
+
+    def paced_clock_us(self, mono_ns: int) -> float | None:
+        """Real time: this board's clock (µs, unwrapped) where simrun paces it at the host's
+        ``CLOCK_MONOTONIC`` instant ``mono_ns`` (``time.monotonic_ns()``); None in lockstep or
+        while no sketch runs. The truth the daemon's clock alignment is measured against."""
+        fw = self.firmware
+        if isinstance(fw, SimavrFirmware) and fw.realtime:
+            return fw.paced_board_us(mono_ns)
+        return None
 
     def take_peak_lag_s(self) -> float:
         """Real time: the most the sketch was behind the wall clock since the last call, s."""

@@ -69,11 +69,13 @@ class ControlPlant:
         seed: int = 0,
         sensor: SensorParams | None = None,
     ) -> None:
-        prm = list(params) if params is not None else [ActuatorParams()] * 6
+        sized = params if params is not None else start_mm
+        axes = 6 if sized is None else len(sized)
+        prm = list(params) if params is not None else [ActuatorParams()] * axes
         self.bank = ActuatorBank(prm, start_mm)
-        self.sensors = SoftPotBank([sensor or SensorParams()] * 6, np.random.default_rng(seed))
-        self.calibration = Calibration.nominal()
-        self._duties = [0.0] * 6
+        self.sensors = SoftPotBank([sensor or SensorParams()] * axes, np.random.default_rng(seed))
+        self.calibration = Calibration.nominal(axes)
+        self._duties = [0.0] * axes
 
     def apply(self, duties: Sequence[int]) -> None:
         """Set the duties."""

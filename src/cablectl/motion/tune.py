@@ -62,7 +62,7 @@ class TuneAxisParams(BaseModel):
     """``tune_axis`` params (the daemon method ``cablectl tune`` calls; strict)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
-    axis: int = Field(ge=0, le=5, description="Channel 0-5.")
+    axis: int = Field(ge=0, le=15, description="Output channel of ``board`` (0-5 on an Uno).")
     relay_duty_permille: float = Field(
         default=400.0, gt=0.0, le=1000.0, allow_inf_nan=False, description="Relay amplitude, ‰."
     )
@@ -70,6 +70,7 @@ class TuneAxisParams(BaseModel):
         default=0.1, ge=0.0, le=5.0, allow_inf_nan=False, description="Relay hysteresis, mm."
     )
     cycles: int = Field(default=6, ge=1, le=50, description="Limit-cycle periods to record.")
+    board: int = Field(default=0, ge=0, le=15, description="Which board (0: the first).")
 
     def experiment(self, setpoint_mm: float) -> RelayExperiment:
         """The relay around the axis's present position ``setpoint_mm``."""
@@ -335,8 +336,9 @@ def _run_axis(
     from cablectl.control.pid import PidController
     from cablectl.motion.simulate import ControlPlant
 
-    plant = ControlPlant(start_mm=[75.0] * 6, seed=seed)
-    positions = [75.0] * 6
+    axes = max(6, axis + 1)  # the plant model's axes are alike: as many as the index needs
+    plant = ControlPlant(start_mm=[75.0] * axes, seed=seed)
+    positions = [75.0] * axes
     positions[axis] = start_mm
     plant.bank.positions_mm = positions
     pid = None
@@ -346,7 +348,7 @@ def _run_axis(
     period = 1.0 / rate_hz
     steps = round(duration_s * rate_hz)
     out = np.empty((steps, 4))
-    duties = [0] * 6
+    duties = [0] * axes
     for k in range(steps):
         now = k * period
         measured = plant.read_mm()[axis]

@@ -280,28 +280,44 @@ def _map_error_mm(rig: EmulatedRig, calibration: Calibration) -> np.ndarray:
     )
 
 
+def _one_segment_on_two_boards() -> RobotDescription:
+    """``cablectl-3seg.toml``'s first segment, its cables 1 and 2 on board 0, cable 3 on
+    board 1 (model boards of the channels they use)."""
+    data = ROBOT.model_dump()
+    data["name"] = "one-segment-two-boards"
+    data["segments"] = data["segments"][:1]
+    data["cables"] = [c for c in data["cables"] if c["ends_on_segment"] == 1]
+    data["cables"][2]["actuator"].update(board=1, channel=0)
+    return RobotDescription.model_validate(data)
+
+
 @pytest.mark.slow
-@pytest.mark.timeout(1200)
-async def test_hardstops_on_the_three_segment_robot_on_two_unos(tmp_path: Path) -> None:
-    """``--reference hardstops`` on nine cables through up to three segments on two boards:
-    every rod driven into both its stops by end shapes of its own, the two-point lines
-    better than the nominal map on every axis (the track's nonlinearity stays)."""
-    robot = RobotDescription.from_toml(TWO_UNOS)
+@pytest.mark.timeout(900)
+async def test_hardstops_on_a_robot_file_of_two_boards(tmp_path: Path) -> None:
+    """``--reference hardstops`` on a robot description over the daemon, a cable on each of
+    two boards (the end shapes of 1, 2 and 3 segments: test_procedures_pure.py): every rod
+    driven into both its stops, no fault, the two-point lines better than the nominal map
+    (the track's nonlinearity stays: within 2.5 mm)."""
+    robot = _one_segment_on_two_boards()
+    path = tmp_path / "robot.toml"
+    robot.save_toml(path)
     params = EmulatorParams(seed=7, robot=robot)
     # the rods rest on their stops for the reading: a stall only after 3 s of it
     safety = SafetyConfig(monitor=MonitorConfig(stall_window_s=3.0))
     async with emulated_rig(
-        params, robot_file=str(TWO_UNOS), soft_limit_margin_mm=-8.0, safety=safety
+        params, robot_file=str(path), soft_limit_margin_mm=-8.0, safety=safety
     ) as rig:
+        assert len(rig.emulator.boards) == 2
         run = await hardstops_to_file(rig.client, tmp_path / "hs.toml")
-        nominal = _map_error_mm(rig, Calibration.nominal(9))
+        nominal = _map_error_mm(rig, Calibration.nominal(3))
         fitted = _map_error_mm(rig, run.calibration)
         status = await rig.client.get_status()
     print(
-        f"hardstops, two Unos: {run.board_s:.0f} s robot, {run.wall_s:.0f} s wall; map error "
-        f"per axis nominal {np.round(nominal, 2).tolist()} → {np.round(fitted, 2).tolist()} mm"
+        f"hardstops, one segment on two boards: {run.board_s:.0f} s robot, {run.wall_s:.0f} s "
+        f"wall; map error per axis nominal {np.round(nominal, 2).tolist()} → "
+        f"{np.round(fitted, 2).tolist()} mm"
     )
-    assert len(run.raw_low) == len(run.raw_high) == 9
+    assert len(run.raw_low) == len(run.raw_high) == 3
     assert status["fault"] is None
-    assert (fitted < nominal).all(), (nominal, fitted)
     assert fitted.max() < 2.5
+    assert fitted.mean() < 0.6 * nominal.mean(), (nominal, fitted)

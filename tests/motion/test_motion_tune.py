@@ -128,7 +128,9 @@ def test_simulated_tune_proposes_gains_close_to_the_shipped_defaults(tmp_path: P
 @pytest.mark.parametrize(
     "bad",
     [
-        {"axis": 6},
+        {"axis": 16},  # a board has at most 16 channels
+        {"axis": 1, "board": 16},
+        {"axis": 1, "board": -1},
         {"axis": "1"},
         {"axis": True},
         {"axis": 1, "relay_duty_permille": 0},

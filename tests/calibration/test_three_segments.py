@@ -3,7 +3,8 @@
 The quick tier checks the sweep and the model poses are valid shapes of the robot file and
 that the fit of its 45 parameters recovers a seeded built robot from synthetic data; the slow
 tier runs ``calibrate sensors`` and ``calibrate model`` through the daemon on the emulator's
-built robot (seed 7) and moves the tip with the result.
+built robot (seed 7) and moves the tip with the result, on one board and (from the command
+line) on two Unos, and ``--reference hardstops`` on a robot file of two boards.
 """
 
 from __future__ import annotations

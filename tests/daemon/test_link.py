@@ -15,6 +15,7 @@ from collections.abc import AsyncIterator, Sequence
 from dataclasses import dataclass, field
 
 import pytest
+from fake_clock import FakeClock
 
 from cablectl.daemon.link import BoardLink, LinkState, LinkTiming
 from cablectl.daemon.session import LinkEvent, TelemetrySample
@@ -39,23 +40,6 @@ from cablectl.transport import ByteStream
 from cablectl.transport.memory import MemoryStream, memory_pair
 
 T = 5.0
-
-
-class FakeClock:
-    """Host time the test sets: the link reads exactly ``t`` whenever it looks."""
-
-    def __init__(self) -> None:
-        self.t = 1000.0
-
-    def __call__(self) -> float:
-        return self.t
-
-    async def run_for(self, seconds: float, step_s: float = 0.005) -> None:
-        """Let ``seconds`` of host time pass in small steps (no stall), yielding meanwhile."""
-        end = self.t + seconds
-        while self.t < end:
-            self.t = min(end, self.t + step_s)
-            await asyncio.sleep(0.001)
 
 
 @dataclass
@@ -114,6 +98,7 @@ class RecordingHandler:
 
     def __init__(self) -> None:
         self.samples: list[TelemetrySample] = []
+        self.skipped: list[int] = []
         self.ready = asyncio.Event()
         self.downs: list[str] = []
         self.duty = (100, 0, 0, 0, 0, -100)
@@ -127,6 +112,9 @@ class RecordingHandler:
 
     def on_cycle_done(self) -> None:
         pass
+
+    def on_cycle_skipped(self, board_time_us: int) -> None:
+        self.skipped.append(board_time_us)
 
     def on_link_event(self, event: LinkEvent) -> None:
         pass
@@ -254,7 +242,7 @@ async def test_late_cycles_are_counted_from_the_sample_instant(rig: Rig) -> None
     rig.board.send(rig.board.telemetry(late))
     await _settle()
     assert rig.link.timing.late_cycles == 1
-    assert rig.link.command_age.max_s == pytest.approx(0.007 + rig.link.board_clock.wire_s)
+    assert rig.link.command_age.max_s == pytest.approx(0.007 + rig.link.board_clock.wire_time_s)
 
 
 async def test_a_host_stall_is_reported_and_does_not_drop_the_link(rig: Rig) -> None:
@@ -267,7 +255,15 @@ async def test_a_host_stall_is_reported_and_does_not_drop_the_link(rig: Rig) -> 
     assert rig.link.state is LinkState.READY
     assert rig.link.timing.host_stalls >= 1
     assert rig.link.timing.host_stall_max_s == pytest.approx(0.8, abs=0.05)
+    assert rig.link.timing.host_stalls_past_watchdog == 1  # 800 ms >= the board's 100 ms
     assert rig.handler.downs == []
+    # a stall shorter than the board's watchdog is counted, but not as one that trips it
+    stalls = rig.link.timing.host_stalls
+    rig.clock.t += 0.07
+    await asyncio.sleep(0.05)
+    await _stream_fresh(rig, 5)
+    assert rig.link.timing.host_stalls == stalls + 1
+    assert rig.link.timing.host_stalls_past_watchdog == 1
 
 
 async def test_a_silent_board_is_stopped_and_awaited_on_the_same_port(rig: Rig) -> None:

@@ -18,7 +18,7 @@
 * **Alignment, measured**: per other board, its clock's offset and rate against the
   primary's (µs, ppm), the RMS of each mapping's fit, and the *skew* of every acted-on cycle:
   the primary's sample instant minus the other board's, both on the host clock (µs,
-  p50/p99/max): ``boards_summary`` (``get_status.boards``, protocol.md §2.4).
+  p50/p99/max): ``boards_summary`` (``get_status.boards``, protocol.md §2.9).
 * **Together**: the loops run only while every board is ready (``state`` is the least
   advanced board's); a board whose command watchdog tripped has every other board zeroed at
   once (the loops go on at the next sample, every board together, as one board's do after
@@ -44,7 +44,7 @@ from cablectl.daemon.link import HELD, BoardLink, LinkTiming, Opener
 from cablectl.daemon.session import BoardFault, LinkEvent, LinkState, TelemetrySample
 from cablectl.daemon.stats import LatencyRecorder
 from cablectl.daemon.wiring import CableConfig, Wiring
-from cablectl.protocol import BoardConfig, Fault, FaultCode, Identify
+from cablectl.protocol import BoardConfig, Fault, FaultCode, Identify, StateFlag
 
 __all__ = ["QUIET_CONFIRM_CYCLES", "BoardSet", "DriverSide"]
 
@@ -76,6 +76,9 @@ class DriverSide(Protocol):
 
     def on_cycle_done(self) -> None:
         """The cycle's commands are written."""
+
+    def on_cycle_skipped(self, board_time_us: int) -> None:
+        """A primary sample (``board_time_us``) was not acted on: watch the move anyway."""
 
     def on_link_event(self, event: LinkEvent) -> None:
         """Any other event of a board (faults come through :meth:`on_board_fault`)."""
@@ -110,6 +113,11 @@ class _Port:
         if self._index == 0:
             self._boards._cycle_done()
 
+    def on_cycle_skipped(self, board_time_us: int) -> None:
+        """A sample of this board was not acted on (the primary's: a skipped loops' cycle)."""
+        if self._index == 0:
+            self._boards._driver.on_cycle_skipped(board_time_us)
+
     def on_link_event(self, event: LinkEvent) -> None:
         """Another event of this board."""
         self._boards._event(self._index, event)
@@ -142,6 +150,7 @@ class BoardSet:
             list(names) if names is not None else [f"board {b}" for b in range(len(openers))]
         )
         self._timing = timing or LinkTiming()
+        self._clock = clock
         self.links = [
             BoardLink(
                 opener,
@@ -165,6 +174,13 @@ class BoardSet:
         #: Per board: primary cycles in a row it has been found quiet (a confirmation: after a
         #: host stall the primary's backlog can be read before this board's).
         self._quiet_cycles = [0] * n
+        self._primary_us: int | None = None
+        #: Per board: the primary's clock (µs) since when its flags show a tripped watchdog.
+        self._tripped_since_us: list[int | None] = [None] * n
+        self._trip_stopped = [False] * n
+        #: Cycles every board was held at zero for a board's tripped command watchdog.
+        self.watchdog_holds = 0
+        """Board time of the primary's newest sample the loops' cycle looked at."""
         #: Per board (the primary's unused): primary instant − this board's, per acted cycle.
         self.skew = [LatencyRecorder(8192) for _ in range(n)]
         #: Cycles not acted on because another board's newest sample was too old.
@@ -243,8 +259,9 @@ class BoardSet:
             out["state"] = self.state.value
             return out
         total: dict[str, object] = {}
-        for link in self.links:
-            for key, value in link.stats().items():
+        every = [link.stats() for link in self.links]
+        for stats in every:
+            for key, value in stats.items():
                 if isinstance(value, int) and not isinstance(value, bool):
                     before = total.get(key, 0)
                     assert isinstance(before, int)
@@ -253,7 +270,7 @@ class BoardSet:
                     total.setdefault(key, value)
         total["state"] = self.state.value
         total["last_error"] = self.last_error
-        rtts = [link.stats().get("rtt_max_ms") for link in self.links]
+        rtts = [stats.get("rtt_max_ms") for stats in every]
         known = [r for r in rtts if isinstance(r, float | int)]
         total["rtt_max_ms"] = max(known) if known else None
         return total
@@ -308,6 +325,7 @@ class BoardSet:
         """A connection began or ended somewhere: no sample from before counts."""
         self._newest = [None] * len(self.links)
         self._heard_at_us = [None] * len(self.links)
+        self._primary_us = None
         self._quiet_stopped = [False] * len(self.links)
         self._quiet_cycles = [0] * len(self.links)
 
@@ -340,7 +358,7 @@ class BoardSet:
             self._heard_at_us[b] = None if primary is None else primary.board_time_us
             self._quiet_stopped[b] = False
             self._quiet_cycles[b] = 0
-        self._newest_host_s[b] = time.monotonic() if host is None else host
+        self._newest_host_s[b] = self._clock() if host is None else host
         if not self._driving:
             return self._zero[b]  # not every board is ready: nothing moves
         if b != 0:
@@ -368,14 +386,17 @@ class BoardSet:
         at = self._newest_host_s[0]
         max_age = self.links[0].max_sample_age_s
         hold_us = self._timing.repeat_hold_s * 1e6
+        now_us = sample.board_time_us
+        self._primary_us = now_us
         samples = [sample.telemetry]
+        waiting = stale = False
+        # every board is checked for silence, whatever another board's sample is like
         for b in range(1, n):
             other = self._newest[b]
             heard = self._heard_at_us[b]
-            if other is None or heard is None:
-                self._heard_at_us[b] = sample.board_time_us if heard is None else heard
-                return self._zero[0]  # no sample of it since it became ready: hold still
-            quiet_us = sample.board_time_us - heard
+            if heard is None:
+                heard = self._heard_at_us[b] = now_us
+            quiet_us = now_us - heard
             if quiet_us > hold_us:
                 self._quiet_cycles[b] += 1
             if self._quiet_cycles[b] > QUIET_CONFIRM_CYCLES and not self._quiet_stopped[b]:
@@ -388,13 +409,23 @@ class BoardSet:
                 self._driver.stop_all(
                     f"no sample from board {b} ({self.names[b]}) for {quiet_us / 1e3:.0f} ms"
                 )
+            if other is None:
+                waiting = True  # no sample of it since it became ready: hold still
+                continue
             skew = at - self._newest_host_s[b]
             if skew > max_age:
-                self.stale_cycles += 1
-                self.links[0].timing.stale_samples += 1
-                return HELD
+                stale = True
+                continue
             self.skew[b].record(skew)
             samples.append(other.telemetry)
+        if waiting:
+            return self._zero[0]
+        if stale:
+            self.stale_cycles += 1
+            self.links[0].timing.stale_samples += 1
+            return HELD  # the link watches the move on (on_cycle_skipped)
+        if self._watchdog_held(now_us, hold_us):
+            return HELD
         merged = wiring.merge(samples, sample.board_time_us)
         duty = self._driver.on_sample(
             TelemetrySample(sample.board_time_us, merged, sample.seq, sample.frames_lost_before)
@@ -408,10 +439,46 @@ class BoardSet:
             self.links[b].write_motor(wiring.board_duty(duty, b, wiring.channels_used[b]), at)
         return wiring.board_duty(duty, 0, wiring.channels_used[0])
 
+    def _watchdog_held(self, now_us: int, hold_us: float) -> bool:
+        """Whether a board's command watchdog is tripped now: then every board is held at 0.
+
+        Read from every board's own flags each cycle, not only from its one FAULT (which a
+        lossy link can lose): a tripped board's outputs are 0 until a MOTOR reaches it, so every
+        other board's are too, and an all-zero MOTOR goes to each (which re-arms a board that
+        hears it). A board still tripped after ``hold_us`` of the primary's clock does not hear
+        its commands: every axis is stopped, naming it.
+        """
+        if self._estop_sent:
+            return False  # nothing is commanded while the emergency stop holds
+        tripped = False
+        for b, newest in enumerate(self._newest):
+            if newest is None or not newest.telemetry.state_flags & StateFlag.WATCHDOG:
+                self._tripped_since_us[b] = None
+                continue
+            tripped = True
+            since = self._tripped_since_us[b]
+            if since is None:
+                self._tripped_since_us[b] = now_us
+            elif now_us - since > hold_us and not self._trip_stopped[b]:
+                self._trip_stopped[b] = True
+                self._driver.stop_all(
+                    f"the command watchdog of board {b} ({self.names[b]}) stays tripped for "
+                    f"{(now_us - since) / 1e3:.0f} ms: its commands do not reach it"
+                )
+        if not tripped:
+            self._trip_stopped = [False] * len(self.links)
+            return False
+        self.send_zero()
+        self.watchdog_holds += 1
+        return True
+
     def _cycle_done(self) -> None:
         if self._stepped:
             self._stepped = False
             self._driver.on_cycle_done()
+        elif self._driving and self._primary_us is not None:
+            # a cycle that held still for another board: the move is watched all the same
+            self._driver.on_cycle_skipped(self._primary_us)
 
     def _event(self, b: int, event: LinkEvent) -> None:
         if not isinstance(event, BoardFault):

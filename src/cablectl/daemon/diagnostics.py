@@ -30,7 +30,7 @@ from cablectl.daemon.wiring import Wiring
 from cablectl.motion.tune import TuneAxisParams
 from cablectl.protocol import MAX_CHANNELS
 from cablectl.robot.description import RobotDescription
-from cablectl.rpc import OUT_OF_RANGE, ClientContext, Dispatcher, RpcError
+from cablectl.rpc import OUT_OF_RANGE, TIMEOUT, ClientContext, Dispatcher, RpcError
 
 __all__ = [
     "MAX_PULSE_DUTY_PERMILLE",
@@ -132,10 +132,26 @@ async def pulse_axis(
         try:
             event = await asyncio.wait_for(asyncio.shield(done), deadline)
         except TimeoutError:
-            return {**_where(robot, axis), "duty_permille": duty_permille, "ended": "timeout"}
+            # the real-time side never said it ended: make sure it has, whatever it was doing
+            stopped = await _stop_quietly(controller)
+            return {
+                **_where(robot, axis),
+                "duty_permille": duty_permille,
+                "ended": "timeout",
+                "stopped": stopped,
+            }
     finally:
         controller.forget_event(done)
     return {**event.fields, **_where(robot, axis)}
+
+
+async def _stop_quietly(controller: Controller) -> bool:
+    """Stop every axis after a diagnostic that did not report its end; whether confirmed."""
+    try:
+        await controller.stop()
+    except (RpcError, TimeoutError):
+        return False
+    return True
 
 
 #: Longest a relay experiment may take before the API gives up waiting, s.
@@ -152,7 +168,16 @@ async def tune_axis(controller: Controller, params: TuneAxisParams) -> dict[str,
     done = controller.expect_event("tune_done")  # registered before the command goes out
     try:
         await controller.rt.request(TuneAxis(params, axis))
-        event = await asyncio.wait_for(asyncio.shield(done), MAX_TUNE_S)
+        try:
+            event = await asyncio.wait_for(asyncio.shield(done), MAX_TUNE_S)
+        except TimeoutError:
+            stopped = await _stop_quietly(controller)
+            raise RpcError(
+                TIMEOUT,
+                f"the relay experiment did not end within {MAX_TUNE_S:g} s; "
+                + ("it was stopped" if stopped else "stopping it failed too: send stop or estop"),
+                {"axis": axis, "stopped": stopped},
+            ) from None
     finally:
         controller.forget_event(done)
     return {**event.fields, **_where(robot, axis)}

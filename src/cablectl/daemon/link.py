@@ -103,6 +103,9 @@ class LinkHandler(Protocol):
     def on_cycle_done(self) -> None:
         """The cycle's MOTOR (if any) is written: time for work off the latency path."""
 
+    def on_cycle_skipped(self, board_time_us: int) -> None:
+        """A sample was not acted on (too old, or :data:`HELD`): watch the move anyway."""
+
     def on_link_event(self, event: LinkEvent) -> None:
         """Any other event: faults, acks, nacks, pongs."""
 
@@ -141,6 +144,8 @@ class CycleTiming:
     backlog_samples: int = 0
     host_stalls: int = 0
     host_stall_max_s: float = 0.0
+    host_stalls_past_watchdog: int = 0
+    """Host stalls at least as long as the board's command watchdog (each trips it)."""
     last_host_stall_s: float | None = None
 
 
@@ -196,11 +201,6 @@ class BoardLink:
     def identify(self) -> Identify | None:
         """The board's IDENTIFY on the open port (None: none yet, or no port open)."""
         return self._session.identify if self._session is not None else None
-
-    @property
-    def period_s(self) -> float:
-        """The configured sample period, s."""
-        return self._period_s
 
     @property
     def max_sample_age_s(self) -> float:
@@ -293,6 +293,7 @@ class BoardLink:
             "backlog_samples": t.backlog_samples,
             "host_stalls": t.host_stalls,
             "host_stall_max_ms": t.host_stall_max_s * 1e3,
+            "host_stalls_past_watchdog": t.host_stalls_past_watchdog,
             "last_host_stall_ms": None
             if t.last_host_stall_s is None
             else t.last_host_stall_s * 1e3,
@@ -443,9 +444,12 @@ class BoardLink:
                 taken_at = now
             if now - taken_at > max_age:
                 timing.stale_samples += 1  # too old to act on: wait for a fresh one
+                # ... but a move must still end if fresh ones never come
+                handler.on_cycle_skipped(newest.board_time_us)
                 continue
             duty = handler.on_sample(newest)
             if duty is HELD:
+                handler.on_cycle_skipped(newest.board_time_us)
                 continue
             if duty is None:
                 self._last_cmd = None
@@ -566,6 +570,8 @@ class BoardLink:
         timing.host_stalls += 1
         timing.last_host_stall_s = gap_s
         timing.host_stall_max_s = max(timing.host_stall_max_s, gap_s)
+        if gap_s * 1e3 >= self._board_config.watchdog_ms:
+            timing.host_stalls_past_watchdog += 1
         self._stall_end = now
         self._last_cmd = None  # made before the stall: never re-sent after it
         _log.warning("host_stall", stall_ms=round(gap_s * 1e3, 1))

@@ -24,7 +24,7 @@ its masks are Python integers of one bit per cable.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 from cablectl.errors import ConfigError
 from cablectl.protocol import ADC_MAX, MAX_CHANNELS, BoardConfig, StateFlag, Telemetry
@@ -82,15 +82,10 @@ def pad_config(config: BoardConfig, channels: int) -> BoardConfig:
     if channels < have:
         raise ConfigError(f"a CONFIG of {have} channels cannot be cut to {channels}")
     extra = channels - have
-    return BoardConfig(
-        sample_rate_hz=config.sample_rate_hz,
-        oversample=config.oversample,
-        watchdog_ms=config.watchdog_ms,
-        rail_low=config.rail_low,
-        rail_high=config.rail_high,
+    return replace(
+        config,
         soft_min=(*config.soft_min, *(0,) * extra),
         soft_max=(*config.soft_max, *(ADC_MAX,) * extra),
-        invert_mask=config.invert_mask,
     )
 
 
@@ -107,6 +102,15 @@ class Wiring:
     """Per cable (robot order): ``(board, channel)``."""
     channels_used: tuple[int, ...]
     """Per board: its highest used channel + 1 (what its CONFIG and MOTOR need at least)."""
+    _on: tuple[tuple[tuple[int, int], ...], ...] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        # per board, its (cable, channel) pairs: looked up every cycle on the loops' path
+        on = tuple(
+            tuple((i, ch) for i, (b, ch) in enumerate(self.where) if b == board)
+            for board in range(len(self.channels_used))
+        )
+        object.__setattr__(self, "_on", on)
 
     @classmethod
     def of(cls, robot: RobotDescription) -> Wiring:
@@ -129,11 +133,7 @@ class Wiring:
 
     def cables_on(self, board: int) -> tuple[tuple[int, int], ...]:
         """``(cable, channel)`` of every cable on ``board``, in cable order."""
-        return tuple((i, ch) for i, (b, ch) in enumerate(self.where) if b == board)
-
-    def board_of_cable(self, cable: int) -> int:
-        """The board cable ``cable`` is wired to."""
-        return self.where[cable][0]
+        return self._on[board]
 
     def cable_at(self, board: int, channel: int) -> int | None:
         """The cable on ``board``'s ``channel``, or None if no cable uses it."""
@@ -157,6 +157,10 @@ class Wiring:
             soft_max[ch] = config.soft_max[cable]
             if config.invert_mask >> cable & 1:
                 invert |= 1 << ch
+        if isinstance(config, BoardConfig):
+            return replace(
+                config, soft_min=tuple(soft_min), soft_max=tuple(soft_max), invert_mask=invert
+            )
         return BoardConfig(
             sample_rate_hz=config.sample_rate_hz,
             oversample=config.oversample,

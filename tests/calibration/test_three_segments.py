@@ -3,18 +3,21 @@
 The quick tier checks the sweep and the model poses are valid shapes of the robot file and
 that the fit of its 45 parameters recovers a seeded built robot from synthetic data; the slow
 tier runs ``calibrate sensors`` and ``calibrate model`` through the daemon on the emulator's
-built robot (seed 7) and moves the tip with the result.
+built robot (seed 7) and moves the tip with the result, on one board and (from the command
+line) on two Unos, and ``--reference hardstops`` on a robot file of two boards.
 """
 
 from __future__ import annotations
 
+import asyncio
 import math
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from cablectl.calibration.emulated import emulated_rig, tip_errors_mm
+from cablectl.calibration.emulated import EmulatedRig, emulated_rig, tip_errors_mm
+from cablectl.calibration.hardstops import hardstops_to_file
 from cablectl.calibration.model_fit import (
     fit_description,
     parameter_count,
@@ -29,6 +32,10 @@ from cablectl.calibration.procedures import (
 )
 from cablectl.calibration.references import CsvReference, EmulatorReference, ManualReference
 from cablectl.calibration.run import model_to_file, sensors_to_file
+from cablectl.cli import main
+from cablectl.control.calibration import RAW_FULL_SCALE, Calibration
+from cablectl.control.monitor import MonitorConfig
+from cablectl.daemon.config import SafetyConfig
 from cablectl.emulator import EmulatorParams
 from cablectl.emulator.params import RobotModel
 from cablectl.errors import ApiError, ConfigError
@@ -195,3 +202,123 @@ async def test_calibrate_the_three_segment_robot_through_the_daemon(tmp_path: Pa
         with pytest.raises(ApiError, match="not a calibration"):
             await rig.client.rpc.call("load_geometry", {"path": str(other)})
         assert await rig.client.rpc.call("get_robot") == in_force.model_dump(mode="json")
+
+
+TWO_UNOS = ROBOT_FILE.parent / "cablectl-3seg-2uno.toml"
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1200)
+async def test_calibrate_the_robot_on_two_unos_from_the_command_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``cablectl calibrate sensors`` and ``model`` on the same robot wired to two Unos (cables
+    7-9 on board 1): every rod, board 1's too, read within 0.1 mm of the truth after the
+    SoftPots, and the tip lands within a millimetre after both."""
+    robot = RobotDescription.from_toml(TWO_UNOS)
+    params = EmulatorParams(seed=7, robot=robot)
+    goals = ([0.05, -0.02, 0.56], [-0.08, 0.06, 0.52])
+    async with emulated_rig(params, robot_file=str(TWO_UNOS)) as rig:
+        assert len(rig.emulator.boards) == 2
+        before = await tip_errors_mm(rig, goals)
+        common = [
+            "--socket",
+            rig.daemon.socket_path,
+            "--reference",
+            f"emulator:{rig.control_socket}",
+        ]
+        common += ["--seed", "3", "--no-progress"]
+        argv = [
+            "calibrate",
+            "sensors",
+            *common,
+            "--out",
+            str(tmp_path / "s.toml"),
+            "--points",
+            "16",
+        ]
+        code = await asyncio.to_thread(main, argv)
+        out, err = capsys.readouterr()
+        assert code == 0, out + err
+        print(out.strip())
+        _, measured = await Robot(rig.client).samples(20)
+        rods = np.abs(measured - np.array(rig.emulator.truth().positions_mm))
+        assert measured.shape == (9,)
+        assert rods.max() < 0.1, rods
+        argv = ["calibrate", "model", *common, "--out", str(tmp_path / "m.toml"), "--poses", "48"]
+        code = await asyncio.to_thread(main, argv)
+        out, err = capsys.readouterr()
+        assert code == 0, out + err
+        print(out.strip())
+        in_force = RobotDescription.model_validate(await rig.client.rpc.call("get_robot"))
+        assert any(c.length_offset_m for c in in_force.cables)
+        assert [c.actuator for c in in_force.cables] == [c.actuator for c in robot.cables]
+        errors = await tip_errors_mm(rig, goals)
+        print(
+            "two Unos set_tip, tip from the goal on the truth before → after calibration: "
+            + ", ".join(f"{b:.2f} → {a:.3f} mm" for b, a in zip(before, errors, strict=True))
+        )
+        assert max(errors) < 1.0, errors
+        assert max(errors) < 0.2 * min(before), (before, errors)
+
+
+def _map_error_mm(rig: EmulatedRig, calibration: Calibration) -> np.ndarray:
+    """Per axis, max |calibrated − true| over the stroke (noise-free SoftPot readings)."""
+    sensors = rig.emulator.board.plant.sensors
+    p = np.linspace(0.0, 150.0, 151)
+    return np.array(
+        [
+            np.max(
+                np.abs(
+                    axis.raw_to_mm_array(
+                        [sensors.wiper_fraction(ch, v) * RAW_FULL_SCALE for v in p]
+                    )
+                    - p
+                )
+            )
+            for ch, axis in enumerate(calibration.axes)
+        ]
+    )
+
+
+def _one_segment_on_two_boards() -> RobotDescription:
+    """``cablectl-3seg.toml``'s first segment, its cables 1 and 2 on board 0, cable 3 on
+    board 1 (model boards of the channels they use)."""
+    data = ROBOT.model_dump()
+    data["name"] = "one-segment-two-boards"
+    data["segments"] = data["segments"][:1]
+    data["cables"] = [c for c in data["cables"] if c["ends_on_segment"] == 1]
+    data["cables"][2]["actuator"].update(board=1, channel=0)
+    return RobotDescription.model_validate(data)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+async def test_hardstops_on_a_robot_file_of_two_boards(tmp_path: Path) -> None:
+    """``--reference hardstops`` on a robot description over the daemon, a cable on each of
+    two boards (the end shapes of 1, 2 and 3 segments: test_procedures_pure.py): every rod
+    driven into both its stops, no fault, the two-point lines better than the nominal map
+    (the track's nonlinearity stays: within 2.5 mm)."""
+    robot = _one_segment_on_two_boards()
+    path = tmp_path / "robot.toml"
+    robot.save_toml(path)
+    params = EmulatorParams(seed=7, robot=robot)
+    # the rods rest on their stops for the reading: a stall only after 3 s of it
+    safety = SafetyConfig(monitor=MonitorConfig(stall_window_s=3.0))
+    async with emulated_rig(
+        params, robot_file=str(path), soft_limit_margin_mm=-8.0, safety=safety
+    ) as rig:
+        assert len(rig.emulator.boards) == 2
+        run = await hardstops_to_file(rig.client, tmp_path / "hs.toml")
+        nominal = _map_error_mm(rig, Calibration.nominal(3))
+        fitted = _map_error_mm(rig, run.calibration)
+        status = await rig.client.get_status()
+    print(
+        f"hardstops, one segment on two boards: {run.board_s:.0f} s robot, {run.wall_s:.0f} s "
+        f"wall; map error per axis nominal {np.round(nominal, 2).tolist()} → "
+        f"{np.round(fitted, 2).tolist()} mm"
+    )
+    assert len(run.raw_low) == len(run.raw_high) == 3
+    assert status["fault"] is None
+    assert fitted.max() < 2.5
+    assert fitted.mean() < 0.6 * nominal.mean(), (nominal, fitted)

@@ -213,7 +213,7 @@ class CablectlClient:
         if board:  # left out for board 0: what a daemon of one board takes
             params["board"] = board
         result: dict[str, Any] = await self.rpc.call(
-            "pulse_axis", params, timeout=duration_s + settle_s + 10.0
+            "pulse_axis", params, timeout=duration_s + settle_s + 40.0
         )
         return result
 

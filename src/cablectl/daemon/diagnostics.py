@@ -47,8 +47,10 @@ MAX_PULSE_DUTY_PERMILLE = 500
 MAX_PULSE_S = 2.0
 #: Longest wait for the motor to coast to a stop after the pulse, s (board time).
 MAX_SETTLE_S = 2.0
-#: Wall-clock slack over the pulse and settle times before the pulse is abandoned, s.
-_WALL_SLACK_S = 3.0
+#: Wall-clock slack over the pulse and settle times (board time) before the pulse is abandoned,
+#: s: a guard against a real-time side that never answers, not a bound on the pulse (a board
+#: slower than real time, the firmware in simavr on a busy machine, takes more wall time).
+_WALL_SLACK_S = 30.0
 
 
 class PulseAxisParams(BaseModel):

@@ -51,3 +51,30 @@ def test_model_refuses_hardstops(capsys: pytest.CaptureFixture[str]) -> None:
     )
     assert code == 1
     assert "needs a tip reference" in capsys.readouterr().err
+
+
+def test_model_full_is_an_option(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        main(["calibrate", "model", "--help"])
+    out = capsys.readouterr().out
+    assert "--full" in out
+    assert "--correction-poses" in out
+
+
+def test_correction_poses_need_full(capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(
+        [
+            "calibrate",
+            "model",
+            "--reference",
+            "manual",
+            "--out",
+            "x.toml",
+            "--correction-poses",
+            "50",
+            "--socket",
+            "/nonexistent/sock",
+        ]
+    )
+    assert code == 1
+    assert "--correction-poses needs --full" in capsys.readouterr().err

@@ -10,6 +10,14 @@ for a robot description (``robot_file``) a robot description TOML
 (:meth:`cablectl.robot.RobotDescription.to_toml_str`, usable as a robot file itself), each with
 one extra table, ``[calibration]`` (:class:`GeometryCalibrationInfo`), which
 :func:`load_geometry_file` / :func:`load_description_file` check and strip.
+
+``[calibration].model`` says which model the file holds: ``"cc"`` (the default, and what a
+file without the field holds) the constant-curvature fit alone; ``"cc+correction"`` the full
+calibration, a consistent constant-curvature fit plus a tip correction in one more table,
+``[correction]`` (:class:`cablectl.calibration.correction.TipCorrection`), which
+:func:`load_model_file` returns. A ``[correction]`` without that model, or that model
+without a ``[correction]``, is refused; the held-out limit applies to the held-out error of
+what the file holds (for the full calibration: with its correction).
 """
 
 from __future__ import annotations
@@ -19,12 +27,14 @@ import os
 import stat
 import tempfile
 import tomllib
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, Literal, TypeVar
 
 import tomli_w
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from cablectl.calibration.correction import TipCorrection
 from cablectl.control.calibration import Calibration
 from cablectl.errors import ConfigError
 from cablectl.kinematics import RobotGeometry
@@ -34,7 +44,9 @@ __all__ = [
     "MAX_MODEL_RMS_MM",
     "MAX_SENSOR_MAX_MM",
     "MAX_SENSOR_RMS_MM",
+    "MODEL_KINDS",
     "GeometryCalibrationInfo",
+    "ModelFile",
     "atomic_write_text",
     "check_board",
     "description_file_text",
@@ -43,6 +55,8 @@ __all__ = [
     "load_calibration_file",
     "load_description_file",
     "load_geometry_file",
+    "load_model_file",
+    "model_file_text",
 ]
 
 _Model = TypeVar("_Model", bound=BaseModel)
@@ -53,6 +67,10 @@ MAX_SENSOR_MAX_MM = 0.2
 """... or whose largest residual exceeds this."""
 MAX_MODEL_RMS_MM = 1.0
 """A model calibration whose held-out tip RMS exceeds this fits badly."""
+
+ModelKind = Literal["cc", "cc+correction"]
+MODEL_KINDS: tuple[str, ...] = ("cc", "cc+correction")
+"""``[calibration].model``: the constant-curvature fit, or the full calibration."""
 
 
 class GeometryCalibrationInfo(BaseModel):
@@ -69,6 +87,15 @@ class GeometryCalibrationInfo(BaseModel):
     tip_rms_before_mm: float = Field(description="held-out tip RMS with the drawing, mm")
     tip_rms_after_mm: float = Field(description="held-out tip RMS with the fit, mm")
     tip_max_after_mm: float = Field(description="held-out largest tip error with the fit, mm")
+    model: ModelKind = Field(
+        default="cc",
+        description="cc: the constant-curvature fit; cc+correction: the full calibration "
+        "(a consistent constant-curvature fit and the [correction] table)",
+    )
+    correction_poses: int = Field(default=0, ge=0, description="poses the correction fitted")
+    pretension_mm: float = Field(
+        default=0.0, description="how much further than the shape needs every cable is pulled"
+    )
 
 
 def file_mode_for(path: str | Path) -> int:
@@ -153,10 +180,43 @@ def description_file_text(robot: RobotDescription, info: GeometryCalibrationInfo
     return _with_calibration(robot.to_toml_str(), info)
 
 
+def model_file_text(
+    robot: RobotGeometry | RobotDescription,
+    info: GeometryCalibrationInfo,
+    correction: TipCorrection | None = None,
+) -> str:
+    """A model file: the geometry or description TOML, ``[calibration]``, ``[correction]``.
+
+    ``correction`` is required for ``info.model == "cc+correction"`` and refused otherwise.
+    """
+    if (correction is not None) != (info.model == "cc+correction"):
+        raise ConfigError(f"a model {info.model!r} file takes a correction only for cc+correction")
+    text = _with_calibration(robot.to_toml_str(), info)
+    if correction is None:
+        return text
+    return f"{text}\n{tomli_w.dumps({'correction': correction.to_table()})}"
+
+
+@dataclass(frozen=True, slots=True)
+class ModelFile:
+    """A checked model file: the robot it describes, its ``[calibration]``, its correction."""
+
+    data: dict[str, Any]
+    """The robot's TOML table (geometry or description), ``[calibration]`` stripped."""
+    info: GeometryCalibrationInfo | None
+    correction: TipCorrection | None
+
+
 def _read_fitted(
     path: str | Path, what: str, board_id: str | None
 ) -> tuple[dict[str, Any], GeometryCalibrationInfo | None]:
     """The TOML table of a (possibly fitted) file and its checked ``[calibration]``, stripped."""
+    model = _read_model(path, what, board_id)
+    return model.data, model.info
+
+
+def _read_model(path: str | Path, what: str, board_id: str | None) -> ModelFile:
+    """:func:`_read_fitted` with the ``[correction]`` (checked against ``model``), stripped."""
     try:
         text = Path(path).read_text(encoding="utf-8")
     except OSError as exc:
@@ -177,7 +237,20 @@ def _read_fitted(
                 f"{path}: the model fits badly (held-out tip RMS {info.tip_rms_after_mm:.3f} mm"
                 f" > {MAX_MODEL_RMS_MM} mm)"
             )
-    return data, info
+    correction = None
+    if "correction" in data:
+        table = data.pop("correction")
+        if info is None or info.model != "cc+correction":
+            raise ConfigError(
+                f'{path}: a [correction] table needs [calibration] model = "cc+correction"'
+            )
+        try:
+            correction = TipCorrection.from_table(table)
+        except ConfigError as exc:
+            raise ConfigError(f"{path}: {exc}") from exc
+    elif info is not None and info.model == "cc+correction":
+        raise ConfigError(f'{path}: model "cc+correction" needs its [correction] table')
+    return ModelFile(data, info, correction)
 
 
 def load_geometry_file(
@@ -186,6 +259,23 @@ def load_geometry_file(
     """Read and check a geometry file (plain, or fitted with a ``[calibration]`` table)."""
     data, info = _read_fitted(path, "geometry", board_id)
     return _validated(RobotGeometry, data, path, "robot geometry"), info
+
+
+def load_model_file(
+    path: str | Path, *, board_id: str | None = None, kind: Literal["geometry", "robot"]
+) -> tuple[RobotGeometry | RobotDescription, GeometryCalibrationInfo | None, TipCorrection | None]:
+    """Read and check a model file of either kind with its correction (None: none in it).
+
+    ``kind``: ``"geometry"`` for today's robot (a :class:`RobotGeometry`), ``"robot"`` for a
+    robot description.
+    """
+    model = _read_model(path, kind, board_id)
+    robot: RobotGeometry | RobotDescription
+    if kind == "geometry":
+        robot = _validated(RobotGeometry, model.data, path, "robot geometry")
+    else:
+        robot = _validated(RobotDescription, model.data, path, "robot description")
+    return robot, model.info, model.correction
 
 
 def load_description_file(

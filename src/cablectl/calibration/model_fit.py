@@ -46,6 +46,7 @@ __all__ = [
     "DescriptionFit",
     "FitErrors",
     "ModelFit",
+    "consistent_parameters",
     "description_from_parameters",
     "fit_description",
     "fit_model",
@@ -54,6 +55,7 @@ __all__ = [
     "parameter_count",
     "predict_description_tips_m",
     "predict_tips_m",
+    "pretensioned",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -99,6 +101,46 @@ def description_from_parameters(drawing: RobotDescription, x: ArrayLike) -> Robo
             hole["radius_m"] = built.radius_m * (1.0 + float(v[at + i]))
             hole["angle_rad"] = built.angle_rad + math.radians(float(v[at + k + i]))
         at += 2 * k
+    return RobotDescription.model_validate(data)
+
+
+def consistent_parameters(drawing: RobotDescription, x: ArrayLike) -> FloatArray:
+    """The parameters with every segment's common cable length left as drawn.
+
+    Per segment, the mean offset of the cables ending on it is subtracted from theirs: what
+    the offsets of a segment's cables share is the length its backbone would need, which
+    rigid sections cannot take (the cables would fight: 1 mm is ~300 N on 1 mm steel). The
+    differences, which bend it, stay. Order: the module docstring.
+    """
+    v = np.array(x, dtype=np.float64)
+    ends = np.array([c.ends_on_segment - 1 for c in drawing.cables])
+    for j in range(drawing.segment_count):
+        own = ends == j
+        if own.any():
+            v[: drawing.cable_count][own] -= float(np.mean(v[: drawing.cable_count][own]))
+    return v
+
+
+def pretensioned(
+    robot: RobotGeometry | RobotDescription, pretension_mm: float
+) -> RobotGeometry | RobotDescription:
+    """The robot with every cable's length offset ``pretension_mm`` longer.
+
+    The model then pulls every cable that much further than the shape needs: a tension that
+    keeps the cables of a segment taut on both sides (a cable that goes slack leaves its
+    segment free in one direction: gravity and friction then decide where it stops).
+    """
+    if not math.isfinite(pretension_mm):
+        raise ConfigError("the pretension must be finite")
+    shift = pretension_mm * 1e-3
+    if isinstance(robot, RobotGeometry):
+        offsets = tuple(v + shift for v in robot.cable_length_offsets_m)
+        return RobotGeometry.model_validate(
+            {**robot.model_dump(), "cable_length_offsets_m": offsets}
+        )
+    data: dict[str, Any] = robot.model_dump()
+    for cable in data["cables"]:
+        cable["length_offset_m"] += shift
     return RobotDescription.model_validate(data)
 
 
@@ -206,9 +248,12 @@ def fit_description(
     tips_m: ArrayLike,
     *,
     holdout_every: int = 4,
+    consistent: bool = False,
 ) -> DescriptionFit:
     """Fit offsets and holes to poses (M, C) mm and tips (M, 3) m; every k-th pose held out.
 
+    ``consistent``: the offsets keep every segment's common cable length as drawn
+    (:func:`consistent_parameters`), for a robot whose sections cannot change length.
     Raises :class:`ConfigError` for too few poses or non-finite data.
     """
     p = np.asarray(positions_mm, dtype=np.float64)
@@ -229,9 +274,12 @@ def fit_description(
             f"got {int(train.sum())}"
         )
 
+    def params(x: FloatArray) -> FloatArray:
+        return consistent_parameters(drawing, x) if consistent else x
+
     def residuals(x: FloatArray) -> FloatArray:
         try:
-            robot = description_from_parameters(drawing, x)
+            robot = description_from_parameters(drawing, params(x))
             out: FloatArray = (predict_description_tips_m(robot, p[train]) - t[train]).ravel()
             out = out * 1e3
         except (KinematicsError, ValueError):
@@ -255,7 +303,8 @@ def fit_description(
         gtol=1e-12,
         max_nfev=200 * n,
     )
-    fitted = description_from_parameters(drawing, result.x)
+    fitted_x = params(np.asarray(result.x))
+    fitted = description_from_parameters(drawing, fitted_x)
 
     def errors(robot: RobotDescription, rows: NDArray[np.bool_]) -> FloatArray:
         tips = predict_description_tips_m(robot, p[rows])
@@ -263,7 +312,7 @@ def fit_description(
         return result
 
     return DescriptionFit(
-        parameters=np.asarray(result.x),
+        parameters=fitted_x,
         fit_residuals_mm=errors(fitted, train),
         holdout_before_mm=errors(drawing, held),
         holdout_after_mm=errors(fitted, held),
@@ -277,16 +326,20 @@ def fit_model(
     tips_m: ArrayLike,
     *,
     holdout_every: int = 4,
+    consistent: bool = False,
 ) -> ModelFit:
     """Fit the two-segment robot's 24 parameters to poses (N, 6) mm and tips (N, 3) m.
 
-    :func:`fit_description` on the geometry's description; the result as a geometry.
+    :func:`fit_description` on the geometry's description (``consistent`` as there); the
+    result as a geometry.
     Raises :class:`ConfigError` for too few poses or non-finite data.
     """
     # the parameters apply to the drawing's nominal holes and zero offsets (as-built fields of
     # ``drawing`` are not compounded): the description of the drawing with all of them zero
     base = _as_description(geometry_from_parameters(drawing, np.zeros(PARAMETERS)))
-    fit = fit_description(base, positions_mm, tips_m, holdout_every=holdout_every)
+    fit = fit_description(
+        base, positions_mm, tips_m, holdout_every=holdout_every, consistent=consistent
+    )
     return ModelFit(
         parameters=fit.parameters,
         fit_residuals_mm=fit.fit_residuals_mm,

@@ -19,6 +19,14 @@ Model poses (``calibrate model``)
     limit, every rod at least 3 mm inside its stroke), visited in a nearest-neighbour order to
     keep the travel short. At each pose the measured actuator positions and the reference tip.
 
+Correction poses (``calibrate model --full``, after the model poses)
+    The full calibration's second stage, through the consistent model fit the daemon then
+    drives: seeded tip targets spread over the workspace (tips of random valid shapes, as
+    ``set_tip`` targets are), each solved by the IK the daemon inverts the correction
+    through (:func:`cablectl.calibration.correction.ik_configurations`, a function of the
+    target alone), visited in a nearest-neighbour order by ``set_arcs``; at each the
+    commanded configuration and the reference tip after :data:`CORRECTION_SETTLE_S` more.
+
 Stroke ends (``--reference hardstops``)
     See :func:`calibrate_hardstops`.
 """
@@ -36,6 +44,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from cablectl.calibration.correction import (
+    CorrectionFit,
+    curvature_scale_per_m,
+    fit_correction,
+    ik_configurations,
+    model_tips_m,
+)
 from cablectl.calibration.model_fit import (
     DescriptionFit,
     ModelFit,
@@ -57,11 +72,16 @@ from cablectl.robot.legacy import as_description
 
 __all__ = [
     "CalibrationError",
+    "FullRun",
     "ModelRun",
     "SensorRun",
+    "calibrate_correction",
     "calibrate_model",
     "calibrate_sensors",
+    "correction_plan",
+    "correction_targets",
     "default_poses",
+    "kappa_phi_of",
     "model_poses",
     "shape_positions_mm",
     "straight",
@@ -74,6 +94,8 @@ SETTLE_S = 0.05
 """Board time to wait after a move has arrived before reading (the loop keeps converging)."""
 SAMPLES = 20
 """Telemetry samples averaged per point (SoftPot noise ~0.05 mm per sample at oversample 4)."""
+CORRECTION_SETTLE_S = 0.25
+"""Further board time at a correction pose before the tip is read (as set_tip is judged)."""
 
 
 class CalibrationError(CablectlError):
@@ -447,14 +469,16 @@ async def calibrate_model(
     poses: int | None = None,
     seed: int = 0,
     holdout_every: int = 4,
+    consistent: bool = False,
     progress: Callable[[int, int], None] | None = None,
 ) -> ModelRun:
     """Visit the poses, record measured positions and the reference tip, fit the robot.
 
     The fit starts from the robot as drawn (:meth:`Robot.drawing`: a previous fit is not
     compounded): today's geometry gives a :class:`ModelFit`, a robot description a
-    :class:`DescriptionFit`. ``poses`` defaults to :func:`default_poses`. The robot ends
-    straight.
+    :class:`DescriptionFit`. ``poses`` defaults to :func:`default_poses`. ``consistent``:
+    every segment's common cable length stays as drawn (the full calibration's model). The
+    robot ends straight.
     """
     wall0 = time.monotonic()
     robot = Robot(client)
@@ -480,9 +504,13 @@ async def calibrate_model(
     p, t = np.array(rows), np.array(tips)
     fit: ModelFit | DescriptionFit
     if isinstance(drawing, RobotGeometry):
-        fit = await asyncio.to_thread(fit_model, drawing, p, t, holdout_every=holdout_every)
+        fit = await asyncio.to_thread(
+            fit_model, drawing, p, t, holdout_every=holdout_every, consistent=consistent
+        )
     else:
-        fit = await asyncio.to_thread(fit_description, drawing, p, t, holdout_every=holdout_every)
+        fit = await asyncio.to_thread(
+            fit_description, drawing, p, t, holdout_every=holdout_every, consistent=consistent
+        )
     return ModelRun(
         fit,
         drawing,
@@ -493,6 +521,136 @@ async def calibrate_model(
         board_id,
         holdout_every,
     )
+
+
+# -- the correction poses (the full calibration's second stage) -------------------------------
+
+
+def correction_targets(robot: RobotSpec, count: int, *, seed: int = 0) -> FloatArray:
+    """``count`` seeded tip targets (count, 3) [m]: tips of random valid shapes (as set_tip's).
+
+    The shapes of :func:`model_poses` (bends up to 70 % of the limits, every rod 8 mm inside
+    its stroke), another seed stream than the model poses'.
+    """
+    d = as_description(robot)
+    shapes = model_poses(d, count, seed=seed + 0x434F, margin_mm=8.0)
+    arcs = np.zeros((count, d.segment_count, 3))
+    arcs[..., 0] = rk.routed_model(d).rest_length_m
+    arcs[..., 1:] = np.array(shapes, dtype=np.float64)
+    tips: FloatArray = rk.tip_transform(arcs)[..., :3, 3]
+    return tips
+
+
+def correction_plan(robot: RobotDescription, count: int, *, seed: int = 0) -> FloatArray:
+    """The correction poses (M, 2N) [1/m]: the IK's answers for seeded targets, short order.
+
+    :func:`cablectl.calibration.correction.ik_configurations` on :func:`correction_targets`
+    (the targets it cannot reach within the travel are dropped), visited in a
+    nearest-neighbour order of the actuator positions from the straight shape.
+    """
+    q, ok = ik_configurations(correction_targets(robot, count, seed=seed), robot)
+    q = q[ok]
+    arcs = rk.u_to_arcs(rk.curvatures_to_u(q, robot))
+    positions = rk.lengths_to_positions_mm(rk.cable_lengths(arcs, robot), robot)
+    here = rk.routed_model(robot).zero_mm
+    left = list(range(q.shape[0]))
+    order: list[int] = []
+    while left:
+        nearest = min(left, key=lambda i: float(np.max(np.abs(positions[i] - here))))
+        order.append(nearest)
+        left.remove(nearest)
+        here = positions[nearest]
+    result: FloatArray = q[order]
+    return result
+
+
+def kappa_phi_of(q: FloatArray) -> Shape:
+    """``set_arcs``' per-segment ``(kappa, phi)`` of a curvature vector (2N,) [1/m]."""
+    k = q.reshape(-1, 2)
+    return tuple(
+        (float(math.hypot(kx, ky)), float(math.atan2(ky, kx)) if math.hypot(kx, ky) > 0 else 0.0)
+        for kx, ky in k
+    )
+
+
+@dataclass(slots=True)
+class FullRun:
+    """The result of a full calibration: the consistent model fit, then the tip correction."""
+
+    model: ModelRun | None
+    """The consistent constant-curvature fit on the model poses, if one was made."""
+    robot: RobotDescription
+    """The fitted description the correction was measured through (what the daemon drives)."""
+    correction: CorrectionFit
+    q: FloatArray  # (M, 2N) commanded
+    tips_m: FloatArray  # (M, 3) measured
+    board_s: float
+    """Board time of both stages."""
+    wall_s: float
+    board_id: str | None
+
+
+async def calibrate_correction(
+    client: CablectlClient,
+    reference: Reference,
+    *,
+    poses: int = 300,
+    seed: int = 0,
+    holdout_every: int = 5,
+    first_index: int = 0,
+    progress: Callable[[int, int], None] | None = None,
+) -> tuple[CorrectionFit, RobotDescription, FloatArray, FloatArray, float]:
+    """Visit the correction poses through the robot in force; fit the tip correction.
+
+    The robot in force (``get_robot``) must be the one the correction will be used with
+    (the consistent fit): every pose is ``set_arcs`` of the IK's answer for a target, the
+    reference tip is read there (point indices from ``first_index``); a pose that does not
+    arrive is left out (more than a tenth: :class:`CalibrationError`). Returns the fit, the
+    robot, the commanded ``q`` (M, 2N), the tips (M, 3) and the board time taken. The robot
+    ends straight.
+    """
+    robot = Robot(client)
+    await ensure_ready(robot)
+    await robot.status()
+    start = robot.board_s
+    spec = RobotDescription.model_validate(await client.rpc.call("get_robot"))
+    plan = await asyncio.to_thread(correction_plan, spec, poses, seed=seed)
+    rows: list[FloatArray] = []
+    tips: list[tuple[float, float, float]] = []
+    missed: list[str] = []
+    try:
+        for index, q in enumerate(plan):
+            try:
+                await robot.move(kappa_phi_of(q))
+            except CalibrationError as exc:
+                # a pose the robot does not reach (a stall) is left out, not the whole run
+                missed.append(str(exc))
+                if len(missed) > max(2, len(plan) // 10):
+                    raise CalibrationError(
+                        f"{len(missed)} correction poses did not arrive; the last: {exc}"
+                    ) from None
+                await client.reset()
+                continue
+            await robot.wait_board_s(CORRECTION_SETTLE_S)
+            tip = await reference.tip_position_m(first_index + index)
+            if tip is not None:
+                rows.append(q)
+                tips.append(tip)
+            if progress is not None:
+                progress(index + 1, len(plan))
+    finally:
+        await robot.move(straight(spec))
+    qa, t = np.array(rows), np.array(tips)
+    fit = await asyncio.to_thread(
+        fit_correction,
+        qa,
+        model_tips_m(qa, spec),
+        t,
+        curvature_scale_per_m(spec),
+        holdout_every=holdout_every,
+        seed=seed,
+    )
+    return fit, spec, qa, t, robot.board_s - start
 
 
 def _drawing_of(geometry: RobotGeometry) -> RobotGeometry:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import os
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -13,21 +14,38 @@ from cablectl.calibration.files import (
     atomic_write_text,
     description_file_text,
     geometry_file_text,
+    model_file_text,
 )
-from cablectl.calibration.model_fit import ModelFit
+from cablectl.calibration.model_fit import ModelFit, pretensioned
 from cablectl.calibration.plot import plot_model_residuals, plot_path, plot_sensor_residuals
 from cablectl.calibration.procedures import (
     CalibrationError,
+    FullRun,
     ModelRun,
+    Robot,
     SensorRun,
+    calibrate_correction,
     calibrate_model,
     calibrate_sensors,
     utc_now,
 )
 from cablectl.calibration.references import Reference
 from cablectl.client import CablectlClient
+from cablectl.kinematics import RobotGeometry
+from cablectl.robot.description import RobotDescription
 
-__all__ = ["model_to_file", "sensors_to_file"]
+__all__ = [
+    "DEFAULT_CORRECTION_POSES",
+    "DEFAULT_PRETENSION_MM",
+    "full_to_file",
+    "model_to_file",
+    "sensors_to_file",
+]
+
+DEFAULT_CORRECTION_POSES = 300
+"""Correction poses of a full calibration (``calibrate model --full``)."""
+DEFAULT_PRETENSION_MM = 1.0
+"""How much further than the shape needs the full calibration's model pulls every cable."""
 
 Progress = Callable[[int, int], None] | None
 
@@ -112,3 +130,115 @@ async def model_to_file(
     if load:
         await client.rpc.call("load_geometry", {"path": os.fspath(path)})
     return run
+
+
+async def full_to_file(
+    client: CablectlClient,
+    reference: Reference,
+    out: str | Path,
+    *,
+    poses: int | None = None,
+    correction_poses: int = DEFAULT_CORRECTION_POSES,
+    pretension_mm: float = DEFAULT_PRETENSION_MM,
+    fit_model: bool = False,
+    seed: int = 0,
+    load: bool = True,
+    progress: Progress = None,
+) -> FullRun:
+    """The full calibration → ``out``: the model, consistent and pretensioned, then the correction.
+
+    The model is the robot as drawn (``fit_model``: first the model poses and a
+    constant-curvature fit that keeps every segment's common cable length as drawn; on the
+    mechanical robot that fit moves the holes to explain the sag, and the common length it
+    then asks for changes with the bend: slack or fighting cables), every cable pulled
+    ``pretension_mm`` further (so that no cable of a segment goes slack:
+    :func:`~cablectl.calibration.model_fit.pretensioned`); the daemon takes it (a plain
+    file beside ``out``, removed after), and the correction
+    poses are visited through it; the file holds both (model
+    ``cc+correction``) and is refused before anything is written if the correction's
+    held-out tip RMS exceeds the limit. Then ``load_geometry`` unless told. ``progress``
+    counts the poses of both stages.
+    """
+    wall0 = time.monotonic()
+    first: ModelRun | None = None
+    base: RobotGeometry | RobotDescription
+    if fit_model:
+        first = await calibrate_model(
+            client, reference, poses=poses, seed=seed, consistent=True, progress=progress
+        )
+        fit = first.fit
+        base = fit.geometry if isinstance(fit, ModelFit) else fit.description
+    else:
+        base = await Robot(client).drawing()
+    fitted = pretensioned(base, pretension_mm)
+    path = _absolute(out)
+    stage = path.with_name(f".{path.name}.stage1.toml")
+    atomic_write_text(stage, fitted.to_toml_str())
+    try:
+        await client.rpc.call("load_geometry", {"path": os.fspath(stage)})
+    finally:
+        stage.unlink(missing_ok=True)
+    start = 0 if first is None else first.positions_mm.shape[0]
+    correction, robot, q, tips, board_s = await calibrate_correction(
+        client,
+        reference,
+        poses=correction_poses,
+        seed=seed,
+        first_index=start,
+        progress=None if progress is None else _offset(progress, start),
+    )
+    if not correction.rms_after_mm <= MAX_MODEL_RMS_MM:
+        raise CalibrationError(
+            f"the full calibration fits badly: held-out tip RMS {correction.rms_after_mm:.3f} mm"
+            f" (limit {MAX_MODEL_RMS_MM} mm); nothing written (its model, without the "
+            "correction, is in force)"
+        )
+    model_text = (
+        "the drawing"
+        if first is None
+        else f"least squares over {first.fit.fit_residuals_mm.size} poses: per-cable length "
+        "offsets with every segment's common length as drawn, radius and angle of every "
+        "cable hole"
+    )
+    board_id = await Robot(client).board_id()
+    info = GeometryCalibrationInfo(
+        board_id=board_id,
+        created_utc=utc_now(),
+        method=(
+            f"{model_text}; every cable {pretension_mm:g} mm pretension; then a tip "
+            "correction (RBF of the commanded curvatures, kernel "
+            f"{correction.correction.kernel}, smoothing {correction.correction.smoothing:g}) over "
+            f"{correction.fit_residuals_mm.size} IK poses"
+        ),
+        reference=reference.name,
+        poses=0 if first is None else int(first.fit.fit_residuals_mm.size),
+        holdout_poses=int(correction.holdout_after_mm.size),
+        tip_rms_before_mm=round(correction.rms_before_mm, 6),
+        tip_rms_after_mm=round(correction.rms_after_mm, 6),
+        tip_max_after_mm=round(correction.max_after_mm, 6),
+        model="cc+correction",
+        correction_poses=int(correction.fit_residuals_mm.size),
+        pretension_mm=pretension_mm,
+    )
+    atomic_write_text(path, model_file_text(fitted, info, correction.correction))
+    if load:
+        await client.rpc.call("load_geometry", {"path": os.fspath(path)})
+    return FullRun(
+        model=first,
+        robot=robot,
+        correction=correction,
+        q=q,
+        tips_m=tips,
+        board_s=(0.0 if first is None else first.board_s) + board_s,
+        wall_s=time.monotonic() - wall0,
+        board_id=board_id,
+    )
+
+
+def _offset(progress: Callable[[int, int], None], start: int) -> Callable[[int, int], None]:
+    """``progress`` for a second stage that follows ``start`` done steps."""
+
+    def update(done: int, total: int) -> None:
+        progress(start + done, start + total)
+
+    return update

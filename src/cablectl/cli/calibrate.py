@@ -60,6 +60,28 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
                 help="poses (default 40; more for a robot with more cables: 4/3 per parameter)",
             )
             q.add_argument(
+                "--full",
+                action="store_true",
+                help="the full calibration: the drawing with its cables pretensioned, and a "
+                "tip correction learned at --correction-poses IK poses (for a robot that is "
+                "not constant curvature; file model cc+correction)",
+            )
+            q.add_argument(
+                "--correction-poses",
+                type=int,
+                default=None,
+                metavar="N",
+                help="with --full: correction poses (default 300; a fifth held out)",
+            )
+            q.add_argument(
+                "--pretension-mm",
+                type=float,
+                default=None,
+                metavar="MM",
+                help="with --full: pull every cable this much further than the shape needs, "
+                "so none goes slack (default 1.0)",
+            )
+            q.add_argument(
                 "--robot-file",
                 metavar="ROBOT",
                 default=None,
@@ -101,6 +123,11 @@ def _run(args: argparse.Namespace) -> int:
         from cablectl.errors import UsageError
 
         raise UsageError("--validate needs --robot-file (a motion-capture fit)")
+    for flag in ("correction_poses", "pretension_mm"):
+        if getattr(args, flag, None) is not None and not args.full:
+            from cablectl.errors import UsageError
+
+            raise UsageError(f"--{flag.replace('_', '-')} needs --full")
     return asyncio.run(_calibrate(args))
 
 
@@ -134,7 +161,13 @@ def _mocap(args: argparse.Namespace) -> int:
 async def _calibrate(args: argparse.Namespace) -> int:
     from cablectl.calibration.procedures import progress_callback
     from cablectl.calibration.references import parse_reference
-    from cablectl.calibration.run import model_to_file, sensors_to_file
+    from cablectl.calibration.run import (
+        DEFAULT_CORRECTION_POSES,
+        DEFAULT_PRETENSION_MM,
+        full_to_file,
+        model_to_file,
+        sensors_to_file,
+    )
     from cablectl.client import CablectlClient
     from cablectl.errors import UsageError
 
@@ -177,6 +210,30 @@ async def _calibrate(args: argparse.Namespace) -> int:
                 )
                 return 0
             assert reference is not None  # hardstops was refused above
+            if args.full:
+                frun = await full_to_file(
+                    client,
+                    reference,
+                    args.out,
+                    poses=args.poses,
+                    correction_poses=args.correction_poses or DEFAULT_CORRECTION_POSES,
+                    pretension_mm=DEFAULT_PRETENSION_MM
+                    if args.pretension_mm is None
+                    else args.pretension_mm,
+                    seed=args.seed,
+                    load=not args.no_load,
+                    progress=update,
+                )
+                close()
+                c = frun.correction
+                print(
+                    f"wrote {args.out}: {c.fit_residuals_mm.size} correction poses fitted, "
+                    f"{c.holdout_after_mm.size} held out: tip RMS {c.rms_before_mm:.2f} mm "
+                    f"(the model) → {c.rms_after_mm:.3f} mm (max {c.max_after_mm:.3f} "
+                    f"mm); {frun.board_s:.0f} s on the robot"
+                    + ("" if args.no_load else "; the daemon uses it now")
+                )
+                return 0
             mrun = await model_to_file(
                 client,
                 reference,

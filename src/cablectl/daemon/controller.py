@@ -22,10 +22,10 @@ from typing import Any
 import numpy as np
 import structlog
 
+from cablectl.calibration.correction import TipCorrection, ik_configurations, solve_corrected
 from cablectl.calibration.files import (
     load_calibration_file,
-    load_description_file,
-    load_geometry_file,
+    load_model_file,
 )
 from cablectl.control import StrokeLimitError
 from cablectl.daemon.config import DaemonConfig
@@ -109,6 +109,8 @@ class Controller:
     def __init__(self, config: DaemonConfig) -> None:
         self.config = config
         self.geometry = config.geometry
+        #: The full calibration's tip correction in force (None: the model alone).
+        self.correction: TipCorrection | None = None
         self._use_robot(config.robot())
         self.rt = RealtimeProcess(config, on_state=self._on_state, on_event=self._on_event)
         self.errors: deque[ErrorRecord] = deque(maxlen=ERROR_HISTORY)
@@ -437,9 +439,44 @@ class Controller:
         Today's robot (the ``[geometry]`` table) uses the two-segment IK with its limits set
         to the actuator maps' usable travel, so that an answer is never refused by
         :meth:`check_lengths`; any other robot the N-segment IK (tip position only).
+        With a full calibration in force (:attr:`correction`) the corrected tip reaches the
+        target (:func:`cablectl.calibration.correction.solve_corrected`), each round the IK
+        from the straight shape (a position: the one the calibration poses were visited
+        through, :func:`~cablectl.calibration.correction.ik_configurations`; with a direction
+        the two-segment IK, which the correction was not measured along).
         Raises :class:`UnreachableError` with the nearest tip found.
         """
         target = np.asarray(position_m, dtype=float)
+        correction = self.correction
+        if correction is None:
+            return self._solve_model_tip(target, direction, initial_arcs)
+        robot = self.robot
+
+        def solve(shifted: np.ndarray) -> np.ndarray:
+            if direction is not None:
+                arcs, _ = self._solve_model_tip(shifted, direction, None)
+                return rk.arcs_to_curvatures(arcs)
+            q, ok = ik_configurations(shifted[None, :], robot)
+            if not ok[0]:
+                arcs = rk.u_to_arcs(rk.curvatures_to_u(q[0], robot))
+                raise UnreachableError(
+                    "no shape within the bend limits and the actuators' travel reaches the "
+                    "corrected target",
+                    nearest_position_m=self.tip_of(arcs),
+                )
+            found: np.ndarray = q[0]
+            return found
+
+        q, error_m = solve_corrected(target, solve, correction)
+        return rk.u_to_arcs(rk.curvatures_to_u(q, robot)), error_m
+
+    def _solve_model_tip(
+        self,
+        target: np.ndarray,
+        direction: Sequence[float] | None,
+        initial_arcs: np.ndarray | None,
+    ) -> tuple[np.ndarray, float]:
+        """:meth:`solve_tip` on the model alone (no correction)."""
         if self._ik_geometry is not None:
             result = solve_ik(
                 target,
@@ -567,20 +604,36 @@ class Controller:
             return await self._load_description(path)
         board = self._require_still("geometry")
         try:
-            geometry, info = await asyncio.to_thread(load_geometry_file, path, board_id=board)
+            loaded, info, correction = await asyncio.to_thread(
+                load_model_file, path, board_id=board, kind="geometry"
+            )
         except ConfigError as exc:
             raise RpcError(REJECTED, str(exc), {"path": path}) from None
+        assert isinstance(loaded, RobotGeometry)
+        geometry = loaded
         if geometry.stroke_m != self.geometry.stroke_m:
             raise RpcError(REJECTED, f"{path}: the stroke differs from the robot's", {"path": path})
+        self._check_correction(path, correction)
         self.config = self.config.model_copy(update={"geometry": geometry})
         self.geometry = geometry
         self._use_robot(self.config.robot())
+        self.correction = correction
         _log.info("geometry_loaded", path=path)
         return {
             "loaded": True,
             "path": path,
             "calibration": None if info is None else info.model_dump(mode="json"),
         }
+
+    def _check_correction(self, path: str, correction: TipCorrection | None) -> None:
+        """Refuse a correction measured on a robot of another segment count."""
+        if correction is not None and correction.dof != 2 * self.segments:
+            raise RpcError(
+                REJECTED,
+                f"{path}: its correction is for {correction.dof // 2} segments; the robot "
+                f"{self.robot.name!r} has {self.segments}",
+                {"path": path},
+            )
 
     async def _load_description(self, path: str) -> dict[str, Any]:
         """:meth:`load_geometry` for a daemon driving a robot file: a fitted description.
@@ -592,9 +645,14 @@ class Controller:
         """
         board = self._require_still("robot description")
         try:
-            robot, info = await asyncio.to_thread(load_description_file, path, board_id=board)
+            loaded, info, correction = await asyncio.to_thread(
+                load_model_file, path, board_id=board, kind="robot"
+            )
         except ConfigError as exc:
             raise RpcError(REJECTED, str(exc), {"path": path}) from None
+        assert isinstance(loaded, RobotDescription)
+        robot = loaded
+        self._check_correction(path, correction)
         same = (
             robot.segment_count == self.robot.segment_count
             and robot.cable_count == self.robot.cable_count
@@ -612,6 +670,7 @@ class Controller:
                 {"path": path},
             )
         self._use_robot(robot)
+        self.correction = correction
         _log.info("robot_loaded", path=path)
         return {
             "loaded": True,

@@ -9,7 +9,12 @@ import numpy as np
 import pytest
 
 from cablectl.calibration.hardstops import SHRINK, end_shape, overshoot_mm, shrunk
-from cablectl.calibration.procedures import model_poses, shape_positions_mm, sweep_plan
+from cablectl.calibration.procedures import (
+    CalibrationError,
+    model_poses,
+    shape_positions_mm,
+    sweep_plan,
+)
 from cablectl.calibration.progress import Progress
 from cablectl.calibration.references import CsvReference, ManualReference, parse_reference
 from cablectl.control.calibration import Calibration
@@ -61,6 +66,12 @@ def test_model_poses_are_valid_spread_and_toured() -> None:
     rng = np.random.default_rng(0)
     shuffled = positions[rng.permutation(len(positions))]
     assert tour < 0.6 * np.abs(np.diff(shuffled, axis=0)).max(axis=1).sum()
+
+
+def test_model_poses_that_cannot_be_found_are_an_error_not_a_hang() -> None:
+    # a margin wider than half the stroke: no shape at all keeps every rod inside it
+    with pytest.raises(CalibrationError, match=r"only 0 of 5 random shapes"):
+        model_poses(RobotGeometry(), 5, seed=0, margin_mm=80.0)
 
 
 @pytest.mark.parametrize("axis", range(6))

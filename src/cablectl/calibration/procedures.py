@@ -402,6 +402,10 @@ async def calibrate_sensors(
 # -- the model poses ----------------------------------------------------------------------------
 
 
+#: Random shapes drawn per model pose wanted before the search gives up (most are accepted).
+_POSE_TRIES_PER_POSE = 1000
+
+
 def model_poses(
     robot: RobotSpec,
     count: int,
@@ -419,7 +423,15 @@ def model_poses(
     lo_mm, hi_mm = _travel_mm(d)
     shapes: list[Shape] = []
     positions: list[FloatArray] = []
+    tries = 0
     while len(shapes) < count:
+        tries += 1
+        if tries > _POSE_TRIES_PER_POSE * count:
+            raise CalibrationError(
+                f"only {len(shapes)} of {count} random shapes within {bend_fraction:g} of the "
+                f"bend limits keep every rod {margin_mm:g} mm inside its travel: lower the bend "
+                "fraction or the margin"
+            )
         k = np.sqrt(rng.uniform(0, 1, n)) * bend_fraction * kmax  # uniform over the disc
         phi = rng.uniform(-math.pi, math.pi, n)
         shape = tuple((float(k[j]), float(phi[j])) for j in range(n))

@@ -732,17 +732,8 @@ class Controller:
             # The real-time process took the trajectory and never said it started (starved of
             # the CPU, or the board went away meanwhile). The client hears an error: nothing
             # may start moving after it, so the trajectory is stopped first.
-            stopped = True
-            try:
-                await self._request(Stop())
-            except (RpcError, TimeoutError) as exc:  # said in the reply, not hidden
-                stopped = False
-                _log.warning("trajectory_stop_failed", move_id=move_id, error=str(exc))
-            raise RpcError(
-                TIMEOUT,
-                f"the trajectory did not start within {timeout:.1f} s; "
-                + ("it was stopped" if stopped else "stopping it failed too: send stop or estop"),
-                {"move_id": move_id, "stopped": stopped},
+            raise await self.stop_after_timeout(
+                f"the trajectory did not start within {timeout:.1f} s", {"move_id": move_id}
             ) from None
         finally:
             self.forget_event(started)
@@ -756,6 +747,25 @@ class Controller:
     async def stop(self) -> dict[str, Any]:
         """Controlled stop: decelerate together and hold where it ends."""
         return await self._request(Stop())
+
+    async def stop_after_timeout(self, what: str, data: dict[str, Any]) -> RpcError:
+        """Stop every axis after ``what`` (an operation) did not end in time; the TIMEOUT.
+
+        Nothing may move after an error reply: the stop comes first, and the error's
+        ``data`` (``data`` plus ``stopped``) says whether it was confirmed.
+        """
+        stopped = True
+        try:
+            await self._request(Stop())
+        except (RpcError, TimeoutError) as exc:  # said in the reply, not hidden
+            stopped = False
+            _log.warning("stop_after_timeout_failed", what=what, error=str(exc))
+        return RpcError(
+            TIMEOUT,
+            f"{what}; "
+            + ("it was stopped" if stopped else "stopping it failed too: send stop or estop"),
+            {**data, "stopped": stopped},
+        )
 
     async def estop(self) -> dict[str, Any]:
         """Emergency stop: the board zeroes every output at once and latches."""

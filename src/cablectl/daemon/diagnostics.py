@@ -30,7 +30,7 @@ from cablectl.daemon.wiring import Wiring
 from cablectl.motion.tune import TuneAxisParams
 from cablectl.protocol import MAX_CHANNELS
 from cablectl.robot.description import RobotDescription
-from cablectl.rpc import OUT_OF_RANGE, TIMEOUT, ClientContext, Dispatcher, RpcError
+from cablectl.rpc import OUT_OF_RANGE, ClientContext, Dispatcher, RpcError
 
 __all__ = [
     "MAX_PULSE_DUTY_PERMILLE",
@@ -173,12 +173,8 @@ async def tune_axis(controller: Controller, params: TuneAxisParams) -> dict[str,
         try:
             event = await asyncio.wait_for(asyncio.shield(done), MAX_TUNE_S)
         except TimeoutError:
-            stopped = await _stop_quietly(controller)
-            raise RpcError(
-                TIMEOUT,
-                f"the relay experiment did not end within {MAX_TUNE_S:g} s; "
-                + ("it was stopped" if stopped else "stopping it failed too: send stop or estop"),
-                {"axis": axis, "stopped": stopped},
+            raise await controller.stop_after_timeout(
+                f"the relay experiment did not end within {MAX_TUNE_S:g} s", {"axis": axis}
             ) from None
     finally:
         controller.forget_event(done)

@@ -36,6 +36,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.interpolate import RBFInterpolator
 
+from cablectl.calibration.model_fit import HeldOutErrors
 from cablectl.errors import ConfigError, UnreachableError
 from cablectl.robot import kinematics as rk
 from cablectl.robot.description import RobotDescription
@@ -191,37 +192,13 @@ class TipCorrection:
 
 
 @dataclass(frozen=True, slots=True)
-class CorrectionFit:
-    """A fitted correction and how well it predicts the tip on fitted and held-out poses."""
+class CorrectionFit(HeldOutErrors):
+    """A fitted correction and how well it predicts the tip on fitted and held-out poses
+    (``holdout_before_mm``: the model alone; ``_after_``: with the correction)."""
 
     correction: TipCorrection
-    fit_residuals_mm: FloatArray
-    """|tip error| per fitted pose with the correction, mm."""
-    holdout_before_mm: FloatArray
-    """|tip error| per held-out pose with the model alone, mm."""
-    holdout_after_mm: FloatArray
-    """|tip error| per held-out pose with the model and the correction, mm."""
     cross_validation_mm: dict[tuple[str, float], float]
     """Per kernel and smoothing tried, the cross-validated tip RMS on the fitted poses, mm."""
-
-    @staticmethod
-    def _rms(v: FloatArray) -> float:
-        return float(np.sqrt(np.mean(v**2))) if v.size else math.nan
-
-    @property
-    def rms_before_mm(self) -> float:
-        """Held-out tip RMS with the model alone, mm."""
-        return self._rms(self.holdout_before_mm)
-
-    @property
-    def rms_after_mm(self) -> float:
-        """Held-out tip RMS with the correction, mm."""
-        return self._rms(self.holdout_after_mm)
-
-    @property
-    def max_after_mm(self) -> float:
-        """Held-out largest tip error with the correction, mm."""
-        return float(np.max(self.holdout_after_mm)) if self.holdout_after_mm.size else math.nan
 
     def check(self, limit_rms_mm: float) -> None:
         """Refuse (:class:`ConfigError`) a fit whose held-out tip RMS exceeds the limit."""

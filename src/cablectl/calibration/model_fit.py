@@ -45,6 +45,7 @@ from cablectl.robot.legacy import description_from_geometry
 __all__ = [
     "DescriptionFit",
     "FitErrors",
+    "HeldOutErrors",
     "ModelFit",
     "consistent_parameters",
     "description_from_parameters",
@@ -194,15 +195,13 @@ def predict_tips_m(geometry: RobotGeometry, positions_mm: ArrayLike) -> FloatArr
 
 
 @dataclass(frozen=True, slots=True)
-class FitErrors:
-    """How well a fit predicts the tip, on fitted and held-out poses."""
+class HeldOutErrors:
+    """How well a fit (or a correction) predicts the tip, on fitted and held-out poses."""
 
-    parameters: FloatArray
-    """The fitted values (order: the module docstring)."""
     fit_residuals_mm: FloatArray
     """|tip error| per fitted pose with the fit, mm."""
     holdout_before_mm: FloatArray
-    """|tip error| per held-out pose with the drawing, mm."""
+    """|tip error| per held-out pose before it (the drawing, or the model alone), mm."""
     holdout_after_mm: FloatArray
     """|tip error| per held-out pose with the fit, mm."""
 
@@ -212,7 +211,7 @@ class FitErrors:
 
     @property
     def rms_before_mm(self) -> float:
-        """Held-out tip RMS with the drawing, mm."""
+        """Held-out tip RMS before the fit, mm."""
         return self._rms(self.holdout_before_mm)
 
     @property
@@ -224,6 +223,14 @@ class FitErrors:
     def max_after_mm(self) -> float:
         """Held-out largest tip error with the fit, mm."""
         return float(np.max(self.holdout_after_mm)) if self.holdout_after_mm.size else math.nan
+
+
+@dataclass(frozen=True, slots=True)
+class FitErrors(HeldOutErrors):
+    """A model fit's parameters and how well it predicts the tip."""
+
+    parameters: FloatArray
+    """The fitted values (order: the module docstring)."""
 
 
 @dataclass(frozen=True, slots=True)

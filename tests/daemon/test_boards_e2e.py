@@ -255,11 +255,21 @@ async def _alignment(
     print(
         f"{label}, real time: board 1 offset {clock['offset_us']:.1f} us (true "
         f"{true_offset_us:.1f} us, error {error_us:+.1f} us), rate {clock['rate_ppm']:+.1f} "
-        f"ppm (true {rate * 1e6:+.1f}, error {clock['rate_ppm'] - rate * 1e6:+.1f}), fit RMS "
+        f"ppm (true {rate * 1e6:+.1f}, error {clock['rate_ppm'] - rate * 1e6:+.1f}, stderr "
+        f"{clock['rate_stderr_ppm']:.1f}), fit RMS "
         f"{clock['fit_residual_us']:.1f} us, skew p50 {clock['skew']['p50_us']:.0f} us p99 "
         f"{clock['skew']['p99_us']:.0f} us, stale cycles {status['boards'][0]['stale_cycles']}"
     )
     return clock, error_us, rate
+
+
+def _rate_tolerance_ppm(clock: dict[str, Any]) -> float:
+    """60 ppm on a quiet machine, widened by the fits' own scatter: a busy host (or a
+    simulated board lagging its pacing) spreads the fastest deliveries, and the daemon says
+    by how much (``rate_stderr_ppm``); a wrong estimate is off by far more than 4 of those."""
+    stderr = clock["rate_stderr_ppm"]
+    assert stderr is not None
+    return 60.0 + 4.0 * stderr
 
 
 @pytest.mark.slow
@@ -270,7 +280,7 @@ async def test_the_boards_clocks_are_aligned_in_real_time(two_uno_realtime_rig: 
     rig = two_uno_realtime_rig
     clock, error_us, rate = await _alignment(rig, "two Unos", rig.emulator.board_times_us)
     assert abs(error_us) < 250.0
-    assert clock["rate_ppm"] == pytest.approx(rate * 1e6, abs=60.0)
+    assert clock["rate_ppm"] == pytest.approx(rate * 1e6, abs=_rate_tolerance_ppm(clock))
     assert abs(clock["skew"]["p50_us"]) < 5000.0
 
 
@@ -299,7 +309,7 @@ async def test_two_uno_firmwares_clocks_are_aligned_in_real_time(
     assert first[1] - first[0] == pytest.approx(2_499_584 - 0.0017e6, abs=20_000)
     clock, error_us, rate = await _alignment(rig, "two Unos (simavr)", paced)
     assert abs(error_us) < 250.0
-    assert clock["rate_ppm"] == pytest.approx(rate * 1e6, abs=60.0)
+    assert clock["rate_ppm"] == pytest.approx(rate * 1e6, abs=_rate_tolerance_ppm(clock))
 
 
 @pytest.mark.slow

@@ -58,3 +58,28 @@ def test_a_backlog_after_a_stall_is_recognised_as_old() -> None:
         ages.append(clock.age_s(board_us, arrival))
     assert ages[0] > 0.25  # the oldest of the backlog
     assert ages[-1] < 0.01  # the newest is fresh
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_the_rate_comes_with_a_standard_error_that_covers_its_error(seed: int) -> None:
+    """Board clock 400 ppm fast; every other second slow (a host that is busy for a whole
+    bucket lifts its minimum by up to 0.4 ms): the fitted rate is within 4 standard errors of the
+    truth, and the standard error grows with the scatter."""
+    rng = np.random.default_rng(seed)
+    quiet, busy = BoardClock(), BoardClock()
+    board_us = 0
+    # host seconds 1, 3, 5, 7 busy: each covers at least one whole half-second bucket
+    lifts = np.where(np.arange(8) % 2 == 1, rng.uniform(0.0001, 0.0004, 8), 0.0)
+    for k in range(1600):  # 8 s at 200 Hz
+        board_us += 5000
+        sample_host = 100.0 + board_us * 1e-6 / 1.0004
+        delay = 0.001 + rng.exponential(0.0005)
+        quiet.observe(board_us, sample_host + delay)
+        busy.observe(board_us, sample_host + delay + lifts[k // 200])
+    for clock in (quiet, busy):
+        assert clock.drift_ppm is not None
+        assert clock.drift_stderr_ppm is not None
+        assert abs(clock.drift_ppm - 400.0) <= 4.0 * clock.drift_stderr_ppm + 2.0
+    assert quiet.drift_stderr_ppm is not None
+    assert busy.drift_stderr_ppm is not None
+    assert busy.drift_stderr_ppm > quiet.drift_stderr_ppm

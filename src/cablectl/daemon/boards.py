@@ -296,6 +296,9 @@ class BoardSet:
                 if offset is None or primary_offset is None
                 else (primary_offset - offset) * 1e6,
                 "rate_ppm": None if ppm is None or primary_ppm is None else ppm - primary_ppm,
+                "rate_stderr_ppm": _stderr(clock.drift_stderr_ppm, primary.drift_stderr_ppm)
+                if b
+                else 0.0,
                 "rate_vs_host_ppm": ppm,
                 "fit_residual_us": clock.fit_residual_us,
                 "skew": None if b == 0 else self.skew[b].summary_us(),
@@ -521,3 +524,8 @@ class BoardSet:
 
 def _name(code: int) -> str:
     return code.name if isinstance(code, FaultCode) else str(code)
+
+
+def _stderr(a: float | None, b: float | None) -> float | None:
+    """The standard error of a difference of two independent estimates (None if either is)."""
+    return None if a is None or b is None else (a * a + b * b) ** 0.5

@@ -61,6 +61,7 @@ class BoardClock:
         self._recent: deque[tuple[float, float]] = deque()
         self._recent_s = recent_s
         self._residual_us: float | None = None
+        self._slope_se: float | None = None
 
     @property
     def wire_time_s(self) -> float:
@@ -80,6 +81,12 @@ class BoardClock:
         return None if line is None else -line[2] * 1e6
 
     @property
+    def drift_stderr_ppm(self) -> float | None:
+        """Standard error of :attr:`drift_ppm` from the fitted buckets' scatter, ppm (None
+        until fitted): a busy host or a board that lags its own clock widens it."""
+        return None if self._slope_se is None else self._slope_se * 1e6
+
+    @property
     def fit_residual_us(self) -> float | None:
         """RMS of the fitted buckets' minima about the line, µs (None until fitted): how
         tightly the fastest deliveries pin the mapping."""
@@ -94,6 +101,7 @@ class BoardClock:
         self._bucket_min = None
         self._line = None
         self._residual_us = None
+        self._slope_se = None
 
     def observe(self, board_time_us: int, received_s: float) -> None:
         """Add one frame: its board stamp and the host time it was read."""
@@ -142,6 +150,8 @@ class BoardClock:
                 return None
             slope = sum((t - t0 - mt) * (o - mo) for t, o in points) / var
             base = mo - slope * mt
+            sse = sum((o - (base + slope * (t - t0))) ** 2 for t, o in points)
+            self._slope_se = (sse / max(n - 2, 1) / var) ** 0.5
             # keep the lower envelope: drop buckets well above the line (stalls, backlogs)
             kept = [(t, o) for t, o in points if o - (base + slope * (t - t0)) < 0.5e-3]
             if len(kept) == n or len(kept) < self._fit_buckets:

@@ -92,6 +92,8 @@ class BoardClockStatus(BaseModel):
     """This board's clock minus the primary's at the same instant, as estimated, µs."""
     rate_ppm: float | None
     """This board's clock rate minus the primary's, ppm (None until both are fitted)."""
+    rate_stderr_ppm: float | None
+    """Standard error of ``rate_ppm`` from both fits' scatter, ppm (None until fitted)."""
     rate_vs_host_ppm: float | None
     """This board's clock rate against the host's monotonic clock, ppm."""
     fit_residual_us: float | None

@@ -269,7 +269,7 @@ def _rate_tolerance_ppm(clock: dict[str, Any]) -> float:
     by how much (``rate_stderr_ppm``); a wrong estimate is off by far more than 4 of those."""
     stderr = clock["rate_stderr_ppm"]
     assert stderr is not None
-    return 60.0 + 4.0 * stderr
+    return 60.0 + 4.0 * float(stderr)
 
 
 @pytest.mark.slow

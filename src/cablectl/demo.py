@@ -8,8 +8,15 @@ emulator's instruments (``cablectl calibrate``). After every calibrated move the
 target vs reached per axis (the daemon's measurement and the emulator's ground truth), then
 the tip error against the truth before vs after.
 
-``truth="mech"`` (``cablectl demo --truth mech --mount horizontal``) runs it on the
-mechanical robot instead of the constant-curvature one (:mod:`cablectl.emulator.mechanics`).
+The robot is the mechanical one by default (``truth="mech"``, :mod:`cablectl.emulator.
+mechanics`: gravity, slack and elastic cables, joint friction; ``--mount horizontal``), not
+its own constant-curvature model (``--truth cc``). On it the model calibration is the full
+one (``cablectl calibrate model --full`` with :data:`DEMO_CORRECTION_POSES` poses): the
+drawing pretensioned and a tip correction, which acts on tip targets; so the sequence adds a
+``set_tip`` to the tip of every bent shape, and the summary reports tip targets and shapes
+apart (a shape asked for as arcs is the model's: the correction cannot say what shape the
+segments take, protocol.md ``load_geometry``). On ``--truth cc`` it is the
+constant-curvature fit, which represents that robot exactly.
 
 With a robot description (``cablectl demo --robot-file examples/robots/cablectl-3seg.toml``)
 the emulator builds that robot and its boards (``cablectl-3seg-2uno.toml``: two Unos, a pty
@@ -34,11 +41,12 @@ import numpy as np
 from cablectl.calibration.emulated import EmulatedRig, emulated_rig
 from cablectl.calibration.procedures import CalibrationError, Robot, progress_callback
 from cablectl.calibration.references import EmulatorReference
-from cablectl.calibration.run import model_to_file, sensors_to_file
+from cablectl.calibration.run import full_to_file, model_to_file, sensors_to_file
 from cablectl.client import CablectlClient
 from cablectl.emulator import EmulatorParams
 from cablectl.emulator.mechanics import MechanicsParams
 from cablectl.emulator.params import TruthKind
+from cablectl.errors import ApiError
 from cablectl.robot import kinematics as rk
 from cablectl.robot.description import RobotDescription
 
@@ -47,6 +55,10 @@ ROBOT_FILE_POINTS = 16
 ROBOT_FILE_POSES = 48
 """Model poses of a robot file's calibration in the demo (three quarters fitted: 108
 residuals for the three-segment robot's 45 parameters)."""
+DEMO_CORRECTION_POSES = 64
+"""Correction poses of the demo's full calibration on the mechanical truth (``cablectl
+calibrate model --full`` visits 300: the demo's share of its accuracy in a seventh of its
+robot time)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -133,26 +145,37 @@ async def _run_steps(
     robot = Robot(client)
     results: list[StepResult] = []
     for step in steps:
-        await robot.status()
+        here = await robot.status()
         started = robot.board_s
-        reply = await _move(client, step)
-        done = await client.wait_until_arrived(120.0)
+        try:
+            reply = await _move(client, step)
+        except ApiError as exc:
+            # refused (e.g. unreachable): the robot stays; the step did not arrive
+            reply = {"lengths_mm": [a["measured_mm"] for a in here["axes"]]}
+            arrived, why = False, f"refused: {exc.message}"
+        else:
+            done = await client.wait_until_arrived(120.0)
+            arrived = bool(done["arrived"])
+            why = "" if arrived else _why_not_arrived(done["status"])
         await robot.wait_board_s(0.3)
         status = await robot.status()
         truth = rig.emulator.truth()
         target = tuple(float(v) for v in reply["lengths_mm"])
-        arcs = rk.lengths_to_arcs(np.asarray(target) * 1e-3, description)
-        target_tip = tuple(float(v) for v in rk.tip_transform(arcs)[:3, 3])
+        if step.method == "set_tip":
+            target_tip = tuple(float(v) for v in step.params["position_m"])
+        else:
+            arcs = rk.lengths_to_arcs(np.asarray(target) * 1e-3, description)
+            target_tip = tuple(float(v) for v in rk.tip_transform(arcs)[:3, 3])
         result = StepResult(
             step=step,
-            arrived=bool(done["arrived"]),
+            arrived=arrived,
             duration_s=robot.board_s - started,
             target_mm=target,
             measured_mm=tuple(float(a["measured_mm"]) for a in status["axes"]),
             true_mm=tuple(truth.cable_lengths_mm),
             target_tip_m=target_tip,
             true_tip_m=tuple(truth.tip_position_m),
-            why="" if done["arrived"] else _why_not_arrived(done["status"]),
+            why=why,
         )
         results.append(result)
         if out is not None:
@@ -183,6 +206,27 @@ def steps_for(robot: RobotDescription) -> tuple[Step, ...]:
         Step("tip target", "set_tip", {"position_m": tip}),
         Step("straight", "set_arcs", {"segments": straight}),
     )
+
+
+def tip_steps(steps: tuple[Step, ...], robot: RobotDescription) -> tuple[Step, ...]:
+    """A ``set_tip`` step to the tip of every bent ``set_arcs`` shape of ``steps`` (on the
+    drawing): on a robot that is not constant curvature the tip correction acts on tip
+    targets, while a shape asked for as arcs is the model's (protocol.md ``set_arcs``)."""
+    out: list[Step] = []
+    for step in steps:
+        if step.method != "set_arcs" or not any(k for k, _ in step.params["segments"]):
+            continue
+        arcs = np.array(
+            [
+                (length, k, phi)
+                for length, (k, phi) in zip(
+                    rk.routed_model(robot).rest_length_m, step.params["segments"], strict=True
+                )
+            ]
+        )
+        tip = [round(float(v), 4) for v in rk.tip_transform(arcs)[:3, 3]]
+        out.append(Step(f"{step.name} (tip)", "set_tip", {"position_m": tip}))
+    return tuple(out)
 
 
 def _truth_line(params: EmulatorParams) -> str:
@@ -220,8 +264,17 @@ async def run_robot_file_demo(
             f"{_truth_line(params)}; daemon on {robot_file}: link ready"
         )
         out("== uncalibrated (nominal SoftPot map, the description's geometry)")
+        full = truth == "mech"
+        steps = steps_for(robot)
         before, results = await _calibrated_sequence(
-            rig, steps_for(robot), out, seed=seed, points=points, poses=poses, progress=progress
+            rig,
+            steps + tip_steps(steps, robot) if full else steps,
+            out,
+            seed=seed,
+            points=points,
+            poses=poses,
+            progress=progress,
+            full=full,
         )
         status = await rig.client.get_status()
     _summary(before, results, out)
@@ -244,12 +297,19 @@ async def _calibrated_sequence(
     points: int,
     poses: int | None,
     progress: bool | None,
+    full: bool = False,
+    correction_poses: int = DEMO_CORRECTION_POSES,
 ) -> tuple[list[StepResult], list[StepResult]]:
     """The sequence uncalibrated (a line per move), both calibrations against the emulator's
-    instruments, the sequence again (the per-axis report); both runs' results."""
+    instruments, the sequence again (the per-axis report); both runs' results.
+
+    ``full``: the model calibration is the full one (the drawing pretensioned and a tip
+    correction over ``correction_poses`` IK poses, ``cablectl calibrate model --full``), for
+    a robot that is not constant curvature; otherwise the constant-curvature fit.
+    """
     before = await _run_steps(rig, steps, None)
     for r in before:
-        out(f"   {r.step.name:<16} tip error {r.tip_error_mm:6.2f} mm")
+        out(f"   {r.step.name:<22} tip error {r.tip_error_mm:6.2f} mm")
     reference = await EmulatorReference.connect(rig.control_socket, seed=seed)
     try:
         update, close = progress_callback("calibrate sensors", enabled=progress)
@@ -268,33 +328,77 @@ async def _calibrated_sequence(
         )
         update, close = progress_callback("calibrate model", enabled=progress)
         try:
-            model = await model_to_file(
-                rig.client,
-                reference,
-                os.path.join(rig.workdir, "geometry.toml"),
-                poses=poses,
-                seed=seed,
-                progress=update,
-            )
+            if full:
+                model_line = await _full_calibration(
+                    rig, reference, seed=seed, poses=correction_poses, progress=update
+                )
+            else:
+                model_line = await _model_calibration(
+                    rig, reference, seed=seed, poses=poses, progress=update
+                )
         except CalibrationError as exc:
             # the constant-curvature model cannot represent every robot (the mechanical
             # truth): a refused fit leaves the drawing's model in force
-            model = None
-            out(f"== the model calibration was refused: {exc}")
+            model_line = f"== the model calibration was refused: {exc}"
         finally:
             close()
     finally:
         await reference.close()
-    if model is not None:
-        f = model.fit
-        out(
-            f"== calibrated the model: {f.fit_residuals_mm.size} poses fitted, held-out tip "
-            f"RMS {f.rms_before_mm:.2f} mm → {f.rms_after_mm:.3f} mm, {model.board_s:.0f} s "
-            "of robot time"
-        )
+    out(model_line)
     out("== calibrated")
     results = await _run_steps(rig, steps, out)
     return before, results
+
+
+async def _model_calibration(
+    rig: EmulatedRig,
+    reference: EmulatorReference,
+    *,
+    seed: int,
+    poses: int | None,
+    progress: Callable[[int, int], None] | None,
+) -> str:
+    """The constant-curvature model fit; the line that reports it."""
+    model = await model_to_file(
+        rig.client,
+        reference,
+        os.path.join(rig.workdir, "geometry.toml"),
+        poses=poses,
+        seed=seed,
+        progress=progress,
+    )
+    f = model.fit
+    return (
+        f"== calibrated the model: {f.fit_residuals_mm.size} poses fitted, held-out tip "
+        f"RMS {f.rms_before_mm:.2f} mm → {f.rms_after_mm:.3f} mm, {model.board_s:.0f} s "
+        "of robot time"
+    )
+
+
+async def _full_calibration(
+    rig: EmulatedRig,
+    reference: EmulatorReference,
+    *,
+    seed: int,
+    poses: int,
+    progress: Callable[[int, int], None] | None,
+) -> str:
+    """The full calibration (pretensioned drawing + tip correction); the line that reports it."""
+    run = await full_to_file(
+        rig.client,
+        reference,
+        os.path.join(rig.workdir, "full.toml"),
+        correction_poses=poses,
+        seed=seed,
+        progress=progress,
+    )
+    c = run.correction
+    return (
+        f"== calibrated the model (full: the drawing pretensioned, a tip correction over "
+        f"{c.fit_residuals_mm.size} IK poses): held-out tip RMS {c.rms_before_mm:.2f} mm → "
+        f"{c.rms_after_mm:.3f} mm ({c.holdout_after_mm.size} poses), {run.board_s:.0f} s of "
+        "robot time"
+    )
 
 
 def _summary(
@@ -302,15 +406,20 @@ def _summary(
 ) -> None:
     out("tip error (truth) per move, before → after calibration:")
     for b, a in zip(before, results, strict=True):
-        out(f"   {a.step.name:<16} {b.tip_error_mm:6.2f} mm → {a.tip_error_mm:6.3f} mm")
+        out(f"   {a.step.name:<22} {b.tip_error_mm:6.2f} mm → {a.tip_error_mm:6.3f} mm")
     worst = max(r.max_axis_error_mm for r in results)
-    tip_before = max(r.tip_error_mm for r in before)
-    tip_after = max(r.tip_error_mm for r in results)
     out(
         f"summary: {len(results)} moves, all arrived: {all(r.arrived for r in results)}; "
-        f"worst cable error (measured) {worst:.3f} mm; worst tip error (truth) "
-        f"{tip_before:.2f} mm before, {tip_after:.3f} mm after calibration"
+        f"worst cable error (measured) {worst:.3f} mm"
     )
+    for label, method in (("tip targets (set_tip)", "set_tip"), ("shapes (set_arcs)", "set_arcs")):
+        pairs = [(b, a) for b, a in zip(before, results, strict=True) if a.step.method == method]
+        if pairs:
+            out(
+                f"   worst tip error (truth) of the {label}: "
+                f"{max(b.tip_error_mm for b, _ in pairs):.2f} mm before, "
+                f"{max(a.tip_error_mm for _, a in pairs):.3f} mm after calibration"
+            )
 
 
 async def run_demo(
@@ -321,7 +430,7 @@ async def run_demo(
     points: int = 22,
     poses: int = 40,
     progress: bool | None = None,
-    truth: TruthKind = "cc",
+    truth: TruthKind = "mech",
     mechanics: MechanicsParams | None = None,
 ) -> list[StepResult]:
     """Run the whole demo; return the results of every step after calibration.
@@ -338,8 +447,16 @@ async def run_demo(
             f"{_truth_line(params)}; daemon: link ready"
         )
         out("== uncalibrated (nominal SoftPot map, the drawing's geometry)")
+        full = truth == "mech"
         before, results = await _calibrated_sequence(
-            rig, steps, out, seed=seed, points=points, poses=poses, progress=progress
+            rig,
+            steps + tip_steps(steps, rig.daemon.controller.robot) if full else steps,
+            out,
+            seed=seed,
+            points=points,
+            poses=poses,
+            progress=progress,
+            full=full,
         )
     _summary(before, results, out)
     return results

@@ -10,6 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from cablectl.daemon.config import DaemonConfig
 from cablectl.daemon.controller import Controller
@@ -73,3 +74,33 @@ def test_three_segment_ik_answers_near_end_stops_are_all_accepted() -> None:
         assert bool(checks.within_travel(arcs, controller.robot))
         assert not _refused(controller, arcs)
     assert solved == len(tips)
+
+
+def test_a_corrected_target_beyond_the_models_edge_is_answered_by_its_nearest_shape() -> None:
+    """A robot that sags outward and down (a tip correction of +3 mm in x, −2 mm in z): the
+    tip of segment 1 bent alone (on the edge of the model's workspace) shifted back by the
+    correction leaves the model's workspace, yet the real robot reaches it. The daemon
+    answers with the model's nearest shape and reports the corrected tip's own miss, under
+    a millimetre, instead of refusing the target."""
+    from cablectl.calibration.correction import (
+        TipCorrection,
+        curvature_scale_per_m,
+        ik_configurations,
+    )
+    from cablectl.calibration.procedures import correction_plan
+
+    controller = Controller(DaemonConfig().synced())
+    robot = controller.robot
+    q = correction_plan(robot, 40, seed=3)
+    residual = np.tile([3e-3, 0.0, -2e-3], (q.shape[0], 1))
+    controller.correction = TipCorrection(q, residual * 1e3, curvature_scale_per_m(robot), 0.0)
+    bent = np.array([[0.2, 2.0, 0.0], [0.22, 0.0, 0.0]])
+    target = np.asarray(controller.tip_of(bent))
+    # the shifted target is outside the model's workspace: the plain IK cannot reach it
+    _, ok = ik_configurations((target - residual[0])[None, :], robot)
+    assert not ok[0]
+    arcs, error_m = controller.solve_tip(target.tolist(), None, None)
+    corrected = np.asarray(controller.tip_of(arcs)) + residual[0]
+    assert np.linalg.norm(corrected - target) == pytest.approx(error_m, abs=1e-9)
+    assert error_m < 1e-3
+    assert bool(checks.within_travel(arcs, robot))

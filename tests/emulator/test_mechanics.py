@@ -271,7 +271,10 @@ def test_the_command_line_chooses_the_truth_and_the_mount() -> None:
     assert params.truth == "mech"
     assert params.mechanics.mount == "horizontal"
     assert params.mechanics.tip_mass_kg == 0.1
-    assert emulator.params_from_args(parser.parse_args(["emulator"])).truth == "cc"
+    assert emulator.params_from_args(parser.parse_args(["emulator"])).truth == "mech"
+    assert emulator.params_from_args(parser.parse_args(["emulator", "--ideal"])).truth == "cc"
+    assert emulator.truth_from_args(parser.parse_args(["demo"])) == "mech"
+    assert emulator.truth_from_args(parser.parse_args(["demo", "--truth", "cc"])) == "cc"
     shown = parser.parse_args(["demo", "--truth", "mech", "--mount", "hanging"])
     assert emulator.mechanics_from_args(shown).mount == "hanging"
     with pytest.raises(SystemExit):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 
-from cablectl.cli.emulator import add_truth_arguments, mechanics_from_args
+from cablectl.cli.emulator import add_truth_arguments, mechanics_from_args, truth_from_args
 
 
 def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -23,7 +23,9 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
         "--robot-file",
         metavar="ROBOT.toml",
         help="run the demo on this robot description (examples/robots/): its boards, a "
-        "sequence for its segments, both calibrations",
+        "sequence for its segments, both calibrations; on its constant-curvature truth "
+        "unless --truth mech (the full calibration of a three-segment mechanical robot needs "
+        "more poses than the demo visits)",
     )
     add_truth_arguments(p)
     p.add_argument("--verbose", action="store_true", help="show the daemon's log")
@@ -39,9 +41,14 @@ def _run(args: argparse.Namespace) -> int:
     if args.robot_file is not None:
         results = asyncio.run(
             run_robot_file_demo(
-                args.robot_file, seed=args.seed, truth=args.truth, mechanics=mechanics
+                args.robot_file,
+                seed=args.seed,
+                truth=args.truth or "cc",
+                mechanics=mechanics,
             )
         )
     else:
-        results = asyncio.run(run_demo(seed=args.seed, truth=args.truth, mechanics=mechanics))
+        results = asyncio.run(
+            run_demo(seed=args.seed, truth=truth_from_args(args), mechanics=mechanics)
+        )
     return 0 if all(r.arrived for r in results) else 1

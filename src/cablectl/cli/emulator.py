@@ -43,13 +43,20 @@ from cablectl.emulator.params import (
     BuildErrorParams,
     EmulatorParams,
     SensorParams,
+    TruthKind,
 )
 from cablectl.emulator.runner import ClockMode, Emulator
 from cablectl.errors import ConfigError, UsageError
 from cablectl.robot.description import RobotDescription
 from cablectl.service.logging import configure_logging
 
-__all__ = ["add_truth_arguments", "mechanics_from_args", "params_from_args", "register"]
+__all__ = [
+    "add_truth_arguments",
+    "mechanics_from_args",
+    "params_from_args",
+    "register",
+    "truth_from_args",
+]
 
 
 def add_truth_arguments(p: argparse.ArgumentParser) -> None:
@@ -57,10 +64,10 @@ def add_truth_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--truth",
         choices=TRUTHS,
-        default="cc",
-        help="what the emulated robot is: cc = its constant-curvature model as built "
-        "(default), mech = the mechanical robot (rigid sections on ball joints, elastic "
-        "cables with slack, gravity, joint friction; MuJoCo)",
+        default=None,
+        help="what the emulated robot is: mech = the mechanical robot (rigid sections on "
+        "ball joints, elastic cables with slack, gravity, joint friction; MuJoCo; the "
+        "default), cc = its constant-curvature model as built (the default with --ideal)",
     )
     p.add_argument(
         "--mount",
@@ -76,6 +83,15 @@ def add_truth_arguments(p: argparse.ArgumentParser) -> None:
         metavar="KG",
         help="with --truth mech: a payload at the tip (default 0)",
     )
+
+
+def truth_from_args(args: argparse.Namespace) -> TruthKind:
+    """The truth the command line asks for: ``--truth``, else mech (cc with ``--ideal``: the
+    ideal robot is its own model)."""
+    truth: TruthKind | None = getattr(args, "truth", None)
+    if truth is not None:
+        return truth
+    return "cc" if getattr(args, "ideal", False) else "mech"
 
 
 def mechanics_from_args(args: argparse.Namespace) -> MechanicsParams:
@@ -199,7 +215,7 @@ def params_from_args(args: argparse.Namespace) -> EmulatorParams:
             clock_ppm=args.clock_ppm,
             reset_on_open=not args.no_reset_on_open,
         ),
-        truth=getattr(args, "truth", "cc"),
+        truth=truth_from_args(args),
         mechanics=mechanics_from_args(args),
     )
 

@@ -92,6 +92,11 @@ STATE_CATCH_UP_S = 0.5
 #: How long past its lead-in a trajectory may take to start before follow_trajectory answers
 #: TIMEOUT (and stops it), s.
 TRAJECTORY_START_SLACK_S = 30.0
+CORRECTED_EDGE_M = 2e-3
+"""How far outside the model's workspace a corrected target may lie and still be answered by
+its nearest model shape (m): the real robot reaches where the model cannot (it sags, it
+stretches), so near the workspace's edge the shifted target ``target − r(q)`` can leave the
+model's workspace while the corrected tip still lands within a fraction of a millimetre."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -457,18 +462,26 @@ class Controller:
                 arcs, _ = self._solve_model_tip(shifted, direction, None)
                 return rk.arcs_to_curvatures(arcs)
             q, ok = ik_configurations(shifted[None, :], robot)
-            if not ok[0]:
-                arcs = rk.u_to_arcs(rk.curvatures_to_u(q[0], robot))
+            arcs = rk.u_to_arcs(rk.curvatures_to_u(q[0], robot))
+            near = np.asarray(self.tip_of(arcs))
+            if not ok[0] and not (
+                np.linalg.norm(near - shifted) <= CORRECTED_EDGE_M
+                and bool(checks.within_travel(arcs, rk.routed_model(robot)))
+            ):
                 raise UnreachableError(
                     "no shape within the bend limits and the actuators' travel reaches the "
                     "corrected target",
-                    nearest_position_m=self.tip_of(arcs),
+                    nearest_position_m=near.tolist(),
                 )
             found: np.ndarray = q[0]
             return found
 
-        q, error_m = solve_corrected(target, solve, correction)
-        return rk.u_to_arcs(rk.curvatures_to_u(q, robot)), error_m
+        q, _ = solve_corrected(target, solve, correction)
+        arcs = rk.u_to_arcs(rk.curvatures_to_u(q, robot))
+        # the corrected tip's own miss: on the workspace's edge the model's shape is the
+        # nearest, not an exact answer
+        corrected = np.asarray(self.tip_of(arcs)) + correction.residual_m(q)
+        return arcs, float(np.linalg.norm(corrected - target))
 
     def _solve_model_tip(
         self,

@@ -6,6 +6,7 @@ lockstep clock, judged on the emulator's truth, never on wall time.
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
@@ -28,10 +29,11 @@ async def test_the_default_demo_on_the_mechanical_robot_calibrates_its_tip_targe
     assert "mechanical truth" in text
     assert "calibrated the model (full" in text, text
     assert all(r.arrived for r in results), [(r.step.name, r.why) for r in results]
+    # the uncalibrated pass's lines: "   <step>   tip error   6.91 mm"
     before = {
-        line.split(" tip error ")[0].strip(): float(line.split()[-2])
+        m[1]: float(m[2])
         for line in lines
-        if " tip error " in line and line.startswith("   ")
+        if (m := re.fullmatch(r"   (\S.*?)\s+tip error\s+([0-9.]+) mm", line))
     }
     tips = [r for r in results if r.step.method == "set_tip"]
     assert len(tips) >= 4

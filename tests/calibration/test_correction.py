@@ -199,6 +199,20 @@ def test_the_ik_of_the_correction_depends_on_the_target_alone() -> None:
         np.testing.assert_allclose(alone[0], together[i], atol=1e-6)
 
 
+def test_the_correction_covers_where_it_was_measured() -> None:
+    q = sample_q(40, seed=23)
+    correction = TipCorrection(q, np.zeros((q.shape[0], 3)), SCALE, 0.0)
+    assert correction.covers(q).all()
+    assert correction.covers(q.reshape(4, -1, 4)).shape == (4, q.shape[0] // 4)
+    rng = np.random.default_rng(24)
+    step = rng.normal(size=q.shape)
+    step /= np.linalg.norm(step, axis=1, keepdims=True)
+    assert correction.covers(q + 0.99 * correction.reach * step * SCALE).all()
+    # beyond every pose's curvature limits: nothing was measured there
+    assert not correction.covers(2.5 * SCALE)
+    assert not correction.covers(-2.5 * SCALE)
+
+
 def test_a_correction_with_bad_data_is_refused() -> None:
     q, model, measured = synthetic(40, seed=23, noise_mm=0.0)
     r = (measured - model) * 1e3

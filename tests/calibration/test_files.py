@@ -16,12 +16,13 @@ import pytest
 from cablectl.calibration.files import (
     GeometryCalibrationInfo,
     atomic_write_text,
+    description_file_text,
     geometry_file_text,
     load_calibration_file,
     load_geometry_file,
 )
 from cablectl.control.calibration import AxisCalibration, Calibration, CalibrationMetadata
-from cablectl.daemon.config import DaemonConfig
+from cablectl.daemon.config import AxesConfig, DaemonConfig
 from cablectl.daemon.controller import Controller
 from cablectl.daemon.ipc import LoadCalibration
 from cablectl.emulator import EmulatorParams
@@ -30,13 +31,18 @@ from cablectl.errors import ConfigError, RpcError
 from cablectl.kinematics import RobotGeometry
 from cablectl.protocol import Identify
 
+ROBOTS = Path(__file__).resolve().parents[2] / "examples" / "robots"
+TWO_UNOS = str(ROBOTS / "cablectl-3seg-2uno.toml")
+
 
 class FakeRealtime:
     """The real-time process as the controller sees it: a state, and commands it records."""
 
-    def __init__(self, *, moving: bool = False) -> None:
-        identify = Identify(1, 0x454D5531, 6, 16368, 200, 4, 100, 0)
-        self.state = SimpleNamespace(moving=moving, identify=identify, raw=None, seq=0)
+    def __init__(self, *, moving: bool = False, board_ids: tuple[int, ...] = (0x454D5531,)) -> None:
+        identify = Identify(1, board_ids[0], 6, 16368, 200, 4, 100, 0)
+        self.state = SimpleNamespace(
+            moving=moving, identify=identify, raw=None, seq=0, board_ids=board_ids
+        )
         self.commands: list[object] = []
         self.pid = None
         self.started = None
@@ -48,34 +54,49 @@ class FakeRealtime:
         return {"loaded": True, "command_id": len(self.commands)}
 
 
-def connected_controller(*, moving: bool = False) -> tuple[Controller, FakeRealtime]:
-    """A controller whose (fake) real-time side has identified the emulator's board."""
-    controller = Controller(DaemonConfig())
-    fake = FakeRealtime(moving=moving)
+def connected_controller(
+    *,
+    moving: bool = False,
+    config: DaemonConfig | None = None,
+    board_ids: tuple[int, ...] = (0x454D5531,),
+) -> tuple[Controller, FakeRealtime]:
+    """A controller whose (fake) real-time side has identified the emulator's board(s)."""
+    controller = Controller(config or DaemonConfig())
+    fake = FakeRealtime(moving=moving, board_ids=board_ids)
     controller.rt = fake  # type: ignore[assignment]
     return controller, fake
 
 
-def good_calibration(board: str = "454d5531", rms: float = 0.01) -> Calibration:
+def good_calibration(
+    board: str | None = "454d5531",
+    rms: float = 0.01,
+    *,
+    axes_count: int = 6,
+    boards: tuple[str, ...] | None = None,
+) -> Calibration:
     axes = tuple(
         AxisCalibration(raw=(0.0, 8000.0, 16368.0), mm=(-24.0 + i, 73.0 + i, 176.0 + i))
-        for i in range(6)
+        for i in range(axes_count)
     )
     meta = CalibrationMetadata(
         board_id=board,
+        board_ids=boards,
         created_utc="2026-12-15T05:00:00Z",
         method="test",
         reference="synthetic",
         points=30,
-        residual_rms_mm=(rms,) * 6,
-        residual_max_mm=(2 * rms,) * 6,
+        residual_rms_mm=(rms,) * axes_count,
+        residual_max_mm=(2 * rms,) * axes_count,
     )
     return Calibration(axes=axes, metadata=meta)
 
 
-def info(rms_after: float = 0.1, board: str | None = "454d5531") -> GeometryCalibrationInfo:
+def info(
+    rms_after: float = 0.1, board: str | None = "454d5531", boards: tuple[str, ...] | None = None
+) -> GeometryCalibrationInfo:
     return GeometryCalibrationInfo(
         board_id=board,
+        board_ids=boards,
         created_utc="2026-12-15T05:00:00Z",
         method="test",
         reference="synthetic",
@@ -158,6 +179,81 @@ async def test_geometry_files(tmp_path: Path) -> None:
         with pytest.raises(RpcError):
             await controller.load_geometry(str(bad))
         assert controller.geometry == built, name
+
+
+BOARD_0, BOARD_1 = "454d5531", "454d5532"  # the emulator's two Unos
+
+
+async def test_a_two_board_calibration_is_checked_on_every_board(tmp_path: Path) -> None:
+    config = DaemonConfig(robot_file=TWO_UNOS)
+    connected = (0x454D5531, 0x454D5532)
+    refused = {
+        "board 1 another": ((BOARD_0, "454d5599"), BOARD_0, ("board 1", "454d5599", BOARD_1)),
+        "board 0 another": (("454d5599", BOARD_1), None, ("board 0", "454d5599", BOARD_0)),
+        "three boards": ((BOARD_0, BOARD_1, "454d5533"), BOARD_0, ("3 boards", "has 2")),
+        "old file, board 0 another": (None, "454d5599", ("454d5599", BOARD_0)),
+    }
+    for name, (boards, board, words) in refused.items():
+        path = tmp_path / "bad.toml"
+        path.write_text(good_calibration(board, axes_count=9, boards=boards).to_toml())
+        controller, fake = connected_controller(config=config, board_ids=connected)
+        with pytest.raises(RpcError) as err:
+            await controller.load_calibration(str(path))
+        for word in words:
+            assert word in str(err.value), (name, str(err.value))
+        assert fake.commands == [], name
+    for name, (boards, board) in {
+        "both boards": ((BOARD_0, BOARD_1), BOARD_0),
+        "old file": (None, BOARD_0),  # records board 0 alone: that one is checked
+    }.items():
+        path = tmp_path / "good.toml"
+        path.write_text(good_calibration(board, axes_count=9, boards=boards).to_toml())
+        controller, fake = connected_controller(config=config, board_ids=connected)
+        reply = await controller.load_calibration(str(path))
+        assert reply["loaded"] is True, name
+        assert [type(c) for c in fake.commands] == [LoadCalibration], name
+        assert controller.sensor_calibration.path == str(path)
+        assert controller.sensor_calibration.board_ids == list(boards or (board,))
+
+
+async def test_a_two_board_model_file_is_checked_on_every_board(tmp_path: Path) -> None:
+    config = DaemonConfig(robot_file=TWO_UNOS)
+    controller, _ = connected_controller(config=config, board_ids=(0x454D5531, 0x454D5532))
+    robot = controller.robot
+    other = tmp_path / "other.toml"
+    other.write_text(description_file_text(robot, info(boards=(BOARD_0, "454d5599"))))
+    with pytest.raises(RpcError, match="board 1"):
+        await controller.load_geometry(str(other))
+    assert controller.model.path is None
+    good = tmp_path / "good.toml"
+    good.write_text(description_file_text(robot, info(boards=(BOARD_0, BOARD_1))))
+    await controller.load_geometry(str(good))
+    assert controller.model.path == str(good)
+    assert controller.model.board_ids == [BOARD_0, BOARD_1]
+
+
+def test_the_config_files_are_checked_on_every_board_when_they_connect(tmp_path: Path) -> None:
+    path = tmp_path / "softpots.toml"
+    path.write_text(good_calibration(axes_count=9, boards=(BOARD_0, "454d5599")).to_toml())
+    config = DaemonConfig(robot_file=TWO_UNOS, axes=AxesConfig(calibration_file=str(path)))
+    controller, fake = connected_controller(config=config, board_ids=(0x454D5531,))
+    fake.state.board_ids = ()  # not connected yet: nothing to compare
+    fake.state.identify = None
+    assert controller.calibration_mismatch() is None
+    fake.state.board_ids = (0x454D5531, 0x454D5532)
+    mismatch = controller.calibration_mismatch()
+    assert mismatch is not None
+    for word in (str(path), "board 1", "454d5599", "load_calibration"):
+        assert word in mismatch
+    fake.state.board_ids = (0x454D5531, 0x454D5599)
+    assert controller.calibration_mismatch() is None
+
+
+def test_a_board_id_recorded_twice_must_agree() -> None:
+    with pytest.raises(ValueError, match="board 0"):
+        good_calibration(BOARD_0, boards=(BOARD_1, BOARD_0))
+    with pytest.raises(ValueError, match="board 0"):
+        info(board=BOARD_0, boards=(BOARD_1, BOARD_0))
 
 
 def test_plain_geometry_toml_loads(tmp_path: Path) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import shutil
 import tempfile
@@ -11,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from daemon_rig import Rig
+from daemon_rig import Rig, RigFactory
 
 from cablectl.calibration.emulated import link_config_for
 from cablectl.client import CablectlClient
@@ -82,6 +83,17 @@ async def ideal_fast_rig() -> AsyncIterator[Rig]:
     """As ``fast_rig``, on the robot as drawn (``EmulatorParams.ideal``: linear SoftPots)."""
     async for r in _rig(ClockMode.FAST, lockstep_timeout_s=LOCKSTEP_PATIENCE_S, ideal=True):
         yield r
+
+
+@pytest.fixture
+def ideal_rig_with() -> RigFactory:
+    """``ideal_fast_rig`` started with the test's own config settings (``model_file=...``)."""
+
+    def start(**fields: Any) -> contextlib.AbstractAsyncContextManager[Rig]:
+        rig = contextlib.asynccontextmanager(_rig)
+        return rig(ClockMode.FAST, LOCKSTEP_PATIENCE_S, ideal=True, config_fields=fields)
+
+    return start
 
 
 THREE_SEGMENTS = str(Path(__file__).resolve().parents[2] / "examples/robots/cablectl-3seg.toml")
@@ -205,6 +217,7 @@ async def _rig(
     tick_s: float = 0.001,
     handshake_timeout_s: float = 5.0,
     robot_file: str | None = None,
+    config_fields: dict[str, Any] | None = None,
 ) -> AsyncIterator[Rig]:
     # AF_UNIX paths are limited to 107 bytes: keep the directory short.
     workdir = tempfile.mkdtemp(prefix="cbl-", dir="/tmp")
@@ -262,6 +275,7 @@ async def _rig(
             **({"max_sample_age_ms": 1e9} if backend == "firmware" else {}),
         ),
         api=ApiConfig(socket=os.path.join(workdir, "api.sock")),
+        **(config_fields or {}),
     )
     daemon = Daemon(config)
     served = asyncio.create_task(daemon.run())

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import itertools
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from cablectl.client import CablectlClient
@@ -33,3 +35,7 @@ class Rig:
             if left <= 0.0:
                 return
             await asyncio.sleep(min(left, 0.01))  # about real time: seldom more than one wait
+
+
+#: Starts a rig with config settings of the test's (the ``ideal_rig_with`` fixture).
+RigFactory = Callable[..., contextlib.AbstractAsyncContextManager[Rig]]

@@ -51,7 +51,8 @@ def test_two_segment_ik_answers_near_end_stops_are_all_accepted() -> None:
     refused = solved = 0
     old_refused = 0
     for tip in tips:
-        arcs, error = controller.solve_tip(tip.tolist(), None, None)
+        solution = controller.solve_tip(tip.tolist(), None, None)
+        arcs, error = solution.arcs, solution.tip_error_m
         solved += error < 1e-6
         refused += _refused(controller, arcs)
         # the same target through the IK with the geometry's own limits, as before
@@ -67,7 +68,8 @@ def test_three_segment_ik_answers_near_end_stops_are_all_accepted() -> None:
     tips = _tips_near_an_end_stop(controller, 60, seed=22)
     solved = 0
     for tip in tips:
-        arcs, error = controller.solve_tip(tip.tolist(), None, None)
+        solution = controller.solve_tip(tip.tolist(), None, None)
+        arcs, error = solution.arcs, solution.tip_error_m
         solved += 1
         assert error < 1e-6
         assert bool(checks.within_travel(arcs, controller.robot))

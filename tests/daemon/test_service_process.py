@@ -150,7 +150,8 @@ async def test_sigint_also_exits_cleanly(sig: signal.Signals) -> None:
 
 
 def test_print_config_names_the_unset_settings_in_their_tables() -> None:
-    """link.port, link.max_sample_age_ms, axes.calibration_file: the README says set them."""
+    """link.port, link.max_sample_age_ms, axes.calibration_file, model_file: the README says
+    set them."""
     import subprocess
 
     out = subprocess.run(
@@ -169,6 +170,7 @@ def test_print_config_names_the_unset_settings_in_their_tables() -> None:
         ("link", "port"),
         ("link", "max_sample_age_ms"),
         ("axes", "calibration_file"),
+        ("", "model_file"),
     ):
         assert any(line.startswith(f"# {name} = ") for line in tables[table]), (table, name)
     assert DaemonConfig.from_toml(out) == DaemonConfig().synced()  # comments change nothing

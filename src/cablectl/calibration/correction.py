@@ -89,6 +89,7 @@ class TipCorrection:
     kernel: str = "thin_plate_spline"
     """One of :data:`KERNELS` (its polynomial degree goes with it)."""
     _rbf: RBFInterpolator = field(init=False, repr=False)
+    _reach: float = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         q = np.array(self.points_q, dtype=np.float64)
@@ -129,6 +130,10 @@ class TipCorrection:
         except (ValueError, np.linalg.LinAlgError) as exc:
             raise ConfigError(f"a tip correction's points do not define one: {exc}") from exc
         object.__setattr__(self, "_rbf", rbf)
+        scaled = q / s
+        gaps = np.linalg.norm(scaled[:, None, :] - scaled[None, :, :], axis=-1)
+        np.fill_diagonal(gaps, np.inf)
+        object.__setattr__(self, "_reach", float(np.max(np.min(gaps, axis=1))))
 
     @property
     def dof(self) -> int:
@@ -153,6 +158,37 @@ class TipCorrection:
             raise ValueError(f"expected shape (..., {self.dof}), got {qa.shape}")
         flat = qa.reshape(-1, self.dof) / self.scale_per_m
         out: FloatArray = (self._rbf(flat) * 1e-3).reshape(*qa.shape[:-1], 3)
+        return out
+
+    @property
+    def reach(self) -> float:
+        """How far (scaled ``q``) a configuration may lie from a fitted pose to be covered.
+
+        The largest distance from a fitted pose to its nearest neighbour: the sampling's
+        widest gap, the scale on which the cross-validation and the held-out poses judged
+        the interpolant.
+        """
+        return self._reach
+
+    def covers(self, q: ArrayLike) -> BoolArray:
+        """Whether each configuration lies where the correction was measured.
+
+        Parameters
+        ----------
+        q : array-like, shape (..., 2N)
+            Commanded curvature vectors [1/m].
+
+        Returns
+        -------
+        covered : ndarray of bool, shape (...)
+            True where some fitted pose is within :attr:`reach` (in ``q / scale_per_m``).
+        """
+        qa = np.asarray(q, dtype=np.float64)
+        if qa.shape[-1:] != (self.dof,):
+            raise ValueError(f"expected shape (..., {self.dof}), got {qa.shape}")
+        flat = qa.reshape(-1, 1, self.dof) / self.scale_per_m
+        nearest = np.min(np.linalg.norm(flat - self.points_q / self.scale_per_m, axis=-1), axis=1)
+        out: BoolArray = (nearest <= self._reach).reshape(qa.shape[:-1])
         return out
 
     def to_table(self) -> dict[str, object]:

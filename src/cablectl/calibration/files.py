@@ -27,12 +27,13 @@ import os
 import stat
 import tempfile
 import tomllib
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, TypeVar
 
 import tomli_w
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from cablectl.calibration.correction import TipCorrection
 from cablectl.control.calibration import Calibration
@@ -49,6 +50,7 @@ __all__ = [
     "ModelFile",
     "atomic_write_text",
     "check_board",
+    "check_boards",
     "description_file_text",
     "file_mode_for",
     "geometry_file_text",
@@ -57,6 +59,7 @@ __all__ = [
     "load_geometry_file",
     "load_model_file",
     "model_file_text",
+    "recorded_board_ids",
 ]
 
 _Model = TypeVar("_Model", bound=BaseModel)
@@ -79,6 +82,12 @@ class GeometryCalibrationInfo(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     board_id: str | None = Field(default=None, description="build id (hex) of the board")
+    board_ids: tuple[str, ...] | None = Field(
+        default=None,
+        min_length=1,
+        description="build id (hex) of every board of the robot, board 0 first (written for "
+        "a robot of several boards; board_id is board 0's)",
+    )
     created_utc: str = Field(description="ISO 8601 time of the measurement, UTC")
     method: str = Field(description="how it was measured")
     reference: str = Field(description="where the tip positions came from")
@@ -96,6 +105,13 @@ class GeometryCalibrationInfo(BaseModel):
     pretension_mm: float = Field(
         default=0.0, description="how much further than the shape needs every cable is pulled"
     )
+
+    @model_validator(mode="after")
+    def _board_0_once(self) -> GeometryCalibrationInfo:
+        ids, board = self.board_ids, self.board_id
+        if ids is not None and board is not None and ids[0].lower() != board.lower():
+            raise ValueError(f"board_id {board} and board_ids[0] {ids[0]} both name board 0")
+        return self
 
 
 def file_mode_for(path: str | Path) -> int:
@@ -147,12 +163,54 @@ def check_board(recorded: str | None, connected: str | None, what: str) -> None:
         )
 
 
-def load_calibration_file(path: str | Path, *, board_id: str | None = None) -> Calibration:
-    """Read and check a SoftPot calibration (corrupt, non-monotone, other board, bad fit)."""
+def recorded_board_ids(board_id: str | None, board_ids: Sequence[str] | None) -> tuple[str, ...]:
+    """The boards a calibration records, board 0 first: ``board_ids``, else ``(board_id,)``.
+
+    A file of one board (and every file written before ``board_ids``) records board 0's id
+    alone; ``()`` when it records none.
+    """
+    if board_ids:
+        return tuple(board_ids)
+    return () if board_id is None else (board_id,)
+
+
+def check_boards(
+    recorded: Sequence[str | None], connected: Sequence[str | None], what: str
+) -> None:
+    """Refuse a calibration measured on other boards: every board both sides know is compared.
+
+    ``recorded`` and ``connected`` are build ids (hex), board 0 first (None: unknown). A
+    calibration of several boards (more than one recorded) must record exactly as many as
+    ``connected`` lists (the robot's boards); one recorded id is board 0's.
+    """
+    if len(recorded) > 1 and connected and len(recorded) != len(connected):
+        raise ConfigError(
+            f"{what} was measured on {len(recorded)} boards, but the robot has {len(connected)}"
+        )
+    several = len(recorded) > 1 or len(connected) > 1
+    for b, (mine, theirs) in enumerate(zip(recorded, connected, strict=False)):
+        check_board(mine, theirs, f"{what} (board {b})" if several else what)
+
+
+def load_calibration_file(
+    path: str | Path,
+    *,
+    board_id: str | None = None,
+    board_ids: Sequence[str | None] | None = None,
+) -> Calibration:
+    """Read and check a SoftPot calibration (corrupt, non-monotone, other board, bad fit).
+
+    ``board_ids``: every connected board's build id (hex), board 0 first (None: unknown);
+    without it ``board_id`` is board 0's.
+    """
     cal = Calibration.load(path)
     meta = cal.metadata
     if meta is not None:
-        check_board(meta.board_id, board_id, f"calibration {path}")
+        check_boards(
+            recorded_board_ids(meta.board_id, meta.board_ids),
+            (board_id,) if board_ids is None else board_ids,
+            f"calibration {path}",
+        )
         axes = len(cal.axes)
         if len(meta.residual_rms_mm) != axes or len(meta.residual_max_mm) != axes:
             raise ConfigError(f"{path}: metadata needs {axes} residuals per kind, one per axis")
@@ -211,11 +269,11 @@ def _read_fitted(
     path: str | Path, what: str, board_id: str | None
 ) -> tuple[dict[str, Any], GeometryCalibrationInfo | None]:
     """The TOML table of a (possibly fitted) file and its checked ``[calibration]``, stripped."""
-    model = _read_model(path, what, board_id)
+    model = _read_model(path, what, (board_id,))
     return model.data, model.info
 
 
-def _read_model(path: str | Path, what: str, board_id: str | None) -> ModelFile:
+def _read_model(path: str | Path, what: str, board_ids: Sequence[str | None]) -> ModelFile:
     """:func:`_read_fitted` with the ``[correction]`` (checked against ``model``), stripped."""
     try:
         text = Path(path).read_text(encoding="utf-8")
@@ -231,7 +289,7 @@ def _read_model(path: str | Path, what: str, board_id: str | None) -> ModelFile:
             info = GeometryCalibrationInfo.model_validate(data.pop("calibration"))
         except ValidationError as exc:
             raise ConfigError(f"{path}: invalid [calibration]: {exc}") from exc
-        check_board(info.board_id, board_id, f"{what} {path}")
+        check_boards(recorded_board_ids(info.board_id, info.board_ids), board_ids, f"{what} {path}")
         if not info.tip_rms_after_mm <= MAX_MODEL_RMS_MM:
             raise ConfigError(
                 f"{path}: the model fits badly (held-out tip RMS {info.tip_rms_after_mm:.3f} mm"
@@ -262,14 +320,19 @@ def load_geometry_file(
 
 
 def load_model_file(
-    path: str | Path, *, board_id: str | None = None, kind: Literal["geometry", "robot"]
+    path: str | Path,
+    *,
+    board_id: str | None = None,
+    board_ids: Sequence[str | None] | None = None,
+    kind: Literal["geometry", "robot"],
 ) -> tuple[RobotGeometry | RobotDescription, GeometryCalibrationInfo | None, TipCorrection | None]:
     """Read and check a model file of either kind with its correction (None: none in it).
 
     ``kind``: ``"geometry"`` for today's robot (a :class:`RobotGeometry`), ``"robot"`` for a
-    robot description.
+    robot description. ``board_ids``: every connected board's build id, board 0 first (None:
+    unknown); without it ``board_id`` is board 0's.
     """
-    model = _read_model(path, kind, board_id)
+    model = _read_model(path, kind, (board_id,) if board_ids is None else board_ids)
     robot: RobotGeometry | RobotDescription
     if kind == "geometry":
         robot = _validated(RobotGeometry, model.data, path, "robot geometry")

@@ -254,6 +254,7 @@ async def calibrate_hardstops(
                 )
     shapes = [[end_shape(description, axis, at) for at in (True, False)] for axis in range(n)]
     board_id = await robot.board_id()
+    board_ids = await robot.board_ids()
     temp = shrunk(Calibration.nominal(n), [c.actuator.zero_mm for c in description.cables])
     fd, temp_path = tempfile.mkstemp(prefix="cablectl-hardstops-", suffix=".toml")
     os.close(fd)
@@ -289,6 +290,7 @@ async def calibrate_hardstops(
         axes.append(AxisCalibration(raw=tuple(r for r, _ in knots), mm=tuple(v for _, v in knots)))
     meta = CalibrationMetadata(
         board_id=board_id,
+        board_ids=board_ids,
         created_utc=utc_now(),
         method="hardstops: two points per axis (both end stops); nonlinearity not corrected",
         reference="hardstops",

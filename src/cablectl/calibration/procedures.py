@@ -135,6 +135,14 @@ class Robot:
         board = (await self.status()).get("board")
         return None if board is None else str(board["build_id"])
 
+    async def board_ids(self) -> tuple[str, ...] | None:
+        """Every board's build id (hex), board 0 first: for a robot of several boards, all
+        identified (None otherwise: a calibration of one board records ``board_id`` alone)."""
+        ids = [b.get("build_id") for b in (await self.status()).get("boards") or ()]
+        if len(ids) < 2 or any(i is None for i in ids):
+            return None
+        return tuple(str(i) for i in ids)
+
     async def geometry(self) -> RobotGeometry:
         """The geometry in force in the daemon; :class:`CalibrationError` unless the daemon
         drives today's robot (its ``[geometry]`` table)."""
@@ -351,6 +359,8 @@ class SensorRun:
     """Board (= robot) time the run took."""
     wall_s: float
     board_id: str | None
+    board_ids: tuple[str, ...] | None = None
+    """Every board's id, board 0 first (a robot of several boards)."""
 
 
 async def calibrate_sensors(
@@ -368,6 +378,7 @@ async def calibrate_sensors(
     robot = Robot(client)
     await ensure_ready(robot)
     board_id = await robot.board_id()
+    board_ids = await robot.board_ids()
     spec = await robot.robot()
     plan = sweep_plan(spec, points)
     axes = as_description(spec).cable_count
@@ -392,11 +403,13 @@ async def calibrate_sensors(
         r,
         m,
         board_id=board_id,
+        board_ids=board_ids,
         created_utc=utc_now(),
         method=f"coordinated cone sweep through valid shapes, {len(plan)} points",
         reference=reference.name,
     )
-    return SensorRun(cal, fits, r, m, robot.elapsed_board_s, time.monotonic() - wall0, board_id)
+    wall_s = time.monotonic() - wall0
+    return SensorRun(cal, fits, r, m, robot.elapsed_board_s, wall_s, board_id, board_ids)
 
 
 # -- the model poses ----------------------------------------------------------------------------
@@ -472,6 +485,8 @@ class ModelRun:
     wall_s: float
     board_id: str | None
     holdout_every: int = field(default=4)
+    board_ids: tuple[str, ...] | None = None
+    """Every board's id, board 0 first (a robot of several boards)."""
 
 
 async def calibrate_model(
@@ -496,6 +511,7 @@ async def calibrate_model(
     robot = Robot(client)
     await ensure_ready(robot)
     board_id = await robot.board_id()
+    board_ids = await robot.board_ids()
     in_force = await robot.robot()
     drawing = await robot.drawing()
     plan = model_poses(in_force, default_poses(drawing) if poses is None else poses, seed=seed)
@@ -532,6 +548,7 @@ async def calibrate_model(
         time.monotonic() - wall0,
         board_id,
         holdout_every,
+        board_ids,
     )
 
 

@@ -106,6 +106,7 @@ async def model_to_file(
         )
     info = GeometryCalibrationInfo(
         board_id=run.board_id,
+        board_ids=run.board_ids,
         created_utc=utc_now(),
         method=(
             f"least squares over {fit.fit_residuals_mm.size} poses: per-cable length offsets, "
@@ -203,6 +204,7 @@ async def full_to_file(
     board_id = await Robot(client).board_id()
     info = GeometryCalibrationInfo(
         board_id=board_id,
+        board_ids=await Robot(client).board_ids(),
         created_utc=utc_now(),
         method=(
             f"{model_text}; every cable {pretension_mm:g} mm pretension; then a tip "

@@ -92,6 +92,7 @@ def fit_sensors(
     reference_mm: ArrayLike,
     *,
     board_id: str | None,
+    board_ids: Sequence[str] | None = None,
     created_utc: str,
     method: str,
     reference: str,
@@ -117,6 +118,7 @@ def fit_sensors(
             raise ConfigError(f"axis {axis}: {exc}") from exc
     meta = CalibrationMetadata(
         board_id=board_id,
+        board_ids=None if board_ids is None else tuple(board_ids),
         created_utc=created_utc,
         method=method,
         reference=reference,

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import os
 import sys
 
 
@@ -209,6 +210,7 @@ async def _calibrate(args: argparse.Namespace) -> int:
                     f"wrote {args.out}: {run.raw.shape[0]} points, residual RMS per axis "
                     f"{rms} µm; {run.board_s:.0f} s on the robot"
                     + ("" if args.no_load else "; the daemon uses it now")
+                    + _keep_hint("axes.calibration_file", args.out)
                 )
                 return 0
             assert reference is not None  # hardstops was refused above
@@ -234,6 +236,7 @@ async def _calibrate(args: argparse.Namespace) -> int:
                     f"(the model) → {c.rms_after_mm:.3f} mm (max {c.max_after_mm:.3f} "
                     f"mm); {frun.board_s:.0f} s on the robot"
                     + ("" if args.no_load else "; the daemon uses it now")
+                    + _keep_hint("model_file", args.out)
                 )
                 return 0
             mrun = await model_to_file(
@@ -253,6 +256,7 @@ async def _calibrate(args: argparse.Namespace) -> int:
                 f"{f.rms_after_mm:.3f} mm (max {f.max_after_mm:.3f} mm); "
                 f"{mrun.board_s:.0f} s on the robot"
                 + ("" if args.no_load else "; the daemon uses it now")
+                + _keep_hint("model_file", args.out)
             )
             return 0
     finally:
@@ -260,3 +264,8 @@ async def _calibrate(args: argparse.Namespace) -> int:
         if reference is not None:
             await reference.close()
         sys.stderr.flush()
+
+
+def _keep_hint(key: str, path: object) -> str:
+    """How to keep a calibration over the daemon's restarts (its config's setting)."""
+    return f' (set {key} = "{os.path.abspath(str(path))}" in its config to keep it)'

@@ -36,6 +36,7 @@ File format (TOML, UTF-8)::
 
     [metadata]          # optional; written by ``cablectl calibrate sensors``
     board_id = "454d5531"     # build id of the board it was measured on (refused on another)
+    board_ids = ["454d5531", "454d5532"]  # optional: every board's, board 0 first (several)
     created_utc = "2026-12-15T05:30:00Z"
     method = "coordinated sweep, 30 points"
     reference = "emulator"    # emulator | manual | csv | hardstops
@@ -61,7 +62,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 import tomli_w
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from cablectl.errors import ConfigError
 
@@ -234,12 +235,25 @@ class CalibrationMetadata(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     board_id: str | None = Field(default=None, description="build id (hex) of the board")
+    board_ids: tuple[str, ...] | None = Field(
+        default=None,
+        min_length=1,
+        description="build id (hex) of every board of the robot, board 0 first (written for "
+        "a robot of several boards; board_id is board 0's)",
+    )
     created_utc: str = Field(description="ISO 8601 time of the measurement, UTC")
     method: str = Field(description="how it was measured")
     reference: str = Field(description="what the reference was (emulator, manual, csv, ...)")
     points: int = Field(ge=0, description="reference points used")
     residual_rms_mm: tuple[float, ...] = Field(description="per axis RMS fit residual, mm")
     residual_max_mm: tuple[float, ...] = Field(description="per axis largest fit residual, mm")
+
+    @model_validator(mode="after")
+    def _board_0_once(self) -> CalibrationMetadata:
+        ids, board = self.board_ids, self.board_id
+        if ids is not None and board is not None and ids[0].lower() != board.lower():
+            raise ValueError(f"board_id {board} and board_ids[0] {ids[0]} both name board 0")
+        return self
 
 
 def _default_axes() -> tuple[AxisCalibration, ...]:

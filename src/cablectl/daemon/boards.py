@@ -210,6 +210,11 @@ class BoardSet:
         return least
 
     @property
+    def build_ids(self) -> tuple[int | None, ...]:
+        """Every board's build id, board 0 first (None: not identified on its open port)."""
+        return tuple(None if (i := link.identify) is None else i.build_id for link in self.links)
+
+    @property
     def last_error(self) -> str | None:
         """The first board's last error that there is (named by board when several)."""
         for b, link in enumerate(self.links):

@@ -21,6 +21,9 @@ two-segment, six-cable robot of the ``[geometry]`` table with ``[axes]`` and
 ``safety.end_stop_margin_mm`` (converted by :func:`cablectl.robot.description_from_geometry`;
 old files keep working). :meth:`DaemonConfig.robot` is that one description: the axis
 count, the actuator map, the board's channels and the target checks all come from it.
+``model_file`` (beside ``robot_file``; relative paths of both are the config file's) names a
+model calibration the daemon puts in force at start, through the checks of ``load_geometry``
+(:meth:`cablectl.daemon.controller.Controller.checked_model`).
 """
 
 from __future__ import annotations
@@ -314,6 +317,14 @@ class DaemonConfig(BaseModel):
         description="Robot description (TOML, examples/robots/): segments, cables and their "
         "actuator maps; omitted: today's two-segment robot from [geometry] and [axes].",
     )
+    model_file: str | None = Field(
+        default=None,
+        description="Model calibration put in force at start (the file `cablectl calibrate "
+        "model` writes, with --full its tip correction; a geometry TOML for the [geometry] "
+        "robot, a robot description TOML with a robot_file), checked as load_geometry checks "
+        "it: a bad or mismatching file stops the daemon from starting; omitted: the model of "
+        "[geometry] or robot_file.",
+    )
     link: LinkConfig = Field(default_factory=LinkConfig, description="Serial link.")
     realtime: RealtimeConfig = Field(
         default_factory=RealtimeConfig, description="The real-time process."
@@ -367,9 +378,11 @@ class DaemonConfig(BaseModel):
                     "describe it a second time: move them into the robot file (its segments "
                     "and its cables' actuator maps) and leave them out here"
                 )
-            if config.robot_file and not Path(config.robot_file).is_absolute():
-                base = Path(source).parent if source != "<string>" else Path.cwd()
-                config = config.model_copy(update={"robot_file": str(base / config.robot_file)})
+        base = Path(source).parent if source != "<string>" else Path.cwd()
+        for key in ("robot_file", "model_file"):  # relative to the config file
+            name = getattr(config, key)
+            if name and not Path(name).is_absolute():
+                config = config.model_copy(update={key: str(base / name)})
         return config.synced()
 
     def synced(self) -> DaemonConfig:

@@ -17,17 +17,25 @@ import time
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import structlog
 
-from cablectl.calibration.correction import TipCorrection, ik_configurations, solve_corrected
+from cablectl.calibration.correction import (
+    TipCorrection,
+    ik_configurations,
+    model_tips_m,
+    solve_corrected,
+)
 from cablectl.calibration.files import (
+    GeometryCalibrationInfo,
+    check_boards,
     load_calibration_file,
     load_model_file,
+    recorded_board_ids,
 )
-from cablectl.control import StrokeLimitError
+from cablectl.control import Calibration, StrokeLimitError
 from cablectl.daemon.config import DaemonConfig
 from cablectl.daemon.ipc import (
     Command,
@@ -54,9 +62,11 @@ from cablectl.daemon.status import (
     LatencySummary,
     LinkStatus,
     LoopStatus,
+    ModelInForce,
     MotionStatus,
     MoveStatus,
     RealtimeStatus,
+    SensorCalibrationInForce,
     Status,
     TelemetrySnapshot,
     TimingStatus,
@@ -94,6 +104,33 @@ STATE_CATCH_UP_S = 0.5
 TRAJECTORY_START_SLACK_S = 30.0
 
 
+#: Where a model file put in force came from (get_status ``model.source``).
+ModelSource = Literal["model_file", "load_geometry"]
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class CheckedModel:
+    """A model file checked against the robot driven (:meth:`Controller.checked_model`)."""
+
+    path: str
+    model: RobotGeometry | RobotDescription
+    """Today's robot: its geometry; a robot file's: its fitted description."""
+    info: GeometryCalibrationInfo | None
+    correction: TipCorrection | None
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class TipSolution:
+    """A shape for a tip target (:meth:`Controller.solve_tip`)."""
+
+    arcs: np.ndarray
+    """(N, 3) the shape's arcs (s [m], kappa [1/m], phi [rad])."""
+    tip_error_m: float
+    """Distance from the target of the tip the model in force predicts for it, m."""
+    correction_applied: bool
+    """Whether the full calibration's tip correction solved it (False: the model alone)."""
+
+
 @dataclass(frozen=True, slots=True)
 class ErrorRecord:
     """One entry of the recent-errors list."""
@@ -107,11 +144,32 @@ class Controller:
     """Target checks of the API and the mirror of the real-time process's state."""
 
     def __init__(self, config: DaemonConfig) -> None:
+        """Take the config's robot, and its ``model_file`` through :meth:`checked_model`.
+
+        A ``model_file`` that fails a check is a :class:`ConfigError` naming it and why: the
+        daemon does not start on a model it would mis-drive the robot with. The boards it
+        records are compared when they connect (:meth:`calibration_mismatch`).
+        """
         self.config = config
         self.geometry = config.geometry
         #: The full calibration's tip correction in force (None: the model alone).
         self.correction: TipCorrection | None = None
         self._use_robot(config.robot())
+        #: The model in force and where it came from (get_status ``model``).
+        self.model = ModelInForce(kind="cc", path=None, source="config", board_ids=None)
+        #: The SoftPot calibration in force (get_status ``sensor_calibration``).
+        self.sensor_calibration = _config_sensors(config)
+        if config.model_file is not None:
+            path = config.model_file
+            try:
+                checked = self.checked_model(path, (None,) * self.robot.board_count)
+            except ConfigError as exc:
+                text = str(exc)
+                raise ConfigError(
+                    f"model_file: {text}" if path in text else f"model_file {path}: {text}"
+                ) from None
+            self._use_model(checked, "model_file")
+        self._seen_board_ids: tuple[int | None, ...] = ()
         self.rt = RealtimeProcess(config, on_state=self._on_state, on_event=self._on_event)
         self.errors: deque[ErrorRecord] = deque(maxlen=ERROR_HISTORY)
         self.errors_total = 0
@@ -155,6 +213,7 @@ class Controller:
             self.idle.set()
         if self._shows_everything(state):
             self._current.set()
+        self._note_board_change(state)
 
     def _shows_everything(self, state: LoopState) -> bool:
         # _IN_FLIGHT: a command's reply is still to come, and then counts only from its id on
@@ -250,10 +309,14 @@ class Controller:
                     await self.sampling.wait()
 
     def require_link(self) -> None:
-        """Refuse (RpcError) unless the board link is up, nothing latched, telemetry flowing."""
-        self._require_link()
+        """Refuse (RpcError) unless the board link is up, nothing latched, telemetry flowing.
 
-    def _require_link(self) -> None:
+        For the diagnostics (raw duty, relay experiments): they do not go through the
+        calibrations, so a calibration of other boards does not refuse them.
+        """
+        self._require_link(calibrated=False)
+
+    def _require_link(self, *, calibrated: bool = True) -> None:
         state = self.rt.state
         refusal = motion_refusal(
             estopped=state is not None and state.estopped,
@@ -266,6 +329,10 @@ class Controller:
         )
         if refusal is not None:
             raise RpcError(refusal.code, refusal.message, refusal.data)
+        if calibrated:
+            mismatch = self.calibration_mismatch()
+            if mismatch is not None:
+                raise RpcError(REJECTED, mismatch, {"rule": "calibration_board"})
 
     def check_lengths(self, lengths_mm: Sequence[float]) -> tuple[float, ...]:
         """Validate one length per cable; return the actuator positions (mm) they need.
@@ -433,23 +500,38 @@ class Controller:
         position_m: Sequence[float],
         direction: Sequence[float] | None,
         initial_arcs: np.ndarray | None,
-    ) -> tuple[np.ndarray, float]:
-        """A shape (N, 3) whose tip reaches ``position_m``, within the actuators' usable travel.
+    ) -> TipSolution:
+        """A shape whose tip reaches ``position_m``, within the actuators' usable travel.
 
         Today's robot (the ``[geometry]`` table) uses the two-segment IK with its limits set
         to the actuator maps' usable travel, so that an answer is never refused by
         :meth:`check_lengths`; any other robot the N-segment IK (tip position only).
-        With a full calibration in force (:attr:`correction`) the corrected tip reaches the
-        target (:func:`cablectl.calibration.correction.solve_corrected`), each round the IK
-        from the straight shape (a position: the one the calibration poses were visited
-        through, :func:`~cablectl.calibration.correction.ik_configurations`; with a direction
-        the two-segment IK, which the correction was not measured along).
+
+        With a full calibration in force (:attr:`correction`) the corrected tip
+        ``FK(q) + r(q)`` reaches the target (:func:`~cablectl.calibration.correction.
+        solve_corrected`, a fixed point), each round the IK for the shifted target: for a
+        position the N-segment IK from the straight shape, the one the calibration poses
+        were visited through (:func:`~cablectl.calibration.correction.ik_configurations`);
+        with a direction the two-segment IK, its direction constraint kept (the correction
+        moves the position; the direction is the model's, which the correction says nothing
+        of). ``r`` is a function of the commanded configuration alone, whichever IK chose
+        it, so this is the same model; what differs is where it was measured. The poses lie
+        on the position IK's answers (one configuration per tip position, a 3-D family of
+        the two-segment robot's 4-D configurations), spread over the workspace: a position's
+        answer lies on that family, which the held-out poses judge. A direction moves the
+        answer along the redundancy, off that family, where ``r`` is the interpolant's
+        extrapolation, judged by nothing. So with a direction the correction is applied only
+        where it covers the answer (:meth:`~cablectl.calibration.correction.TipCorrection.
+        covers`: within the poses' widest gap of a fitted pose); elsewhere the model alone
+        answers, the direction kept, and :attr:`TipSolution.correction_applied` says so
+        (``set_tip``'s reply, protocol.md §2.3).
         Raises :class:`UnreachableError` with the nearest tip found.
         """
         target = np.asarray(position_m, dtype=float)
         correction = self.correction
         if correction is None:
-            return self._solve_model_tip(target, direction, initial_arcs)
+            arcs, error_m = self._solve_model_tip(target, direction, initial_arcs)
+            return TipSolution(arcs, error_m, correction_applied=False)
         robot = self.robot
 
         def solve(shifted: np.ndarray) -> np.ndarray:
@@ -467,8 +549,15 @@ class Controller:
             found: np.ndarray = q[0]
             return found
 
-        q, error_m = solve_corrected(target, solve, correction)
-        return rk.u_to_arcs(rk.curvatures_to_u(q, robot)), error_m
+        q, _ = solve_corrected(target, solve, correction)
+        if direction is not None and not bool(correction.covers(q)):
+            arcs, error_m = self._solve_model_tip(target, direction, initial_arcs)
+            return TipSolution(arcs, error_m, correction_applied=False)
+        # the corrected tip's miss, the direction IK's own included (it trades position for
+        # nothing, but may not reach a shifted target exactly)
+        tip = model_tips_m(q, robot) + correction.residual_m(q)
+        error_m = float(np.linalg.norm(tip - target))
+        return TipSolution(rk.u_to_arcs(rk.curvatures_to_u(q, robot)), error_m, True)
 
     def _solve_model_tip(
         self,
@@ -520,9 +609,7 @@ class Controller:
         self._require_link()
         current = self.measured_arcs()
         try:
-            arcs, tip_error_m = await asyncio.to_thread(
-                self.solve_tip, position_m, direction, current
-            )
+            solution = await asyncio.to_thread(self.solve_tip, position_m, direction, current)
         except UnreachableError as exc:
             raise RpcError(
                 UNREACHABLE,
@@ -530,38 +617,96 @@ class Controller:
                 {"nearest_position_m": list(exc.nearest_position_m or ())},
             ) from None
         self._require_link()  # the state may have changed while solving
+        arcs = solution.arcs
         self.check_lengths((rk.cable_lengths(arcs, self.robot) * 1e3).tolist())
         reply = await self._move_along_arcs(arcs)
-        reply["tip_error_m"] = tip_error_m
+        reply["tip_error_m"] = solution.tip_error_m
         reply["arcs"] = _arcs_json(arcs)
+        reply["correction_applied"] = solution.correction_applied
         return reply
 
     def _solve_tip_shape(self, position_m: Any, initial_arcs: np.ndarray | None) -> np.ndarray:
         """:meth:`solve_tip` for a trajectory's tip point (position only)."""
-        return self.solve_tip(np.asarray(position_m, dtype=float).tolist(), None, initial_arcs)[0]
+        target = np.asarray(position_m, dtype=float).tolist()
+        return self.solve_tip(target, None, initial_arcs).arcs
 
-    # -- calibration in force (load_calibration / load_geometry) ----------------------------
+    # -- calibration in force (load_calibration / load_geometry / the config's files) -------
 
-    def _require_still(self, what: str) -> str | None:
-        """Refuse a swap while a move runs; return the connected board's id (hex) if known."""
+    def _connected_board_ids(self) -> tuple[str | None, ...]:
+        """Every board's build id (hex) at the last link-ready, board 0 first (None: unknown)."""
+        state = self.rt.state
+        boards = self.robot.board_count
+        ids: tuple[int | None, ...] = () if state is None else state.board_ids
+        if len(ids) != boards:
+            ident = state.identify if state is not None else None
+            ids = (None if ident is None else ident.build_id,) + (None,) * (boards - 1)
+        return tuple(None if i is None else f"{i:08x}" for i in ids)
+
+    def _require_still(self, what: str) -> tuple[str | None, ...]:
+        """Refuse a swap while a move runs; return the connected boards' ids (hex) if known."""
         state = self.rt.state
         if (state is not None and state.moving) or not self.idle.is_set():
             raise RpcError(REJECTED, f"cannot load a {what} while the robot moves; stop first")
-        ident = state.identify if state is not None else None
-        return None if ident is None else f"{ident.build_id:08x}"
+        return self._connected_board_ids()
+
+    def calibration_mismatch(self) -> str | None:
+        """Why a calibration in force is not the connected boards' (None: both are theirs).
+
+        A file is checked against the boards when it is put in force (``load_calibration``,
+        ``load_geometry``), but the config's files are read before any board is connected,
+        and a board may be swapped while the daemon runs: this compares again with the ids
+        of the last link-ready, and motion is refused while it answers a reason.
+        """
+        connected = self._connected_board_ids()
+        if all(b is None for b in connected):
+            return None
+        checks = (
+            (
+                self.sensor_calibration.path,
+                self.sensor_calibration.board_ids,
+                "the SoftPot calibration",
+                "load_calibration one measured on these boards, or leave axes.calibration_file "
+                "out and restart",
+            ),
+            (
+                self.model.path,
+                self.model.board_ids,
+                "the model calibration",
+                "load_geometry one measured on these boards (or the drawing), or leave "
+                "model_file out and restart",
+            ),
+        )
+        for path, recorded, what, remedy in checks:
+            if path is None or not recorded:
+                continue
+            try:
+                check_boards(recorded, connected, f"{what} {path}")
+            except ConfigError as exc:
+                return f"{exc}: motion is refused; {remedy}"
+        return None
+
+    def _note_board_change(self, state: LoopState) -> None:
+        """On a new set of connected boards, log (once) a calibration that is not theirs."""
+        if state.board_ids == self._seen_board_ids:
+            return
+        self._seen_board_ids = state.board_ids
+        mismatch = self.calibration_mismatch()
+        if mismatch is not None:
+            self.note_error("calibration", mismatch)
 
     async def load_calibration(self, path: str) -> dict[str, Any]:
         """Check a SoftPot calibration file and make the real-time process use it at once.
 
-        Refused (the one in force stays) when the file is corrupt, non-monotone, from another
-        board or fits badly, when the robot moves, or when it would put a rod outside its
-        stroke by more than 10 mm. On success the loops go idle (a held target in the old
-        mapping would be another place in the new one) and the next move starts from the
-        new measurement. The board's soft limits follow at the next connect.
+        Refused (the one in force stays) when the file is corrupt, non-monotone, from other
+        boards (every board whose id it records: ``board_ids``, or board 0's ``board_id``)
+        or fits badly, when the robot moves, or when it would put a rod outside its stroke by
+        more than 10 mm. On success the loops go idle (a held target in the old mapping would
+        be another place in the new one) and the next move starts from the new measurement.
+        The board's soft limits follow at the next connect.
         """
-        board = self._require_still("calibration")
+        boards = self._require_still("calibration")
         try:
-            calibration = await asyncio.to_thread(load_calibration_file, path, board_id=board)
+            calibration = await asyncio.to_thread(load_calibration_file, path, board_ids=boards)
         except ConfigError as exc:
             raise RpcError(REJECTED, str(exc), {"path": path}) from None
         if len(calibration.axes) != self.axes:
@@ -585,6 +730,7 @@ class Controller:
                 )
         await self._request(LoadCalibration(calibration))
         self.idle.set()
+        self.sensor_calibration = _sensors_in_force(path, "load_calibration", calibration)
         _log.info("calibration_loaded", path=path)
         meta = calibration.metadata
         return {
@@ -594,89 +740,94 @@ class Controller:
         }
 
     async def load_geometry(self, path: str) -> dict[str, Any]:
-        """Check a geometry file (e.g. from ``cablectl calibrate model``) and use it at once.
+        """Check a model file (e.g. from ``cablectl calibrate model``) and use it at once.
 
-        Refused (the one in force stays) when the file is corrupt or invalid, from another
-        board or fits badly, or while the robot moves. Cable lengths, checks, IK and status
-        use the new geometry from now on (the actuators keep their positions).
+        Refused (the one in force stays) for every reason :meth:`checked_model` gives, or
+        while the robot moves. Cable lengths, checks, IK and status use the new model from
+        now on (the actuators keep their positions).
         """
-        if self.config.robot_file is not None:
-            return await self._load_description(path)
-        board = self._require_still("geometry")
+        what = "geometry" if self.config.robot_file is None else "robot description"
+        boards = self._require_still(what)
         try:
-            loaded, info, correction = await asyncio.to_thread(
-                load_model_file, path, board_id=board, kind="geometry"
-            )
+            checked = await asyncio.to_thread(self.checked_model, path, boards)
         except ConfigError as exc:
             raise RpcError(REJECTED, str(exc), {"path": path}) from None
-        assert isinstance(loaded, RobotGeometry)
-        geometry = loaded
-        if geometry.stroke_m != self.geometry.stroke_m:
-            raise RpcError(REJECTED, f"{path}: the stroke differs from the robot's", {"path": path})
-        self._check_correction(path, correction)
-        self.config = self.config.model_copy(update={"geometry": geometry})
-        self.geometry = geometry
-        self._use_robot(self.config.robot())
-        self.correction = correction
-        _log.info("geometry_loaded", path=path)
-        return {
-            "loaded": True,
-            "path": path,
-            "calibration": None if info is None else info.model_dump(mode="json"),
-        }
-
-    def _check_correction(self, path: str, correction: TipCorrection | None) -> None:
-        """Refuse a correction measured on a robot of another segment count."""
-        if correction is not None and correction.dof != 2 * self.segments:
-            raise RpcError(
-                REJECTED,
-                f"{path}: its correction is for {correction.dof // 2} segments; the robot "
-                f"{self.robot.name!r} has {self.segments}",
-                {"path": path},
-            )
-
-    async def _load_description(self, path: str) -> dict[str, Any]:
-        """:meth:`load_geometry` for a daemon driving a robot file: a fitted description.
-
-        The file is a robot description (``cablectl calibrate model`` on this robot writes
-        one, with its ``[calibration]``); it may change the segments' lengths, the holes and
-        the cables' length offsets, not what the real-time process drives: the segment and
-        cable count, and every cable's name and actuator map must be the robot file's.
-        """
-        board = self._require_still("robot description")
-        try:
-            loaded, info, correction = await asyncio.to_thread(
-                load_model_file, path, board_id=board, kind="robot"
-            )
-        except ConfigError as exc:
-            raise RpcError(REJECTED, str(exc), {"path": path}) from None
-        assert isinstance(loaded, RobotDescription)
-        robot = loaded
-        self._check_correction(path, correction)
-        same = (
-            robot.segment_count == self.robot.segment_count
-            and robot.cable_count == self.robot.cable_count
-            and all(
-                (a.name, a.actuator) == (b.name, b.actuator)
-                for a, b in zip(robot.cables, self.robot.cables, strict=True)
-            )
+        self._use_model(checked, "load_geometry")
+        _log.info(
+            "geometry_loaded" if self.config.robot_file is None else "robot_loaded", path=path
         )
-        if not same:
-            raise RpcError(
-                REJECTED,
-                f"{path}: not a calibration of {self.robot.name!r}: it needs the same "
-                f"{self.robot.segment_count} segments and {self.robot.cable_count} cables with "
-                "their names and actuator maps",
-                {"path": path},
-            )
-        self._use_robot(robot)
-        self.correction = correction
-        _log.info("robot_loaded", path=path)
+        info = checked.info
         return {
             "loaded": True,
             "path": path,
             "calibration": None if info is None else info.model_dump(mode="json"),
         }
+
+    def checked_model(self, path: str, boards: Sequence[str | None]) -> CheckedModel:
+        """Read a model file and check it can drive this robot; :class:`ConfigError` why not.
+
+        The one check of a model file, for ``model_file`` at start and for ``load_geometry``:
+        :func:`~cablectl.calibration.files.load_model_file`'s (corrupt or invalid, measured
+        on other boards than ``boards``' ids, board 0 first, None unknown; held-out tip RMS
+        over the limit), a correction for as many segments as the robot's, and what the
+        real-time process drives unchanged: today's robot (``[geometry]``, the file a geometry
+        TOML) keeps its stroke; a robot file's (the file a robot description, e.g. what
+        ``cablectl calibrate model`` writes for it, with its ``[calibration]``) may change
+        the segments' lengths, the holes and the cables' length offsets, but not the segment
+        and cable count, nor any cable's name or actuator map.
+        """
+        if self.config.robot_file is None:
+            geometry, info, correction = load_model_file(path, board_ids=boards, kind="geometry")
+            assert isinstance(geometry, RobotGeometry)
+            if geometry.stroke_m != self.geometry.stroke_m:
+                raise ConfigError(
+                    f"{path}: the stroke ({geometry.stroke_m * 1e3:g} mm) differs from the "
+                    f"robot's ({self.geometry.stroke_m * 1e3:g} mm)"
+                )
+            model: RobotGeometry | RobotDescription = geometry
+        else:
+            described, info, correction = load_model_file(path, board_ids=boards, kind="robot")
+            assert isinstance(described, RobotDescription)
+            same = (
+                described.segment_count == self.robot.segment_count
+                and described.cable_count == self.robot.cable_count
+                and all(
+                    (a.name, a.actuator) == (b.name, b.actuator)
+                    for a, b in zip(described.cables, self.robot.cables, strict=True)
+                )
+            )
+            if not same:
+                raise ConfigError(
+                    f"{path}: not a calibration of {self.robot.name!r}: it needs the same "
+                    f"{self.robot.segment_count} segments and {self.robot.cable_count} cables "
+                    "with their names and actuator maps"
+                )
+            model = described
+        if correction is not None and correction.dof != 2 * self.segments:
+            raise ConfigError(
+                f"{path}: its correction is for {correction.dof // 2} segments; the robot "
+                f"{self.robot.name!r} has {self.segments}"
+            )
+        return CheckedModel(path, model, info, correction)
+
+    def _use_model(self, checked: CheckedModel, source: ModelSource) -> None:
+        """Put a checked model in force: lengths, checks, IK, correction and views use it."""
+        if isinstance(checked.model, RobotGeometry):
+            self.config = self.config.model_copy(update={"geometry": checked.model})
+            self.geometry = checked.model
+            self._use_robot(self.config.robot())
+        else:
+            self._use_robot(checked.model)
+        self.correction = checked.correction
+        info = checked.info
+        self.model = ModelInForce(
+            kind="cc" if info is None else info.model,
+            path=checked.path,
+            source=source,
+            board_ids=None
+            if info is None
+            else list(recorded_board_ids(info.board_id, info.board_ids)) or None,
+        )
 
     async def follow_trajectory(self, params: FollowTrajectoryParams) -> dict[str, Any]:
         """Check a whole trajectory, move to its first point, then run it on the board clock.
@@ -819,6 +970,8 @@ class Controller:
             self.errors_total,
             self._last_reset_unix_s,
             self.geometry,
+            self.model,
+            self.sensor_calibration,
             subscribers,
         )
 
@@ -944,7 +1097,27 @@ class Controller:
             boards=None
             if slow is None or not slow.boards
             else [_board_entry(b) for b in slow.boards],
+            model=self.model,
+            sensor_calibration=self.sensor_calibration,
+            calibration_mismatch=self.calibration_mismatch(),
         )
+
+
+def _sensors_in_force(
+    path: str, source: Literal["calibration_file", "load_calibration"], calibration: Calibration
+) -> SensorCalibrationInForce:
+    """What get_status says of a SoftPot calibration file in force."""
+    meta = calibration.metadata
+    ids = () if meta is None else recorded_board_ids(meta.board_id, meta.board_ids)
+    return SensorCalibrationInForce(path=path, source=source, board_ids=list(ids) or None)
+
+
+def _config_sensors(config: DaemonConfig) -> SensorCalibrationInForce:
+    """The SoftPot calibration the real-time process starts with (``axes.calibration_file``)."""
+    path = config.axes.calibration_file
+    if path is None:
+        return SensorCalibrationInForce(path=None, source="nominal", board_ids=None)
+    return _sensors_in_force(path, "calibration_file", Calibration.load(path))
 
 
 def _board_entry(data: dict[str, Any]) -> BoardEntry:

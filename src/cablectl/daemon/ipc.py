@@ -234,6 +234,8 @@ class LoopState:
     """The latched safety fault (every axis stopped until ``reset``), if any."""
     trajectory: dict[str, Any] | None = None
     """Progress of the running trajectory (point index, tracking error), if any."""
+    board_ids: tuple[int | None, ...] = ()
+    """Every board's build id at the last link-ready, board 0 first (None: not identified)."""
 
 
 @dataclass(frozen=True, slots=True)

@@ -203,6 +203,12 @@ class BoardLink:
         return self._session.identify if self._session is not None else None
 
     @property
+    def build_ids(self) -> tuple[int | None, ...]:
+        """This one board's build id (None: not identified on the open port)."""
+        ident = self.identify
+        return (None if ident is None else ident.build_id,)
+
+    @property
     def max_sample_age_s(self) -> float:
         """A sample older than this is never acted on, s."""
         return self._timing.max_sample_age_s

@@ -84,6 +84,11 @@ class DriverLink(Protocol):
         """A new CONFIG (cable order), now and on every connect."""
         ...
 
+    @property
+    def build_ids(self) -> tuple[int | None, ...]:
+        """Every board's build id, board 0 first (None: not identified on the open port)."""
+        ...
+
 
 class CommandRefusedError(UsageError):
     """A command the real-time side refuses; carries the JSON-RPC error for the client."""
@@ -155,6 +160,8 @@ class LoopDriver:
         self.link: DriverLink | None = None
         self.estopped = False
         self.identify: Identify | None = None
+        #: Every board's build id at the last link-ready (the calibrations' board checks).
+        self.board_ids: tuple[int | None, ...] = ()
         self.last_sample: TelemetrySample | None = None
         self.positions_mm: tuple[float, ...] | None = None
         self.last_move: MoveRecord | None = None
@@ -222,6 +229,7 @@ class LoopDriver:
             identify=self.identify,
             fault=self.fault,
             trajectory=None if st.trajectory is None else _progress_json(st.trajectory),
+            board_ids=self.board_ids,
         )
 
     def _emit_stamped(self, event: Event) -> None:
@@ -237,6 +245,8 @@ class LoopDriver:
     def on_link_ready(self, identify: Identify) -> None:
         """A (re)connected, configured board: start idle, measuring but not driving."""
         self.identify = identify
+        link = self.link
+        self.board_ids = (identify.build_id,) if link is None else link.build_ids
         self._forget_link()
         self.loop.restart_clock()
         _log.info("controller_ready", estopped=self.estopped)

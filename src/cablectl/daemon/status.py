@@ -6,7 +6,7 @@ lost sensor). protocol.md §2.4 and §2.5 document every field.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict
 
@@ -234,6 +234,34 @@ class RealtimeStatus(BaseModel):
     alive: bool
 
 
+class ModelInForce(BaseModel):
+    """The robot model the checks, the IK and the views use (get_status ``model``)."""
+
+    model_config = _MODEL
+    kind: Literal["cc", "cc+correction"]
+    """cc: constant curvature alone; cc+correction: with a full calibration's tip correction."""
+    path: str | None
+    """The model file it came from (null: the config's [geometry] or robot_file as written)."""
+    source: Literal["config", "model_file", "load_geometry"]
+    """config: no model file; model_file: the config's, put in force at start; load_geometry:
+    the API's."""
+    board_ids: list[str] | None
+    """The boards the file was measured on, board 0 first (null: it records none)."""
+
+
+class SensorCalibrationInForce(BaseModel):
+    """The SoftPot calibration the loops measure with (get_status ``sensor_calibration``)."""
+
+    model_config = _MODEL
+    path: str | None
+    """The calibration file (null: the nominal linear mapping)."""
+    source: Literal["nominal", "calibration_file", "load_calibration"]
+    """nominal: no file; calibration_file: the config's axes.calibration_file; load_calibration:
+    the API's."""
+    board_ids: list[str] | None
+    """The boards the file was measured on, board 0 first (null: it records none)."""
+
+
 class Status(BaseModel):
     """Everything ``get_status`` reports."""
 
@@ -261,6 +289,13 @@ class Status(BaseModel):
     """Chatter counters of the loops."""
     boards: list[BoardEntry] | None = None
     """Every board of the robot, board 0 (the primary) first (protocol.md §2.9)."""
+    model: ModelInForce | None = None
+    """The robot model in force and the file it came from."""
+    sensor_calibration: SensorCalibrationInForce | None = None
+    """The SoftPot calibration in force and the file it came from."""
+    calibration_mismatch: str | None = None
+    """Why a calibration in force is not the connected boards' (motion is REJECTED until it
+    is replaced), or null."""
 
 
 class TelemetrySnapshot(BaseModel):

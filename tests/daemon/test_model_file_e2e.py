@@ -22,7 +22,6 @@ from cablectl.calibration.correction import (
     ik_configurations,
 )
 from cablectl.calibration.files import GeometryCalibrationInfo, model_file_text
-from cablectl.calibration.procedures import correction_targets
 from cablectl.errors import ApiError
 from cablectl.kinematics import RobotGeometry
 from cablectl.robot import kinematics as rk
@@ -32,10 +31,12 @@ from cablectl.rpc import REJECTED
 GEOMETRY = RobotGeometry()
 ROBOT = as_description(GEOMETRY)
 RESIDUAL_MM = np.array([6.0, -4.0, 0.0])
-#: How far the true tip may settle from where the kinematics put it, mm (the other tip tests'
-#: bar; the residual is 7.2 mm).
-SETTLE_MM = 1.0
+#: How far the true tip may settle from where the kinematics put it, mm (0.14 mm measured;
+#: the residual is 7.2 mm).
+SETTLE_MM = 0.5
 EMULATOR_BOARD = "454d5531"
+#: A tip target inside the workspace, where the two-segment robot's redundancy is wide.
+GOAL_M = np.array([0.05, 0.02, 0.39])
 
 
 def info(model: str, board: str | None = EMULATOR_BOARD) -> GeometryCalibrationInfo:
@@ -83,7 +84,7 @@ def direction_of(arcs: list[dict[str, float]]) -> tuple[float, ...]:
 async def test_a_daemon_started_with_a_full_calibration_aims_set_tip_with_its_correction(
     tmp_path: Path, ideal_rig_with: RigFactory
 ) -> None:
-    goal = correction_targets(ROBOT, 1, seed=5)[0]
+    goal = GOAL_M
     full = tmp_path / "full.toml"
     full.write_text(model_file_text(GEOMETRY, info("cc+correction"), constant_correction(goal)))
     drawing = tmp_path / "drawing.toml"
@@ -105,10 +106,10 @@ async def test_a_daemon_started_with_a_full_calibration_aims_set_tip_with_its_co
         along = direction_of(reply["arcs"])
         aimed, along_reply = await tip_after(rig, goal, along)
         assert along_reply["correction_applied"] is True
-        # pointing straight up from there takes the other configuration of that tip (an
-        # S-bend), where no pose of the correction lies: the model alone answers
-        up, up_reply = await tip_after(rig, goal, (0.0, 0.0, 1.0))
-        assert up_reply["correction_applied"] is False
+        # pointing back toward -x from there takes another configuration of that tip (segment
+        # 1 bent the other way), far from every pose of the correction: the model alone
+        away, away_reply = await tip_after(rig, goal, (-1.0, 0.0, 0.0))
+        assert away_reply["correction_applied"] is False
         await rig.client.rpc.call("load_geometry", {"path": str(drawing)})
         assert (await rig.client.get_status())["model"]["source"] == "load_geometry"
         plain, plain_reply = await tip_after(rig, goal)
@@ -116,13 +117,13 @@ async def test_a_daemon_started_with_a_full_calibration_aims_set_tip_with_its_co
     assert np.linalg.norm(corrected - shifted) * 1e3 < SETTLE_MM, corrected - shifted
     assert np.linalg.norm(aimed - shifted) * 1e3 < SETTLE_MM, aimed - shifted
     assert np.linalg.norm(plain - goal) * 1e3 < SETTLE_MM, plain - goal
-    assert np.linalg.norm(up - goal) * 1e3 < SETTLE_MM, up - goal
+    assert np.linalg.norm(away - goal) * 1e3 < SETTLE_MM, away - goal
     # the two daemons' tips differ by the correction
     np.testing.assert_allclose((plain - corrected) * 1e3, RESIDUAL_MM, atol=2 * SETTLE_MM)
     print(
         "true tip minus where the model in force puts it, mm: corrected "
-        f"{(corrected - shifted) * 1e3}, along {(aimed - shifted) * 1e3}, up {(up - goal) * 1e3},"
-        f" drawing {(plain - goal) * 1e3}"
+        f"{(corrected - shifted) * 1e3}, along {(aimed - shifted) * 1e3}, "
+        f"away {(away - goal) * 1e3}, drawing {(plain - goal) * 1e3}"
     )
 
 

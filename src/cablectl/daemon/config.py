@@ -320,10 +320,10 @@ class DaemonConfig(BaseModel):
     model_file: str | None = Field(
         default=None,
         description="Model calibration put in force at start (the file `cablectl calibrate "
-        "model` writes, with --full its tip correction; a geometry TOML for the [geometry] "
-        "robot, a robot description TOML with a robot_file), checked as load_geometry checks "
-        "it: a bad or mismatching file stops the daemon from starting; omitted: the model of "
-        "[geometry] or robot_file.",
+        "model` writes, with --full its tip correction: a geometry TOML for today's "
+        "two-segment robot, a robot description TOML with a robot_file), checked as "
+        "load_geometry checks it: a bad or mismatching file stops the daemon from starting; "
+        "omitted: the config's own geometry table or robot_file as written.",
     )
     link: LinkConfig = Field(default_factory=LinkConfig, description="Serial link.")
     realtime: RealtimeConfig = Field(

@@ -110,6 +110,11 @@ def utc_now() -> str:
 # -- talking to the daemon ------------------------------------------------------------------
 
 
+#: How often, and how far apart (s), :meth:`Robot.board_ids` asks for every board's id.
+BOARD_IDS_TRIES = 20
+BOARD_IDS_WAIT_S = 0.1
+
+
 @dataclass(slots=True)
 class Robot:
     """The daemon seen by a calibration: moves, waits on the board's clock, averages samples."""
@@ -137,8 +142,17 @@ class Robot:
 
     async def board_ids(self) -> tuple[str, ...] | None:
         """Every board's build id (hex), board 0 first: for a robot of several boards, all
-        identified (None otherwise: a calibration of one board records ``board_id`` alone)."""
-        ids = [b.get("build_id") for b in (await self.status()).get("boards") or ()]
+        identified (None otherwise: a calibration of one board records ``board_id`` alone).
+
+        ``get_status.boards`` follows the link a few times a second: just after the link is
+        ready it may not show every board yet, so it is asked again for up to 2 s.
+        """
+        ids: list[object] = []
+        for _ in range(BOARD_IDS_TRIES):
+            ids = [b.get("build_id") for b in (await self.status()).get("boards") or ()]
+            if ids and all(i is not None for i in ids):
+                break
+            await asyncio.sleep(BOARD_IDS_WAIT_S)
         if len(ids) < 2 or any(i is None for i in ids):
             return None
         return tuple(str(i) for i in ids)

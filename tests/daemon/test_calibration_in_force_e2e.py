@@ -1,4 +1,4 @@
-"""A daemon that starts with its model calibration in force (the config's ``model_file``).
+"""The calibrations in force: the config's ``model_file`` from the start, every board checked.
 
 The emulator's robot as drawn (linear SoftPots): its true tip is the constant-curvature tip
 of the lengths the loops reach. A full calibration file whose tip correction says the real
@@ -22,6 +22,9 @@ from cablectl.calibration.correction import (
     ik_configurations,
 )
 from cablectl.calibration.files import GeometryCalibrationInfo, model_file_text
+from cablectl.calibration.procedures import Robot
+from cablectl.control.calibration import Calibration, CalibrationMetadata
+from cablectl.emulator import BoardParams
 from cablectl.errors import ApiError
 from cablectl.kinematics import RobotGeometry
 from cablectl.robot import kinematics as rk
@@ -148,3 +151,46 @@ async def test_a_model_file_of_another_board_refuses_motion_when_the_board_conne
         assert (await rig.client.get_status())["calibration_mismatch"] is None
         await rig.client.set_arcs([(1.0, 0.0), (0.0, 0.0)])
         assert (await rig.client.wait_until_arrived(60))["arrived"]
+
+
+def nominal_calibration(axes: int, boards: tuple[str, ...]) -> Calibration:
+    """The nominal map of ``axes`` axes, as if measured on ``boards``."""
+    meta = CalibrationMetadata(
+        board_id=boards[0],
+        board_ids=boards,
+        created_utc="2026-12-18T17:00:00Z",
+        method="test: the nominal map",
+        reference="synthetic",
+        points=20,
+        residual_rms_mm=(0.01,) * axes,
+        residual_max_mm=(0.02,) * axes,
+    )
+    return Calibration(Calibration.nominal(axes).axes, metadata=meta)
+
+
+async def test_a_softpot_file_of_two_boards_is_checked_on_each_board(
+    tmp_path: Path, two_uno_rig: Rig
+) -> None:
+    rig = two_uno_rig
+    emulated = tuple(f"{BoardParams().build_id + b:08x}" for b in range(2))  # group.py's ids
+    ids = await Robot(rig.client).board_ids()  # what calibrate sensors records
+    assert ids == emulated
+    axes = len((await rig.client.get_status())["axes"])
+    other = tmp_path / "other.toml"
+    other.write_text(nominal_calibration(axes, (emulated[0], "454d5599")).to_toml())
+    with pytest.raises(ApiError, match="board 1") as refused:
+        await rig.client.rpc.call("load_calibration", {"path": str(other)})
+    assert refused.value.code == REJECTED
+    assert "454d5599" in str(refused.value)
+    assert emulated[1] in str(refused.value)
+    assert (await rig.client.get_status())["sensor_calibration"]["source"] == "nominal"
+    theirs = tmp_path / "theirs.toml"
+    theirs.write_text(nominal_calibration(axes, emulated).to_toml())
+    await rig.client.rpc.call("load_calibration", {"path": str(theirs)})
+    status = await rig.client.get_status()
+    assert status["sensor_calibration"] == {
+        "path": str(theirs),
+        "source": "load_calibration",
+        "board_ids": list(emulated),
+    }
+    assert status["calibration_mismatch"] is None

@@ -323,7 +323,8 @@ class DaemonConfig(BaseModel):
         "model` writes, with --full its tip correction: a geometry TOML for today's "
         "two-segment robot, a robot description TOML with a robot_file), checked as "
         "load_geometry checks it: a bad or mismatching file stops the daemon from starting; "
-        "omitted: the config's own geometry table or robot_file as written.",
+        "omitted: the config's own geometry table or robot_file as written. A relative path "
+        "is the config file's directory's.",
     )
     link: LinkConfig = Field(default_factory=LinkConfig, description="Serial link.")
     realtime: RealtimeConfig = Field(

@@ -52,7 +52,8 @@ def test_two_segment_ik_answers_near_end_stops_are_all_accepted() -> None:
     refused = solved = 0
     old_refused = 0
     for tip in tips:
-        arcs, error = controller.solve_tip(tip.tolist(), None, None)
+        solution = controller.solve_tip(tip.tolist(), None, None)
+        arcs, error = solution.arcs, solution.tip_error_m
         solved += error < 1e-6
         refused += _refused(controller, arcs)
         # the same target through the IK with the geometry's own limits, as before
@@ -68,7 +69,8 @@ def test_three_segment_ik_answers_near_end_stops_are_all_accepted() -> None:
     tips = _tips_near_an_end_stop(controller, 60, seed=22)
     solved = 0
     for tip in tips:
-        arcs, error = controller.solve_tip(tip.tolist(), None, None)
+        solution = controller.solve_tip(tip.tolist(), None, None)
+        arcs, error = solution.arcs, solution.tip_error_m
         solved += 1
         assert error < 1e-6
         assert bool(checks.within_travel(arcs, controller.robot))
@@ -99,7 +101,9 @@ def test_a_corrected_target_beyond_the_models_edge_is_answered_by_its_nearest_sh
     # the shifted target is outside the model's workspace: the plain IK cannot reach it
     _, ok = ik_configurations((target - residual[0])[None, :], robot)
     assert not ok[0]
-    arcs, error_m = controller.solve_tip(target.tolist(), None, None)
+    solution = controller.solve_tip(target.tolist(), None, None)
+    arcs, error_m = solution.arcs, solution.tip_error_m
+    assert solution.correction_applied
     corrected = np.asarray(controller.tip_of(arcs)) + residual[0]
     assert np.linalg.norm(corrected - target) == pytest.approx(error_m, abs=1e-9)
     assert error_m < 1e-3

@@ -153,12 +153,17 @@ class TipCorrection:
         r : ndarray, shape (..., 3)
             Tip offset from the constant-curvature tip [m], base frame.
         """
+        qa, flat = self._scaled(q)
+        out: FloatArray = (self._rbf(flat) * 1e-3).reshape(*qa.shape[:-1], 3)
+        return out
+
+    def _scaled(self, q: ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """``q`` as an array (..., 2N) and flattened, scaled (B, 2N); checks the shape."""
         qa = np.asarray(q, dtype=np.float64)
         if qa.shape[-1:] != (self.dof,):
             raise ValueError(f"expected shape (..., {self.dof}), got {qa.shape}")
-        flat = qa.reshape(-1, self.dof) / self.scale_per_m
-        out: FloatArray = (self._rbf(flat) * 1e-3).reshape(*qa.shape[:-1], 3)
-        return out
+        flat: FloatArray = qa.reshape(-1, self.dof) / self.scale_per_m
+        return qa, flat
 
     @property
     def reach(self) -> float:
@@ -183,11 +188,10 @@ class TipCorrection:
         covered : ndarray of bool, shape (...)
             True where some fitted pose is within :attr:`reach` (in ``q / scale_per_m``).
         """
-        qa = np.asarray(q, dtype=np.float64)
-        if qa.shape[-1:] != (self.dof,):
-            raise ValueError(f"expected shape (..., {self.dof}), got {qa.shape}")
-        flat = qa.reshape(-1, 1, self.dof) / self.scale_per_m
-        nearest = np.min(np.linalg.norm(flat - self.points_q / self.scale_per_m, axis=-1), axis=1)
+        qa, flat = self._scaled(q)
+        nearest = np.min(
+            np.linalg.norm(flat[:, None, :] - self.points_q / self.scale_per_m, axis=-1), axis=1
+        )
         out: BoolArray = (nearest <= self._reach).reshape(qa.shape[:-1])
         return out
 

@@ -17,7 +17,7 @@ from daemon_rig import Rig, RigFactory
 from cablectl.calibration.emulated import link_config_for
 from cablectl.client import CablectlClient
 from cablectl.daemon.app import Daemon
-from cablectl.daemon.config import ApiConfig, DaemonConfig
+from cablectl.daemon.config import ApiConfig, DaemonConfig, SafetyConfig
 from cablectl.emulator import BoardModel, BoardParams, ClockMode, Emulator, EmulatorParams
 from cablectl.emulator.group import build_boards, needs_pins
 from cablectl.robot.description import RobotDescription
@@ -31,6 +31,16 @@ BACKENDS = ("model", pytest.param("firmware", marks=pytest.mark.slow))
 #: busy machine can keep the daemon's real-time process off the CPU for a few hundred ms;
 #: a host that stays silent costs this once (the emulator then stops waiting for it).
 LOCKSTEP_PATIENCE_S = 1.0
+
+#: The daemon's command repetition (``safety.repeat_command_ms``) on the FAST clock with the
+#: firmware in simavr. Repetition runs on the host clock; on the FAST clock a host-clock
+#: silence is the emulator off the CPU (board time stands still), so the repeats sent
+#: meanwhile (every 1.5 sample periods by default) reach the simulated board together when
+#: it resumes: a burst no real link carries (a real board's clock runs on with the host's),
+#: which the Mega build's receive loop, beside its 3.4 ms acquisitions at 200 Hz x 4, cannot
+#: drain (firmware/README.md, "Acquisition timing"): RX_OVERFLOW, lost MOTORs and a slower
+#: move. Still well inside the board's 100 ms watchdog.
+FAST_FIRMWARE_REPEAT_MS = 50.0
 
 
 @pytest.fixture(params=BACKENDS)
@@ -275,6 +285,11 @@ async def _rig(
             **({"max_sample_age_ms": 1e9} if backend == "firmware" else {}),
         ),
         api=ApiConfig(socket=os.path.join(workdir, "api.sock")),
+        **(
+            {"safety": SafetyConfig(repeat_command_ms=FAST_FIRMWARE_REPEAT_MS)}
+            if clock is ClockMode.FAST and backend == "firmware"
+            else {}
+        ),
         **(config_fields or {}),
     )
     daemon = Daemon(config)

@@ -50,7 +50,9 @@ async def run_rate(rate_hz: int, duration_s: float, workdir: str) -> dict[str, o
     link = os.path.join(workdir, f"board{rate_hz}")
     emulator = await asyncio.create_subprocess_exec(
         sys.executable,
-        *("-m", "cablectl", "emulator", "--link", link, "--seed", "1"),
+        # the constant-curvature truth: what is timed is the daemon (the mechanical truth's
+        # own cost is bench_truth.py's), and the figures stay those the README quotes
+        *("-m", "cablectl", "emulator", "--link", link, "--seed", "1", "--truth", "cc"),
         stdout=subprocess.PIPE,
         stderr=subprocess.DEVNULL,
     )

@@ -196,7 +196,8 @@ async def main() -> None:
     out = os.path.join(workdir, "bench.mcap")
     procs: dict[str, subprocess.Popen[bytes]] = {}
     try:
-        procs["emulator"] = _cablectl("emulator", "--link", link, "--seed", "3")
+        # the constant-curvature truth, as before the mechanical one became the default
+        procs["emulator"] = _cablectl("emulator", "--link", link, "--seed", "3", "--truth", "cc")
         await asyncio.sleep(1.0)
         procs["daemon"] = _cablectl("daemon", "--port", link, "--socket", socket)
         await _wait_ready(socket)

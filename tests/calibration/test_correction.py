@@ -238,3 +238,45 @@ def test_the_consistent_fit_keeps_every_segment_common_cable_length() -> None:
     assert abs(offsets[3:].mean()) < 1e-9
     np.testing.assert_allclose(offsets, true_x[:6], atol=0.02)
     assert fit.rms_after_mm < 0.01
+
+
+def test_the_correction_in_force_interpolates_every_pose_the_held_out_ones_included() -> None:
+    q, model, measured = synthetic(100, seed=29, noise_mm=0.0)
+    held = np.arange(4, q.shape[0], 5)
+    fit = fit_correction(q, model, measured, SCALE, seed=29, smoothings=(0.0,))
+    assert fit.correction.points_q.shape[0] == q.shape[0]
+    # no smoothing: the correction passes through every measured residual, held-out ones too
+    np.testing.assert_allclose(
+        fit.correction.residual_m(q[held]), measured[held] - model[held], atol=1e-9
+    )
+    # the figures are those of the interpolant of the other poses, on the held-out ones
+    part = fit_correction(q, model, measured, SCALE, seed=29, smoothings=(0.0,), refit_all=False)
+    assert part.correction.points_q.shape[0] == q.shape[0] - held.size
+    guess = part.correction.residual_m(q[held])
+    np.testing.assert_allclose(
+        np.linalg.norm(guess - (measured[held] - model[held]), axis=1) * 1e3,
+        fit.holdout_after_mm,
+    )
+    assert fit.max_after_mm > 0.01  # they are not the all-poses interpolant's zeros
+    # on configurations neither saw, the fifth more poses predict the distortion better
+    fresh = sample_q(40, seed=98)
+    truth = distortion_mm(fresh)
+    errors = [
+        np.linalg.norm(f.correction.residual_m(fresh) * 1e3 - truth, axis=1) for f in (fit, part)
+    ]
+    assert np.median(errors[0]) < np.median(errors[1])
+
+
+def test_the_correction_poses_bend_segment_2_past_the_set_tip_targets_configurations() -> None:
+    # set_tip targets as the benchmark draws them (tips of shapes within 70 % of the limits),
+    # solved by the IK the correction is inverted through; the correction's poses must not
+    # end where they do: the interpolant is worst at its data's boundary, and segment 2's
+    # large bends are where the mechanical robot's residual changes fastest (a slack cable)
+    goals = correction_targets(ROBOT, 100, seed=5, bend_fraction=0.7, margin_mm=8.0)
+    targets_q, ok = ik_configurations(goals, ROBOT)
+    assert ok.all()
+    poses = correction_plan(ROBOT, 150, seed=0)
+    limit = rk.routed_model(ROBOT).max_curvature_per_m[1]
+    target_bend = np.hypot(targets_q[:, 2], targets_q[:, 3]) / limit
+    pose_bend = np.hypot(poses[:, 2], poses[:, 3]) / limit
+    assert np.mean(pose_bend > np.max(target_bend)) > 0.1

@@ -39,7 +39,10 @@ async def test_the_full_calibration_beats_the_softpots_alone_on_the_mechanical_r
         build_errors=BuildErrorParams(softpot_offset_mm=0.0, softpot_gain_fraction=0.0),
         sensor=SensorParams(nonlinearity_mm=0.0),
     )
-    goals = correction_targets(RobotGeometry(), 3, seed=123).tolist()  # held out
+    # held out; as the benchmark's set_tip targets (70 % of the bend limits, 8 mm margin)
+    goals = correction_targets(
+        RobotGeometry(), 3, seed=123, bend_fraction=0.7, margin_mm=8.0
+    ).tolist()
     async with emulated_rig(params) as rig:
         softpots_only = await tip_errors_mm(rig, goals)
         ref = await EmulatorReference.connect(rig.control_socket, seed=3)

@@ -197,6 +197,7 @@ class CorrectionFit(HeldOutErrors):
     (``holdout_before_mm``: the model alone; ``_after_``: with the correction)."""
 
     correction: TipCorrection
+    """The correction to use (of every pose, if refitted: see :func:`fit_correction`)."""
     cross_validation_mm: dict[tuple[str, float], float]
     """Per kernel and smoothing tried, the cross-validated tip RMS on the fitted poses, mm."""
 
@@ -219,6 +220,7 @@ def fit_correction(
     kernels: tuple[str, ...] = tuple(KERNELS),
     smoothings: tuple[float, ...] = SMOOTHING_GRID,
     seed: int = 0,
+    refit_all: bool = True,
 ) -> CorrectionFit:
     """Fit ``r(q)`` to poses: commanded ``q`` (M, 2N) [1/m], model and measured tips (M, 3) [m].
 
@@ -226,7 +228,11 @@ def fit_correction(
     smoothing factor are those of ``kernels`` x ``smoothings`` with the lowest k-fold
     cross-validated tip RMS (seeded folds) on the fitted poses (ties: the smoother); a
     kernel whose polynomial part has more than a third as many terms as a fold fits poses is
-    not tried (it would extrapolate wildly).
+    not tried (it would extrapolate wildly). The held-out poses judge the interpolant of the
+    others (``fit_residuals_mm`` and ``holdout_*``); with ``refit_all`` the returned
+    correction is then the interpolant of every pose, held-out ones included, with the same
+    kernel and smoothing (as after a cross-validation: the figures are of a correction with
+    a fifth fewer poses, whose gaps the held-out poses then fill).
     Raises :class:`ConfigError` for too few poses or non-finite data.
     """
     qa = np.asarray(q, dtype=np.float64)
@@ -285,8 +291,13 @@ def fit_correction(
         return out
 
     held_rows = np.flatnonzero(held)
+    final = (
+        TipCorrection(qa, residual_mm, scale, smoothing, kernel)
+        if refit_all and held_rows.size
+        else correction
+    )
     return CorrectionFit(
-        correction=correction,
+        correction=final,
         fit_residuals_mm=errors_mm(train),
         holdout_before_mm=np.linalg.norm(residual_mm[held_rows], axis=1),
         holdout_after_mm=errors_mm(held_rows),

@@ -22,9 +22,10 @@ Model poses (``calibrate model``)
 Correction poses (``calibrate model --full``, after the model poses)
     The full calibration's second stage, through the consistent model fit the daemon then
     drives: seeded tip targets spread over the workspace (tips of random valid shapes, as
-    ``set_tip`` targets are), each solved by the IK the daemon inverts the correction
-    through (:func:`cablectl.calibration.correction.ik_configurations`, a function of the
-    target alone), visited in a nearest-neighbour order by ``set_arcs``; at each the
+    ``set_tip`` targets are, but bent further: :data:`CORRECTION_BEND_FRACTION`), each
+    solved by the IK the daemon inverts the correction through
+    (:func:`cablectl.calibration.correction.ik_configurations`, a function of the target
+    alone), visited in a nearest-neighbour order by ``set_arcs``; at each the
     commanded configuration and the reference tip after :data:`CORRECTION_SETTLE_S` more.
 
 Stroke ends (``--reference hardstops``)
@@ -71,6 +72,7 @@ from cablectl.robot.legacy import Robot as RobotSpec
 from cablectl.robot.legacy import as_description
 
 __all__ = [
+    "CORRECTION_BEND_FRACTION",
     "CalibrationError",
     "FullRun",
     "ModelRun",
@@ -96,6 +98,13 @@ SAMPLES = 20
 """Telemetry samples averaged per point (SoftPot noise ~0.05 mm per sample at oversample 4)."""
 CORRECTION_SETTLE_S = 0.25
 """Further board time at a correction pose before the tip is read (as set_tip is judged)."""
+CORRECTION_BEND_FRACTION = 0.8
+"""The correction poses' targets: tips of shapes bent up to this fraction of the limits.
+
+Beyond the 70 % of the benchmark's ``set_tip`` targets: the IK's configuration of such a
+target can bend a segment further than the shape the tip was drawn from, and an interpolant
+is least accurate at its data's boundary, so the poses reach past the targets' region.
+"""
 
 
 class CalibrationError(CablectlError):
@@ -538,14 +547,23 @@ async def calibrate_model(
 # -- the correction poses (the full calibration's second stage) -------------------------------
 
 
-def correction_targets(robot: RobotSpec, count: int, *, seed: int = 0) -> FloatArray:
+def correction_targets(
+    robot: RobotSpec,
+    count: int,
+    *,
+    seed: int = 0,
+    bend_fraction: float = CORRECTION_BEND_FRACTION,
+    margin_mm: float = 8.0,
+) -> FloatArray:
     """``count`` seeded tip targets (count, 3) [m]: tips of random valid shapes (as set_tip's).
 
-    The shapes of :func:`model_poses` (bends up to 70 % of the limits, every rod 8 mm inside
-    its stroke), another seed stream than the model poses'.
+    The shapes of :func:`model_poses` (bends up to ``bend_fraction`` of the limits, every rod
+    ``margin_mm`` inside its stroke), another seed stream than the model poses'.
     """
     d = as_description(robot)
-    shapes = model_poses(d, count, seed=seed + 0x434F, margin_mm=8.0)
+    shapes = model_poses(
+        d, count, seed=seed + 0x434F, bend_fraction=bend_fraction, margin_mm=margin_mm
+    )
     arcs = np.zeros((count, d.segment_count, 3))
     arcs[..., 0] = rk.routed_model(d).rest_length_m
     arcs[..., 1:] = np.array(shapes, dtype=np.float64)
@@ -553,14 +571,21 @@ def correction_targets(robot: RobotSpec, count: int, *, seed: int = 0) -> FloatA
     return tips
 
 
-def correction_plan(robot: RobotDescription, count: int, *, seed: int = 0) -> FloatArray:
+def correction_plan(
+    robot: RobotDescription,
+    count: int,
+    *,
+    seed: int = 0,
+    bend_fraction: float = CORRECTION_BEND_FRACTION,
+) -> FloatArray:
     """The correction poses (M, 2N) [1/m]: the IK's answers for seeded targets, short order.
 
     :func:`cablectl.calibration.correction.ik_configurations` on :func:`correction_targets`
     (the targets it cannot reach within the travel are dropped), visited in a
     nearest-neighbour order of the actuator positions from the straight shape.
     """
-    q, ok = ik_configurations(correction_targets(robot, count, seed=seed), robot)
+    goals = correction_targets(robot, count, seed=seed, bend_fraction=bend_fraction)
+    q, ok = ik_configurations(goals, robot)
     q = q[ok]
     arcs = rk.u_to_arcs(rk.curvatures_to_u(q, robot))
     positions = rk.lengths_to_positions_mm(rk.cable_lengths(arcs, robot), robot)

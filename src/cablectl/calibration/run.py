@@ -201,6 +201,7 @@ async def full_to_file(
         "cable hole"
     )
     board_id = await Robot(client).board_id()
+    fitted_poses = int(correction.correction.points_q.shape[0])
     info = GeometryCalibrationInfo(
         board_id=board_id,
         created_utc=utc_now(),
@@ -208,7 +209,8 @@ async def full_to_file(
             f"{model_text}; every cable {pretension_mm:g} mm pretension; then a tip "
             "correction (RBF of the commanded curvatures, kernel "
             f"{correction.correction.kernel}, smoothing {correction.correction.smoothing:g}) over "
-            f"{correction.fit_residuals_mm.size} IK poses"
+            f"{fitted_poses} IK poses (judged on {correction.holdout_after_mm.size} held out "
+            f"of a fit on the other {correction.fit_residuals_mm.size})"
         ),
         reference=reference.name,
         poses=0 if first is None else int(first.fit.fit_residuals_mm.size),
@@ -217,7 +219,7 @@ async def full_to_file(
         tip_rms_after_mm=round(correction.rms_after_mm, 6),
         tip_max_after_mm=round(correction.max_after_mm, 6),
         model="cc+correction",
-        correction_poses=int(correction.fit_residuals_mm.size),
+        correction_poses=fitted_poses,
         pretension_mm=pretension_mm,
     )
     atomic_write_text(path, model_file_text(fitted, info, correction.correction))

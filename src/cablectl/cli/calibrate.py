@@ -229,8 +229,9 @@ async def _calibrate(args: argparse.Namespace) -> int:
                 close()
                 c = frun.correction
                 print(
-                    f"wrote {args.out}: {c.fit_residuals_mm.size} correction poses fitted, "
-                    f"{c.holdout_after_mm.size} held out: tip RMS {c.rms_before_mm:.2f} mm "
+                    f"wrote {args.out}: {c.correction.points_q.shape[0]} correction poses "
+                    f"(a fit on {c.fit_residuals_mm.size} judged on the other "
+                    f"{c.holdout_after_mm.size}): tip RMS {c.rms_before_mm:.2f} mm "
                     f"(the model) → {c.rms_after_mm:.3f} mm (max {c.max_after_mm:.3f} "
                     f"mm); {frun.board_s:.0f} s on the robot"
                     + ("" if args.no_load else "; the daemon uses it now")

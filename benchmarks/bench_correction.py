@@ -7,19 +7,21 @@
 What ``bench_calibration.py --truth mech --only-full`` measures in minutes, without the
 daemon: the emulator's seeded built robot as the MuJoCo robot (``MechanicalModel``), its
 actuators set to the positions the model (the drawing, every cable pretensioned) gives each
-commanded configuration, ramped there and settled for 0.6 s (the truth's own steps, as the
-emulator runs them; no SoftPots, position loop or reference noise). The correction poses are
+commanded configuration, ramped there (at most 0.1 mm and 300 N a step) and then settled for
+0.6 s of the truth's steps (no SoftPots, position loop or reference noise). The correction poses are
 the full calibration's (``correction_plan``, ``--bend-fraction`` of the limits), visited in
 its order; the correction is fitted as ``full_to_file`` fits it (``--no-refit``: the
 interpolant of four fifths of the poses, as before the refit on all of them); then each
 target of the benchmark's sets (``bench_calibration.targets``: tips of random shapes within
 70 % of the bend limits, held out) is solved through the correction and visited. Printed: the
-held-out figures, and per target set the true tip's error (median, 90th percentile, max).
+held-out figures, and per target set the true tip's error (median, 90th percentile, max;
+the worst three with each segment's bend over its limit, and whether a cable was slack).
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import time
 
 import numpy as np
@@ -68,7 +70,8 @@ def main(args: argparse.Namespace) -> None:
     cpu = time.process_time()
 
     def visit(q: FloatArray) -> tuple[FloatArray, bool]:
-        mech.track(positions_mm(q, model), SETTLE_S)
+        mech.track(positions_mm(q, model), 0.0)  # ramped there
+        mech.step(math.ceil(SETTLE_S / params.mechanics.timestep_s))
         state = mech.state()
         tip: FloatArray = state.tip_transform[:3, 3].copy()
         return tip, bool(state.slack.any())
@@ -107,22 +110,30 @@ def main(args: argparse.Namespace) -> None:
         one: FloatArray = q[0]
         return one
 
+    limits = rk.routed_model(model).max_curvature_per_m
     for seed in (int(s) for s in args.target_seeds.split(",")):
         errors = []
+        worst: list[tuple[float, str]] = []
         for goal in np.array(targets(args.targets, seed)):
             try:
                 q, _ = solve_corrected(goal, solve, fit.correction)
             except UnreachableError:
                 errors.append(np.nan)
                 continue
-            tip, _ = visit(q)
+            tip, slack_there = visit(q)
             errors.append(1e3 * float(np.linalg.norm(tip - goal)))
+            bends = np.hypot(q[0::2], q[1::2]) / limits
+            where = "/".join(f"{b:.2f}" for b in bends) + (", slack" if slack_there else "")
+            worst.append((errors[-1], where))
         e = np.array(errors)
         missed = int(np.isnan(e).sum())
+        worst.sort(reverse=True)
         print(
             f"  targets seed {seed}: tip error median {np.nanmedian(e):.3f} mm, p90 "
             f"{np.nanpercentile(e, 90):.3f} mm, max {np.nanmax(e):.3f} mm"
             + (f" ({missed} unreachable)" if missed else "")
+            + "; worst "
+            + ", ".join(f"{v:.2f} mm ({w})" for v, w in worst[:3])
         )
     print(f"  {time.process_time() - cpu:.1f} s of CPU; MuJoCo instabilities {mech.instabilities}")
 

@@ -276,3 +276,24 @@ def test_the_command_line_chooses_the_truth_and_the_mount() -> None:
     assert emulator.mechanics_from_args(shown).mount == "hanging"
     with pytest.raises(SystemExit):
         parser.parse_args(["emulator", "--mount", "sideways"])
+
+
+def test_every_instability_is_recovered_and_the_robot_keeps_its_weight() -> None:
+    horizontal = MechanicsParams(mount="horizontal")
+    arcs = _mech_arcs(TWO, np.array([[0.5, 0.5], [0.4, 2.0]]))
+    target = rk.lengths_to_positions_mm(rk.cable_lengths(arcs, TWO), TWO)
+    calm = MechanicalModel(TWO, horizontal)
+    calm.settle(target)
+    loads = calm.data.xfrc_applied.copy()
+    assert np.any(loads[:, :3] != 0.0)  # gravity, as applied forces
+    kicked = MechanicalModel(TWO, horizontal)
+    kicked.settle(target)
+    for times in (1, 2, 3):
+        # a force no step can integrate: MuJoCo resets the robot and zeroes the loads
+        kicked.data.xfrc_applied[-1, :3] = 1e15
+        kicked.step()
+        assert kicked.instabilities == times
+        np.testing.assert_array_equal(kicked.data.xfrc_applied, loads)
+    np.testing.assert_allclose(
+        kicked.state().tip_transform[:3, 3], calm.state().tip_transform[:3, 3], atol=2e-4
+    )

@@ -112,6 +112,8 @@ _BAD_QACC = 5
 """``mjtWarning.mjWARN_BADQACC``: MuJoCo reset the state after a huge acceleration."""
 _RAMP_N = 300.0
 """... and at most this change of a cable's tension."""
+_RECOVERY_TRIES = 3
+"""Settles again from straight after an instability before the next step tries once more."""
 
 
 def _quiet_warnings(mujoco: Any) -> None:
@@ -490,7 +492,7 @@ class MechanicalModel:
             # the lengths this step's forces came from (a query's kinematics must not change
             # what the next step sees)
             self._lengths[:] = self.data.ten_length
-        if self.data.warning[_BAD_QACC].number != self.instabilities and not self._recovering:
+        if self.data.warning[_BAD_QACC].number and not self._recovering:
             self._recovering = True
             try:
                 self._recover()
@@ -499,18 +501,26 @@ class MechanicalModel:
 
     def _recover(self) -> None:
         """MuJoCo found a step unstable and reset the robot to straight: settle it again,
-        ramping the cables ten times more gently than usual (30 N a step)."""
-        self.instabilities = int(self.data.warning[_BAD_QACC].number)
+        ramping the cables ten times more gently than usual (30 N a step).
+
+        MuJoCo's reset also zeroes the loads (gravity, the tip load) and counts the
+        instability from 0 again, so this reset leaves the count at 0 and sets the loads: any
+        later instability is seen (a count kept across resets would miss it, and the robot
+        would go on weightless). One that happens while settling again starts it over.
+        """
         target = self._positions.copy()
-        self._mj.mj_resetData(self.model, self.data)
-        self.data.warning[_BAD_QACC].number = self.instabilities
-        self._set_loads()
-        self._positions = self._routed.zero_mm.astype(np.float64)
-        self._apply_positions(self._positions)
-        self._mj.mj_forward(self.model, self.data)
-        self._lengths = self.data.ten_length.copy()
-        self._ramp_to(target, 30.0 / float(np.max(self.cable_stiffness)) * 1e3)
-        self.settle()
+        for _ in range(_RECOVERY_TRIES):
+            self.instabilities += 1
+            self._mj.mj_resetData(self.model, self.data)
+            self._set_loads()
+            self._positions = self._routed.zero_mm.astype(np.float64)
+            self._apply_positions(self._positions)
+            self._mj.mj_forward(self.model, self.data)
+            self._lengths = self.data.ten_length.copy()
+            self._ramp_to(target, 30.0 / float(np.max(self.cable_stiffness)) * 1e3)
+            self.settle()
+            if not self.data.warning[_BAD_QACC].number:
+                return
 
     def _ramp_to(self, positions_mm: FloatArray, ramp_mm: float | None = None) -> int:
         """Move the free lengths to ``positions_mm`` by at most ``ramp_mm`` a step (default:

@@ -119,6 +119,11 @@ def utc_now() -> str:
 # -- talking to the daemon ------------------------------------------------------------------
 
 
+#: How often, and how far apart (s), :meth:`Robot.board_ids` asks for every board's id.
+BOARD_IDS_TRIES = 20
+BOARD_IDS_WAIT_S = 0.1
+
+
 @dataclass(slots=True)
 class Robot:
     """The daemon seen by a calibration: moves, waits on the board's clock, averages samples."""
@@ -143,6 +148,23 @@ class Robot:
         """The connected board's build id (hex), None if unknown."""
         board = (await self.status()).get("board")
         return None if board is None else str(board["build_id"])
+
+    async def board_ids(self) -> tuple[str, ...] | None:
+        """Every board's build id (hex), board 0 first: for a robot of several boards, all
+        identified (None otherwise: a calibration of one board records ``board_id`` alone).
+
+        ``get_status.boards`` follows the link a few times a second: just after the link is
+        ready it may not show every board yet, so it is asked again for up to 2 s.
+        """
+        ids: list[object] = []
+        for _ in range(BOARD_IDS_TRIES):
+            ids = [b.get("build_id") for b in (await self.status()).get("boards") or ()]
+            if ids and all(i is not None for i in ids):
+                break
+            await asyncio.sleep(BOARD_IDS_WAIT_S)
+        if len(ids) < 2 or any(i is None for i in ids):
+            return None
+        return tuple(str(i) for i in ids)
 
     async def geometry(self) -> RobotGeometry:
         """The geometry in force in the daemon; :class:`CalibrationError` unless the daemon
@@ -360,6 +382,8 @@ class SensorRun:
     """Board (= robot) time the run took."""
     wall_s: float
     board_id: str | None
+    board_ids: tuple[str, ...] | None = None
+    """Every board's id, board 0 first (a robot of several boards)."""
 
 
 async def calibrate_sensors(
@@ -377,6 +401,7 @@ async def calibrate_sensors(
     robot = Robot(client)
     await ensure_ready(robot)
     board_id = await robot.board_id()
+    board_ids = await robot.board_ids()
     spec = await robot.robot()
     plan = sweep_plan(spec, points)
     axes = as_description(spec).cable_count
@@ -401,11 +426,13 @@ async def calibrate_sensors(
         r,
         m,
         board_id=board_id,
+        board_ids=board_ids,
         created_utc=utc_now(),
         method=f"coordinated cone sweep through valid shapes, {len(plan)} points",
         reference=reference.name,
     )
-    return SensorRun(cal, fits, r, m, robot.elapsed_board_s, time.monotonic() - wall0, board_id)
+    wall_s = time.monotonic() - wall0
+    return SensorRun(cal, fits, r, m, robot.elapsed_board_s, wall_s, board_id, board_ids)
 
 
 # -- the model poses ----------------------------------------------------------------------------
@@ -481,6 +508,8 @@ class ModelRun:
     wall_s: float
     board_id: str | None
     holdout_every: int = field(default=4)
+    board_ids: tuple[str, ...] | None = None
+    """Every board's id, board 0 first (a robot of several boards)."""
 
 
 async def calibrate_model(
@@ -505,6 +534,7 @@ async def calibrate_model(
     robot = Robot(client)
     await ensure_ready(robot)
     board_id = await robot.board_id()
+    board_ids = await robot.board_ids()
     in_force = await robot.robot()
     drawing = await robot.drawing()
     plan = model_poses(in_force, default_poses(drawing) if poses is None else poses, seed=seed)
@@ -541,6 +571,7 @@ async def calibrate_model(
         time.monotonic() - wall0,
         board_id,
         holdout_every,
+        board_ids,
     )
 
 

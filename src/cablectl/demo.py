@@ -59,6 +59,10 @@ DEMO_CORRECTION_POSES = 64
 """Correction poses of the demo's full calibration on the mechanical truth (``cablectl
 calibrate model --full`` visits 300: the demo's share of its accuracy in a seventh of its
 robot time)."""
+DEMO_BEND_FRACTION = 0.7
+"""How far the demo's correction poses bend (of the limits): its few poses cover the region
+of its targets (bends up to a third of the limits) densely, where the full calibration's 300
+spread to :data:`~cablectl.calibration.procedures.CORRECTION_BEND_FRACTION`."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -391,6 +395,7 @@ async def _full_calibration(
         correction_poses=poses,
         seed=seed,
         progress=progress,
+        bend_fraction=DEMO_BEND_FRACTION,
     )
     c = run.correction
     return (

@@ -12,6 +12,7 @@ slow tier) the boards' clock alignment against the emulator's truth.
 from __future__ import annotations
 
 import asyncio
+import math
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -260,6 +261,11 @@ async def _alignment(
         f"{clock['fit_residual_us']:.1f} us, skew p50 {clock['skew']['p50_us']:.0f} us p99 "
         f"{clock['skew']['p99_us']:.0f} us, stale cycles {status['boards'][0]['stale_cycles']}"
     )
+    fits = [b["clock"]["fit_residual_us"] for b in status["boards"]]
+    assert None not in fits
+    # the offset is where two fitted lines cross: a busy host spreads the fastest deliveries
+    # about both, and the daemon says by how much; a wrong estimate is off by milliseconds
+    clock = {**clock, "offset_tolerance_us": max(250.0, 3.0 * math.hypot(*fits))}
     return clock, error_us, rate
 
 
@@ -279,7 +285,7 @@ async def test_the_boards_clocks_are_aligned_in_real_time(two_uno_realtime_rig: 
     against the emulator's boards read at one true instant."""
     rig = two_uno_realtime_rig
     clock, error_us, rate = await _alignment(rig, "two Unos", rig.emulator.board_times_us)
-    assert abs(error_us) < 250.0
+    assert abs(error_us) < clock["offset_tolerance_us"]
     assert clock["rate_ppm"] == pytest.approx(rate * 1e6, abs=_rate_tolerance_ppm(clock))
     assert abs(clock["skew"]["p50_us"]) < 5000.0
 
@@ -308,7 +314,7 @@ async def test_two_uno_firmwares_clocks_are_aligned_in_real_time(
     assert first[1] is not None
     assert first[1] - first[0] == pytest.approx(2_499_584 - 0.0017e6, abs=20_000)
     clock, error_us, rate = await _alignment(rig, "two Unos (simavr)", paced)
-    assert abs(error_us) < 250.0
+    assert abs(error_us) < clock["offset_tolerance_us"]
     assert clock["rate_ppm"] == pytest.approx(rate * 1e6, abs=_rate_tolerance_ppm(clock))
 
 

@@ -11,12 +11,15 @@ from cablectl.errors import ApiError
 from cablectl.rpc import OUT_OF_RANGE, REJECTED
 
 
-async def test_check_wiring_finds_a_correct_robot_correct(fast_rig: Rig) -> None:
+async def test_check_wiring_finds_a_correct_robot_correct(
+    fast_rig: Rig, capsys: pytest.CaptureFixture[str]
+) -> None:
     start = await fast_rig.client.get_status()
     report = await check_wiring(fast_rig.client)
     assert report.ok, report.problems()
     assert report.channel_map == (1, 2, 3, 4, 5, 6)
     # the pulses went forth and back, then a closed-loop move back: the robot is where it was
+    assert "not moved back" not in capsys.readouterr().err
     status = await fast_rig.client.get_status()
     for axis, before in zip(status["axes"], start["axes"], strict=True):
         assert axis["measured_mm"] == pytest.approx(before["measured_mm"], abs=0.25)

@@ -667,8 +667,11 @@ async def calibrate_correction(
     holdout_every: int = 5,
     first_index: int = 0,
     progress: Callable[[int, int], None] | None = None,
+    bend_fraction: float = CORRECTION_BEND_FRACTION,
 ) -> tuple[CorrectionFit, RobotDescription, FloatArray, FloatArray, float]:
     """Visit the correction poses through the robot in force; fit the tip correction.
+
+    ``bend_fraction``: how far the poses' shapes bend (:func:`correction_plan`).
 
     The robot in force (``get_robot``) must be the one the correction will be used with
     (the consistent fit): every pose is ``set_arcs`` of the IK's answer for a target, the
@@ -682,7 +685,9 @@ async def calibrate_correction(
     await robot.status()
     start = robot.board_s
     spec = RobotDescription.model_validate(await client.rpc.call("get_robot"))
-    plan = await asyncio.to_thread(correction_plan, spec, poses, seed=seed)
+    plan = await asyncio.to_thread(
+        correction_plan, spec, poses, seed=seed, bend_fraction=bend_fraction
+    )
     rows: list[FloatArray] = []
     tips: list[tuple[float, float, float]] = []
     missed: list[str] = []

@@ -19,6 +19,7 @@ from cablectl.calibration.files import (
 from cablectl.calibration.model_fit import ModelFit, pretensioned
 from cablectl.calibration.plot import plot_model_residuals, plot_path, plot_sensor_residuals
 from cablectl.calibration.procedures import (
+    CORRECTION_BEND_FRACTION,
     CalibrationError,
     FullRun,
     ModelRun,
@@ -145,6 +146,7 @@ async def full_to_file(
     seed: int = 0,
     load: bool = True,
     progress: Progress = None,
+    bend_fraction: float = CORRECTION_BEND_FRACTION,
 ) -> FullRun:
     """The full calibration → ``out``: the model, consistent and pretensioned, then the correction.
 
@@ -158,7 +160,8 @@ async def full_to_file(
     poses are visited through it; the file holds both (model
     ``cc+correction``) and is refused before anything is written if the correction's
     held-out tip RMS exceeds the limit. Then ``load_geometry`` unless told. ``progress``
-    counts the poses of both stages.
+    counts the poses of both stages; ``bend_fraction``: how far the correction poses bend
+    (:func:`~cablectl.calibration.procedures.correction_plan`).
     """
     wall0 = time.monotonic()
     first: ModelRun | None = None
@@ -187,6 +190,7 @@ async def full_to_file(
         seed=seed,
         first_index=start,
         progress=None if progress is None else _offset(progress, start),
+        bend_fraction=bend_fraction,
     )
     if not correction.rms_after_mm <= MAX_MODEL_RMS_MM:
         raise CalibrationError(

@@ -443,7 +443,12 @@ async def _return_to(client: CablectlClient, start: dict[str, Any]) -> None:
             print(f"cablectl: not moved back to the start: {exc}", file=sys.stderr)
             return
         await client.set_cable_lengths(nearest)
-    await client.wait_until_arrived(60.0)
+    done = await client.wait_until_arrived(60.0)
+    if not done.get("arrived"):
+        status = done.get("status") or {}
+        fault = status.get("fault")
+        why = f"{fault['cause']} fault" if isinstance(fault, dict) else "it did not arrive"
+        print(f"cablectl: not moved back to the start: {why}", file=sys.stderr)
 
 
 def corrected_config(config: dict[str, Any], report: WiringReport) -> DaemonConfig | None:

@@ -5,9 +5,10 @@
         [--accept-any-fit] [--correction-poses 300] [--no-full] [--no-cc] [--hysteresis]
         [--save-poses NPZ] [--pretension-mm MM] [--only-full]
 
-``--truth mech`` measures against the mechanical robot (cablectl.emulator.mechanics: gravity
-per ``--mount``, elastic cables with slack, joint friction) instead of the constant-curvature
-one; a target that does not arrive counts as ``not arrived`` and is left out of the figures.
+It measures against the mechanical robot (the default, as ``cablectl demo``'s;
+cablectl.emulator.mechanics: gravity per ``--mount``, elastic cables with slack, joint
+friction); ``--truth cc`` against the constant-curvature one; a target that does not arrive
+counts as ``not arrived`` and is left out of the figures.
 ``--accept-any-fit`` lifts the model file's 1 mm held-out RMS limit for this run (the daemon
 runs in this process), so that the constant-curvature model's accuracy on a robot it cannot
 represent is measured rather than refused. ``--only-full`` skips the uncalibrated,
@@ -278,7 +279,7 @@ if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--seed", type=int, default=7)
     parser.add_argument("--targets", type=int, default=32)
-    parser.add_argument("--truth", choices=("cc", "mech"), default="cc")
+    parser.add_argument("--truth", choices=("cc", "mech"), default="mech")
     parser.add_argument("--mount", choices=("upright", "hanging", "horizontal"), default="upright")
     parser.add_argument("--no-hardstops", action="store_true", help="skip part 3")
     parser.add_argument("--accept-any-fit", action="store_true", help="no model RMS limit")

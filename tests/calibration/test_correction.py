@@ -31,6 +31,7 @@ from cablectl.errors import ConfigError, UnreachableError
 from cablectl.kinematics import RobotGeometry
 from cablectl.robot import kinematics as rk
 from cablectl.robot.legacy import as_description
+from calibration_info import calibration_info
 
 ROBOT = as_description(RobotGeometry())
 SCALE = curvature_scale_per_m(ROBOT)
@@ -101,17 +102,7 @@ def test_too_few_or_non_finite_poses_are_refused() -> None:
 
 
 def _info(model: str, rms_mm: float = 0.3) -> GeometryCalibrationInfo:
-    return GeometryCalibrationInfo(
-        created_utc="2026-12-18T14:00:00Z",
-        method="test",
-        reference="synthetic",
-        poses=30,
-        holdout_poses=10,
-        tip_rms_before_mm=3.0,
-        tip_rms_after_mm=rms_mm,
-        tip_max_after_mm=2 * rms_mm,
-        model=model,
-    )
+    return calibration_info(model, rms_after_mm=rms_mm, board=None)
 
 
 def test_the_correction_round_trips_through_its_file(tmp_path: Path) -> None:

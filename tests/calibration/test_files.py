@@ -30,6 +30,7 @@ from cablectl.emulator.params import RobotModel
 from cablectl.errors import ConfigError, RpcError
 from cablectl.kinematics import RobotGeometry
 from cablectl.protocol import Identify
+from calibration_info import calibration_info
 
 ROBOTS = Path(__file__).resolve().parents[2] / "examples" / "robots"
 TWO_UNOS = str(ROBOTS / "cablectl-3seg-2uno.toml")
@@ -94,18 +95,8 @@ def good_calibration(
 def info(
     rms_after: float = 0.1, board: str | None = "454d5531", boards: tuple[str, ...] | None = None
 ) -> GeometryCalibrationInfo:
-    return GeometryCalibrationInfo(
-        board_id=board,
-        board_ids=boards,
-        created_utc="2026-12-15T05:00:00Z",
-        method="test",
-        reference="synthetic",
-        poses=30,
-        holdout_poses=10,
-        tip_rms_before_mm=5.0,
-        tip_rms_after_mm=rms_after,
-        tip_max_after_mm=2 * rms_after,
-    )
+    """A geometry file's metadata (no model field: today's constant-curvature fit)."""
+    return calibration_info(rms_after_mm=rms_after, board=board, board_ids=boards)
 
 
 BAD_CALIBRATIONS = {

@@ -5,6 +5,7 @@ from __future__ import annotations
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -18,23 +19,14 @@ from cablectl.emulator import EmulatorParams
 from cablectl.emulator.params import RobotModel
 from cablectl.errors import ConfigError
 from cablectl.kinematics import RobotGeometry
+from calibration_info import calibration_info
 
 ROBOTS = Path(__file__).resolve().parents[2] / "examples" / "robots"
 
 
-def info(model: str = "cc", **update: object) -> GeometryCalibrationInfo:
-    return GeometryCalibrationInfo(
-        board_id="454d5531",
-        created_utc="2026-12-18T17:00:00Z",
-        method="test",
-        reference="synthetic",
-        poses=30,
-        holdout_poses=10,
-        tip_rms_before_mm=5.0,
-        tip_rms_after_mm=0.2,
-        tip_max_after_mm=0.4,
-        model=model,
-    ).model_copy(update=update)
+def info(model: str = "cc", **update: Any) -> GeometryCalibrationInfo:
+    """The metadata of a model file on the emulator's board 0."""
+    return calibration_info(model, **update)
 
 
 def correction(dof: int) -> TipCorrection:

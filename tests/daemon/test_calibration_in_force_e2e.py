@@ -30,6 +30,7 @@ from cablectl.kinematics import RobotGeometry
 from cablectl.robot import kinematics as rk
 from cablectl.robot.legacy import as_description
 from cablectl.rpc import REJECTED
+from calibration_info import calibration_info
 
 GEOMETRY = RobotGeometry()
 ROBOT = as_description(GEOMETRY)
@@ -43,18 +44,8 @@ GOAL_M = np.array([0.05, 0.02, 0.39])
 
 
 def info(model: str, board: str | None = EMULATOR_BOARD) -> GeometryCalibrationInfo:
-    return GeometryCalibrationInfo(
-        board_id=board,
-        created_utc="2026-12-18T17:00:00Z",
-        method="test: a constant tip residual",
-        reference="synthetic",
-        poses=0,
-        holdout_poses=2,
-        tip_rms_before_mm=3.6,
-        tip_rms_after_mm=0.0,
-        tip_max_after_mm=0.0,
-        model=model,
-    )
+    """A constant tip residual's metadata (held-out RMS 0: the residual is exact)."""
+    return calibration_info(model, rms_after_mm=0.0, board=board, poses=0, holdout_poses=2)
 
 
 def constant_correction(goal: np.ndarray) -> TipCorrection:

@@ -539,22 +539,41 @@ class Controller:
             return TipSolution(arcs, error_m, correction_applied=False)
         robot = self.robot
 
+        edge: list[np.ndarray] = []  # the nearest shape of the last round beyond the edge
+
         def solve(shifted: np.ndarray) -> np.ndarray:
             if direction is not None:
                 arcs, _ = self._solve_model_tip(shifted, direction, None)
                 return rk.arcs_to_curvatures(arcs)
-            q, ok = ik_configurations(shifted[None, :], robot)
+            if edge:
+                # beyond the edge already: the nearest shape moves little from round to
+                # round, so refine the last one instead of the restarts of a full search
+                # (each would cost ~50 ms, and the rounds there are many)
+                solved = solve_tip_position(
+                    shifted[None, :],
+                    robot,
+                    initial_arcs=edge[-1][None],
+                    restarts=0,
+                    tolerance_m=1e-6,
+                    within_travel=True,
+                )
+                q = rk.arcs_to_curvatures(solved.arcs)
+                ok = solved.converged
+            else:
+                q, ok = ik_configurations(shifted[None, :], robot)
             arcs = rk.u_to_arcs(rk.curvatures_to_u(q[0], robot))
             near = np.asarray(self.tip_of(arcs))
-            if not ok[0] and not (
-                np.linalg.norm(near - shifted) <= CORRECTED_EDGE_M
-                and bool(checks.within_travel(arcs, rk.routed_model(robot)))
-            ):
-                raise UnreachableError(
-                    "no shape within the bend limits and the actuators' travel reaches the "
-                    "corrected target",
-                    nearest_position_m=near.tolist(),
-                )
+            if not ok[0]:
+                if not (
+                    np.linalg.norm(near - shifted) <= CORRECTED_EDGE_M
+                    and bool(checks.within_travel(arcs, rk.routed_model(robot)))
+                ):
+                    raise UnreachableError(
+                        "no shape within the bend limits and the actuators' travel reaches "
+                        "the corrected target",
+                        nearest_position_m=near.tolist(),
+                    )
+                edge.append(arcs)
             found: np.ndarray = q[0]
             return found
 

@@ -547,8 +547,8 @@ class Controller:
                 return rk.arcs_to_curvatures(arcs)
             if edge:
                 # beyond the edge already: the nearest shape moves little from round to
-                # round, so refine the last one instead of the restarts of a full search
-                # (each would cost ~50 ms, and the rounds there are many)
+                # round, so refine the last one (~7 ms) instead of a full search, whose
+                # seeded restarts all fail there (~0.8 s a round)
                 solved = solve_tip_position(
                     shifted[None, :],
                     robot,

@@ -90,3 +90,18 @@ def test_reconfiguring_replaces_the_handler() -> None:
 def test_unknown_level() -> None:
     with pytest.raises(ConfigError, match="log level"):
         configure_logging(level="loud", stream=io.StringIO())
+
+
+def test_the_default_stream_is_stderr_when_the_record_comes(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # A harness (pytest's capture, a redirected CLI) replaces and closes sys.stderr after
+    # set-up; records must reach the stderr of their moment, not the closed one.
+    first = io.StringIO()
+    monkeypatch.setattr("sys.stderr", first)
+    configure_logging(json=True)
+    first.close()
+    second = io.StringIO()
+    monkeypatch.setattr("sys.stderr", second)
+    structlog.get_logger("c").info("after the swap")
+    assert [r["event"] for r in _records(second)] == ["after the swap"]

@@ -47,6 +47,27 @@ def _isatty(stream: TextIO) -> bool:
         return False
 
 
+class _StderrHandler(logging.StreamHandler[TextIO]):
+    """A stream handler that writes to whatever ``sys.stderr`` is when a record comes.
+
+    A handler bound to the stderr of the moment it was made goes on writing to that stream
+    after it is replaced and closed (a test harness's capture, a redirected CLI), and each
+    record then ends in "Logging error: I/O operation on closed file" instead of in the log.
+    """
+
+    def __init__(self) -> None:
+        super().__init__(sys.stderr)
+
+    @property
+    def stream(self) -> TextIO:
+        """The current ``sys.stderr``."""
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _value: TextIO) -> None:
+        pass
+
+
 def configure_logging(
     json: bool | None = None,
     level: str | int = "info",
@@ -100,7 +121,9 @@ def configure_logging(
             renderer,
         ],
     )
-    handler = logging.StreamHandler(out)
+    handler: logging.StreamHandler[TextIO] = (
+        logging.StreamHandler(out) if stream is not None else _StderrHandler()
+    )
     handler.set_name(_HANDLER_NAME)
     handler.setFormatter(formatter)
 

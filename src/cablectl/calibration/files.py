@@ -33,10 +33,10 @@ from pathlib import Path
 from typing import Any, Literal, TypeVar
 
 import tomli_w
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, Field, ValidationError
 
 from cablectl.calibration.correction import TipCorrection
-from cablectl.control.calibration import Calibration
+from cablectl.control.calibration import Calibration, CalibrationProvenance
 from cablectl.errors import ConfigError
 from cablectl.kinematics import RobotGeometry
 from cablectl.robot.description import RobotDescription
@@ -76,21 +76,9 @@ MODEL_KINDS: tuple[str, ...] = ("cc", "cc+correction")
 """``[calibration].model``: the constant-curvature fit, or the full calibration."""
 
 
-class GeometryCalibrationInfo(BaseModel):
+class GeometryCalibrationInfo(CalibrationProvenance):
     """The ``[calibration]`` table of a fitted geometry file."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    board_id: str | None = Field(default=None, description="build id (hex) of the board")
-    board_ids: tuple[str, ...] | None = Field(
-        default=None,
-        min_length=1,
-        description="build id (hex) of every board of the robot, board 0 first (written for "
-        "a robot of several boards; board_id is board 0's)",
-    )
-    created_utc: str = Field(description="ISO 8601 time of the measurement, UTC")
-    method: str = Field(description="how it was measured")
-    reference: str = Field(description="where the tip positions came from")
     poses: int = Field(ge=0, description="poses fitted")
     holdout_poses: int = Field(ge=0, description="poses held out to judge the fit")
     tip_rms_before_mm: float = Field(description="held-out tip RMS with the drawing, mm")
@@ -105,13 +93,6 @@ class GeometryCalibrationInfo(BaseModel):
     pretension_mm: float = Field(
         default=0.0, description="how much further than the shape needs every cable is pulled"
     )
-
-    @model_validator(mode="after")
-    def _board_0_once(self) -> GeometryCalibrationInfo:
-        ids, board = self.board_ids, self.board_id
-        if ids is not None and board is not None and ids[0].lower() != board.lower():
-            raise ValueError(f"board_id {board} and board_ids[0] {ids[0]} both name board 0")
-        return self
 
 
 def file_mode_for(path: str | Path) -> int:

@@ -57,7 +57,7 @@ import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
 import numpy as np
 import numpy.typing as npt
@@ -229,8 +229,8 @@ class AxisCalibration:
         return out
 
 
-class CalibrationMetadata(BaseModel):
-    """Where a calibration comes from and how well it fitted (the file's ``[metadata]``)."""
+class CalibrationProvenance(BaseModel):
+    """Which boards a calibration was measured on, when, how and against what reference."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
@@ -243,17 +243,24 @@ class CalibrationMetadata(BaseModel):
     )
     created_utc: str = Field(description="ISO 8601 time of the measurement, UTC")
     method: str = Field(description="how it was measured")
-    reference: str = Field(description="what the reference was (emulator, manual, csv, ...)")
-    points: int = Field(ge=0, description="reference points used")
-    residual_rms_mm: tuple[float, ...] = Field(description="per axis RMS fit residual, mm")
-    residual_max_mm: tuple[float, ...] = Field(description="per axis largest fit residual, mm")
+    reference: str = Field(
+        description="what the reference was (emulator, manual, csv, where the tips came from)"
+    )
 
     @model_validator(mode="after")
-    def _board_0_once(self) -> CalibrationMetadata:
+    def _board_0_once(self) -> Self:
         ids, board = self.board_ids, self.board_id
         if ids is not None and board is not None and ids[0].lower() != board.lower():
             raise ValueError(f"board_id {board} and board_ids[0] {ids[0]} both name board 0")
         return self
+
+
+class CalibrationMetadata(CalibrationProvenance):
+    """Where a SoftPot calibration comes from and how well it fitted (``[metadata]``)."""
+
+    points: int = Field(ge=0, description="reference points used")
+    residual_rms_mm: tuple[float, ...] = Field(description="per axis RMS fit residual, mm")
+    residual_max_mm: tuple[float, ...] = Field(description="per axis largest fit residual, mm")
 
 
 def _default_axes() -> tuple[AxisCalibration, ...]:

@@ -15,7 +15,7 @@ from daemon_rig import Rig
 
 from cablectl.client import CablectlClient
 from cablectl.emulator import BoardParams, ClockMode, Emulator, EmulatorParams
-from cablectl.errors import ApiError
+from cablectl.errors import ApiError, LinkError
 from cablectl.rpc import ErrorCode, Notification, RpcClient
 from cablectl.rpc.client import NotificationCallback
 
@@ -145,11 +145,17 @@ async def test_death_of_the_realtime_process_stops_the_daemon_nonzero() -> None:
     )
     loop = asyncio.get_running_loop()
     try:
-        for _ in range(300):
-            if await asyncio.to_thread(os.path.exists, api):
+        # The socket's file appears at bind(), a moment before listen(): a busy machine can
+        # deschedule the daemon in between, so connect until it answers, not until it exists.
+        deadline = loop.time() + 15.0
+        while True:
+            try:
+                client = await CablectlClient.connect(api)
                 break
-            await asyncio.sleep(0.05)
-        client = await CablectlClient.connect(api)
+            except LinkError:
+                if loop.time() > deadline:
+                    raise
+                await asyncio.sleep(0.05)
         for _ in range(100):
             status = await client.get_status()
             if status["link"]["state"] == "ready" and status["board"]:

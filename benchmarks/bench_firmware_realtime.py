@@ -1,14 +1,15 @@
 """The daemon against the compiled firmware in simavr, in real time: move time and real-time factor.
 
 The emulator runs the sketch in simavr in its own process (``cablectl emulator --firmware``, real
-time, a control socket); the daemon runs in this process and its real-time process beside it, on
-the emulator's pty. Optionally ``--burn N`` CPU-bound processes (``python3 -c "while True:
-pass"``) run beside them. For each move it prints the move's time on the board's clock (from
-the command to the settled arrival, ``get_status.last_move``) over the physical minimum of the
-true travel (the slowest axis at its true top speed: the tests' definition,
-tests/daemon/test_e2e_pty.py), and at the end how the emulator's board kept real time
-(``get_stats.realtime``: its worst lag behind the wall clock, per second and in all, and board
-time over wall time per second).
+time, a control socket, the constant-curvature truth: the physical minimum below is that robot's
+load model; on the mechanical truth the cables' tension slows the actuators further); the daemon
+runs in this process and its real-time process beside it, on the emulator's pty. Optionally
+``--burn N`` CPU-bound processes (``python3 -c "while True: pass"``) run beside them. For each move
+it prints the move's time on the board's clock (from the command to the settled arrival,
+``get_status.last_move``) over the physical minimum of the true travel (the slowest axis at its
+true top speed: the tests' definition, tests/daemon/test_e2e_pty.py), and at the end how the
+emulator's board kept real time (``get_stats.realtime``: its worst lag behind the wall clock, per
+second and in all, and board time over wall time per second).
 
     .venv/bin/python benchmarks/bench_firmware_realtime.py --burn 1 --moves 4
 
@@ -87,7 +88,7 @@ async def run(
     emulator = await asyncio.create_subprocess_exec(
         sys.executable,
         *("-m", "cablectl", "emulator", "--firmware", str(elf)),
-        *("--link", link, "--control", control, "--seed", str(seed)),
+        *("--link", link, "--control", control, "--seed", str(seed), "--truth", "cc"),
         stdout=subprocess.PIPE,
         stderr=subprocess.DEVNULL,
     )

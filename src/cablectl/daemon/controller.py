@@ -539,20 +539,21 @@ class Controller:
             return TipSolution(arcs, error_m, correction_applied=False)
         robot = self.robot
 
-        edge: list[np.ndarray] = []  # the nearest shape of the last round beyond the edge
+        edge: np.ndarray | None = None  # the nearest shape of the last round beyond the edge
 
         def solve(shifted: np.ndarray) -> np.ndarray:
+            nonlocal edge
             if direction is not None:
                 arcs, _ = self._solve_model_tip(shifted, direction, None)
                 return rk.arcs_to_curvatures(arcs)
-            if edge:
+            if edge is not None:
                 # beyond the edge already: the nearest shape moves little from round to
                 # round, so refine the last one (~7 ms) instead of a full search, whose
                 # seeded restarts all fail there (~0.8 s a round)
                 solved = solve_tip_position(
                     shifted[None, :],
                     robot,
-                    initial_arcs=edge[-1][None],
+                    initial_arcs=edge[None],
                     restarts=0,
                     tolerance_m=1e-6,
                     within_travel=True,
@@ -573,7 +574,7 @@ class Controller:
                         "the corrected target",
                         nearest_position_m=near.tolist(),
                     )
-                edge.append(arcs)
+                edge = arcs
             found: np.ndarray = q[0]
             return found
 
